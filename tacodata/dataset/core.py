@@ -1,0 +1,231 @@
+"""Reading a LeRobot v3.0 dataset: metadata, per-frame columns without video, frames on demand."""
+
+from __future__ import annotations
+
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from tacodata.dataset import layout
+from tacodata.dataset.layout import SIDECAR_DIR, read_json, read_parquet
+from tacodata.dataset.lineage import read_lineage
+from tacodata.errors import TacoError
+
+
+def arrow_to_numpy(col: pa.ChunkedArray | pa.Array, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """A parquet column as (N,) for shape (1,) features, else (N, *shape); no per-row Python."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if arr.null_count:
+        raise TacoError(f"{where}: {arr.null_count} missing values")
+    if pa.types.is_fixed_size_list(arr.type) or pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type):
+        flat = pc.list_flatten(arr)
+        while pa.types.is_list(flat.type) or pa.types.is_fixed_size_list(flat.type):
+            flat = pc.list_flatten(flat)
+        values = flat.to_numpy(zero_copy_only=False)
+        size = int(np.prod(shape))
+        if values.size != len(arr) * size:
+            raise TacoError(f"{where}: expected {size} values per frame (shape {list(shape)}), "
+                            f"got {values.size} for {len(arr)} frames")
+        return values.reshape((len(arr), *shape))
+    if tuple(shape) not in ((1,), ()):
+        raise TacoError(f"{where}: expected shape {list(shape)} per frame, got scalars")
+    return arr.to_numpy(zero_copy_only=False)
+
+
+class Dataset:
+    """One version of a dataset on disk. Cheap to open: columns and frames load when asked."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root)
+        self.info = layout.load_info(self.root)
+        self._episode_table = layout.load_episode_table(self.root)
+        self.tasks = layout.load_tasks(self.root)
+        self._columns: dict[str, np.ndarray] = {}
+        self._check_episodes()
+
+    # ---- metadata -------------------------------------------------------------------------
+    @property
+    def fps(self) -> int:
+        return int(self.info["fps"])
+
+    @property
+    def features(self) -> dict[str, dict]:
+        return self.info["features"]
+
+    @property
+    def camera_keys(self) -> list[str]:
+        return layout.video_keys(self.info)
+
+    @property
+    def num_episodes(self) -> int:
+        return self._episode_table.num_rows
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.lengths.sum())
+
+    @cached_property
+    def episodes(self) -> pa.Table:
+        """meta/episodes rows without the ``stats/*`` columns (lerobot drops them too)."""
+        keep = [c for c in self._episode_table.column_names if not c.startswith("stats/")]
+        return self._episode_table.select(keep)
+
+    @property
+    def episode_table(self) -> pa.Table:
+        """meta/episodes rows with every column, stats included (for writers)."""
+        return self._episode_table
+
+    @cached_property
+    def episode_index(self) -> np.ndarray:
+        return self._episode_table["episode_index"].to_numpy()
+
+    @cached_property
+    def lengths(self) -> np.ndarray:
+        return self._episode_table["length"].to_numpy().astype(np.int64)
+
+    @cached_property
+    def from_index(self) -> np.ndarray:
+        return self._episode_table["dataset_from_index"].to_numpy().astype(np.int64)
+
+    @cached_property
+    def to_index(self) -> np.ndarray:
+        return self._episode_table["dataset_to_index"].to_numpy().astype(np.int64)
+
+    def episode_task(self, episode: int) -> str:
+        tasks = self._episode_table["tasks"][self._row(episode)].as_py()
+        return tasks[0] if tasks else ""
+
+    def _check_episodes(self) -> None:
+        where = self.root / layout.EPISODES_DIR
+        n = self.num_episodes
+        if n != int(self.info["total_episodes"]):
+            raise TacoError(f"{where}: {n} episodes, info.json says {self.info['total_episodes']}")
+        if not np.array_equal(self.episode_index, np.arange(n)):
+            raise TacoError(f"{where}: episode_index must be 0..{n - 1} without gaps")
+        if (self.lengths <= 0).any():
+            bad = int(self.episode_index[np.argmax(self.lengths <= 0)])
+            raise TacoError(f"{where}: episode {bad} has no frames")
+        starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])
+        if not (np.array_equal(self.from_index, starts)
+                and np.array_equal(self.to_index, starts + self.lengths)):
+            raise TacoError(f"{where}: dataset_from_index/to_index do not follow the lengths")
+        if self.num_frames != int(self.info["total_frames"]):
+            raise TacoError(f"{where}: {self.num_frames} frames, info.json says {self.info['total_frames']}")
+
+    def _row(self, episode: int) -> int:
+        if not 0 <= episode < self.num_episodes:
+            raise TacoError(f"{self.root}: no episode {episode} (dataset has {self.num_episodes})")
+        return int(episode)
+
+    def episode_slice(self, episode: int) -> slice:
+        """Rows of ``episode`` in the global frame order of :meth:`column`."""
+        row = self._row(episode)
+        return slice(int(self.from_index[row]), int(self.to_index[row]))
+
+    def frame_episode(self) -> np.ndarray:
+        """Episode of every frame, (N,) int64, in global order."""
+        return np.repeat(self.episode_index, self.lengths)
+
+    # ---- per-frame columns ----------------------------------------------------------------
+    @cached_property
+    def data_files(self) -> list[Path]:
+        pairs = sorted(set(zip(self._episode_table["data/chunk_index"].to_pylist(),
+                               self._episode_table["data/file_index"].to_pylist(), strict=True)))
+        return [self.root / layout.data_file(self.info, c, f) for c, f in pairs]
+
+    def column(self, name: str) -> np.ndarray:
+        """All frames of a non-video feature in global ``index`` order: (N,) or (N, *shape)."""
+        if name in self._columns:
+            return self._columns[name]
+        feat = self.features.get(name)
+        if feat is None:
+            raise TacoError(f"{self.root}: no feature {name!r} (has: {', '.join(self.features)})")
+        if feat["dtype"] in ("video", "image"):
+            raise TacoError(f"{self.root}: {name!r} is a {feat['dtype']} feature; use frames()")
+        parts, index = [], []
+        for path in self.data_files:
+            table = read_parquet(path, columns=[name, "index"]) if name != "index" else read_parquet(path, columns=["index"])
+            if name not in table.column_names:
+                raise TacoError(f"{path}: missing column {name!r} declared in info.json")
+            parts.append(arrow_to_numpy(table[name], tuple(feat["shape"]), f"{path}:{name}"))
+            index.append(table["index"].to_numpy())
+        values = np.concatenate(parts) if parts else np.zeros((0,))
+        idx = np.concatenate(index)
+        if len(idx) != self.num_frames:
+            raise TacoError(f"{self.root / 'data'}: {len(idx)} rows, the episodes hold {self.num_frames}")
+        if not np.array_equal(idx, np.arange(len(idx))):
+            order = np.argsort(idx, kind="stable")
+            if not np.array_equal(idx[order], np.arange(len(idx))):
+                raise TacoError(f"{self.root / 'data'}: the index column is not 0..{len(idx) - 1}")
+            values = values[order]
+        self._columns[name] = values
+        return values
+
+    def episode_columns(self, episode: int, names: list[str]) -> dict[str, np.ndarray]:
+        sl = self.episode_slice(episode)
+        return {n: self.column(n)[sl] for n in names}
+
+    # ---- video ----------------------------------------------------------------------------
+    def video_path(self, camera: str, episode: int) -> tuple[Path, float, float]:
+        """(mp4 file, from_timestamp, to_timestamp) of one episode of one camera."""
+        if camera not in self.camera_keys:
+            raise TacoError(f"{self.root}: no camera {camera!r} (has: {', '.join(self.camera_keys) or 'none'})")
+        row = self._row(episode)
+        t = self._episode_table
+        chunk = t[f"videos/{camera}/chunk_index"][row].as_py()
+        file = t[f"videos/{camera}/file_index"][row].as_py()
+        start = float(t[f"videos/{camera}/from_timestamp"][row].as_py())
+        stop = float(t[f"videos/{camera}/to_timestamp"][row].as_py())
+        return self.root / layout.video_file(self.info, camera, chunk, file), start, stop
+
+    def frames(self, episode: int, camera: str | None = None) -> np.ndarray:
+        """Decode one episode of one camera (default: the first) as (L, H, W, 3) uint8."""
+        from tacodata.dataset.video import decode_range
+
+        camera = camera or (self.camera_keys[0] if self.camera_keys else None)
+        if camera is None:
+            raise TacoError(f"{self.root}: the dataset has no camera")
+        path, start, stop = self.video_path(camera, episode)
+        if not path.is_file():
+            raise TacoError(f"{path}: video file missing")
+        out = decode_range(path, start, stop, self.fps)
+        length = int(self.lengths[self._row(episode)])
+        if len(out) != length:
+            raise TacoError(f"{path}: episode {episode} decodes to {len(out)} frames, expected {length}")
+        return out
+
+    # ---- tacodata sidecars ----------------------------------------------------------------
+    def sidecar(self, name: str) -> pa.Table | None:
+        """``meta/tacodata/<name>.parquet`` if present."""
+        path = self.root / SIDECAR_DIR / f"{name}.parquet"
+        return read_parquet(path) if path.is_file() else None
+
+    @cached_property
+    def episodes_sidecar(self) -> pa.Table:
+        """The episodes sidecar, or the neutral default (rollout, unknown) when it is missing."""
+        from tacodata.dataset.sidecar import default_episodes, validate_episodes
+
+        table = self.sidecar("episodes")
+        if table is None:
+            return default_episodes(self.num_episodes)
+        return validate_episodes(table, self.num_episodes, self.root / SIDECAR_DIR / "episodes.parquet")
+
+    @property
+    def robot(self) -> dict | None:
+        path = self.root / SIDECAR_DIR / "robot.json"
+        return read_json(path) if path.is_file() else None
+
+    @property
+    def lineage(self) -> dict | None:
+        return read_lineage(self.root)
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.root)!r}, episodes={self.num_episodes}, frames={self.num_frames})"
+
+
+def open(path: Path | str) -> Dataset:  # noqa: A001 - the natural name for this entry point
+    """Open a LeRobot v3.0 dataset directory (with or without tacodata sidecars)."""
+    return Dataset(path)

@@ -1,0 +1,190 @@
+"""LeRobot v3.0 file layout: paths, info.json, episode and task tables (lerobot 0.6.1).
+
+This module and its siblings in ``tacodata.dataset`` are the only code that knows where files
+live inside a dataset directory.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tacodata.errors import TacoError
+
+CODEBASE_VERSION = "v3.0"
+INFO = "meta/info.json"
+STATS = "meta/stats.json"
+TASKS = "meta/tasks.parquet"
+EPISODES_DIR = "meta/episodes"
+SIDECAR_DIR = "meta/tacodata"
+DEFAULT_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DEFAULT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DEFAULT_CHUNK_SIZE = 1000
+DEFAULT_DATA_FILE_SIZE_MB = 100
+DEFAULT_VIDEO_FILE_SIZE_MB = 200
+STAT_NAMES = ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+# Columns lerobot adds to every frame; a stage may not replace them.
+RESERVED = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+
+def read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise TacoError(f"{path}: file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise TacoError(f"{path}: not valid JSON ({exc})") from None
+
+
+def write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=4) + "\n")
+
+
+def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """Read one parquet file; a truncated or foreign file is a TacoError naming it."""
+    try:
+        return pq.read_table(path, columns=columns)
+    except FileNotFoundError:
+        raise TacoError(f"{path}: file not found") from None
+    except (pa.ArrowException, OSError) as exc:
+        raise TacoError(f"{path}: unreadable parquet ({str(exc).splitlines()[0]})") from None
+
+
+def load_info(root: Path) -> dict:
+    """info.json of a v3.0 dataset, checked for the keys tacodata relies on."""
+    if not root.is_dir():
+        raise TacoError(f"{root}: not a directory")
+    path = root / INFO
+    if not path.is_file():
+        raise TacoError(f"{root}: not a LeRobot dataset (no {INFO})")
+    info = read_json(path)
+    if not isinstance(info, dict):
+        raise TacoError(f"{path}: expected a JSON object")
+    version = info.get("codebase_version")
+    if version != CODEBASE_VERSION:
+        hint = (
+            " (convert it with `python -m lerobot.scripts.convert_dataset_v21_to_v30`)"
+            if isinstance(version, str) and version.startswith("v2")
+            else ""
+        )
+        raise TacoError(
+            f"{path}: codebase_version is {version!r}; tacodata reads LeRobot {CODEBASE_VERSION}{hint}"
+        )
+    for key in ("fps", "features", "total_episodes", "total_frames"):
+        if key not in info:
+            raise TacoError(f"{path}: missing key {key!r}")
+    if not isinstance(info["features"], dict):
+        raise TacoError(f"{path}: 'features' must be an object")
+    for name, feat in info["features"].items():
+        if not isinstance(feat, dict) or "dtype" not in feat or "shape" not in feat:
+            raise TacoError(f"{path}: feature {name!r} needs 'dtype' and 'shape'")
+    return info
+
+
+def data_file(info: dict, chunk: int, file: int) -> str:
+    return (info.get("data_path") or DEFAULT_DATA_PATH).format(chunk_index=chunk, file_index=file)
+
+
+def video_file(info: dict, key: str, chunk: int, file: int) -> str:
+    return (info.get("video_path") or DEFAULT_VIDEO_PATH).format(
+        video_key=key, chunk_index=chunk, file_index=file
+    )
+
+
+def episodes_file(chunk: int, file: int) -> str:
+    return EPISODES_PATH.format(chunk_index=chunk, file_index=file)
+
+
+def next_file(chunk: int, file: int, chunks_size: int) -> tuple[int, int]:
+    """The (chunk, file) after the given one, rolling over at ``chunks_size`` files a chunk."""
+    file += 1
+    if file >= chunks_size:
+        return chunk + 1, 0
+    return chunk, file
+
+
+def video_keys(info: dict) -> list[str]:
+    return [k for k, f in info["features"].items() if f["dtype"] == "video"]
+
+
+def load_episode_table(root: Path) -> pa.Table:
+    """All rows of meta/episodes/*/*.parquet in episode order, stats columns included."""
+    paths = sorted((root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
+    if not paths:
+        raise TacoError(f"{root}: not a LeRobot dataset (no {EPISODES_DIR}/*/*.parquet)")
+    tables = [read_parquet(p) for p in paths]
+    try:
+        table = pa.concat_tables(tables, promote_options="permissive")
+    except pa.ArrowException as exc:
+        raise TacoError(f"{root / EPISODES_DIR}: inconsistent episode files ({exc})") from None
+    for col in ("episode_index", "length", "dataset_from_index", "dataset_to_index"):
+        if col not in table.column_names:
+            raise TacoError(f"{root / EPISODES_DIR}: missing column {col!r}")
+    return table.sort_by("episode_index")
+
+
+def load_tasks(root: Path) -> list[str]:
+    """Task strings ordered by task_index."""
+    table = read_parquet(root / TASKS)
+    names = [n for n in table.column_names if n != "task_index"]
+    if "task_index" not in table.column_names or not names:
+        raise TacoError(f"{root / TASKS}: expected columns 'task' and 'task_index'")
+    pairs = sorted(zip(table["task_index"].to_pylist(), table[names[0]].to_pylist(), strict=True))
+    if [i for i, _ in pairs] != list(range(len(pairs))):
+        raise TacoError(f"{root / TASKS}: task_index must be 0..{len(pairs) - 1}")
+    return [t for _, t in pairs]
+
+
+def write_tasks(root: Path, tasks: list[str]) -> None:
+    """tasks.parquet as lerobot writes it: a pandas frame indexed by ``task``."""
+    import json as _json
+
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
+                      "task": pa.array(tasks, pa.string())})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": None},
+        ],
+        "creator": {"library": "tacodata"},
+        "pandas_version": "2.3.0",
+    }
+    table = table.replace_schema_metadata({"pandas": _json.dumps(pandas_meta)})
+    (root / TASKS).parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, root / TASKS)
+
+
+def hf_feature(feature: dict) -> dict:
+    """The `datasets` feature description lerobot stores in parquet schema metadata."""
+    shape = tuple(feature["shape"])
+    dtype = feature["dtype"]
+    if dtype in ("video", "image"):
+        raise ValueError("video and image features are not parquet columns of this kind")
+    value = {"dtype": "string" if dtype == "string" else dtype, "_type": "Value"}
+    if shape == (1,):
+        return value
+    if len(shape) == 1:
+        return {"feature": value, "length": int(shape[0]), "_type": "List"}
+    return {"shape": list(shape), "dtype": dtype, "_type": f"Array{len(shape)}D"}
+
+
+def arrow_type(feature: dict) -> pa.DataType:
+    """The arrow type of a numeric per-frame feature of shape (1,) or (D,)."""
+    shape = tuple(feature["shape"])
+    base = pa.from_numpy_dtype(feature["dtype"]) if feature["dtype"] != "string" else pa.string()
+    if shape == (1,):
+        return base
+    if len(shape) == 1:
+        return pa.list_(base, int(shape[0]))
+    raise TacoError(f"features of shape {shape} are not supported for writing")

@@ -1,0 +1,677 @@
+"""Writing new dataset versions (CONTRACT §3): columns added or replaced, episodes appended
+from arrays, subsets of episodes.
+
+Every writer builds the new version in a staging directory beside the target and renames it
+into place only when it is complete; the input is only read, and files a version does not change
+are hard-linked (copied where hard links are impossible).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from tacodata.dataset import layout, stats
+from tacodata.dataset.core import Dataset
+from tacodata.dataset.layout import RESERVED, SIDECAR_DIR, STAT_NAMES
+from tacodata.dataset.lineage import LINEAGE, content_id, write_lineage
+from tacodata.dataset.sidecar import rows_to_table, validate_episodes
+from tacodata.errors import TacoError
+
+MB = 1024 * 1024
+
+
+# ---- staging -------------------------------------------------------------------------------
+def check_target(out: Path) -> Path:
+    out = Path(out)
+    if out.exists() or out.is_symlink():
+        raise TacoError(f"{out}: already exists; stages write a new version, pick a new path")
+    return out
+
+
+@contextlib.contextmanager
+def staging(out: Path) -> Iterator[Path]:
+    """A fresh directory beside ``out``; renamed to ``out`` on success, removed on failure."""
+    out = check_target(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.staging-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        yield tmp
+        check_target(out)
+        os.rename(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def link_file(src: Path, dst: Path) -> None:
+    """Hard-link ``src`` to ``dst`` (copy where linking is impossible)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def link_tree(src_root: Path, dst_root: Path, skip: Iterable[str] = ()) -> None:
+    """Hard-link every file of ``src_root`` into ``dst_root`` except the relative paths and
+    directory prefixes in ``skip``."""
+    skips = tuple(skip)
+    for dirpath, _, filenames in os.walk(src_root):
+        for name in filenames:
+            path = Path(dirpath) / name
+            rel = path.relative_to(src_root).as_posix()
+            if any(rel == s or rel.startswith(s.rstrip("/") + "/") for s in skips):
+                continue
+            link_file(path, dst_root / rel)
+
+
+# ---- shared pieces ----------------------------------------------------------------------------
+def feature_for(values: np.ndarray, names: list[str] | None = None) -> dict:
+    """The info.json feature of a per-frame column given as (N,) or (N, D) array."""
+    arr = np.asarray(values)
+    if arr.dtype == np.float64:
+        raise TacoError("columns must be float32, int64 or bool arrays (got float64)")
+    shape = [1] if arr.ndim == 1 else list(arr.shape[1:])
+    if len(shape) != 1:
+        raise TacoError(f"columns must be (N,) or (N, D); got {arr.shape}")
+    return {"dtype": str(arr.dtype), "shape": shape, "names": names}
+
+
+def column_array(values: np.ndarray, feature: dict) -> pa.Array:
+    """A numpy column → arrow, fixed-size lists for vectors, without per-row Python."""
+    arr = np.ascontiguousarray(values, dtype=np.dtype(feature["dtype"]))
+    if tuple(feature["shape"]) == (1,):
+        return pa.array(arr.reshape(-1))
+    width = int(feature["shape"][0])
+    return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), width)
+
+
+def hf_metadata(features: dict, column_names: list[str], existing: bytes | None) -> bytes:
+    """The ``huggingface`` schema metadata lerobot writes, kept in step with the columns."""
+    old = {}
+    if existing:
+        with contextlib.suppress(ValueError):
+            old = json.loads(existing).get("info", {}).get("features", {})
+    feats = {}
+    for name in column_names:
+        if name in features and features[name]["dtype"] not in ("video",):
+            try:
+                feats[name] = layout.hf_feature(features[name])
+            except ValueError:
+                feats[name] = old.get(name)
+        elif name in old:
+            feats[name] = old[name]
+    return json.dumps({"info": {"features": feats}}).encode()
+
+
+def write_episode_row_groups(table: pa.Table, path: Path, features: dict) -> None:
+    """Parquet with one row group per episode (as lerobot writes), snappy-compressed."""
+    meta = hf_metadata(features, table.column_names, (table.schema.metadata or {}).get(b"huggingface"))
+    table = table.replace_schema_metadata({b"huggingface": meta})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ep = table["episode_index"].to_numpy()
+    cuts = np.flatnonzero(np.diff(ep)) + 1
+    bounds = np.concatenate([[0], cuts, [len(ep)]])
+    with pq.ParquetWriter(path, table.schema, compression="snappy") as writer:
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            writer.write_table(table.slice(int(a), int(b - a)), row_group_size=int(b - a))
+
+
+def stats_columns(name: str, per_ep: dict[str, np.ndarray]) -> dict[str, pa.Array]:
+    """``stats/<name>/<stat>`` columns (lists of doubles; count as list of int64)."""
+    out = {}
+    for stat in STAT_NAMES:
+        v = np.asarray(per_ep[stat])
+        typ = pa.int64() if stat == "count" else pa.float64()
+        flat = v.reshape(len(v), -1)
+        arr = pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1).astype(
+            np.int64 if stat == "count" else np.float64), typ), flat.shape[1])
+        out[f"stats/{name}/{stat}"] = arr.cast(pa.list_(typ))
+    return out
+
+
+def image_stats_columns(name: str, per_ep: list[dict[str, np.ndarray]]) -> dict[str, pa.Array]:
+    """Image/video stats columns: nested lists (C, 1, 1), as lerobot stores them."""
+    out = {}
+    for stat in STAT_NAMES:
+        vals = [np.asarray(s[stat]).tolist() for s in per_ep]
+        if stat == "count":
+            out[f"stats/{name}/{stat}"] = pa.array(vals, pa.list_(pa.int64()))
+        else:
+            out[f"stats/{name}/{stat}"] = pa.array(vals, pa.list_(pa.list_(pa.list_(pa.float64()))))
+    return out
+
+
+def set_columns(table: pa.Table, columns: dict[str, pa.Array]) -> pa.Table:
+    for name, arr in columns.items():
+        if name in table.column_names:
+            table = table.set_column(table.column_names.index(name), name, arr)
+        else:
+            table = table.append_column(name, arr)
+    return table
+
+
+def episode_stats_from_table(table: pa.Table, name: str) -> list[dict[str, np.ndarray]]:
+    """Per-episode stats of one feature read back from meta/episodes columns."""
+    out = []
+    cols = {s: table[f"stats/{name}/{s}"].to_pylist() for s in STAT_NAMES}
+    for i in range(table.num_rows):
+        out.append({s: np.asarray(cols[s][i]) for s in STAT_NAMES})
+    return out
+
+
+def write_episodes_meta(root: Path, table: pa.Table, start: tuple[int, int] = (0, 0),
+                        chunks_size: int = layout.DEFAULT_CHUNK_SIZE) -> None:
+    """meta/episodes rows into one new file at ``start`` (its chunk/file columns set to match)."""
+    n = table.num_rows
+    chunk, file = start
+    table = set_columns(table, {
+        "meta/episodes/chunk_index": pa.array(np.full(n, chunk, np.int64)),
+        "meta/episodes/file_index": pa.array(np.full(n, file, np.int64)),
+    })
+    path = root / layout.episodes_file(chunk, file)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+
+
+def order_episode_columns(table: pa.Table) -> pa.Table:
+    """Columns in lerobot's order: identity, data, videos, stats, then meta/episodes."""
+    names = table.column_names
+    head = [c for c in ("episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
+                        "dataset_from_index", "dataset_to_index") if c in names]
+    videos = [c for c in names if c.startswith("videos/")]
+    statcols = [c for c in names if c.startswith("stats/")]
+    tail = [c for c in ("meta/episodes/chunk_index", "meta/episodes/file_index") if c in names]
+    rest = [c for c in names if c not in head + videos + statcols + tail]
+    return table.select(head + videos + statcols + rest + tail)
+
+
+def finish(tmp: Path, info: dict, all_stats: dict, stage: str, params: dict,
+           parents: list[Dataset]) -> None:
+    info = dict(info)
+    info["splits"] = {"train": f"0:{info['total_episodes']}"}
+    layout.write_json(tmp / layout.INFO, info)
+    layout.write_json(tmp / layout.STATS, all_stats)
+    # A parent without lineage (e.g. recorded by lerobot) is identified by its content hash.
+    lineage_parents = [((p.lineage or {}).get("id") or content_id(p.root), p.root.resolve()) for p in parents]
+    write_lineage(tmp, stage, params, lineage_parents)
+
+
+def write_sidecars(tmp: Path, sidecars: dict[str, pa.Table | dict] | None) -> None:
+    for name, value in (sidecars or {}).items():
+        path = tmp / SIDECAR_DIR / (name if "." in name else f"{name}.parquet")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists():
+            path.unlink()  # a hard link to the parent's file: replace, never write through
+        if isinstance(value, pa.Table):
+            pq.write_table(value, path)
+        else:
+            layout.write_json(path, value)
+
+
+def numeric_features(features: dict) -> list[str]:
+    return [k for k, f in features.items() if f["dtype"] not in ("video", "image", "string")]
+
+
+def exact_stats(columns: dict[str, np.ndarray], lengths: np.ndarray) -> tuple[dict, dict]:
+    """(stats.json entries, per-episode stats) computed from whole columns."""
+    glob, per = {}, {}
+    for name, values in columns.items():
+        glob[name] = stats.to_json(stats.global_stats(values))
+        per[name] = stats.segment_stats(values, lengths)
+    return glob, per
+
+
+# ---- 1. new version with added or replaced columns ---------------------------------------------
+def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, *, stage: str,
+                 params: dict | None = None, names: dict[str, list[str]] | None = None,
+                 sidecars: dict[str, pa.Table | dict] | None = None) -> Dataset:
+    """A new version of ``src`` with per-frame ``columns`` (global index order) added or replaced.
+
+    Rewrites only data/ parquet, info.json, stats.json and the meta/episodes stats of those
+    columns; everything else (videos included) is hard-linked.
+    """
+    out = check_target(Path(out))
+    n = src.num_frames
+    feats = {}
+    for name, values in columns.items():
+        if name in RESERVED or src.features.get(name, {}).get("dtype") in ("video", "image"):
+            raise TacoError(f"column {name!r} cannot be replaced")
+        if "/" in name:
+            raise TacoError(f"column name {name!r} must not contain '/'")
+        if len(values) != n:
+            raise TacoError(f"column {name!r} has {len(values)} values; {src.root} has {n} frames")
+        feats[name] = feature_for(values, (names or {}).get(name))
+    data_cols = {name: column_array(values, feats[name]) for name, values in columns.items()}
+    info = json.loads(json.dumps(src.info))
+    info["features"].update(feats)
+    glob, per = exact_stats(columns, src.lengths)
+
+    with staging(out) as tmp:
+        link_tree(src.root, tmp, skip=["data", layout.INFO, layout.STATS, layout.EPISODES_DIR, LINEAGE,
+                                       *[f"{SIDECAR_DIR}/{k if '.' in k else k + '.parquet'}"
+                                         for k in (sidecars or {})]])
+        for path in src.data_files:
+            table = layout.read_parquet(path)
+            rows = table["index"].to_numpy()
+            new = {name: arr.take(pa.array(rows)) for name, arr in data_cols.items()}
+            table = set_columns(table, new)
+            write_episode_row_groups(table, tmp / path.relative_to(src.root), info["features"])
+        # Episode metadata: same files, new stats columns for the written features.
+        ep_table = src.episode_table
+        stat_cols = {}
+        for name in columns:
+            stat_cols.update(stats_columns(name, per[name]))
+        ep_table = order_episode_columns(set_columns(ep_table, stat_cols))
+        files = sorted(set(zip(ep_table["meta/episodes/chunk_index"].to_pylist(),
+                               ep_table["meta/episodes/file_index"].to_pylist(), strict=True)))
+        chunk_col = ep_table["meta/episodes/chunk_index"].to_numpy()
+        file_col = ep_table["meta/episodes/file_index"].to_numpy()
+        for chunk, file in files:
+            mask = (chunk_col == chunk) & (file_col == file)
+            part = ep_table.filter(pa.array(mask))
+            path = tmp / layout.episodes_file(chunk, file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(part, path)
+        all_stats = layout.read_json(src.root / layout.STATS) if (src.root / layout.STATS).is_file() else {}
+        all_stats.update(glob)
+        write_sidecars(tmp, sidecars)
+        finish(tmp, info, all_stats, stage, params or {}, [src])
+    return Dataset(out)
+
+
+# ---- 2. new version with episodes appended from arrays -------------------------------------------
+@dataclass
+class Episode:
+    """One episode given as arrays: ``columns`` holds every feature of the dataset (videos as
+    (L, H, W, 3) uint8), ``task`` the instruction, ``sidecar`` its episodes-sidecar fields."""
+
+    columns: dict[str, np.ndarray]
+    task: str
+    sidecar: dict = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return len(next(iter(self.columns.values())))
+
+
+def new_info(fps: int, features: dict, robot_type: str | None) -> dict:
+    """info.json of an empty dataset as lerobot 0.6.1 would create it."""
+    feats = {}
+    for name, feat in features.items():
+        feat = {"dtype": feat["dtype"], "shape": list(feat["shape"]), "names": feat.get("names")}
+        if feat["dtype"] == "video" and not feat["names"]:
+            feat["names"] = ["height", "width", "channels"]
+        feats[name] = feat
+    for name in RESERVED:
+        feats[name] = {"dtype": "float32" if name == "timestamp" else "int64", "shape": [1], "names": None}
+    return {
+        "codebase_version": layout.CODEBASE_VERSION, "fps": int(fps), "features": feats,
+        "total_episodes": 0, "total_frames": 0, "total_tasks": 0,
+        "chunks_size": layout.DEFAULT_CHUNK_SIZE,
+        "data_files_size_in_mb": layout.DEFAULT_DATA_FILE_SIZE_MB,
+        "video_files_size_in_mb": layout.DEFAULT_VIDEO_FILE_SIZE_MB,
+        "data_path": layout.DEFAULT_DATA_PATH,
+        "video_path": layout.DEFAULT_VIDEO_PATH if any(f["dtype"] == "video" for f in feats.values()) else None,
+        "robot_type": robot_type, "splits": {},
+    }
+
+
+def _check_episode(ep: Episode, i: int, features: dict) -> None:
+    user = [k for k in features if k not in RESERVED]
+    missing = [k for k in user if k not in ep.columns]
+    extra = [k for k in ep.columns if k not in features]
+    if missing or extra:
+        raise TacoError(f"episode {i}: missing {missing or 'nothing'}, unknown {extra or 'nothing'}")
+    length = ep.length
+    if length == 0:
+        raise TacoError(f"episode {i}: no frames")
+    for name in user:
+        feat, arr = features[name], np.asarray(ep.columns[name])
+        if len(arr) != length:
+            raise TacoError(f"episode {i}: {name} has {len(arr)} frames, others have {length}")
+        if feat["dtype"] == "video":
+            want = tuple(feat["shape"])
+            if arr.dtype != np.uint8 or arr.shape[1:] != want:
+                raise TacoError(f"episode {i}: {name} must be (L, {', '.join(map(str, want))}) uint8, "
+                                f"got {arr.shape} {arr.dtype}")
+            continue
+        want = tuple(feat["shape"])
+        got = arr.shape[1:] or (1,)
+        if got != want or arr.dtype != np.dtype(feat["dtype"]):
+            raise TacoError(f"episode {i}: {name} must be {feat['dtype']} with shape {list(want)} "
+                            f"per frame, got {arr.dtype} {list(got)}")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            bad = int(np.argmax(~np.isfinite(arr.reshape(length, -1)).all(axis=1)))
+            raise TacoError(f"episode {i}: {name} has a non-finite value at frame {bad}")
+
+
+def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | str, *, stage: str,
+                    params: dict | None = None, fps: int | None = None,
+                    features: dict | None = None, robot_type: str | None = None,
+                    video_info: dict | None = None,
+                    sidecars: dict[str, pa.Table | dict] | None = None) -> Dataset:
+    """A new version: ``src`` (or a new, empty dataset from ``fps``/``features``) plus
+    ``episodes``, video encoded straight from the arrays into new mp4 files.
+
+    ``video_info`` sets the encoder for a new dataset (lerobot's defaults otherwise); an
+    existing dataset's declared codec settings are always used.
+    """
+    from tacodata.dataset.video import DEFAULT_VIDEO_INFO, VideoWriter, probe
+
+    out = check_target(Path(out))
+    if not episodes:
+        raise TacoError("no episodes to append")
+    if src is None:
+        if fps is None or features is None:
+            raise TacoError("a new dataset needs fps and features")
+        info = new_info(fps, features, robot_type)
+    else:
+        info = json.loads(json.dumps(src.info))
+    feats = info["features"]
+    for i, ep in enumerate(episodes):
+        _check_episode(ep, i, feats)
+    cams = layout.video_keys(info)
+    numeric = numeric_features(feats)
+    user_numeric = [k for k in numeric if k not in RESERVED]
+    base_ep = src.num_episodes if src else 0
+    base_frame = src.num_frames if src else 0
+    tasks = list(src.tasks) if src else []
+    lengths = np.array([ep.length for ep in episodes], dtype=np.int64)
+    chunks_size = int(info.get("chunks_size") or layout.DEFAULT_CHUNK_SIZE)
+
+    # Per-frame table of the new episodes.
+    task_idx = []
+    for ep in episodes:
+        if ep.task not in tasks:
+            tasks.append(ep.task)
+        task_idx.append(tasks.index(ep.task))
+    n_new = int(lengths.sum())
+    frame_index = np.concatenate([np.arange(n, dtype=np.int64) for n in lengths])
+    new_cols = {name: np.concatenate([np.asarray(ep.columns[name]) for ep in episodes]) for name in user_numeric}
+    new_cols["timestamp"] = (frame_index / info["fps"]).astype(np.float32)
+    new_cols["frame_index"] = frame_index
+    new_cols["episode_index"] = np.repeat(np.arange(base_ep, base_ep + len(episodes), dtype=np.int64), lengths)
+    new_cols["index"] = np.arange(base_frame, base_frame + n_new, dtype=np.int64)
+    new_cols["task_index"] = np.repeat(np.array(task_idx, dtype=np.int64), lengths)
+    order = user_numeric + list(RESERVED)
+    if src is not None:  # same column order as the existing data files
+        existing = pq.read_schema(src.data_files[0]).names
+        order = [c for c in existing if c in order] + [c for c in order if c not in existing]
+    table = pa.table({name: column_array(new_cols[name], feats[name]) for name in order})
+
+    # Where the new files go: after the last existing file of each kind.
+    if src is not None:
+        et = src.episode_table
+        data_pos = layout.next_file(*max(zip(et["data/chunk_index"].to_pylist(), et["data/file_index"].to_pylist())),
+                                    chunks_size)
+        meta_pos = layout.next_file(*max(zip(et["meta/episodes/chunk_index"].to_pylist(),
+                                             et["meta/episodes/file_index"].to_pylist())), chunks_size)
+        video_pos = {c: layout.next_file(*max(zip(et[f"videos/{c}/chunk_index"].to_pylist(),
+                                                  et[f"videos/{c}/file_index"].to_pylist())), chunks_size)
+                     for c in cams}
+    else:
+        data_pos, meta_pos, video_pos = (0, 0), (0, 0), {c: (0, 0) for c in cams}
+
+    ep_rows: dict[str, list] = {"episode_index": list(range(base_ep, base_ep + len(episodes))),
+                                "tasks": [[ep.task] for ep in episodes], "length": lengths.tolist()}
+    starts = base_frame + np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    ep_rows["dataset_from_index"] = starts.tolist()
+    ep_rows["dataset_to_index"] = (starts + lengths).tolist()
+
+    with staging(out) as tmp:
+        if src is not None:
+            link_tree(src.root, tmp, skip=[layout.INFO, layout.STATS, layout.TASKS, LINEAGE,
+                                           f"{SIDECAR_DIR}/episodes.parquet",
+                                           *[f"{SIDECAR_DIR}/{k if '.' in k else k + '.parquet'}"
+                                             for k in (sidecars or {})]])
+        # Data parquet: new files, rotated at the declared size.
+        limit = float(info.get("data_files_size_in_mb") or layout.DEFAULT_DATA_FILE_SIZE_MB) * MB
+        per_row = max(1.0, table.nbytes / max(1, table.num_rows))
+        data_chunk, data_file = [], []
+        pos, start_row, acc = data_pos, 0, 0
+        for n in lengths:
+            if acc and (acc + n) * per_row > limit:
+                write_episode_row_groups(table.slice(start_row, acc), tmp / layout.data_file(info, *pos), feats)
+                pos, start_row, acc = layout.next_file(*pos, chunks_size), start_row + acc, 0
+            data_chunk.append(pos[0])
+            data_file.append(pos[1])
+            acc += int(n)
+        write_episode_row_groups(table.slice(start_row, acc), tmp / layout.data_file(info, *pos), feats)
+        ep_rows["data/chunk_index"], ep_rows["data/file_index"] = data_chunk, data_file
+
+        # Video: encode straight from arrays into new files.
+        video_stats: dict[str, list] = {c: [] for c in cams}
+        vlimit = float(info.get("video_files_size_in_mb") or layout.DEFAULT_VIDEO_FILE_SIZE_MB) * MB
+        for cam in cams:
+            cinfo = feats[cam].get("info") or {**DEFAULT_VIDEO_INFO, **(video_info or {})}
+            h, w = feats[cam]["shape"][:2]
+            cols: dict[str, list] = {k: [] for k in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")}
+            vpos = video_pos[cam]
+            writer = VideoWriter(tmp / layout.video_file(info, cam, *vpos), info["fps"], w, h, cinfo)
+            try:
+                for ep in episodes:
+                    if writer.frames and writer.bytes_written() >= vlimit:
+                        writer.close()
+                        vpos = layout.next_file(*vpos, chunks_size)
+                        writer = VideoWriter(tmp / layout.video_file(info, cam, *vpos), info["fps"], w, h, cinfo)
+                    frames = np.asarray(ep.columns[cam])
+                    t0, t1 = writer.write(frames)
+                    for k, v in zip(cols, (vpos[0], vpos[1], t0, t1), strict=True):
+                        cols[k].append(v)
+                    video_stats[cam].append(stats.image_stats(frames))
+            finally:
+                writer.close()
+            if "info" not in feats[cam]:
+                feats[cam]["info"] = {**probe(writer.path), **{k: v for k, v in cinfo.items() if k != "video.codec"},
+                                      "is_depth_map": False}
+            for k, v in cols.items():
+                ep_rows[f"videos/{cam}/{k}"] = v
+
+        # Episode metadata with stats, in a new meta/episodes file.
+        new_ep = pa.table({
+            "episode_index": pa.array(ep_rows["episode_index"], pa.int64()),
+            "tasks": pa.array(ep_rows["tasks"], pa.list_(pa.string())),
+            "length": pa.array(ep_rows["length"], pa.int64()),
+            "data/chunk_index": pa.array(ep_rows["data/chunk_index"], pa.int64()),
+            "data/file_index": pa.array(ep_rows["data/file_index"], pa.int64()),
+            "dataset_from_index": pa.array(ep_rows["dataset_from_index"], pa.int64()),
+            "dataset_to_index": pa.array(ep_rows["dataset_to_index"], pa.int64()),
+            **{f"videos/{c}/{k}": pa.array(ep_rows[f"videos/{c}/{k}"],
+                                           pa.float64() if "timestamp" in k else pa.int64())
+               for c in cams for k in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")},
+        })
+        stat_cols = {}
+        for cam in cams:
+            stat_cols.update(image_stats_columns(cam, video_stats[cam]))
+        for name in numeric:
+            stat_cols.update(stats_columns(name, stats.segment_stats(new_cols[name], lengths)))
+        new_ep = order_episode_columns(set_columns(new_ep, stat_cols))
+        if src is not None:
+            new_ep = new_ep.cast(pa.schema([src.episode_table.schema.field(c) if c in src.episode_table.column_names
+                                            else new_ep.schema.field(c) for c in new_ep.column_names]))
+        write_episodes_meta(tmp, new_ep, meta_pos, chunks_size)
+
+        # Global stats: exact for numeric features, aggregated per-episode stats for video.
+        all_cols = {name: (np.concatenate([src.column(name), new_cols[name]]) if src else new_cols[name])
+                    for name in numeric}
+        all_stats = {name: stats.to_json(stats.global_stats(v)) for name, v in all_cols.items()}
+        for cam in cams:
+            old = episode_stats_from_table(src.episode_table, cam) if src else []
+            all_stats[cam] = stats.to_json(stats.aggregate(old + video_stats[cam]))
+        layout.write_tasks(tmp, tasks)
+
+        # Episodes sidecar: the parent's rows plus the new ones.
+        old_rows = src.episodes_sidecar.to_pylist() if src is not None else []
+        new_rows = [{**ep.sidecar, "episode_index": base_ep + i} for i, ep in enumerate(episodes)]
+        side = {"episodes": validate_episodes(rows_to_table(old_rows + new_rows), base_ep + len(episodes),
+                                              "episodes sidecar")}
+        side.update(sidecars or {})
+        write_sidecars(tmp, side)
+
+        info["total_episodes"] = base_ep + len(episodes)
+        info["total_frames"] = base_frame + n_new
+        info["total_tasks"] = len(tasks)
+        finish(tmp, info, all_stats, stage, params or {}, [src] if src else [])
+    return Dataset(out)
+
+
+# ---- 3. new version holding a subset of episodes ---------------------------------------------
+def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage: str,
+                    params: dict | None = None,
+                    sidecars: dict[str, pa.Table | dict] | None = None) -> Dataset:
+    """A new version with only the episodes in ``keep`` (renumbered 0..K-1 in their order).
+
+    Video files whose episodes are all kept are hard-linked; a file that also holds dropped
+    episodes has its kept episodes re-encoded (with the dataset's codec settings) into a new file.
+    Sidecar tables with an ``episode_index`` column are filtered and renumbered the same way.
+    """
+    from tacodata.dataset.video import VideoWriter, decode_range
+
+    out = check_target(Path(out))
+    keep = sorted(set(int(k) for k in keep))
+    if not keep:
+        raise TacoError("no episodes selected")
+    bad = [k for k in keep if not 0 <= k < src.num_episodes]
+    if bad:
+        raise TacoError(f"{src.root}: no episode {bad[0]} (dataset has {src.num_episodes})")
+    info = json.loads(json.dumps(src.info))
+    feats = info["features"]
+    cams = layout.video_keys(info)
+    chunks_size = int(info.get("chunks_size") or layout.DEFAULT_CHUNK_SIZE)
+    remap = np.full(src.num_episodes, -1, dtype=np.int64)
+    remap[keep] = np.arange(len(keep))
+    lengths = src.lengths[keep]
+    et = src.episode_table.take(pa.array(keep))
+
+    # Tasks: only those still used, in their old order.
+    used = np.unique(src.column("task_index")[remap[src.frame_episode()] >= 0]).tolist()
+    task_map = np.full(len(src.tasks), -1, dtype=np.int64)
+    task_map[used] = np.arange(len(used))
+    tasks = [src.tasks[i] for i in used]
+
+    with staging(out) as tmp:
+        link_tree(src.root, tmp, skip=["data", "videos", layout.INFO, layout.STATS, layout.TASKS,
+                                       layout.EPISODES_DIR, LINEAGE, SIDECAR_DIR])
+        for path in (src.root / SIDECAR_DIR).glob("*") if (src.root / SIDECAR_DIR).is_dir() else []:
+            if path.name == "lineage.json" or path.is_dir():
+                continue
+            if path.suffix == ".parquet":
+                table = layout.read_parquet(path)
+                if "episode_index" in table.column_names:
+                    idx = table["episode_index"].to_numpy()
+                    ok = (idx >= 0) & (idx < src.num_episodes)
+                    ok[ok] &= remap[idx[ok]] >= 0
+                    table = table.filter(pa.array(ok))
+                    table = set_columns(table, {"episode_index": pa.array(remap[idx[ok]])})
+                    write_sidecars(tmp, {path.name: table})
+                    continue
+            link_file(path, tmp / SIDECAR_DIR / path.name)
+
+        # Data: filter rows, renumber episode_index, index and task_index.
+        frame_ep = src.frame_episode()
+        mask = remap[frame_ep] >= 0
+        tables = []
+        for path in src.data_files:
+            t = layout.read_parquet(path)
+            idx = t["index"].to_numpy()
+            t = t.filter(pa.array(mask[idx]))
+            tables.append(t.select(tables[0].column_names) if tables else t)
+        data = pa.concat_tables(tables).sort_by("index")
+        n = data.num_rows
+        data = set_columns(data, {
+            "episode_index": pa.array(remap[data["episode_index"].to_numpy()]),
+            "index": pa.array(np.arange(n, dtype=np.int64)),
+            "task_index": pa.array(task_map[data["task_index"].to_numpy()]),
+        })
+        limit = float(info.get("data_files_size_in_mb") or layout.DEFAULT_DATA_FILE_SIZE_MB) * MB
+        per_row = max(1.0, data.nbytes / max(1, n))
+        data_chunk, data_file, pos, start_row, acc = [], [], (0, 0), 0, 0
+        for ln in lengths:
+            if acc and (acc + ln) * per_row > limit:
+                write_episode_row_groups(data.slice(start_row, acc), tmp / layout.data_file(info, *pos), feats)
+                pos, start_row, acc = layout.next_file(*pos, chunks_size), start_row + acc, 0
+            data_chunk.append(pos[0])
+            data_file.append(pos[1])
+            acc += int(ln)
+        write_episode_row_groups(data.slice(start_row, acc), tmp / layout.data_file(info, *pos), feats)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        cols = {
+            "episode_index": pa.array(np.arange(len(keep), dtype=np.int64)),
+            "data/chunk_index": pa.array(data_chunk, pa.int64()),
+            "data/file_index": pa.array(data_file, pa.int64()),
+            "dataset_from_index": pa.array(starts.astype(np.int64)),
+            "dataset_to_index": pa.array((starts + lengths).astype(np.int64)),
+        }
+
+        # Video: whole files are linked; mixed files have their kept episodes re-encoded.
+        full = src.episode_table
+        for cam in cams:
+            chunk = full[f"videos/{cam}/chunk_index"].to_numpy()
+            file = full[f"videos/{cam}/file_index"].to_numpy()
+            key = chunk * 1_000_000 + file
+            kept_mask = remap >= 0
+            new_chunk = et[f"videos/{cam}/chunk_index"].to_numpy().copy()
+            new_file = et[f"videos/{cam}/file_index"].to_numpy().copy()
+            new_from = et[f"videos/{cam}/from_timestamp"].to_numpy().copy()
+            new_to = et[f"videos/{cam}/to_timestamp"].to_numpy().copy()
+            pos = layout.next_file(int(chunk.max()), int(file[chunk == chunk.max()].max()), chunks_size)
+            writer = None
+            try:
+                for k in np.unique(key[kept_mask]):
+                    c, f = int(k // 1_000_000), int(k % 1_000_000)
+                    rel = layout.video_file(info, cam, c, f)
+                    if kept_mask[key == k].all():
+                        link_file(src.root / rel, tmp / rel)
+                        continue
+                    for j, ep in enumerate(keep):
+                        if key[ep] != k:
+                            continue
+                        frames = decode_range(src.root / rel, float(new_from[j]), float(new_to[j]), src.fps)
+                        if writer is None:
+                            h, w = frames.shape[1:3]
+                            writer = VideoWriter(tmp / layout.video_file(info, cam, *pos), src.fps, w, h,
+                                                 feats[cam].get("info"))
+                        new_from[j], new_to[j] = writer.write(frames)
+                        new_chunk[j], new_file[j] = pos
+            finally:
+                if writer is not None:
+                    writer.close()
+            cols[f"videos/{cam}/chunk_index"] = pa.array(new_chunk)
+            cols[f"videos/{cam}/file_index"] = pa.array(new_file)
+            cols[f"videos/{cam}/from_timestamp"] = pa.array(new_from)
+            cols[f"videos/{cam}/to_timestamp"] = pa.array(new_to)
+
+        # Numeric stats exact from the kept frames; video stats copied per episode.
+        numeric = numeric_features(feats)
+        columns = {name: src.column(name)[mask] for name in numeric if name not in ("episode_index", "index", "task_index")}
+        columns["episode_index"] = remap[frame_ep[mask]]
+        columns["index"] = np.arange(n, dtype=np.int64)
+        columns["task_index"] = task_map[src.column("task_index")[mask]]
+        glob, per = exact_stats(columns, lengths)
+        for name in numeric:
+            cols.update(stats_columns(name, per[name]))
+        et = order_episode_columns(set_columns(et, cols))
+        write_episodes_meta(tmp, et, (0, 0), chunks_size)
+        all_stats = dict(glob)
+        for cam in cams:
+            all_stats[cam] = stats.to_json(stats.aggregate(episode_stats_from_table(et, cam)))
+        layout.write_tasks(tmp, tasks)
+        write_sidecars(tmp, sidecars)
+        info["total_episodes"] = len(keep)
+        info["total_frames"] = n
+        info["total_tasks"] = len(tasks)
+        finish(tmp, info, all_stats, stage, params or {}, [src])
+    return Dataset(out)
