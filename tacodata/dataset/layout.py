@@ -59,6 +59,8 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
 
 def load_info(root: Path) -> dict:
     """info.json of a v3.0 dataset, checked for the keys tacodata relies on."""
+    if not root.exists():
+        raise TacoError(f"{root}: no such directory")
     if not root.is_dir():
         raise TacoError(f"{root}: not a directory")
     path = root / INFO

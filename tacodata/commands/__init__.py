@@ -1,0 +1,1 @@
+"""CLI command modules; each defines ``register(app)``. Heavy imports stay inside commands."""

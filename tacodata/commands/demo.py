@@ -1,0 +1,28 @@
+"""``tacodata demo``: the main job on the embedded default (CONTRACT §6)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def demo(
+    out: Annotated[Path, typer.Option("-o", "--out", help="Directory for everything the demo writes.")] = Path(
+        "tacodata-demo"
+    ),
+    quick: Annotated[bool, typer.Option("--quick", help="Few, short episodes.")] = False,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+) -> None:
+    """Build a small visuo-tactile dataset and run every stage that exists on it.
+
+    Example: [bold]tacodata demo --quick[/bold]
+    """
+    from tacodata.demo import run_demo
+
+    run_demo(out, quick=quick, seed=seed)
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(demo)
