@@ -28,8 +28,6 @@ def torchcodec_loads() -> bool:
     torchcodec needs the system FFmpeg libraries (libavutil and friends); without them it
     cannot load, whatever else is installed.
     """
-    if sys.modules.get("torchcodec", False) is None:
-        return False
     if importlib.util.find_spec("torchcodec") is None:
         return False
     return ctypes.util.find_library("avutil") is not None
@@ -43,14 +41,11 @@ def quiet_video_stack() -> None:
     _done = True
     os.environ.setdefault("SVT_LOG", "1")  # errors only
     if not torchcodec_loads():
-        # A None entry makes find_spec() answer None: lerobot then chooses PyAV directly.
-        for name in [m for m in sys.modules if m == "torchcodec" or m.startswith("torchcodec.")]:
-            del sys.modules[name]
-        sys.modules["torchcodec"] = None  # type: ignore[assignment]
+        # lerobot then falls back to PyAV; its notice (with the loader's traceback) is dropped.
         logging.getLogger("lerobot.utils.import_utils").addFilter(_DropTorchcodecNotice())
 
 
 def video_backend() -> str:
     """The decoder lerobot should use here: torchcodec where it loads, else PyAV."""
     quiet_video_stack()
-    return "pyav" if sys.modules.get("torchcodec", False) is None else "torchcodec"
+    return "torchcodec" if torchcodec_loads() else "pyav"

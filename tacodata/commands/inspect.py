@@ -22,7 +22,7 @@ def info(path: DirArg, as_json: Annotated[bool, typer.Option("--json", help="Pri
 
     import tacodata.dataset as td
 
-    ds = td.open(path)
+    ds = td.open(path).check()
     side = ds.episodes_sidecar
     sources = Counter(side["source"].to_pylist())
     outcomes = Counter(side["outcome"].to_pylist())
