@@ -1,0 +1,288 @@
+"""Reading MCAP files: messages of the mapped topics, decoded (ROS 2 CDR, JSON, Foxglove protobuf
+images), with their times. Every failure of the file or a message becomes a TacoError."""
+
+from __future__ import annotations
+
+import base64
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tacodata.errors import TacoError
+
+
+@dataclass
+class Stream:
+    """The messages of one topic in file order: decoded objects and their times (ns)."""
+
+    topic: str
+    schema: str
+    encoding: str
+    times: list[int] = field(default_factory=list)
+    msgs: list = field(default_factory=list)
+
+
+@dataclass
+class FileData:
+    path: Path
+    streams: dict[str, Stream]
+    topics: dict[str, int]          # every topic seen and its message count
+    damaged: str | None = None      # set when salvage kept what came before damage
+
+
+# ---- decoding -------------------------------------------------------------------------------------
+def _varint(buf: bytes, i: int) -> tuple[int, int]:
+    shift = result = 0
+    while True:
+        if i >= len(buf) or shift > 63:
+            raise ValueError("truncated varint")
+        b = buf[i]
+        i += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, i
+        shift += 7
+
+
+def _proto_fields(buf: bytes) -> dict[int, object]:
+    """The top-level fields of a protobuf message (last value wins), wire types 0, 1, 2, 5."""
+    out: dict[int, object] = {}
+    i = 0
+    while i < len(buf):
+        key, i = _varint(buf, i)
+        num, wire = key >> 3, key & 7
+        if wire == 0:
+            out[num], i = _varint(buf, i)
+        elif wire == 2:
+            n, i = _varint(buf, i)
+            if i + n > len(buf):
+                raise ValueError("truncated field")
+            out[num], i = buf[i:i + n], i + n
+        elif wire in (1, 5):
+            size = 8 if wire == 1 else 4
+            out[num], i = buf[i:i + size], i + size
+        else:
+            raise ValueError(f"unsupported wire type {wire}")
+    return out
+
+
+def decode_foxglove_image_proto(data: bytes) -> dict:
+    """foxglove.CompressedImage (protobuf): timestamp=1, data=2, format=3, frame_id=4."""
+    f = _proto_fields(data)
+    ts = _proto_fields(f[1]) if isinstance(f.get(1), bytes) else {}
+    return {"timestamp": {"sec": int(ts.get(1, 0)), "nsec": int(ts.get(2, 0))},
+            "data": bytes(f.get(2, b"")), "format": bytes(f.get(3, b"")).decode(),
+            "frame_id": bytes(f.get(4, b"")).decode()}
+
+
+class _Decoders:
+    """One decoder per schema id: CDR through mcap_ros2, JSON, protobuf Foxglove images."""
+
+    def __init__(self) -> None:
+        from mcap_ros2.decoder import DecoderFactory
+
+        self._ros = DecoderFactory()
+        self._cache: dict[tuple[int, str], object] = {}
+
+    def decoder(self, schema, channel):
+        key = (schema.id if schema else 0, channel.message_encoding)
+        if key in self._cache:
+            return self._cache[key]
+        enc = channel.message_encoding
+        name = schema.name if schema else ""
+        if enc == "cdr":
+            fn = self._ros.decoder_for(enc, schema)
+        elif enc == "json":
+            fn = json.loads
+        elif enc == "protobuf" and name == "foxglove.CompressedImage":
+            fn = decode_foxglove_image_proto
+        else:
+            fn = None
+        if fn is None:
+            raise TacoError(f"topic {channel.topic}: cannot decode message encoding {enc!r} "
+                            f"with schema {name!r} (supported: ROS 2 cdr, json, protobuf foxglove.CompressedImage)")
+        self._cache[key] = fn
+        return fn
+
+
+def get(obj, path: str):
+    """``a.b.0.c`` into a decoded message: attributes (ROS), keys (JSON) or list indices."""
+    cur = obj
+    for part in path.split("."):
+        if isinstance(cur, dict):
+            if part not in cur:
+                raise KeyError(path)
+            cur = cur[part]
+        elif isinstance(cur, (list, tuple)) and part.lstrip("-").isdigit():
+            cur = cur[int(part)]
+        elif hasattr(cur, part):
+            cur = getattr(cur, part)
+        else:
+            raise KeyError(path)
+    return cur
+
+
+def has(obj, path: str) -> bool:
+    try:
+        get(obj, path)
+        return True
+    except (KeyError, IndexError, TypeError):
+        return False
+
+
+def header_stamp(msg) -> int:
+    """The message's own time in ns: ROS ``header.stamp`` or JSON/Foxglove ``timestamp``."""
+    for path, nano in (("header.stamp", "nanosec"), ("timestamp", "nsec"), ("header.stamp", "nsec"),
+                       ("timestamp", "nanosec")):
+        if has(msg, f"{path}.sec") and has(msg, f"{path}.{nano}"):
+            return int(get(msg, f"{path}.sec")) * 1_000_000_000 + int(get(msg, f"{path}.{nano}"))
+    raise KeyError("header.stamp")
+
+
+# ---- reading ----------------------------------------------------------------------------------------
+def read_file(path: Path | str, topics: set[str], *, time: str = "log", salvage: bool = False) -> FileData:
+    """Decode the messages of ``topics`` from one MCAP file, checking every CRC on the way.
+
+    The whole data section is read linearly (a damaged index cannot hide damage). With
+    ``salvage``, a file damaged part-way (e.g. truncated by a crash) keeps what came before.
+    """
+    from mcap.reader import NonSeekingReader
+
+    path = Path(path)
+    if not path.is_file():
+        raise TacoError(f"{path}: MCAP file not found")
+    streams: dict[str, Stream] = {}
+    counts: dict[str, int] = {}
+    decoders = _Decoders()
+    damaged = None
+    with path.open("rb") as fh:
+        try:
+            reader = NonSeekingReader(fh, validate_crcs=True, record_size_limit=2**31)
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                topic = channel.topic
+                counts[topic] = counts.get(topic, 0) + 1
+                if topic not in topics:
+                    continue
+                st = streams.get(topic)
+                if st is None:
+                    st = streams[topic] = Stream(topic, schema.name if schema else "", channel.message_encoding)
+                try:
+                    msg = decoders.decoder(schema, channel)(message.data)
+                    t = message.log_time if time == "log" else header_stamp(msg)
+                except TacoError:
+                    raise
+                except KeyError:
+                    raise TacoError(f"{path}: topic {topic}: message {counts[topic] - 1} has no header stamp "
+                                    f"(mapping says time: header)") from None
+                except Exception as exc:  # noqa: BLE001 - any decoder failure is a damaged message
+                    raise TacoError(f"{path}: topic {topic}: message {counts[topic] - 1} cannot be decoded "
+                                    f"({type(exc).__name__}: {_short(exc)})") from None
+                st.times.append(int(t))
+                st.msgs.append(msg)
+        except TacoError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the mcap parser raises many types on damaged bytes
+            what = f"{type(exc).__name__}: {_short(exc)}"
+            if not salvage or not counts:
+                raise TacoError(f"{path}: not a readable MCAP file ({what})"
+                                + ("" if salvage else "; --salvage keeps the messages before the damage")) from None
+            damaged = what
+    return FileData(path, streams, counts, damaged)
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return (text[0] if text else "no detail")[:200]
+
+
+# ---- per-kind extraction ----------------------------------------------------------------------------
+def numbers(msg, fields: list[str] | None, field_: str | None, default: list[str], width: int) -> np.ndarray:
+    """A fixed-width float vector from a message: ``fields`` (one path each), ``field`` (one list),
+    or the ``default`` paths."""
+    if field_ is not None:
+        vals = list(get(msg, field_))
+    else:
+        vals = [get(msg, p) for p in (fields or default)]
+    arr = np.asarray(vals, dtype=np.float64).reshape(-1)
+    if arr.size != width:
+        raise ValueError(f"expected {width} numbers, got {arr.size}")
+    return arr
+
+
+WRENCH_PATHS = {
+    "ros": [f"wrench.{q}.{a}" for q in ("force", "torque") for a in "xyz"],
+    "flat": [f"{q}.{a}" for q in ("force", "torque") for a in "xyz"],
+}
+
+
+def wrench_paths(msg) -> list[str]:
+    return WRENCH_PATHS["ros"] if has(msg, "wrench.force.x") else WRENCH_PATHS["flat"]
+
+
+def joint_positions(msg, joints: list[str], gripper: list[str] | None) -> np.ndarray:
+    names = list(get(msg, "name"))
+    pos = list(get(msg, "position"))
+    if len(pos) != len(names):
+        raise ValueError(f"{len(names)} names but {len(pos)} positions")
+    index = {n: i for i, n in enumerate(names)}
+    missing = [j for j in joints + (gripper or []) if j not in index]
+    if missing:
+        raise KeyError(f"joint(s) {', '.join(missing)} not among {names}")
+    out = [pos[index[j]] for j in joints]
+    if gripper:
+        out.append(sum(pos[index[j]] for j in gripper))
+    return np.asarray(out, dtype=np.float64)
+
+
+def decode_image(msg, size: tuple[int, int]) -> np.ndarray:
+    """A camera message → (H, W, 3) uint8 RGB at ``size``: JPEG/PNG (CompressedImage) or raw Image."""
+    import cv2
+
+    data = get(msg, "data")
+    if isinstance(data, str):  # JSON carries bytes as base64
+        data = base64.b64decode(data, validate=True)
+    buf = np.frombuffer(bytes(data), np.uint8)
+    if has(msg, "encoding") and has(msg, "width"):  # sensor_msgs/Image, foxglove.RawImage
+        h, w, enc = int(get(msg, "height")), int(get(msg, "width")), str(get(msg, "encoding")).lower()
+        channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(enc)
+        if channels is None:
+            raise ValueError(f"unsupported raw image encoding {enc!r}")
+        step = int(get(msg, "step")) if has(msg, "step") and int(get(msg, "step")) else w * channels
+        if step < w * channels or buf.size < step * h:
+            raise ValueError(f"raw image data has {buf.size} bytes, {h}x{w} {enc} needs {step * h}")
+        img = buf[:step * h].reshape(h, step)[:, :w * channels].reshape(h, w, channels)
+        if enc in ("mono8", "8uc1"):
+            img = np.repeat(img, 3, axis=2)
+        elif enc.startswith("bgr"):
+            img = img[..., 2::-1]
+        else:
+            img = img[..., :3]
+    else:
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError("image data could not be decoded (corrupt or unknown format)")
+        img = img[..., ::-1]
+    h, w = size
+    if img.shape[:2] != (h, w):
+        img = cv2.resize(np.ascontiguousarray(img), (w, h), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(img, dtype=np.uint8)
+
+
+def marker_event(msg) -> dict:
+    """A marker message → {"event": "start"|"end", ...}: std_msgs/String (plain or JSON text) or JSON."""
+    if isinstance(msg, dict):
+        value = msg
+    else:
+        text = str(get(msg, "data")).strip()
+        try:
+            value = json.loads(text) if text.startswith("{") else {"event": text}
+        except json.JSONDecodeError:
+            value = {"event": text}
+    if not isinstance(value, dict):
+        raise ValueError("marker must be an object")
+    event = str(value.get("event", "")).lower()
+    if event not in ("start", "end"):
+        raise ValueError(f"marker event must be 'start' or 'end', got {value.get('event')!r}")
+    return {**value, "event": event}
