@@ -17,7 +17,7 @@ ERASER_HALF = (0.02, 0.045, 0.02)
 PEG_HALF = (0.012, 0.012, 0.04)
 HOLE_HALF = 0.0135           # 1.5 mm clearance per side
 HOLE_TOP = 0.05
-CHAMFER = 0.004
+CHAMFER = 0.006
 BLOCK_HALF = 0.05
 
 

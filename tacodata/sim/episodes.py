@@ -1,0 +1,110 @@
+"""One simulated episode: the scripted expert (demos) or the perturbed base policy (rollouts),
+recorded frame by frame, with outcome, keyframes and failure onset read from the simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tacodata.sim.env import WIPE_THRESHOLD, SimEnv, phase_frames
+
+SUCCESS_ERASED = 0.9
+INSERT_DEPTH = 0.025        # peg bottom below this height (m) = inserted
+INSERT_TOL = 0.004          # peg centre within this of the hole axis (m)
+
+
+class BasePolicy:
+    """The expert with seeded noise and the task's failure mode: on ``wipe_whiteboard`` it often
+    presses too lightly from some frame of the wipe on; on ``insert`` it carries a lateral bias
+    to the hole, so the peg lands on the chamfer or the rim and jams."""
+
+    def __init__(self, env: SimEnv, seed: int):
+        self.env = env
+        rng = np.random.default_rng(seed)
+        self.rng = rng
+        length = env.length
+        ph = phase_frames(env.task, length)
+        self.offset_from, self.offset = length, np.zeros(3)
+        if env.task == "wipe_whiteboard":
+            if rng.random() < 0.6:     # too little pressure, from first contact or from mid-wipe on
+                self.offset_from = ph["press"] - 1 + int(rng.uniform(0, 0.5) * (ph["wipe_end"] - ph["press"]))
+                self.offset = np.array([0, 0, rng.uniform(0.006, 0.016)])
+        else:
+            ang, mag = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.0085)
+            self.offset_from = int(round(21 * (length - 1) / 44))
+            self.offset = mag * np.array([np.cos(ang), np.sin(ang), 0.0])
+
+    def __call__(self) -> np.ndarray:
+        env = self.env
+        off = self.offset if env.t + 1 >= self.offset_from else None
+        a = env.expert_action(off)
+        a[:3] += self.rng.normal(0, 0.0015, 3)
+        a[3:6] += self.rng.normal(0, 0.004, 3)
+        return a
+
+
+def run_episode(task: str, seed: int, *, source: str, size: int = 96, length: int | None = None,
+                policy_seed: int | None = None, render: bool = True) -> tuple[dict, dict]:
+    """(columns, sidecar) of one episode; ``source`` is ``demo`` (expert) or ``rollout``
+    (the perturbed base policy seeded with ``policy_seed``)."""
+    from tacodata.synthetic import CAMERA
+
+    env = SimEnv(task, size=size, render=render)
+    env.reset(seed, length)
+    policy = env.expert_action if source == "demo" else BasePolicy(env, seed if policy_seed is None else policy_seed)
+    n = env.length
+    images = np.zeros((n, size, size, 3), np.uint8)
+    tactile, state, action, sim = [], [], [], []
+    mets = []
+    for _ in range(n):
+        if render:
+            images[env.t] = env.render()
+        tactile.append(env.tactile())
+        state.append(env.state())
+        sim.append(env.get_state())
+        mets.append(env.metrics())
+        a = policy()
+        action.append(a)
+        env.step(a)
+    columns = {
+        CAMERA: images,
+        "observation.tactile": np.array(tactile, np.float32),
+        "observation.state": np.array(state, np.float32),
+        "action": np.array(action, np.float32),
+        "observation.sim_state": np.array(sim, np.float64),
+    }
+    side = judge(task, mets, n)
+    side["source"] = source
+    return columns, side
+
+
+def judge(task: str, mets: list[dict], length: int) -> dict:
+    """Outcome, keyframes (subtask completion frames) and failure onset from per-frame
+    simulator metrics."""
+    ph = phase_frames(task, length)
+    z0 = mets[0]["object"][2]
+    lifted = [m["grasped"] and m["object"][2] > z0 + 0.01 for m in mets]
+    k1 = next((t for t, v in enumerate(lifted) if v), None)
+    if task == "wipe_whiteboard":
+        done = [m["erased"] >= SUCCESS_ERASED for m in mets]
+        ok = done[-1] and mets[-1]["grasped"]
+    else:
+        done = [m["peg_bottom"] < INSERT_DEPTH and m["hole_error"] < INSERT_TOL for m in mets]
+        ok = done[-1]
+    k2 = next((t for t, v in enumerate(done) if v and (k1 is not None and t > k1)), None)
+    ok = bool(ok and k1 is not None and k2 is not None)
+    keyframes = [k for k in (k1, k2) if k is not None] if ok else ([k1] if k1 is not None else [])
+    onset = -1
+    if not ok:
+        if k1 is None:
+            onset = ph["grasp_closed"]
+        elif task == "wipe_whiteboard":
+            light = [t for t in range(ph["press"] + 1, min(ph["wipe_end"] + 1, length))
+                     if mets[t]["normal_force"] < WIPE_THRESHOLD]
+            onset = light[0] if light else ph["press"]
+        else:
+            from tacodata.sim.scene import HOLE_TOP
+
+            rim = [t for t in range(k1, length) if mets[t]["contact"] and mets[t]["peg_bottom"] > HOLE_TOP - 0.012]
+            onset = rim[0] if rim else ph["insert"]
+        onset = max(onset, keyframes[-1] + 1 if keyframes else 0)
+    return {"outcome": "success" if ok else "failure", "failure_onset": int(onset), "keyframes": keyframes}
