@@ -5,8 +5,8 @@
     export_mcap(ds, "real.mcap")
 """
 
-from tacodata.io.export import EXPORTERS, export, export_mcap
-from tacodata.io.ingest import ingest
 from tacodata.io.mapping import Mapping, load_mapping
+from tacodata.io.mcap_export import EXPORTERS, export, export_mcap
+from tacodata.io.mcap_ingest import ingest
 
 __all__ = ["EXPORTERS", "Mapping", "export", "export_mcap", "ingest", "load_mapping"]

@@ -110,17 +110,16 @@ class _Decoders:
 def get(obj, path: str):
     """``a.b.0.c`` into a decoded message: attributes (ROS), keys (JSON) or list indices."""
     cur = obj
-    for part in path.split("."):
-        if isinstance(cur, dict):
-            if part not in cur:
-                raise KeyError(path)
-            cur = cur[part]
-        elif isinstance(cur, (list, tuple)) and part.lstrip("-").isdigit():
-            cur = cur[int(part)]
-        elif hasattr(cur, part):
-            cur = getattr(cur, part)
-        else:
-            raise KeyError(path)
+    try:
+        for part in path.split("."):
+            if type(cur) is dict:
+                cur = cur[part]
+            elif type(cur) in (list, tuple):
+                cur = cur[int(part)]
+            else:
+                cur = getattr(cur, part)
+    except (AttributeError, ValueError, IndexError, TypeError):
+        raise KeyError(path) from None
     return cur
 
 

@@ -50,14 +50,14 @@ def pick_nearest(ts: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 def window_mean(ts: np.ndarray, values: np.ndarray, g: np.ndarray, width_ns: int
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(mean of the samples in [g − w/2, g + w/2) per grid time, number of samples there).
+    """(mean of the samples in [g − w/2, g + w/2] per grid time, number of samples there).
 
     Means of empty windows are NaN. A single-sample window returns that sample exactly.
     """
     values = np.asarray(values, np.float64).reshape(len(ts), -1)
     half = int(width_ns) // 2
     lo = np.searchsorted(ts, g - half, side="left")
-    hi = np.searchsorted(ts, g - half + int(width_ns), side="left")
+    hi = np.searchsorted(ts, g + half, side="right")
     count = hi - lo
     csum = np.concatenate([np.zeros((1, values.shape[1])), np.cumsum(values, axis=0)])
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -69,7 +69,13 @@ def window_mean(ts: np.ndarray, values: np.ndarray, g: np.ndarray, width_ns: int
 
 
 def rate_hz(ts: np.ndarray) -> float:
-    """Mean message rate over the stream's span (0 for fewer than two messages)."""
-    if len(ts) < 2 or ts[-1] == ts[0]:
-        return 0.0
-    return float((len(ts) - 1) * NS / (ts[-1] - ts[0]))
+    """Typical message rate: 1 / median interval (robust to pauses between episodes); 0 if unknown."""
+    d = np.diff(np.asarray(ts, np.int64))
+    d = d[d > 0]
+    return float(NS / np.median(d)) if len(d) else 0.0
+
+
+def frame_times(t0: int, n: int, fps: int) -> np.ndarray:
+    """The first ``n`` grid times from ``t0`` (what ``grid`` produces; used by export)."""
+    steps = np.arange(n, dtype=np.int64)
+    return int(t0) + (steps * NS + fps // 2) // fps
