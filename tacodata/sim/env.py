@@ -127,7 +127,7 @@ class SimEnv:
         if task not in TASKS:
             raise TacoError(f"sim: unknown task {task!r} (known: {', '.join(TASKS)})")
         self.task, self.size = task, int(size)
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(task))
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(task, self.size))
         self.data = mujoco.MjData(self.model)
         self._renderer = mujoco.Renderer(self.model, self.size, self.size) if render else None
         m = self.model
@@ -185,6 +185,7 @@ class SimEnv:
         if state.shape != (n,) or not np.isfinite(state).all():
             raise TacoError(f"sim: a {self.task} state has {n} finite values, got {state.shape}")
         mujoco.mj_setState(self.model, self.data, state, spec)
+        self._sync_model()
         mujoco.mj_forward(self.model, self.data)
         if self._params is None or not np.array_equal(self._params, self.ud[U_PARAMS]):
             self._params = self.ud[U_PARAMS].copy()

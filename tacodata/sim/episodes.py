@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tacodata.errors import TacoError
 from tacodata.sim.env import WIPE_THRESHOLD, SimEnv, phase_frames
 
 SUCCESS_ERASED = 0.9
@@ -29,7 +30,7 @@ class BasePolicy:
                 self.offset_from = ph["press"] - 1 + int(rng.uniform(0, 0.5) * (ph["wipe_end"] - ph["press"]))
                 self.offset = np.array([0, 0, rng.uniform(0.006, 0.016)])
         else:
-            ang, mag = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.0085)
+            ang, mag = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.0095)
             self.offset_from = int(round(21 * (length - 1) / 44))
             self.offset = mag * np.array([np.cos(ang), np.sin(ang), 0.0])
 
@@ -46,8 +47,18 @@ def run_episode(task: str, seed: int, *, source: str, size: int = 96, length: in
                 policy_seed: int | None = None, render: bool = True) -> tuple[dict, dict]:
     """(columns, sidecar) of one episode; ``source`` is ``demo`` (expert) or ``rollout``
     (the perturbed base policy seeded with ``policy_seed``)."""
+    columns, side, _ = simulate(task, seed, source=source, size=size, length=length,
+                                policy_seed=policy_seed, render=render)
+    return columns, side
+
+
+def simulate(task: str, seed: int, *, source: str, size: int = 96, length: int | None = None,
+             policy_seed: int | None = None, render: bool = True) -> tuple[dict, dict, list[dict]]:
+    """:func:`run_episode` plus the per-frame simulator metrics (contacts, forces, progress)."""
     from tacodata.synthetic import CAMERA
 
+    if source not in ("demo", "rollout"):
+        raise TacoError(f"sim: source must be demo or rollout, got {source!r}")
     env = SimEnv(task, size=size, render=render)
     env.reset(seed, length)
     policy = env.expert_action if source == "demo" else BasePolicy(env, seed if policy_seed is None else policy_seed)
@@ -62,7 +73,7 @@ def run_episode(task: str, seed: int, *, source: str, size: int = 96, length: in
         state.append(env.state())
         sim.append(env.get_state())
         mets.append(env.metrics())
-        a = policy()
+        a = np.asarray(policy(), np.float32).astype(np.float64)   # what is stored is what was applied
         action.append(a)
         env.step(a)
     columns = {
@@ -74,7 +85,7 @@ def run_episode(task: str, seed: int, *, source: str, size: int = 96, length: in
     }
     side = judge(task, mets, n)
     side["source"] = source
-    return columns, side
+    return columns, side, mets
 
 
 def judge(task: str, mets: list[dict], length: int) -> dict:

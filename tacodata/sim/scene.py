@@ -28,7 +28,7 @@ def _camera(pos, target) -> str:
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
     xy = " ".join(f"{v:.6f}" for v in (*right, *up))
-    return f'<camera name="front" pos="{pos[0]} {pos[1]} {pos[2]}" xyaxes="{xy}" fovy="52"/>'
+    return f'<camera name="front" pos="{pos[0]} {pos[1]} {pos[2]}" xyaxes="{xy}" fovy="50"/>'
 
 
 def _wipe_objects() -> str:
@@ -49,7 +49,7 @@ def _wipe_objects() -> str:
 <body name="eraser" pos="0.45 -0.2 {ERASER_HALF[2] + 0.001}">
   <freejoint name="eraser"/>
   <geom name="eraser" type="box" size="{ERASER_HALF[0]} {ERASER_HALF[1]} {ERASER_HALF[2] * 0.55}"
-        pos="0 0 {ERASER_HALF[2] * 0.45}" mass="0.08" rgba="0.15 0.15 0.18 1" friction="1.2 0.02 0.001"/>
+        pos="0 0 {ERASER_HALF[2] * 0.45}" mass="0.08" rgba="0.8 0.15 0.1 1" friction="1.2 0.02 0.001"/>
   <geom name="eraser_felt" type="box" size="{ERASER_HALF[0]} {ERASER_HALF[1]} {ERASER_HALF[2] * 0.45}"
         pos="0 0 {-ERASER_HALF[2] * 0.55}" mass="0.02" rgba="0.8 0.75 0.6 1" friction="0.35 0.005 0.0001"
         solref="0.01 1"/>
@@ -102,27 +102,29 @@ def _insert_objects() -> str:
 </body>"""
 
 
-def scene_xml(task: str) -> str:
-    """The full MJCF of ``task``'s scene."""
+def scene_xml(task: str, size: int = 96) -> str:
+    """The full MJCF of ``task``'s scene; the offscreen buffer fits ``size`` px images.
+
+    No shadows: with Mesa's software renderer they cost ~10x the rest of a frame."""
     bodies, acts, sensors = mjcf_arm()
     objects = {"wipe_whiteboard": _wipe_objects, "insert": _insert_objects}[task]()
     return f"""<mujoco model="fr3_{task}">
 <compiler angle="radian" autolimits="true"/>
 <option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="5"/>
 <size nuserdata="64"/>
-<visual><global offwidth="640" offheight="640"/><quality shadowsize="1024"/>
+<visual><global offwidth="{max(size, 64)}" offheight="{max(size, 64)}"/><quality shadowsize="0"/>
   <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
 <asset>
   <texture name="grid" type="2d" builtin="checker" rgb1="0.42 0.33 0.25" rgb2="0.4 0.31 0.23" width="64" height="64"/>
   <material name="wood" texture="grid" texrepeat="6 6"/>
 </asset>
 <worldbody>
-  <light pos="0.6 -0.4 1.5" dir="-0.2 0.3 -1" diffuse="0.6 0.6 0.6" castshadow="true"/>
+  <light pos="0.6 -0.4 1.5" dir="-0.2 0.3 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
   <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" rgba="0.3 0.32 0.35 1"/>
   <geom name="table" type="box" size="0.55 0.6 0.02" pos="0.45 0 -0.02" material="wood"/>
   <geom name="robot_base" type="cylinder" size="0.09 0.02" pos="0 0 0.02" rgba="0.9 0.9 0.92 1"
         contype="0" conaffinity="0"/>
-  {_camera((1.25, 0.0, 0.62), (0.48, 0.0, 0.08))}
+  {_camera((1.02, 0.0, 0.42), (0.5, 0.0, 0.06))}
   <body name="base" pos="0 0 0">{bodies}</body>
   {objects}
 </worldbody>

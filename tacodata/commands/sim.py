@@ -1,0 +1,47 @@
+"""``tacodata sim``: record demonstrations and base-policy rollouts in the MuJoCo FR3 simulator."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def sim(
+    task: Annotated[str, typer.Argument(help="wipe_whiteboard or insert.", show_default=False)],
+    out: Annotated[Path, typer.Option("-o", "--out", help="New dataset directory (must not exist).",
+                                      show_default=False)],
+    demos: Annotated[int, typer.Option(help="Scripted-expert demonstrations.")] = 4,
+    rollouts: Annotated[int, typer.Option(help="Perturbed base-policy rollouts (roughly half fail).")] = 8,
+    seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same episodes.")] = 0,
+    size: Annotated[int, typer.Option(help="Front camera image size in pixels (square).")] = 96,
+    length: Annotated[int | None, typer.Option(help="Frames per episode at 10 fps (default 45).",
+                                               show_default=False)] = None,
+    workers: Annotated[int, typer.Option(help="Parallel processes.")] = 2,
+) -> None:
+    """Simulate an FR3 with fingertip force-torque sensors and write a LeRobot v3.0 dataset.
+
+    Episodes carry the front camera video, 12-D tactile, joint state, delta end-effector actions
+    and the full MuJoCo state per frame; meta/tacodata/episodes.parquet holds source, outcome,
+    ground-truth keyframes and failure onset.
+
+    Example: [bold]tacodata sim wipe_whiteboard -o data/wipe --demos 4 --rollouts 8 --seed 0[/bold]
+    """
+    from collections import Counter
+
+    from rich.console import Console
+
+    from tacodata.sim import generate
+
+    ds = generate(task, out, demos=demos, rollouts=rollouts, seed=seed, size=size, length=length,
+                  workers=workers)
+    side = ds.episodes_sidecar
+    counts = Counter(zip(side["source"].to_pylist(), side["outcome"].to_pylist(), strict=True))
+    parts = [f"{src} {outcome} {n}" for (src, outcome), n in sorted(counts.items())]
+    Console().print(f"[bold]{ds.root}[/bold]: {ds.num_episodes} episodes, {ds.num_frames} frames at "
+                    f"{ds.fps} fps ({', '.join(parts)})")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(sim)

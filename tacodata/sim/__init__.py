@@ -1,0 +1,30 @@
+"""The embedded default: a simulated FR3 with fingertip force–torque sensors in MuJoCo.
+
+    ds = generate("wipe_whiteboard", "out/sim", demos=2, rollouts=4, seed=0, size=96)
+    env = restore("wipe_whiteboard", ds.column("observation.sim_state")[10])
+    env.step(env.expert_action()); env.render(); env.tactile()
+
+Tasks (:data:`TASKS`): ``wipe_whiteboard`` (grasp an eraser, wipe a mark that fades only under
+enough normal force; failure: too little pressure) and ``insert`` (grasp a peg, insert it into
+a chamfered square hole with 1.5 mm clearance; failure: misalignment and jamming).
+"""
+
+from tacodata.sim.env import FPS, TASKS, SimEnv, restore
+from tacodata.sim.generate import generate
+
+
+def normal_force(tactile):
+    """Force the two pads push along the approach axis (N), e.g. the eraser's pressure on the
+    board when the gripper points at it: left fx + right fx."""
+    return tactile[..., 0] + tactile[..., 6]
+
+
+def lateral_force(tactile):
+    """Magnitude (N) of the net force across the approach axis that the pads apply to the held
+    object; a jammed peg shows it."""
+    import numpy as np
+
+    return np.hypot(tactile[..., 7] - tactile[..., 1], tactile[..., 8] - tactile[..., 2])
+
+
+__all__ = ["FPS", "TASKS", "SimEnv", "generate", "lateral_force", "normal_force", "restore"]

@@ -1,0 +1,105 @@
+"""Many simulated episodes in parallel processes, written as one tacodata dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tacodata.errors import TacoError
+
+ROBOT_JSON = {"robot": "fr3", "action_space": "delta_ee", "rotation": "euler_xyz", "frame": "base",
+              "tcp": "between the fingertip pads, z along the approach direction",
+              "gripper": "command in [0, 1], 1 = closed; observation.state[7] is the opening in m (both fingers)",
+              "tactile_frame": "per pad: x towards the fingertip, z the pad normal into the grasp",
+              "fps": 10, "simulator": "mujoco"}
+
+
+def episode_seeds(seed: int, n: int) -> list[tuple[int, int]]:
+    """(scene seed, policy seed) of episode i, independent of how many episodes there are."""
+    out = []
+    for i in range(n):
+        a, b = np.random.SeedSequence([int(seed), i]).generate_state(2)
+        out.append((int(a), int(b)))
+    return out
+
+
+def _job(args: tuple) -> tuple[int, dict, dict]:
+    from tacodata.sim.episodes import run_episode
+
+    i, task, source, scene_seed, policy_seed, size, length = args
+    cols, side = run_episode(task, scene_seed, source=source, size=size, length=length, policy_seed=policy_seed)
+    return i, cols, side
+
+
+def features(task: str, size: int) -> dict:
+    """Dataset features: CONTRACT §2 plus ``observation.sim_state`` (MuJoCo integration state)."""
+    import mujoco
+
+    from tacodata import synthetic
+    from tacodata.sim.env import SimEnv
+
+    env = SimEnv(task, size=size, render=False)
+    n = mujoco.mj_stateSize(env.model, mujoco.mjtState.mjSTATE_INTEGRATION)
+    feats = synthetic.features(size)
+    feats["observation.state"]["names"] = [f"fr3_joint{i}" for i in range(1, 8)] + ["gripper_opening"]
+    feats["action"]["names"] = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
+    feats["observation.sim_state"] = {"dtype": "float64", "shape": [n], "names": None}
+    return feats
+
+
+def generate(task: str, out: Path | str, *, demos: int, rollouts: int, seed: int = 0, size: int = 96,
+             length: int | None = None, workers: int = 2, progress: bool = True):
+    """Simulate ``demos`` expert episodes and ``rollouts`` base-policy episodes of ``task`` and
+    write them (demos first) as a new dataset at ``out``. Returns the opened Dataset.
+
+    The same arguments give the same episodes whatever ``workers`` is.
+    """
+    import tacodata.dataset as td
+    from tacodata.dataset.write import check_target
+    from tacodata.sim.env import FPS, TASKS
+
+    if task not in TASKS:
+        raise TacoError(f"sim: unknown task {task!r} (known: {', '.join(TASKS)})")
+    if demos < 0 or rollouts < 0 or demos + rollouts == 0:
+        raise TacoError(f"sim: need at least one episode (demos={demos}, rollouts={rollouts})")
+    if not 16 <= size <= 640:
+        raise TacoError(f"sim: --size must be between 16 and 640 px, got {size}")
+    if length is not None and not 20 <= length <= 1000:
+        raise TacoError(f"sim: --length must be between 20 and 1000 frames, got {length}")
+    out = check_target(Path(out))
+    n = demos + rollouts
+    jobs = [(i, task, "demo" if i < demos else "rollout", s, p, size, length)
+            for i, (s, p) in enumerate(episode_seeds(seed, n))]
+    results: dict[int, tuple[dict, dict]] = {}
+    for i, cols, side in _run(jobs, workers, progress, f"simulating {task}"):
+        results[i] = (cols, side)
+    episodes = [td.Episode(results[i][0], TASKS[task], results[i][1]) for i in range(n)]
+    params = {"task": task, "demos": demos, "rollouts": rollouts, "seed": seed, "size": size,
+              "length": length, "fps": FPS}
+    return td.append_episodes(None, episodes, out, stage="sim", params=params, fps=FPS,
+                              features=features(task, size), robot_type="fr3",
+                              sidecars={"robot.json": ROBOT_JSON})
+
+
+def _run(jobs: list, workers: int, progress: bool, label: str):
+    """Run jobs in ``workers`` spawned processes (one in-process when 1), with a progress bar."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("episodes"), TimeElapsedColumn(), transient=False, disable=not progress)
+    with bar:
+        tid = bar.add_task(label, total=len(jobs))
+        if workers <= 1 or len(jobs) == 1:
+            for job in jobs:
+                yield _job(job)
+                bar.advance(tid)
+            return
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(_job, job) for job in jobs]
+            for fut in as_completed(futures):
+                yield fut.result()
+                bar.advance(tid)
