@@ -6,7 +6,8 @@
 """
 
 from tacodata.io.mapping import Mapping, load_mapping
+from tacodata.io.mapping import from_dict as from_dict_mapping
 from tacodata.io.mcap_export import EXPORTERS, export, export_mcap
 from tacodata.io.mcap_ingest import ingest
 
-__all__ = ["EXPORTERS", "Mapping", "export", "export_mcap", "ingest", "load_mapping"]
+__all__ = ["EXPORTERS", "Mapping", "export", "export_mcap", "from_dict_mapping", "ingest", "load_mapping"]

@@ -147,19 +147,37 @@ def read_file(path: Path | str, topics: set[str], *, time: str = "log", salvage:
     The whole data section is read linearly (a damaged index cannot hide damage). With
     ``salvage``, a file damaged part-way (e.g. truncated by a crash) keeps what came before.
     """
-    from mcap.reader import NonSeekingReader
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
 
     path = Path(path)
     if not path.is_file():
         raise TacoError(f"{path}: MCAP file not found")
     streams: dict[str, Stream] = {}
     counts: dict[str, int] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
     decoders = _Decoders()
     damaged = None
     with path.open("rb") as fh:
         try:
-            reader = NonSeekingReader(fh, validate_crcs=True, record_size_limit=2**31)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
+            for record in StreamReader(fh, validate_crcs=True, record_size_limit=2**31).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                    continue
+                if isinstance(record, Channel):
+                    channels[record.id] = record
+                    counts.setdefault(record.topic, 0)
+                    continue
+                if not isinstance(record, Message):
+                    continue
+                channel = channels.get(record.channel_id)
+                if channel is None:
+                    raise ValueError(f"message on unknown channel id {record.channel_id}")
+                schema = schemas.get(channel.schema_id) if channel.schema_id else None
+                if channel.schema_id and schema is None:
+                    raise ValueError(f"channel {channel.topic} refers to unknown schema id {channel.schema_id}")
+                message = record
                 topic = channel.topic
                 counts[topic] = counts.get(topic, 0) + 1
                 if topic not in topics:
@@ -184,7 +202,7 @@ def read_file(path: Path | str, topics: set[str], *, time: str = "log", salvage:
             raise
         except Exception as exc:  # noqa: BLE001 - the mcap parser raises many types on damaged bytes
             what = f"{type(exc).__name__}: {_short(exc)}"
-            if not salvage or not counts:
+            if not salvage or not any(counts.values()):
                 raise TacoError(f"{path}: not a readable MCAP file ({what})"
                                 + ("" if salvage else "; --salvage keeps the messages before the damage")) from None
             damaged = what
