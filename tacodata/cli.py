@@ -31,7 +31,7 @@ _FIRST = ["demo", "inspect"]
 def _command_modules() -> list[str]:
     import tacodata.commands
 
-    found = sorted(m.name for m in pkgutil.iter_modules(tacodata.commands.__path__))
+    found = sorted(m.name for m in pkgutil.iter_modules(tacodata.commands.__path__) if not m.name.startswith("_"))
     return [m for m in _FIRST if m in found] + [m for m in found if m not in _FIRST]
 
 

@@ -50,7 +50,7 @@ def write_json(path: Path, obj: Any) -> None:
 def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
     """Read one parquet file; a truncated or foreign file is a TacoError naming it."""
     try:
-        return pq.read_table(path, columns=columns)
+        return pq.ParquetFile(path).read(columns=columns)
     except FileNotFoundError:
         raise TacoError(f"{path}: file not found") from None
     except (pa.ArrowException, OSError) as exc:

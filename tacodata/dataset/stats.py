@@ -106,10 +106,29 @@ def image_stats(frames: np.ndarray, max_samples: int = 100) -> dict[str, np.ndar
     idx = np.unique(np.linspace(0, n - 1, min(n, max_samples)).round().astype(np.int64))
     h, w = frames.shape[1:3]
     step = max(1, int(max(h, w) // 150))
-    sample = frames[idx, ::step, ::step, :].reshape(-1, frames.shape[-1]).astype(np.float64) / 255
-    g = global_stats(sample)
-    out = {k: v.reshape(-1, 1, 1) for k, v in g.items() if k != "count"}
+    sample = frames[idx, ::step, ::step, :].reshape(-1, frames.shape[-1])
+    per_channel = [uint8_stats(sample[:, c]) for c in range(sample.shape[1])]
+    out = {k: np.array([s[k] for s in per_channel]).reshape(-1, 1, 1) / 255 for k in per_channel[0]}
     out["count"] = np.array([n], dtype=np.int64)
+    return out
+
+
+def uint8_stats(values: np.ndarray) -> dict[str, float]:
+    """Exact stats of uint8 values from their 256-bin histogram (equal to numpy's, in O(n))."""
+    counts = np.bincount(values.reshape(-1), minlength=256).astype(np.int64)
+    levels = np.arange(256, dtype=np.float64)
+    n = int(counts.sum())
+    mean = float((counts * levels).sum() / n)
+    var = float((counts * (levels - mean) ** 2).sum() / n)
+    nz = np.flatnonzero(counts)
+    cum = np.cumsum(counts)
+    out = {"min": float(nz[0]), "max": float(nz[-1]), "mean": mean, "std": var ** 0.5}
+    for name, q in QUANTILES.items():
+        pos = q * (n - 1)
+        lo = int(np.floor(pos))
+        v_lo = float(np.searchsorted(cum, lo, side="right"))      # the lo-th order statistic
+        v_hi = float(np.searchsorted(cum, min(lo + 1, n - 1), side="right"))
+        out[name] = v_lo + (pos - lo) * (v_hi - v_lo)
     return out
 
 

@@ -124,7 +124,10 @@ def write_episode_row_groups(table: pa.Table, path: Path, features: dict) -> Non
     ep = table["episode_index"].to_numpy()
     cuts = np.flatnonzero(np.diff(ep)) + 1
     bounds = np.concatenate([[0], cuts, [len(ep)]])
-    with pq.ParquetWriter(path, table.schema, compression="snappy") as writer:
+    # Dictionary encoding only pays for low-cardinality columns; on float vectors it costs 4x the
+    # write time for nothing.
+    dict_cols = [f.name for f in table.schema if pa.types.is_integer(f.type) or pa.types.is_string(f.type)]
+    with pq.ParquetWriter(path, table.schema, compression="snappy", use_dictionary=dict_cols) as writer:
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             writer.write_table(table.slice(int(a), int(b - a)), row_group_size=int(b - a))
 
@@ -204,6 +207,10 @@ def finish(tmp: Path, info: dict, all_stats: dict, stage: str, params: dict,
     info["splits"] = {"train": f"0:{info['total_episodes']}"}
     layout.write_json(tmp / layout.INFO, info)
     layout.write_json(tmp / layout.STATS, all_stats)
+    finish_lineage(tmp, stage, params, parents)
+
+
+def finish_lineage(tmp: Path, stage: str, params: dict, parents: list[Dataset]) -> None:
     # A parent without lineage (e.g. recorded by lerobot) is identified by its content hash.
     lineage_parents = [((p.lineage or {}).get("id") or content_id(p.root), p.root.resolve()) for p in parents]
     write_lineage(tmp, stage, params, lineage_parents)
@@ -259,10 +266,17 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
     info["features"].update(feats)
     glob, per = exact_stats(columns, src.lengths)
 
+    replaced_sidecars = [f"{SIDECAR_DIR}/{k if '.' in k else k + '.parquet'}" for k in (sidecars or {})]
+    if not columns:  # only sidecars change: every other file is linked
+        with staging(out) as tmp:
+            link_tree(src.root, tmp, skip=[LINEAGE, *replaced_sidecars])
+            write_sidecars(tmp, sidecars)
+            finish_lineage(tmp, stage, params or {}, [src])
+        return Dataset(out)
+
     with staging(out) as tmp:
         link_tree(src.root, tmp, skip=["data", layout.INFO, layout.STATS, layout.EPISODES_DIR, LINEAGE,
-                                       *[f"{SIDECAR_DIR}/{k if '.' in k else k + '.parquet'}"
-                                         for k in (sidecars or {})]])
+                                       *replaced_sidecars])
         for path in src.data_files:
             table = layout.read_parquet(path)
             rows = table["index"].to_numpy()
@@ -674,4 +688,121 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
         info["total_frames"] = n
         info["total_tasks"] = len(tasks)
         finish(tmp, info, all_stats, stage, params or {}, [src])
+    return Dataset(out)
+
+
+# ---- 4. new version concatenating datasets ------------------------------------------------------
+def concatenate(parts: list[tuple[Dataset, dict[str, np.ndarray]]], out: Path | str, *, stage: str,
+                keep: list[str], params: dict | None = None, parents: list[Dataset] | None = None) -> Dataset:
+    """One dataset holding every episode of each part, in order, with the non-video features in
+    ``keep`` (every part must have them, or give them as an extra column) and the video features
+    of the first part.
+
+    Each part may add per-frame columns (its global frame order). Video files are hard-linked
+    under new file numbers; data parquet and episode metadata are rewritten with offset indices,
+    tasks are merged, numeric stats are recomputed exactly, and the episodes sidecars are
+    concatenated (other sidecars come from the first part).
+    """
+    out = check_target(Path(out))
+    first = parts[0][0]
+    info = json.loads(json.dumps(first.info))
+    cams = layout.video_keys(info)
+    for ds, extra in parts:
+        if ds.fps != first.fps:
+            raise TacoError(f"{ds.root}: fps {ds.fps} differs from {first.root} ({first.fps})")
+        for cam in cams:
+            a, b = first.features[cam], ds.features.get(cam)
+            if b is None or a["shape"] != b["shape"] or (a.get("info") or {}).get("video.codec") != (
+                    b.get("info") or {}).get("video.codec"):
+                raise TacoError(f"{ds.root}: camera {cam!r} missing or unlike {first.root}'s (shape, codec)")
+        for name in keep:
+            if name not in extra and name not in ds.features:
+                raise TacoError(f"{ds.root}: missing feature {name!r}")
+    feats = {}
+    for name in keep:
+        given = next((extra[name] for _, extra in parts if name in extra), None)
+        feats[name] = first.features.get(name) or feature_for(given)
+    for name in RESERVED:
+        feats[name] = info["features"][name]
+    info["features"] = {**{c: info["features"][c] for c in cams}, **feats}
+    tasks: list[str] = []
+    for ds, _ in parts:
+        tasks += [t for t in ds.tasks if t not in tasks]
+    chunks_size = int(info.get("chunks_size") or layout.DEFAULT_CHUNK_SIZE)
+    numeric = numeric_features(info["features"])
+
+    with staging(out) as tmp:
+        # Sidecars other than episodes, and robot.json, from the first part.
+        if (first.root / SIDECAR_DIR).is_dir():
+            for path in (first.root / SIDECAR_DIR).iterdir():
+                if path.is_file() and path.name not in ("lineage.json", "episodes.parquet"):
+                    link_file(path, tmp / SIDECAR_DIR / path.name)
+        ep_tables, columns = [], {name: [] for name in numeric}
+        side_rows: list[dict] = []
+        ep_off = frame_off = 0
+        data_pos = (0, 0)
+        video_next = {cam: (0, 0) for cam in cams}
+        for ds, extra in parts:
+            n = ds.num_frames
+            tmap = np.array([tasks.index(t) for t in ds.tasks], dtype=np.int64)
+            vals = {}
+            for name in numeric:
+                if name == "episode_index":
+                    v = ds.column(name) + ep_off
+                elif name == "index":
+                    v = np.arange(frame_off, frame_off + n, dtype=np.int64)
+                elif name == "task_index":
+                    v = tmap[ds.column(name)]
+                else:
+                    v = extra[name] if name in extra else ds.column(name)
+                vals[name] = np.asarray(v)
+                columns[name].append(vals[name])
+            table = pa.table({name: column_array(vals[name], info["features"][name]) for name in numeric})
+            write_episode_row_groups(table, tmp / layout.data_file(info, *data_pos), info["features"])
+            et = ds.episode_table
+            cols = {
+                "episode_index": pa.array(ds.episode_index + ep_off),
+                "dataset_from_index": pa.array(ds.from_index + frame_off),
+                "dataset_to_index": pa.array(ds.to_index + frame_off),
+                "data/chunk_index": pa.array(np.full(ds.num_episodes, data_pos[0], np.int64)),
+                "data/file_index": pa.array(np.full(ds.num_episodes, data_pos[1], np.int64)),
+            }
+            data_pos = layout.next_file(*data_pos, chunks_size)
+            for cam in cams:
+                old = list(zip(et[f"videos/{cam}/chunk_index"].to_pylist(), et[f"videos/{cam}/file_index"].to_pylist(),
+                               strict=True))
+                mapping = {}
+                for key in sorted(set(old)):
+                    mapping[key] = video_next[cam]
+                    link_file(ds.root / layout.video_file(ds.info, cam, *key),
+                              tmp / layout.video_file(info, cam, *video_next[cam]))
+                    video_next[cam] = layout.next_file(*video_next[cam], chunks_size)
+                cols[f"videos/{cam}/chunk_index"] = pa.array([mapping[k][0] for k in old], pa.int64())
+                cols[f"videos/{cam}/file_index"] = pa.array([mapping[k][1] for k in old], pa.int64())
+            keep_cols = [c for c in et.column_names if not c.startswith("stats/")
+                         or any(c.startswith(f"stats/{cam}/") for cam in cams)]
+            ep_tables.append(set_columns(et.select(keep_cols), cols))
+            for row in ds.episodes_sidecar.to_pylist():
+                side_rows.append({**row, "episode_index": row["episode_index"] + ep_off})
+            ep_off += ds.num_episodes
+            frame_off += n
+
+        lengths = np.concatenate([ds.lengths for ds, _ in parts])
+        full = {name: np.concatenate(v) for name, v in columns.items()}
+        glob, per = exact_stats(full, lengths)
+        et = pa.concat_tables(ep_tables, promote_options="permissive")
+        stat_cols = {}
+        for name in numeric:
+            stat_cols.update(stats_columns(name, per[name]))
+        et = order_episode_columns(set_columns(et, stat_cols))
+        write_episodes_meta(tmp, et, (0, 0), chunks_size)
+        all_stats = dict(glob)
+        for cam in cams:
+            all_stats[cam] = stats.to_json(stats.aggregate(episode_stats_from_table(et, cam)))
+        layout.write_tasks(tmp, tasks)
+        write_sidecars(tmp, {"episodes": validate_episodes(rows_to_table(side_rows), ep_off, "episodes sidecar")})
+        info["total_episodes"] = ep_off
+        info["total_frames"] = frame_off
+        info["total_tasks"] = len(tasks)
+        finish(tmp, info, all_stats, stage, params or {}, parents or [ds for ds, _ in parts])
     return Dataset(out)

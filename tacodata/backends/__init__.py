@@ -1,0 +1,88 @@
+"""Model backends: protocols and a registry resolved from spec strings ``name[:arg]``.
+
+Built-in backends are listed in ``BUILTIN``; a user's package adds its own through the
+entry-point group ``tacodata.backends`` (``name = "module:factory"``), where ``factory(arg)``
+returns the backend. ``resolve("oracle")``, ``resolve("idvm:ckpt/")``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from tacodata.errors import TacoError
+
+GROUP = "tacodata.backends"
+# name -> "module:factory"; factories take the spec's argument (or None).
+BUILTIN: dict[str, str] = {
+    "oracle": "tacodata.backends.oracle:OracleProgress",
+}
+
+
+@dataclass
+class EpisodeInput:
+    """What a progress model sees of one episode; frames decode only when asked for."""
+
+    dataset: object  # tacodata.dataset.Dataset
+    episode: int
+    camera: str | None = None
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @cached_property
+    def frames(self) -> np.ndarray:
+        return self.dataset.frames(self.episode, self.camera)
+
+    @cached_property
+    def tactile(self) -> np.ndarray:
+        return self.column("observation.tactile")
+
+    def column(self, name: str) -> np.ndarray:
+        return self.dataset.column(name)[self.dataset.episode_slice(self.episode)]
+
+    @property
+    def length(self) -> int:
+        return int(self.dataset.lengths[self.episode])
+
+
+@runtime_checkable
+class ProgressModel(Protocol):
+    """Predicts per-frame actions (L, 7) or None, and signed progress (L,), for an episode."""
+
+    name: str
+
+    def predict(self, episode: EpisodeInput) -> tuple[np.ndarray | None, np.ndarray]: ...
+
+
+def _entry_points() -> dict[str, str]:
+    from importlib.metadata import entry_points
+
+    return {ep.name: ep.value for ep in entry_points(group=GROUP)}
+
+
+def available() -> dict[str, str]:
+    """All backend names (built-in and installed plug-ins) → their factory paths."""
+    return {**_entry_points(), **BUILTIN}
+
+
+def resolve(spec: str, kind: type | None = None):
+    """Build the backend a spec string names; an unknown name lists the available ones."""
+    if not spec or not isinstance(spec, str):
+        raise TacoError("a backend spec is needed, e.g. 'oracle' or 'idvm:path/to/ckpt'")
+    name, _, arg = spec.partition(":")
+    table = available()
+    target = table.get(name)
+    if target is None:
+        raise TacoError(f"unknown backend {name!r}; available: {', '.join(sorted(table))}")
+    module, _, attr = target.partition(":")
+    try:
+        factory = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise TacoError(f"backend {name!r} ({target}) cannot be loaded: {exc}") from None
+    backend = factory(arg or None)
+    if kind is not None and not isinstance(backend, kind):
+        raise TacoError(f"backend {name!r} is not a {kind.__name__}")
+    return backend

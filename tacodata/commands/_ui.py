@@ -1,0 +1,34 @@
+"""Shared CLI helpers: progress bars and summary tables on stderr/stdout."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from typing import TypeVar
+
+T = TypeVar("T")
+
+
+def bar(description: str):
+    """A wrapper that shows a rich progress bar (on stderr) while iterating."""
+
+    def wrap(items: Iterable[T]) -> Iterator[T]:
+        from rich.console import Console
+        from rich.progress import track
+
+        items = list(items)
+        yield from track(items, description=description, console=Console(stderr=True), transient=True,
+                         total=len(items))
+
+    return wrap
+
+
+def print_table(title: str, rows: list[tuple[str, str]]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False, title_justify="left")
+    table.add_column(style="bold")
+    table.add_column()
+    for k, v in rows:
+        table.add_row(k, v)
+    Console().print(table)

@@ -1,0 +1,125 @@
+"""label: binary advantage labels for CFG-RL (CONTRACT §4, paper §3.3 and Algorithm 1).
+
+- demos and successful rollouts: y = 1 on every frame;
+- failed rollouts: y = 1 for t < t*, y = 0 for t ≥ t*, with t* = min A from ``anchor``;
+  y = 0 on every frame when A is empty;
+- retained imagined corrections: y = 1 on every frame.
+
+With ``corrections`` the output is the aggregated training set: the labelled input followed by
+the retained corrections, ``source`` kept per episode; ``ratio`` N caps imagined frames at N ×
+the real frames by dropping whole corrections, chosen by a seeded permutation.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from tacodata.errors import TacoError
+
+# Columns tacodata derives per version; they are not carried into an aggregate unless every part has them.
+DERIVED = ("progress", "progress_pred", "advantage", "action_pred")
+
+
+# ---- kernels ------------------------------------------------------------------------------------------
+def advantage_labels(length: int, source: str, outcome: str, onset: int = -1) -> np.ndarray:
+    """y for one episode (int64). ``onset`` is t* for a failed rollout, −1 when A is empty."""
+    if source == "imagined" or source == "demo" or outcome == "success":
+        return np.ones(length, dtype=np.int64)
+    if outcome == "failure":
+        y = np.zeros(length, dtype=np.int64)
+        if onset >= 0:
+            y[:onset] = 1
+        return y
+    raise TacoError(f"an episode with outcome {outcome!r} cannot be labelled (annotate it first)")
+
+
+def cap_corrections(lengths: np.ndarray, real_frames: int, ratio: float, seed: int) -> np.ndarray:
+    """Indices (ascending) of whole corrections to keep so their frames are ≤ ratio × real_frames.
+
+    A seeded permutation orders the corrections; each is taken if it still fits the budget.
+    """
+    budget = ratio * real_frames
+    order = np.random.default_rng(seed).permutation(len(lengths))
+    used, keep = 0, []
+    for i in order:
+        if used + lengths[i] <= budget:
+            keep.append(int(i))
+            used += int(lengths[i])
+    return np.sort(np.array(keep, dtype=np.int64))
+
+
+def parse_ratio(text: str | None) -> float | None:
+    """``1:N`` → N (imagined frames per real frame)."""
+    if text is None:
+        return None
+    try:
+        a, b = text.split(":")
+        real, imagined = float(a), float(b)
+    except ValueError:
+        raise TacoError(f"--ratio must look like 1:N, got {text!r}") from None
+    if real <= 0 or imagined < 0 or not np.isfinite(real + imagined):
+        raise TacoError(f"--ratio must look like 1:N with N ≥ 0, got {text!r}")
+    return imagined / real
+
+
+# ---- stage ------------------------------------------------------------------------------------------------
+def labels_for(ds) -> np.ndarray:
+    """The advantage column of a dataset written by anchor (or with no failed rollouts)."""
+    from tacodata.stages.anchor import onsets
+
+    side = ds.episodes_sidecar.to_pylist()
+    needs_onset = any(r["source"] == "rollout" and r["outcome"] == "failure" for r in side)
+    t_star = onsets(ds) if needs_onset else {}
+    y = np.empty(ds.num_frames, dtype=np.int64)
+    for r in side:
+        e = r["episode_index"]
+        if r["source"] == "rollout" and r["outcome"] == "unknown":
+            raise TacoError(f"{ds.root}: episode {e} is a rollout with outcome 'unknown'; annotate it first")
+        y[ds.episode_slice(e)] = advantage_labels(int(ds.lengths[e]), r["source"], r["outcome"], t_star.get(e, -1))
+    return y
+
+
+def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed: int = 0):
+    """A new version with the ``advantage`` column; with ``corrections``, the aggregated set."""
+    import tacodata.dataset as td
+
+    y = labels_for(src)
+    if corrections is None:
+        if ratio is not None:
+            raise TacoError("--ratio applies only with --corrections")
+        return td.with_columns(src, {"advantage": y}, out, stage="label", params={})
+
+    sources = set(corrections.episodes_sidecar["source"].to_pylist())
+    if sources - {"imagined"}:
+        raise TacoError(f"{corrections.root}: corrections must be imagined episodes, found {sorted(sources)}")
+    need = [k for k in src.features if k not in DERIVED and src.features[k]["dtype"] != "video"]
+    missing = [k for k in need if k not in corrections.features]
+    if missing:
+        raise TacoError(f"{corrections.root}: corrections lack feature(s) {', '.join(missing)} of {src.root}")
+    keep = [k for k in need if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")]
+    keep += [k for k in ("progress_pred",) if k in src.features and k in corrections.features]
+    keep.append("advantage")
+    dropped = [k for k in src.features if k not in keep and k not in need and k not in src.camera_keys]
+    params = {"corrections": str(Path(corrections.root).resolve()), "ratio": ratio, "seed": seed,
+              "dropped_columns": dropped}
+    chosen = np.arange(corrections.num_episodes)
+    if ratio is not None:
+        chosen = cap_corrections(corrections.lengths, src.num_frames, ratio, seed)
+        params["kept_corrections"] = int(len(chosen))
+    with tempfile.TemporaryDirectory(dir=Path(out).parent if Path(out).parent.exists() else None,
+                                     prefix=f".{Path(out).name}.subset-") as tmp:
+        parts = [(src, {"advantage": y})]
+        if len(chosen) == corrections.num_episodes:
+            corr = corrections
+        elif len(chosen):
+            corr = td.select_episodes(corrections, chosen.tolist(), Path(tmp) / "subset", stage="ratio")
+        else:
+            corr = None
+        if corr is not None:
+            parts.append((corr, {"advantage": np.ones(corr.num_frames, dtype=np.int64)}))
+        result = td.concatenate(parts, out, stage="label", keep=keep, params=params,
+                                parents=[src, corrections])
+    return result
