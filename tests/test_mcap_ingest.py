@@ -10,15 +10,155 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tacodata.errors import TacoError
-from tests import mcap_fixtures as fx
 
-NS = fx.NS
+# ---- recordings with known signals (ROS 2 message definitions registered by hand: the
+# message's fields plus its dependencies as MSG: blocks, as rosbag2 stores them; no ROS install) ----
+NS = 1_000_000_000
+SEP = "=" * 80 + "\n"
+HEADER = SEP + "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
+MSGDEFS = {
+    "sensor_msgs/msg/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data\n" + HEADER,
+    "sensor_msgs/msg/Image": ("std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
+                              "uint8 is_bigendian\nuint32 step\nuint8[] data\n" + HEADER),
+    "sensor_msgs/msg/JointState": ("std_msgs/Header header\nstring[] name\nfloat64[] position\n"
+                                   "float64[] velocity\nfloat64[] effort\n" + HEADER),
+    "geometry_msgs/msg/WrenchStamped": ("std_msgs/Header header\nWrench wrench\n" + HEADER + SEP
+                                        + "MSG: geometry_msgs/Wrench\nVector3 force\nVector3 torque\n" + SEP
+                                        + "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"),
+    "std_msgs/msg/Float64MultiArray": ("MultiArrayLayout layout\nfloat64[] data\n" + SEP
+                                       + "MSG: std_msgs/MultiArrayLayout\nMultiArrayDimension[] dim\n"
+                                       "uint32 data_offset\n" + SEP
+                                       + "MSG: std_msgs/MultiArrayDimension\nstring label\nuint32 size\n"
+                                       "uint32 stride\n"),
+    "std_msgs/msg/String": "string data\n",
+}
+ARM = [f"fr3_joint{i}" for i in range(1, 8)]
+FINGERS = ["fr3_finger_joint1", "fr3_finger_joint2"]
+T0 = 1_700_000_000 * NS  # recordings start at a realistic Unix time
+
+
+def header(t: int) -> dict:
+    return {"stamp": {"sec": t // NS, "nanosec": t % NS}, "frame_id": ""}
+
+
+# Known signals (t in seconds since T0).
+def joint_value(t: float) -> np.ndarray:
+    """Arm joints then fingers."""
+    return np.array([0.1 * (j + 1) * np.sin(t + j) for j in range(7)] + [0.02 + 0.01 * np.sin(t)] * 2)
+
+
+def wrench_value(t: float, side: int) -> np.ndarray:
+    """Linear in t, so a centred window mean equals the value at the window's centre."""
+    return np.array([1.0 + side, -2.0, 5.0 + 3.0 * t, 0.1 * t, 0.0, -0.05 * (side + 1)])
+
+
+def action_value(t: float) -> np.ndarray:
+    return np.array([0.01 * t, -0.02, 0.003, 0.0, 0.1, -0.1, 1.0 if t > 1.0 else 0.0])
+
+
+def image_value(i: int) -> int:
+    """Camera frame i is one uniform grey level (JPEG keeps it within a step or two)."""
+    return (40 + 23 * i) % 220
+
+
+def write_ros2(path: Path, *, seconds: float = 2.0, cam_hz: float = 30.0, joint_hz: float = 100.0,
+               ft_hz: float = 1000.0, action_hz: float = 20.0, raw_image: bool = False, size=(24, 32),
+               skip_topics=(), empty_topics=(), shuffle_joint_state=False, markers=None,
+               cam_gap: tuple[float, float] | None = None, chunk_size: int = 1024 * 1024) -> Path:
+    """A ROS 2 recording: camera, joint states, two wrench streams, an action stream.
+
+    ``markers``: list of (t_seconds, text) on ``/episode`` as std_msgs/String.
+    ``cam_gap``: (from, to) seconds without camera frames (to test the max-age rule).
+    """
+    from mcap_ros2.writer import Writer
+
+    rng = np.random.default_rng(0)
+    with open(path, "wb") as fh:
+        w = Writer(fh, chunk_size=chunk_size)
+        sch = {k: w.register_msgdef(k, v) for k, v in MSGDEFS.items()}
+
+        def stamps(hz):
+            n = int(round(seconds * hz)) + 1
+            return [T0 + int(round(k * NS / hz)) for k in range(n)]
+
+        msgs = []  # (t, topic, schema, payload)
+        if "/camera/front" not in skip_topics and "/camera/front" not in empty_topics:
+            for i, t in enumerate(stamps(cam_hz)):
+                ts = (t - T0) / NS
+                if cam_gap and cam_gap[0] <= ts < cam_gap[1]:
+                    continue
+                h, wd = size
+                img = np.full((h, wd, 3), image_value(i), np.uint8)
+                if raw_image:
+                    img[..., 0] = 255 - image_value(i)   # B: distinct channels catch a BGR/RGB mix-up
+                    img[..., 2] = image_value(i)         # R
+                    msgs.append((t, "/camera/front", "sensor_msgs/msg/Image",
+                                 {"header": header(t), "height": h, "width": wd, "encoding": "bgr8",
+                                  "is_bigendian": 0, "step": wd * 3, "data": img.tobytes()}))
+                else:
+                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+                    msgs.append((t, "/camera/front", "sensor_msgs/msg/CompressedImage",
+                                 {"header": header(t), "format": "jpeg", "data": buf.tobytes()}))
+        if "/joint_states" not in skip_topics and "/joint_states" not in empty_topics:
+            names = ARM + FINGERS
+            for t in stamps(joint_hz):
+                v = joint_value((t - T0) / NS)
+                order = rng.permutation(len(names)) if shuffle_joint_state else np.arange(len(names))
+                msgs.append((t, "/joint_states", "sensor_msgs/msg/JointState",
+                             {"header": header(t), "name": [names[i] for i in order],
+                              "position": [float(v[i]) for i in order], "velocity": [], "effort": []}))
+        for side, topic in enumerate(("/ft/left", "/ft/right")):
+            if topic in skip_topics or topic in empty_topics:
+                continue
+            for t in stamps(ft_hz):
+                v = wrench_value((t - T0) / NS, side)
+                msgs.append((t, topic, "geometry_msgs/msg/WrenchStamped",
+                             {"header": header(t), "wrench": {"force": dict(zip("xyz", v[:3], strict=True)),
+                                                              "torque": dict(zip("xyz", v[3:], strict=True))}}))
+        if "/action" not in skip_topics and "/action" not in empty_topics:
+            for t in stamps(action_hz):
+                msgs.append((t, "/action", "std_msgs/msg/Float64MultiArray",
+                             {"layout": {"dim": [], "data_offset": 0},
+                              "data": [float(x) for x in action_value((t - T0) / NS)]}))
+        for ts, text in markers or []:
+            t = T0 + int(round(ts * NS))
+            msgs.append((t, "/episode", "std_msgs/msg/String", {"data": text}))
+        for topic in empty_topics:  # a channel that exists but carries no messages
+            w._writer.register_channel(topic, "cdr", sch["std_msgs/msg/String"].id)
+        msgs.sort(key=lambda m: m[0])
+        for t, topic, schema, payload in msgs:
+            w.write_message(topic, sch[schema], payload, log_time=t, publish_time=t)
+        w.finish()
+    return path
+
+
+MAPPING = {
+    "fps": 10,
+    "image_size": [24, 32],
+    "task": "insert the peg",
+    "cameras": {"front": {"topic": "/camera/front"}},
+    "state": {"topic": "/joint_states", "joints": ARM, "gripper": FINGERS},
+    "tactile": {"left": {"topic": "/ft/left"}, "right": {"topic": "/ft/right"}},
+    "action": {"topic": "/action", "field": "data"},
+    "robot": {"robot": "fr3", "action_space": "delta_ee"},
+}
+
+
+def write_mapping(path: Path, **changes) -> Path:
+    import yaml
+
+    raw = json.loads(json.dumps(MAPPING))
+    raw.update(changes)
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
 
 
 def cli(*args: str) -> tuple[int, str, str]:
@@ -50,7 +190,7 @@ def assert_error(code: int, err: str, *words: str) -> None:
 
 def stamps(hz: float, seconds: float) -> np.ndarray:
     n = int(round(seconds * hz)) + 1
-    return np.array([fx.T0 + int(round(k * NS / hz)) for k in range(n)], np.int64)
+    return np.array([T0 + int(round(k * NS / hz)) for k in range(n)], np.int64)
 
 
 def previous(times: np.ndarray, t: int) -> int:
@@ -60,8 +200,8 @@ def previous(times: np.ndarray, t: int) -> int:
 @pytest.fixture(scope="module")
 def ros2_dataset(tmp_path_factory):
     d = tmp_path_factory.mktemp("ros2")
-    fx.write_ros2(d / "run.mcap", seconds=2.0, cam_hz=24.0, joint_hz=30.0, ft_hz=1000.0, action_hz=20.0)
-    fx.write_mapping(d / "map.yaml")
+    write_ros2(d / "run.mcap", seconds=2.0, cam_hz=24.0, joint_hz=30.0, ft_hz=1000.0, action_hz=20.0)
+    write_mapping(d / "map.yaml")
     code, out, err = cli("ingest", d / "run.mcap", "-o", d / "ds", "--mapping", d / "map.yaml",
                          "--report", d / "report.json")
     assert code == 0, err
@@ -73,15 +213,15 @@ def test_ros2_values_at_known_times(ros2_dataset):
 
     ds = td.open(ros2_dataset / "ds")
     assert ds.fps == 10 and ds.num_episodes == 1 and ds.num_frames == 21     # 2 s at 10 fps, both ends
-    g = fx.T0 + np.arange(21) * (NS // 10)
-    secs = (g - fx.T0) / NS
+    g = T0 + np.arange(21) * (NS // 10)
+    secs = (g - T0) / NS
 
     # state: the latest joint state at or before each grid time (30 Hz), fingers summed.
     jt = stamps(30.0, 2.0)
-    want = np.array([fx.joint_value((previous(jt, t) - fx.T0) / NS) for t in g])
+    want = np.array([joint_value((previous(jt, t) - T0) / NS) for t in g])
     want = np.concatenate([want[:, :7], want[:, 7:].sum(axis=1, keepdims=True)], axis=1)
     np.testing.assert_allclose(ds.column("observation.state"), want.astype(np.float32), rtol=0, atol=1e-6)
-    assert ds.features["observation.state"]["names"] == fx.ARM + ["gripper"]
+    assert ds.features["observation.state"]["names"] == ARM + ["gripper"]
 
     # tactile: mean of the 1 kHz samples within ±half a frame (±50 ms) of each grid time.
     ft = stamps(1000.0, 2.0)
@@ -89,7 +229,7 @@ def test_ros2_values_at_known_times(ros2_dataset):
         want = []
         for t in g:
             inside = ft[(ft >= t - NS // 20) & (ft <= t + NS // 20)]
-            want.append(np.mean([fx.wrench_value((s - fx.T0) / NS, side) for s in inside], axis=0))
+            want.append(np.mean([wrench_value((s - T0) / NS, side) for s in inside], axis=0))
         got = ds.column("observation.tactile")[:, 6 * side:6 * side + 6]
         np.testing.assert_allclose(got, np.array(want), rtol=0, atol=1e-5)
     # Inside the recording the window is symmetric, so a linear force comes back at the grid time.
@@ -98,14 +238,14 @@ def test_ros2_values_at_known_times(ros2_dataset):
 
     # action: previous 20 Hz command.
     at = stamps(20.0, 2.0)
-    want = np.array([fx.action_value((previous(at, t) - fx.T0) / NS) for t in g])
+    want = np.array([action_value((previous(at, t) - T0) / NS) for t in g])
     np.testing.assert_allclose(ds.column("action"), want.astype(np.float32), atol=1e-7)
 
     # camera: nearest 24 Hz frame (no ties at these times); each frame is one grey level.
     frames = ds.frames(0)
     assert frames.shape == (21, 24, 32, 3)
     nearest = np.rint(secs * 24).astype(int)
-    want = np.array([fx.image_value(i) for i in nearest])
+    want = np.array([image_value(i) for i in nearest])
     assert np.abs(frames.reshape(21, -1).mean(axis=1) - want).max() < 6
 
 
@@ -135,18 +275,18 @@ def test_raw_bgr_images_and_shuffled_joint_order(tmp_path):
     import tacodata.dataset as td
     from tacodata.io import ingest, load_mapping
 
-    fx.write_ros2(tmp_path / "raw.mcap", seconds=1.0, cam_hz=10.0, raw_image=True, shuffle_joint_state=True)
-    m = load_mapping(fx.write_mapping(tmp_path / "m.yaml", image_size=[12, 32]))
+    write_ros2(tmp_path / "raw.mcap", seconds=1.0, cam_hz=10.0, raw_image=True, shuffle_joint_state=True)
+    m = load_mapping(write_mapping(tmp_path / "m.yaml", image_size=[12, 32]))
     ds, _ = ingest([tmp_path / "raw.mcap"], m, tmp_path / "ds")
     frames = td.open(tmp_path / "ds").frames(0)
     assert frames.shape == (11, 12, 32, 3)
     # bgr8 with B = 255 - v, G = v, R = v: red must come out high where blue is low.
-    v = np.array([fx.image_value(i) for i in range(11)])
+    v = np.array([image_value(i) for i in range(11)])
     np.testing.assert_allclose(frames[:, :, :, 0].mean(axis=(1, 2)), v, atol=12)
     np.testing.assert_allclose(frames[:, :, :, 2].mean(axis=(1, 2)), 255 - v, atol=12)
     jt = stamps(100.0, 1.0)
-    g = fx.T0 + np.arange(11) * (NS // 10)
-    want = np.array([fx.joint_value((previous(jt, t) - fx.T0) / NS)[:7] for t in g])
+    g = T0 + np.arange(11) * (NS // 10)
+    want = np.array([joint_value((previous(jt, t) - T0) / NS)[:7] for t in g])
     np.testing.assert_allclose(ds.column("observation.state")[:, :7], want, atol=1e-6)
 
 
@@ -156,8 +296,8 @@ def test_marker_topic_splits_episodes(tmp_path):
 
     markers = [(0.0, "start"), (0.9, "end"),
                (1.0, json.dumps({"event": "start", "task": "wipe", "outcome": "failure", "source": "demo"}))]
-    fx.write_ros2(tmp_path / "two.mcap", seconds=2.0, markers=markers)
-    m = load_mapping(fx.write_mapping(tmp_path / "m.yaml", episodes={"topic": "/episode"}))
+    write_ros2(tmp_path / "two.mcap", seconds=2.0, markers=markers)
+    m = load_mapping(write_mapping(tmp_path / "m.yaml", episodes={"topic": "/episode"}))
     ds, report = ingest([tmp_path / "two.mcap"], m, tmp_path / "ds")
     ds = td.open(tmp_path / "ds")
     assert ds.lengths.tolist() == [10, 11]           # [0, 0.9] and [1.0, 2.0] at 10 fps
@@ -165,7 +305,7 @@ def test_marker_topic_splits_episodes(tmp_path):
     side = ds.episodes_sidecar.to_pylist()
     assert [(r["source"], r["outcome"]) for r in side] == [("rollout", "unknown"), ("demo", "failure")]
     # The second episode's first frame is the state at t = 1.0 s.
-    want = fx.joint_value(1.0)[:7]
+    want = joint_value(1.0)[:7]
     np.testing.assert_allclose(ds.column("observation.state")[10, :7], want, atol=1e-6)
     assert report["episodes"] == 2
 
@@ -173,11 +313,11 @@ def test_marker_topic_splits_episodes(tmp_path):
 def test_max_age_drops_stale_frames_and_reports_them(tmp_path):
     from tacodata.io import ingest, load_mapping
 
-    fx.write_ros2(tmp_path / "gap.mcap", seconds=2.0, cam_hz=30.0, cam_gap=(0.5, 1.2))
-    m = load_mapping(fx.write_mapping(tmp_path / "m.yaml", max_age_s=0.1))
+    write_ros2(tmp_path / "gap.mcap", seconds=2.0, cam_hz=30.0, cam_gap=(0.5, 1.2))
+    m = load_mapping(write_mapping(tmp_path / "m.yaml", max_age_s=0.1))
     ds, report = ingest([tmp_path / "gap.mcap"], m, tmp_path / "ds")
-    cam = np.array([t for t in stamps(30.0, 2.0) if not 0.5 <= (t - fx.T0) / NS < 1.2])
-    g = fx.T0 + np.arange(21) * (NS // 10)
+    cam = np.array([t for t in stamps(30.0, 2.0) if not 0.5 <= (t - T0) / NS < 1.2])
+    g = T0 + np.arange(21) * (NS // 10)
     stale = sum(1 for t in g if np.abs(cam - t).min() > 0.1 * NS)
     assert stale == 5                       # 0.6 … 1.0 s are > 100 ms from a frame (0.467 s, 1.2 s)
     assert ds.num_frames == 21 - stale
@@ -191,14 +331,14 @@ def test_non_monotonic_timestamps_are_sorted_and_reported(tmp_path):
 
     from tacodata.io import ingest, load_mapping
 
-    fx.write_ros2(tmp_path / "base.mcap", seconds=1.0)
+    write_ros2(tmp_path / "base.mcap", seconds=1.0)
     path = tmp_path / "jumbled.mcap"
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
     with open(tmp_path / "base.mcap", "rb") as fh, open(path, "wb") as out:
         w = Writer(out)
-        sch = {k: w.register_msgdef(k, v) for k, v in fx.MSGDEFS.items()}
+        sch = {k: w.register_msgdef(k, v) for k, v in MSGDEFS.items()}
         rows = list(make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
         rng = np.random.default_rng(1)
         swap = rng.permutation(len(rows))[:40]
@@ -210,13 +350,13 @@ def test_non_monotonic_timestamps_are_sorted_and_reported(tmp_path):
             w.write_message(channel.topic, sch[schema.name], _as_dict(msg), log_time=message.log_time,
                             publish_time=message.log_time)
         w.finish()
-    m = load_mapping(fx.write_mapping(tmp_path / "m.yaml"))
+    m = load_mapping(write_mapping(tmp_path / "m.yaml"))
     ds_sorted, rep = ingest([path], m, tmp_path / "a")
     ds_base, _ = ingest([tmp_path / "base.mcap"], m, tmp_path / "b")
     assert sum(s["out_of_order"] for s in rep["files"][0]["streams"].values()) > 0
     for col in ("observation.state", "observation.tactile", "action"):
         np.testing.assert_array_equal(ds_sorted.column(col), ds_base.column(col))
-    strict = load_mapping(fx.write_mapping(tmp_path / "s.yaml", strict_time=True))
+    strict = load_mapping(write_mapping(tmp_path / "s.yaml", strict_time=True))
     with pytest.raises(TacoError, match="backwards"):
         ingest([path], strict, tmp_path / "c")
     assert not (tmp_path / "c").exists()
@@ -250,7 +390,7 @@ def test_json_channels_and_foxglove_json_images(tmp_path):
         ft = {s: w.register_channel(f"/ft/{s}", "json", other) for s in ("l", "r")}
         js, act = w.register_channel("/js", "json", other), w.register_channel("/act", "json", other)
         for k in range(11):
-            t = fx.T0 + k * NS // 10
+            t = T0 + k * NS // 10
             ok, buf = cv2.imencode(".png", np.full((8, 32, 3), 10 * k, np.uint8))
             stamp = {"sec": t // NS, "nsec": t % NS}
             w.add_message(cam, t, json.dumps({"timestamp": stamp, "frame_id": "c", "format": "png",
@@ -280,33 +420,33 @@ def test_json_channels_and_foxglove_json_images(tmp_path):
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     d = tmp_path_factory.mktemp("small")
-    fx.write_ros2(d / "ok.mcap", seconds=0.5, cam_hz=10, joint_hz=20, ft_hz=100, action_hz=10, size=(8, 32))
-    fx.write_mapping(d / "map.yaml", image_size=[8, 32])
+    write_ros2(d / "ok.mcap", seconds=0.5, cam_hz=10, joint_hz=20, ft_hz=100, action_hz=10, size=(8, 32))
+    write_mapping(d / "map.yaml", image_size=[8, 32])
     return d
 
 
 @pytest.mark.parametrize("skip,words", [({"skip_topics": ["/ft/left"]}, ["/ft/left", "not in the file"]),
                                         ({"empty_topics": ["/action"]}, ["/action", "no messages"])])
 def test_missing_and_empty_topics(tmp_path, small, skip, words):
-    fx.write_ros2(tmp_path / "bad.mcap", seconds=0.5, cam_hz=10, joint_hz=20, ft_hz=100, size=(8, 32), **skip)
+    write_ros2(tmp_path / "bad.mcap", seconds=0.5, cam_hz=10, joint_hz=20, ft_hz=100, size=(8, 32), **skip)
     code, _, err = cli("ingest", tmp_path / "bad.mcap", "-o", tmp_path / "out", "--mapping", small / "map.yaml")
     assert_error(code, err, *words)
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
 
 
 def test_mapping_errors(tmp_path, small):
-    bad = fx.write_mapping(tmp_path / "bad.yaml", fps=0)
+    bad = write_mapping(tmp_path / "bad.yaml", fps=0)
     code, _, err = cli("ingest", small / "ok.mcap", "-o", tmp_path / "o", "--mapping", bad)
     assert_error(code, err, "fps")
-    few = fx.write_mapping(tmp_path / "few.yaml", state={"topic": "/joint_states", "joints": ["a", "b"]})
+    few = write_mapping(tmp_path / "few.yaml", state={"topic": "/joint_states", "joints": ["a", "b"]})
     assert_error(*cli("ingest", small / "ok.mcap", "-o", tmp_path / "o", "--mapping", few)[::2], "state/joints")
     joints = [f"x{i}" for i in range(7)]
-    wrong = fx.write_mapping(tmp_path / "w.yaml", state={"topic": "/joint_states", "joints": joints})
+    wrong = write_mapping(tmp_path / "w.yaml", state={"topic": "/joint_states", "joints": joints})
     assert_error(*cli("ingest", small / "ok.mcap", "-o", tmp_path / "o", "--mapping", wrong)[::2], "x0")
     (tmp_path / "y.yaml").write_text("fps: [unclosed")
     assert_error(*cli("ingest", small / "ok.mcap", "-o", tmp_path / "o", "--mapping", tmp_path / "y.yaml")[::2],
                  "YAML")
-    narrow = fx.write_mapping(tmp_path / "n.yaml", image_size=[32, 16])
+    narrow = write_mapping(tmp_path / "n.yaml", image_size=[32, 16])
     assert_error(*cli("ingest", small / "ok.mcap", "-o", tmp_path / "o", "--mapping", narrow)[::2], "image_size")
     assert not (tmp_path / "o").exists()
 
@@ -314,7 +454,7 @@ def test_mapping_errors(tmp_path, small):
 @pytest.mark.parametrize("files", [["../escape.mcap"], ["/etc/passwd"], ["sub/../../x.mcap"]])
 def test_mapping_paths_stay_inside_its_directory(tmp_path, small, files):
     (tmp_path / "maps").mkdir()
-    m = fx.write_mapping(tmp_path / "maps" / "m.yaml", files=files, image_size=[8, 32])
+    m = write_mapping(tmp_path / "maps" / "m.yaml", files=files, image_size=[8, 32])
     code, _, err = cli("ingest", "-o", tmp_path / "o", "--mapping", m)
     assert_error(code, err, files[0])
     assert not (tmp_path / "o").exists()
@@ -325,7 +465,7 @@ def test_mapping_files_relative_to_mapping(tmp_path, small):
 
     (tmp_path / "rec").mkdir()
     shutil.copy(small / "ok.mcap", tmp_path / "rec" / "a.mcap")
-    m = fx.write_mapping(tmp_path / "rec" / "m.yaml", files=["a.mcap"], image_size=[8, 32])
+    m = write_mapping(tmp_path / "rec" / "m.yaml", files=["a.mcap"], image_size=[8, 32])
     code, out, err = cli("ingest", "-o", tmp_path / "o", "--mapping", m, "--json")
     assert code == 0, err
     report = json.loads(out)
@@ -348,12 +488,12 @@ def test_truncated_file_is_refused_or_salvaged(tmp_path):
     # Small chunks, so a cut keeps whole chunks before it.
     from tacodata.io import ingest, load_mapping
 
-    path = fx.write_ros2(tmp_path / "full.mcap", seconds=2.0, cam_hz=10, joint_hz=20, ft_hz=200, action_hz=10,
+    path = write_ros2(tmp_path / "full.mcap", seconds=2.0, cam_hz=10, joint_hz=20, ft_hz=200, action_hz=10,
                          size=(8, 32), chunk_size=4096)
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
-    m = fx.write_mapping(tmp_path / "m.yaml", image_size=[8, 32])
+    m = write_mapping(tmp_path / "m.yaml", image_size=[8, 32])
     code, _, err = cli("ingest", cut, "-o", tmp_path / "o", "--mapping", m)
     assert_error(code, err, "cut.mcap", "--salvage")
     assert not (tmp_path / "o").exists()
@@ -401,7 +541,9 @@ def test_fuzzed_files_never_give_a_traceback(tmp_path_factory, small, data):
 def test_recipe_mappings_validate():
     from tacodata.io import load_mapping
 
-    for path in sorted(Path("recipes/mappings").glob("*.yaml")):
+    paths = sorted((Path(__file__).resolve().parents[1] / "recipes" / "mappings").glob("*.yaml"))
+    assert len(paths) >= 2
+    for path in paths:
         m = load_mapping(path)
         assert len(m.state_names) >= 7
 
