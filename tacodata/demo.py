@@ -1,45 +1,77 @@
 """The demo job (CONTRACT §6): data from the embedded default, then every stage that exists.
 
-Until the simulator lands, the data are synthetic visuo-tactile episodes
-(:mod:`tacodata.synthetic`).
+Versions are written side by side under the output directory, each a complete LeRobot dataset:
+``source → annotated → progress → anchored → labelled``.
 """
 
 from __future__ import annotations
 
 import time
+from collections import Counter
 from pathlib import Path
 
 from tacodata.dataset.write import check_target
 
 
-def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
-    from collections import Counter
+def _make_source(out: Path, quick: bool, seed: int):
+    """The embedded default's data: synthetic visuo-tactile episodes."""
+    from tacodata import synthetic
 
+    n_demos, n_rollouts, length = (2, 4, 30) if quick else (8, 16, 60)
+    return synthetic.write(out, n_demos, n_rollouts, length=length, seed=seed)
+
+
+def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
     from rich.console import Console
     from rich.table import Table
 
-    from tacodata import synthetic
+    import tacodata.dataset as td
+    from tacodata.backends import resolve
+    from tacodata.stages.anchor import anchor
+    from tacodata.stages.annotate import annotate
+    from tacodata.stages.label import label
+    from tacodata.stages.progress import progress
 
     con = Console(stderr=True)
+    out = Path(out)
     check_target(out)
     t0 = time.perf_counter()
-    n_demos, n_rollouts, length = (2, 4, 30) if quick else (8, 16, 60)
-    with con.status("synthesizing visuo-tactile episodes"):
-        ds = synthetic.write(out / "source", n_demos, n_rollouts, length=length, seed=seed)
-    side = ds.episodes_sidecar
-    outcomes = Counter(zip(side["source"].to_pylist(), side["outcome"].to_pylist(), strict=True))
+    versions: list[tuple[str, td.Dataset, str]] = []
+    with con.status("embedded default: recording episodes"):
+        src = _make_source(out / "source", quick, seed)
+    side = src.episodes_sidecar.to_pylist()
+    kinds = Counter((r["source"], r["outcome"]) for r in side)
+    n_roll = sum(v for (s, _), v in kinds.items() if s == "rollout")
+    versions.append(("source", src, f"{kinds[('demo', 'success')]} demos, {n_roll} rollouts "
+                                    f"({kinds[('rollout', 'success')]} succeed)"))
+    with con.status("annotate: progress targets from the simulator's keyframes"):
+        ann = annotate(src, out=out / "annotated")
+    versions.append(("annotated", ann, "progress target from keyframes"))
+    with con.status("progress: oracle value model"):
+        prog = progress(ann, resolve("oracle"), out=out / "progress", spec="oracle")
+    versions.append(("progress", prog, "progress_pred (oracle backend)"))
+    with con.status("anchor: failure-adjacent states"):
+        anc = anchor(prog, out=out / "anchored", window=3, eps=0.01, max_anchors=10)
+    n_anchors = anc.sidecar("anchors").num_rows
+    failed = kinds[("rollout", "failure")]
+    versions.append(("anchored", anc, f"{n_anchors} anchors in {failed} failed rollouts"))
+    with con.status("label: advantage labels"):
+        lab = label(anc, out=out / "labelled")
+    y = lab.column("advantage")
+    versions.append(("labelled", lab, f"advantage y=1 on {y.mean():.0%} of {len(y)} frames"))
+
     summary = {
-        "episodes": ds.num_episodes, "frames": ds.num_frames,
-        "demos": outcomes[("demo", "success")] + outcomes[("demo", "failure")],
-        "rollouts": sum(v for (s, _), v in outcomes.items() if s == "rollout"),
-        "rollout_success_rate": outcomes[("rollout", "success")] / max(1, n_rollouts),
+        "episodes": src.num_episodes, "frames": src.num_frames, "demos": kinds[("demo", "success")],
+        "rollouts": n_roll, "rollout_success_rate": kinds[("rollout", "success")] / max(1, n_roll),
+        "anchors": n_anchors, "label_positive_share": float(y.mean()),
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    table = Table(title=f"tacodata demo → {out}")
-    table.add_column("version")
-    table.add_column("what", justify="left")
-    table.add_row("source", f"{ds.num_episodes} episodes ({summary['demos']} demos, {summary['rollouts']} rollouts), "
-                  f"{ds.num_frames} frames; rollout success {summary['rollout_success_rate']:.0%}")
+    table = Table(title=f"tacodata demo → {out}", title_justify="left")
+    for col in ("version", "lineage id", "what"):
+        table.add_column(col)
+    for name, ds, what in versions:
+        table.add_row(name, ds.lineage["id"], what)
     Console().print(table)
-    con.print(f"done in {summary['seconds']} s; inspect with: tacodata info {out / 'source'}")
+    con.print(f"rollout success rate {summary['rollout_success_rate']:.0%}; done in {summary['seconds']} s. "
+              f"Next: tacodata info {out / 'labelled'}  ·  tacodata log {out / 'labelled'}")
     return summary
