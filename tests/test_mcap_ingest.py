@@ -71,11 +71,13 @@ def image_value(i: int) -> int:
 def write_ros2(path: Path, *, seconds: float = 2.0, cam_hz: float = 30.0, joint_hz: float = 100.0,
                ft_hz: float = 1000.0, action_hz: float = 20.0, raw_image: bool = False, size=(24, 32),
                skip_topics=(), empty_topics=(), shuffle_joint_state=False, markers=None,
-               cam_gap: tuple[float, float] | None = None, chunk_size: int = 1024 * 1024) -> Path:
+               cam_gap: tuple[float, float] | None = None, chunk_size: int = 1024 * 1024,
+               log_jitter_ns: int = 0) -> Path:
     """A ROS 2 recording: camera, joint states, two wrench streams, an action stream.
 
     ``markers``: list of (t_seconds, text) on ``/episode`` as std_msgs/String.
     ``cam_gap``: (from, to) seconds without camera frames (to test the max-age rule).
+    ``log_jitter_ns``: sensor log times lag the header stamps by a random 0..jitter (transport delay).
     """
     from mcap_ros2.writer import Writer
 
@@ -134,7 +136,9 @@ def write_ros2(path: Path, *, seconds: float = 2.0, cam_hz: float = 30.0, joint_
             w._writer.register_channel(topic, "cdr", sch["std_msgs/msg/String"].id)
         msgs.sort(key=lambda m: m[0])
         for t, topic, schema, payload in msgs:
-            w.write_message(topic, sch[schema], payload, log_time=t, publish_time=t)
+            late = log_jitter_ns and topic != "/action"     # the controller logs its own commands on time
+            log = t + (int(rng.integers(0, log_jitter_ns)) if late else 0)
+            w.write_message(topic, sch[schema], payload, log_time=log, publish_time=log)
         w.finish()
     return path
 
@@ -360,6 +364,29 @@ def test_non_monotonic_timestamps_are_sorted_and_reported(tmp_path):
     with pytest.raises(TacoError, match="backwards"):
         ingest([path], strict, tmp_path / "c")
     assert not (tmp_path / "c").exists()
+
+
+def test_header_time_uses_message_stamps(tmp_path):
+    """Transport delay in log times: time: header resamples on the sensors' own stamps."""
+    from tacodata.io import ingest, load_mapping
+
+    write_ros2(tmp_path / "clean.mcap", seconds=1.0, markers=None)
+    write_ros2(tmp_path / "late.mcap", seconds=1.0, log_jitter_ns=30_000_000)
+    log = load_mapping(write_mapping(tmp_path / "log.yaml"))
+    hdr = load_mapping(write_mapping(tmp_path / "hdr.yaml", time="header",
+                                     action={"topic": "/action", "field": "data", "time": "log"}))
+    clean, _ = ingest([tmp_path / "clean.mcap"], log, tmp_path / "a")
+    by_stamp, _ = ingest([tmp_path / "late.mcap"], hdr, tmp_path / "b")
+    by_log, _ = ingest([tmp_path / "late.mcap"], log, tmp_path / "c")
+    for col in ("observation.state", "observation.tactile"):
+        np.testing.assert_array_equal(by_stamp.column(col), clean.column(col))
+    frames = by_stamp.frames(0).astype(int)
+    assert np.abs(frames - clean.frames(0).astype(int)).max() <= 2
+    assert not np.array_equal(by_log.column("observation.tactile"), clean.column("observation.tactile"))
+    # Float64MultiArray has no header: time: header must say so, not guess.
+    with pytest.raises(TacoError, match="no header stamp"):
+        ingest([tmp_path / "late.mcap"], load_mapping(write_mapping(tmp_path / "h2.yaml", time="header")),
+               tmp_path / "d")
 
 
 def _as_dict(msg):

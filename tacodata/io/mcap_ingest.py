@@ -215,10 +215,16 @@ def read_episodes(path: Path, mapping: Mapping, *, salvage: bool = False, task: 
     """(episodes, file report) of one MCAP file; nothing is written."""
     import tacodata.dataset as td
 
-    topics = {spec["topic"] for _, _, spec, _ in _streams_of(mapping)}
+    default_time = mapping.raw.get("time", "log")
+    topics: dict[str, str] = {}
+    for name, _, spec, _ in _streams_of(mapping):
+        mode = spec.get("time", default_time)
+        if topics.setdefault(spec["topic"], mode) != mode:
+            raise TacoError(f"{mapping.path or 'mapping'}: {name}: topic {spec['topic']} is mapped twice "
+                            "with different time sources")
     if mapping.raw.get("episodes"):
-        topics.add(mapping.raw["episodes"]["topic"])
-    data = mr.read_file(path, topics, time=mapping.raw.get("time", "log"), salvage=salvage)
+        topics.setdefault(mapping.raw["episodes"]["topic"], "log")
+    data = mr.read_file(path, topics, salvage=salvage)
     series = _series(data, mapping)
     segs = _segments(data, mapping)
     episodes, reports = [], []

@@ -141,8 +141,9 @@ def header_stamp(msg) -> int:
 
 
 # ---- reading ----------------------------------------------------------------------------------------
-def read_file(path: Path | str, topics: set[str], *, time: str = "log", salvage: bool = False) -> FileData:
-    """Decode the messages of ``topics`` from one MCAP file, checking every CRC on the way.
+def read_file(path: Path | str, topics: dict[str, str], *, salvage: bool = False) -> FileData:
+    """Decode the messages of ``topics`` (topic → time source, ``log`` or ``header``) from one
+    MCAP file, checking every CRC on the way.
 
     The whole data section is read linearly (a damaged index cannot hide damage). With
     ``salvage``, a file damaged part-way (e.g. truncated by a crash) keeps what came before.
@@ -187,12 +188,12 @@ def read_file(path: Path | str, topics: set[str], *, time: str = "log", salvage:
                     st = streams[topic] = Stream(topic, schema.name if schema else "", channel.message_encoding)
                 try:
                     msg = decoders.decoder(schema, channel)(message.data)
-                    t = message.log_time if time == "log" else header_stamp(msg)
+                    t = message.log_time if topics[topic] == "log" else header_stamp(msg)
                 except TacoError:
                     raise
                 except KeyError:
                     raise TacoError(f"{path}: topic {topic}: message {counts[topic] - 1} has no header stamp "
-                                    f"(mapping says time: header)") from None
+                                    f"(the mapping says time: header; set time: log on this stream)") from None
                 except Exception as exc:  # noqa: BLE001 - any decoder failure is a damaged message
                     raise TacoError(f"{path}: topic {topic}: message {counts[topic] - 1} cannot be decoded "
                                     f"({type(exc).__name__}: {_short(exc)})") from None
