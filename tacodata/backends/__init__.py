@@ -20,6 +20,7 @@ GROUP = "tacodata.backends"
 # name -> "module:factory"; factories take the spec's argument (or None).
 BUILTIN: dict[str, str] = {
     "oracle": "tacodata.backends.oracle:OracleProgress",
+    "idvm": "tacodata.backends.idvm:IDVMProgress",
 }
 
 
