@@ -230,6 +230,33 @@ def test_episode_selection(annotated, tmp_path):
     assert shown == {"episode_4", "episode_1"} and summary.frames == int(annotated.lengths[[1, 4]].sum())
 
 
+def test_an_episode_of_a_packed_mp4_gets_a_clip_that_decodes_to_the_same_frames(annotated, tmp_path):
+    """One episode of a file holding five: its packets are copied into a small mp4, not re-encoded."""
+    import io
+
+    import av
+
+    from viewer.log import episode_clip
+
+    path, start, stop = annotated.video_path("observation.images.front", 3)
+    data, lead = episode_clip(path, start, stop, annotated.fps)
+    with av.open(io.BytesIO(data)) as clip:
+        frames = np.stack([f.to_ndarray(format="rgb24") for f in clip.decode(video=0)])
+    np.testing.assert_array_equal(frames[lead:], annotated.frames(3))  # bit-identical: the same packets
+    assert len(data) < path.stat().st_size / 2
+
+    out = tmp_path / "ep3.rrd"
+    summary = write_recording(annotated.root, out, episodes=[3])
+    found = chunks(out)
+    assets = [e for e, _, comps in found if "AssetVideo:blob" in comps]
+    assert assets == ["/videos/annotated/observation_images_front/chunk-000/file-000/episode_3"]
+    assert summary.video_bytes == len(data)
+    rows = table(out, "/episode_3/camera/front")
+    assert [int(r[1]) for r in rows] == list(range(annotated.lengths[3]))
+    ts = np.array([int(r[3].strip("[]")) for r in rows])
+    np.testing.assert_allclose(np.diff(ts), 1e9 / annotated.fps, atol=1e6)
+
+
 # ---- candidates -------------------------------------------------------------------------------
 def test_candidates_beside_the_real_context_with_verdicts(annotated, tmp_path):
     cands = candidates_of(annotated, tmp_path / "cands")

@@ -96,11 +96,11 @@ def anchor_layout(anchor: AnchorView):
     return rrb.Horizontal(real_col, grid, column_shares=[1, 3], name=anchor.name)
 
 
-def blueprint(episodes: list[EpisodeView], anchors: list[AnchorView]):
+def blueprint(episodes: list[EpisodeView], anchors: list[AnchorView], fps: float | None = None):
     """One tab per episode, then one per anchor; the time panel open on the ``frame`` timeline."""
     import rerun.blueprint as rrb
 
     tabs = [episode_layout(e) for e in episodes] + [anchor_layout(a) for a in anchors]
     root = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, active_tab=0)
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="expanded", timeline="frame"), auto_views=False)
+                         rrb.TimePanel(state="expanded", timeline="frame", fps=fps), auto_views=False)

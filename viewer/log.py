@@ -51,45 +51,111 @@ def safe(part: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "_", part) or "_"
 
 
+def episode_clip(path: Path, start: float, stop: float, fps: int) -> tuple[bytes, int]:
+    """The packets of [start, stop) copied (not re-encoded) into a new in-memory mp4.
+
+    The clip begins at the key frame at or before ``start``; returns (mp4 bytes, number of lead
+    frames before ``start``). Decoding the clip gives exactly the frames the original gives.
+    """
+    import io
+
+    import av
+
+    half = 0.5 / fps
+    buf = io.BytesIO()
+    try:
+        with av.open(str(path)) as src:
+            stream = src.streams.video[0]
+            tb = stream.time_base
+            src.seek(int(max(0.0, start - half) / tb), stream=stream, backward=True, any_frame=False)
+            with av.open(buf, "w", format="mp4") as dst:
+                out = dst.add_stream_from_template(stream, opaque=True)  # remux: no encoder needed
+                lead, kept = 0, 0
+                for packet in src.demux(stream):
+                    if packet.pts is None:  # the demuxer's final flush packet
+                        continue
+                    t = float(packet.pts * tb)
+                    if t >= stop - half:
+                        break
+                    if kept == 0 and not packet.is_keyframe:
+                        continue
+                    lead += t < start - half
+                    packet.stream = out
+                    dst.mux(packet)
+                    kept += 1
+    except (av.FFmpegError, OSError) as exc:
+        raise TacoError(f"{path}: cannot copy the frames {start:.3f}-{stop:.3f} s ({exc})") from None
+    if kept == 0:
+        raise TacoError(f"{path}: no frames between {start:.3f} s and {stop:.3f} s")
+    return buf.getvalue(), lead
+
+
 @dataclass
 class VideoAssets:
-    """Each mp4 logged once per recording; episodes get the frame timestamps they own."""
+    """The mp4 data of a recording, each piece logged once.
+
+    A file whose episodes are all shown is logged whole, once, and its episodes reference it at
+    their ``from_timestamp``. A file that also holds episodes not shown (LeRobot v3.0 packs
+    hundreds into one file) is not copied whole: each shown episode gets a clip of its own
+    packets, remuxed without re-encoding, so the recording stays about as big as the video shown.
+    """
 
     rec: object
-    logged: dict[Path, tuple[str, np.ndarray]] = field(default_factory=dict)
+    shown: dict[Path, set[int]] = field(default_factory=dict)  # dataset root → episodes shown
+    logged: dict[object, tuple[str, np.ndarray]] = field(default_factory=dict)
     bytes: int = 0
 
-    def asset(self, ds, camera: str, path: Path) -> tuple[str, np.ndarray]:
-        import rerun as rr
-
-        key = path.resolve()
-        if key not in self.logged:
-            if not path.is_file():
-                raise TacoError(f"{path}: video file missing")
-            rel = path.relative_to(ds.root).with_suffix("").parts[1:]
-            entity = "/videos/" + "/".join(safe(p) for p in (ds.root.name, *rel))
-            if entity in {e for e, _ in self.logged.values()}:
-                entity = f"{entity}_{len(self.logged)}"
-            try:
-                video = rr.AssetVideo(path=path)
-                ts = np.asarray(video.read_frame_timestamps_nanos(), dtype=np.int64)
-            except Exception as exc:  # rerun raises plain RuntimeError/ValueError for unreadable mp4s
-                raise TacoError(f"{path}: not a readable mp4 video ({str(exc).splitlines()[0]})") from None
-            self.rec.log(entity, video, static=True)
-            self.logged[key] = (entity, ts)
-            self.bytes += path.stat().st_size
+    def _log(self, key, entity: str, video, where: Path) -> tuple[str, np.ndarray]:
+        if entity in {e for e, _ in self.logged.values()}:
+            entity = f"{entity}_{len(self.logged)}"
+        try:
+            ts = np.asarray(video.read_frame_timestamps_nanos(), dtype=np.int64)
+        except Exception as exc:  # rerun raises plain RuntimeError/ValueError for unreadable mp4s
+            raise TacoError(f"{where}: not a readable mp4 video ({str(exc).splitlines()[0]})") from None
+        self.rec.log(entity, video, static=True)
+        self.logged[key] = (entity, ts)
         return self.logged[key]
 
+    def _entity(self, ds, path: Path) -> str:
+        rel = path.relative_to(ds.root).with_suffix("").parts[1:]
+        return "/videos/" + "/".join(safe(p) for p in (ds.root.name, *rel))
+
+    def _holds(self, ds, camera: str, episode: int) -> set[int]:
+        """Episodes stored in the same mp4 file as ``episode``."""
+        t = ds.episodes
+        chunk, file = t[f"videos/{camera}/chunk_index"].to_numpy(), t[f"videos/{camera}/file_index"].to_numpy()
+        same = (chunk == chunk[episode]) & (file == file[episode])
+        return set(np.flatnonzero(same).tolist())
+
     def episode(self, ds, camera: str, episode: int) -> tuple[str, np.ndarray]:
-        """(asset entity, the episode's L frame timestamps in ns inside that file)."""
-        path, start, _stop = ds.video_path(camera, episode)
-        entity, ts = self.asset(ds, camera, path)
+        """(asset entity, the episode's L frame timestamps in ns inside that asset)."""
+        import rerun as rr
+
+        path, start, stop = ds.video_path(camera, episode)
+        if not path.is_file():
+            raise TacoError(f"{path}: video file missing")
         length = int(ds.lengths[episode])
         half = int(0.5e9 / ds.fps)
-        first = int(np.searchsorted(ts, int(round(start * 1e9)) - half))
-        if first + length > len(ts):
+        shown = self.shown.get(ds.root.resolve())
+        if shown is None or self._holds(ds, camera, episode) <= shown:
+            key = path.resolve()
+            if key not in self.logged:
+                self._log(key, self._entity(ds, path), rr.AssetVideo(path=path), path)
+                self.bytes += path.stat().st_size
+            entity, ts = self.logged[key]
+            first = int(np.searchsorted(ts, int(round(start * 1e9)) - half))
+        else:
+            key = (path.resolve(), episode)
+            if key not in self.logged:
+                data, lead = episode_clip(path, start, stop, ds.fps)
+                self._log(key, f"{self._entity(ds, path)}/episode_{episode}",
+                          rr.AssetVideo(contents=data, media_type="video/mp4"), path)
+                self.bytes += len(data)
+            entity, ts = self.logged[key]
+            first = len(ts) - length
+        if first < 0 or first + length > len(ts):
             raise TacoError(f"{path}: episode {episode} needs {length} frames from {start:.3f} s, "
-                            f"the file has {len(ts) - first}")
+                            f"the video has {len(ts) - max(first, 0)}")
         return entity, ts[first:first + length]
 
 
@@ -211,8 +277,10 @@ def log_episode(rec, ds, episode: int, prefix: str, assets: VideoAssets, *, offs
                         columns=rr.TextLog.columns(text=[e[2] for e in events], level=[e[1] for e in events]))
         logged["events"] = True
 
-    lines = [f"## {title or prefix.strip('/')}", "",
-             f"* **task**: {ds.episode_task(episode)}",
+    lines = [f"**{title or prefix.strip('/')}**", ""]
+    if extra_info:  # a candidate's verdict comes first: it is what the tab is for
+        lines += [extra_info, ""]
+    lines += [f"* **task**: {ds.episode_task(episode)}",
              f"* **source**: {side.get('source')}",
              f"* **outcome**: {side.get('outcome')}",
              f"* **frames**: {length} at {ds.fps} fps (episode {episode} of `{ds.root.name}`)"]
@@ -220,7 +288,5 @@ def log_episode(rec, ds, episode: int, prefix: str, assets: VideoAssets, *, offs
         lines.append(f"* **keyframes**: {', '.join(map(str, side['keyframes']))}")
     if onset >= 0:
         lines.append(f"* **failure onset**: frame {onset}")
-    if extra_info:
-        lines += ["", extra_info]
     rec.log(f"{prefix}/info", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True)
     return logged

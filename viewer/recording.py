@@ -196,9 +196,13 @@ def write_recording(path: Path | str, out: Path | str, *, episodes: list[int] | 
     rec = rr.RecordingStream(APP_ID, recording_id=str(uuid.uuid4()))
     tmp = out.with_name(f".{out.name}.partial")
     try:
-        rec.save(tmp, default_blueprint=blueprint(ep_views, anchor_views))
+        rec.save(tmp, default_blueprint=blueprint(ep_views, anchor_views, fps=ds.fps))
         rec.send_recording_name(f"{ds.root.name}")
-        assets = VideoAssets(rec)
+        shown: dict[Path, set[int]] = {ds.root.resolve(): set(p.episodes)}
+        shown[ds.root.resolve()] |= {c.episode for a in p.anchors for c in a.candidates}
+        if p.parent is not None:
+            shown.setdefault(p.parent.root.resolve(), set()).update(a.parent_episode for a in p.anchors)
+        assets = VideoAssets(rec, shown)
         frames = 0
         for e in p.episodes:
             logged = log_episode(rec, ds, e, f"/episode_{e}", assets, anchors=anchors_table,
@@ -217,7 +221,7 @@ def write_recording(path: Path | str, out: Path | str, *, episodes: list[int] | 
                 facts = (f"* **verdict**: {c.verdict}\n* **reason**: {c.reason or '-'}\n"
                          f"* **gain**: {'-' if c.gain is None else f'{c.gain:+.4f}'}\n* **seed**: {c.seed}\n"
                          f"* **anchor**: parent episode {a.parent_episode}, frame {a.anchor_frame} "
-                         f"(candidate frame 0 = the real anchor frame)")
+                         f"(candidate frame 0 is the real anchor frame)")
                 logged = log_episode(rec, ds, c.episode, cview.prefix, assets, offset=a.anchor_frame,
                                      extra_info=facts, title=f"candidate {c.episode}: {c.verdict}")
                 color = KEPT_COLOR if c.kept else REJECTED_COLOR if c.valid is False else PRED_COLOR
