@@ -187,10 +187,12 @@ def jacobian(q: np.ndarray, frame: str = "tcp", reference: str = "world_aligned"
 
 
 def ik(target: np.ndarray, q0: np.ndarray | None = None, *, frame: str = "tcp", iters: int = 100,
-       damping: float = 1e-4, tol_pos: float = 1e-5, tol_rot: float = 1e-4,
+       damping: float = 1e-6, tol_pos: float = 1e-5, tol_rot: float = 1e-4,
        step: float = 1.0) -> tuple[np.ndarray, bool]:
     """Damped-least-squares IK for a 4x4 ``target`` pose, from ``q0`` (home by default).
 
+    The damping grows with the squared error (Levenberg-Marquardt style, ``damping`` + |e|^2/2):
+    robust far from the target and near singularities, fast convergence close to it.
     Returns (q, converged); q stays inside the published position limits throughout.
     """
     import pinocchio as pin
@@ -208,7 +210,8 @@ def ik(target: np.ndarray, q0: np.ndarray | None = None, *, frame: str = "tcp", 
             return q, True
         jac = pin.computeFrameJacobian(model, data, q, fid, pin.LOCAL)
         jac = pin.Jlog6(cur.actInv(want).inverse()) @ jac
-        dq = jac.T @ np.linalg.solve(jac @ jac.T + damping * eye, err)
+        lam = damping + 0.5 * float(err @ err)
+        dq = jac.T @ np.linalg.solve(jac @ jac.T + lam * eye, err)
         q = np.clip(q + step * dq, Q_MIN, Q_MAX)
     pin.framesForwardKinematics(model, data, q)
     err = pin.log6(data.oMf[fid].actInv(want)).vector

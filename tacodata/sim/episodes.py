@@ -30,7 +30,7 @@ class BasePolicy:
                 self.offset_from = ph["press"] - 1 + int(rng.uniform(0, 0.5) * (ph["wipe_end"] - ph["press"]))
                 self.offset = np.array([0, 0, rng.uniform(0.006, 0.016)])
         else:
-            ang, mag = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.0095)
+            ang, mag = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.014)
             self.offset_from = int(round(21 * (length - 1) / 44))
             self.offset = mag * np.array([np.cos(ang), np.sin(ang), 0.0])
 

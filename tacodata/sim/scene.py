@@ -61,18 +61,15 @@ def _insert_objects() -> str:
     geoms = []
     rgba = "0.75 0.55 0.3 1"
     for k, (ax, sgn) in enumerate([(0, 1), (0, -1), (1, 1), (1, -1)]):
-        # Each side: a lower wall up to t - c at |u| >= h, an upper wall at |u| >= h + c, a 45-degree
-        # chamfer box whose face runs from (h, t - c) to (h + c, t).
-        span = b if ax == 0 else h          # x-walls span the block, y-walls fit between them
-        lower_c, lower_hw = (h + b) / 2, (b - h) / 2
-        upper_c, upper_hw = (h + c + b) / 2, (b - h - c) / 2
-        for name, u, hw, z, hz in (("low", lower_c, lower_hw, (t - c) / 2, (t - c) / 2),
-                                   ("up", upper_c, upper_hw, t - c / 2, c / 2)):
-            size = (hw, span, hz) if ax == 0 else (span if False else b, hw, hz)
-            if ax == 1:
-                size = (h if name == "low" else h + c, hw, hz)
-            pos = [0.0, 0.0, z]
-            pos[ax] = sgn * u
+        # Each side: a lower wall up to t - c at |u| >= h, an upper wall at |u| >= h + c, and a
+        # 45-degree chamfer box whose face runs from (h, t - c) to (h + c, t). Walls normal to x
+        # span the block; walls normal to y fit between them.
+        for name, inner, z0, z1 in (("low", h, 0.0, t - c), ("up", h + c, t - c, t)):
+            hw = (b - inner) / 2
+            across = b if ax == 0 else inner
+            size = (hw, across, (z1 - z0) / 2) if ax == 0 else (across, hw, (z1 - z0) / 2)
+            pos = [0.0, 0.0, (z0 + z1) / 2]
+            pos[ax] = sgn * (inner + hw)
             geoms.append(f'<geom name="hole_{k}_{name}" type="box" size="{size[0]:.5f} {size[1]:.5f} {size[2]:.5f}" '
                          f'pos="{pos[0]:.5f} {pos[1]:.5f} {pos[2]:.5f}" rgba="{rgba}"/>')
         thick = 0.004
@@ -81,7 +78,7 @@ def _insert_objects() -> str:
         mid = np.array([0.0, 0.0, t - c / 2])
         mid[ax] = sgn * (h + c / 2)
         centre = mid + n_out * thick
-        length = h + c if ax == 0 else h + c
+        length = h + c
         if ax == 0:
             quat = f"{np.cos(-sgn * np.pi / 8):.6f} 0 {np.sin(-sgn * np.pi / 8):.6f} 0"
             size = f"{c * np.sqrt(2) / 2:.5f} {length:.5f} {thick:.5f}"

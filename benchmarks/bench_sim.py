@@ -1,0 +1,77 @@
+"""Simulator generation speed: frames per second on this machine, physics alone, rendering, and
+``tacodata.sim.generate`` end to end (simulate + render + encode + write) on 1 and 2 workers.
+
+    uv run python benchmarks/bench_sim.py [--episodes 8] [--size 96]
+
+Prints a markdown table (paste it into benchmarks/RESULTS-sim.md). Run it on an idle machine: the
+numbers are wall-clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def physics_fps(task: str, episodes: int) -> float:
+    from tacodata.sim.episodes import simulate
+
+    frames, t0 = 0, time.perf_counter()
+    for i in range(episodes):
+        cols, _, _ = simulate(task, i, source="rollout", render=False, policy_seed=i)
+        frames += len(cols["action"])
+    return frames / (time.perf_counter() - t0)
+
+
+def render_ms(task: str, size: int, n: int = 60) -> float:
+    from tacodata.sim.env import SimEnv
+
+    env = SimEnv(task, size=size)
+    env.reset(0)
+    env.render()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        env.render()
+    return 1000 * (time.perf_counter() - t0) / n
+
+
+def generate_fps(task: str, episodes: int, size: int, workers: int) -> tuple[float, float]:
+    from tacodata.sim import generate
+
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        t0 = time.perf_counter()
+        ds = generate(task, tmp / "ds", demos=episodes // 4, rollouts=episodes - episodes // 4, seed=0, size=size,
+                      workers=workers, progress=False)
+        dt = time.perf_counter() - t0
+        return ds.num_frames / dt, dt
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--size", type=int, default=96)
+    args = ap.parse_args()
+    print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
+    print("| task | physics only, 1 core (frames/s) | render 64 / 96 / 128 px (ms/frame) "
+          f"| generate {args.episodes} episodes at {args.size} px, 1 worker (frames/s, s) | same, 2 workers |")
+    print("|---|---|---|---|---|")
+    for task in ("wipe_whiteboard", "insert"):
+        phys = physics_fps(task, 4)
+        rend = " / ".join(f"{render_ms(task, s):.1f}" for s in (64, 96, 128))
+        g1, t1 = generate_fps(task, args.episodes, args.size, 1)
+        g2, t2 = generate_fps(task, args.episodes, args.size, 2)
+        print(f"| {task} | {phys:.0f} | {rend} | {g1:.0f} ({t1:.1f} s) | {g2:.0f} ({t2:.1f} s) |", flush=True)
+    print(f"\nload average after: {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
