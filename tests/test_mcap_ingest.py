@@ -72,7 +72,7 @@ def write_ros2(path: Path, *, seconds: float = 2.0, cam_hz: float = 30.0, joint_
                ft_hz: float = 1000.0, action_hz: float = 20.0, raw_image: bool = False, size=(24, 32),
                skip_topics=(), empty_topics=(), shuffle_joint_state=False, markers=None,
                cam_gap: tuple[float, float] | None = None, chunk_size: int = 1024 * 1024,
-               log_jitter_ns: int = 0) -> Path:
+               log_jitter_ns: int = 0, texture: bool = False) -> Path:
     """A ROS 2 recording: camera, joint states, two wrench streams, an action stream.
 
     ``markers``: list of (t_seconds, text) on ``/episode`` as std_msgs/String.
@@ -98,6 +98,8 @@ def write_ros2(path: Path, *, seconds: float = 2.0, cam_hz: float = 30.0, joint_
                     continue
                 h, wd = size
                 img = np.full((h, wd, 3), image_value(i), np.uint8)
+                if texture:  # camera-like content for benchmarks (JPEG cost grows with detail)
+                    img = (img + rng.integers(0, 60, (h, wd, 3))).astype(np.uint8)
                 if raw_image:
                     img[..., 0] = 255 - image_value(i)   # B: distinct channels catch a BGR/RGB mix-up
                     img[..., 2] = image_value(i)         # R
@@ -626,3 +628,32 @@ def test_grid_has_every_frame_and_matches_export_times(t0, seconds, fps):
     g = rs.grid(int(times[0]), int(times[-1]), fps)
     np.testing.assert_array_equal(g, times)             # exported frames come back one for one
     assert np.all(np.diff(g) > 0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(vals=st.lists(st.floats(allow_nan=False, allow_infinity=False, width=64), min_size=6, max_size=6),
+       frame=st.text(max_size=12), sec=st.integers(0, 2**31 - 1), nsec=st.integers(0, 10**9 - 1))
+def test_fast_wrench_decoder_matches_mcap_ros2(vals, frame, sec, nsec):
+    """The WrenchStamped fast path gives what mcap_ros2's generic CDR decoder gives."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from mcap_ros2.writer import Writer
+
+    from tacodata.io.mcap_read import _standard_wrench, decode_wrench_stamped_cdr
+
+    buf = io.BytesIO()
+    w = Writer(buf)
+    schema = w.register_msgdef("geometry_msgs/msg/WrenchStamped", MSGDEFS["geometry_msgs/msg/WrenchStamped"])
+    w.write_message("/ft", schema, {"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": frame},
+                                    "wrench": {"force": dict(zip("xyz", vals[:3], strict=True)),
+                                               "torque": dict(zip("xyz", vals[3:], strict=True))}}, log_time=1)
+    w.finish()
+    buf.seek(0)
+    (sch, ch, msg, ref), = make_reader(buf, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+    assert _standard_wrench(sch)
+    fast = decode_wrench_stamped_cdr(msg.data)
+    assert fast["header"]["stamp"] == {"sec": ref.header.stamp.sec, "nanosec": ref.header.stamp.nanosec}
+    assert fast["header"]["frame_id"] == ref.header.frame_id
+    for q in ("force", "torque"):
+        for a in "xyz":
+            assert fast["wrench"][q][a] == getattr(getattr(ref.wrench, q), a)

@@ -77,6 +77,36 @@ def decode_foxglove_image_proto(data: bytes) -> dict:
             "frame_id": bytes(f.get(4, b"")).decode()}
 
 
+def decode_wrench_stamped_cdr(data: bytes) -> dict:
+    """geometry_msgs/msg/WrenchStamped from CDR without the generic decoder (the 1 kHz streams
+    dominate ingest time): stamp, frame_id, then six float64 aligned to 8 from the payload start."""
+    import struct
+
+    if len(data) < 16 or data[0] != 0 or data[1] not in (0, 1):
+        raise ValueError("not a CDR payload")
+    e = "<" if data[1] == 1 else ">"
+    body = memoryview(data)[4:]
+    sec, nanosec, n = struct.unpack_from(e + "iII", body, 0)
+    off = (12 + n + 7) & ~7
+    if n == 0 or 12 + n > len(body) or off + 48 > len(body):
+        raise ValueError("truncated WrenchStamped")
+    v = struct.unpack_from(e + "6d", body, off)
+    return {"header": {"stamp": {"sec": sec, "nanosec": nanosec},
+                       "frame_id": bytes(body[12:12 + n - 1]).decode("utf-8", "replace")},
+            "wrench": {"force": {"x": v[0], "y": v[1], "z": v[2]}, "torque": {"x": v[3], "y": v[4], "z": v[5]}}}
+
+
+def _standard_wrench(schema) -> bool:
+    """A WrenchStamped schema whose definition is the standard one (so the fast path applies)."""
+    if schema is None or schema.name not in ("geometry_msgs/msg/WrenchStamped", "geometry_msgs/WrenchStamped"):
+        return False
+    text = schema.data.decode("utf-8", "replace").split("=" * 10)[0]
+    lines = [ln.split("#")[0].strip() for ln in text.splitlines()]
+    fields = [" ".join(ln.split()) for ln in lines if ln]
+    return fields[:1] == ["std_msgs/Header header"] and fields[1:] in (["Wrench wrench"],
+                                                                       ["geometry_msgs/Wrench wrench"])
+
+
 class _Decoders:
     """One decoder per schema id: CDR through mcap_ros2, JSON, protobuf Foxglove images."""
 
@@ -92,7 +122,9 @@ class _Decoders:
             return self._cache[key]
         enc = channel.message_encoding
         name = schema.name if schema else ""
-        if enc == "cdr":
+        if enc == "cdr" and _standard_wrench(schema):
+            fn = decode_wrench_stamped_cdr
+        elif enc == "cdr":
             fn = self._ros.decoder_for(enc, schema)
         elif enc == "json":
             fn = json.loads
