@@ -16,7 +16,7 @@ from tacodata.errors import TacoError  # noqa: E402
 from tacodata.sim import lateral_force, normal_force, restore  # noqa: E402
 from tacodata.sim.env import WIPE_THRESHOLD, phase_frames  # noqa: E402
 from tacodata.sim.episodes import simulate  # noqa: E402
-from tacodata.sim.generate import episode_seeds  # noqa: E402
+from tacodata.sim.record import episode_seeds  # noqa: E402
 
 from .conftest import load_lerobot  # noqa: E402
 

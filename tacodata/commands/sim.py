@@ -22,9 +22,9 @@ def sim(
 ) -> None:
     """Simulate an FR3 with fingertip force-torque sensors and write a LeRobot v3.0 dataset.
 
-    Episodes carry the front camera video, 12-D tactile, joint state, delta end-effector actions
-    and the full MuJoCo state per frame; meta/tacodata/episodes.parquet holds source, outcome,
-    ground-truth keyframes and failure onset.
+    Records video, 12-D tactile, joints, delta end-effector actions and the MuJoCo state per frame.
+
+    Outcome, keyframes and failure onset come from the simulator (meta/tacodata/episodes.parquet).
 
     Example: [bold]tacodata sim wipe_whiteboard -o data/wipe --demos 4 --rollouts 8 --seed 0[/bold]
     """

@@ -10,7 +10,7 @@ a chamfered square hole with 1.5 mm clearance; failure: misalignment and jamming
 """
 
 from tacodata.sim.env import FPS, TASKS, SimEnv, restore
-from tacodata.sim.generate import generate
+from tacodata.sim.record import generate
 
 
 def normal_force(tactile):

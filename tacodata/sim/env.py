@@ -154,6 +154,18 @@ class SimEnv:
             self._hole_body = blk
         self._params: np.ndarray | None = None
 
+    def close(self) -> None:
+        """Free the offscreen GL context now rather than at garbage collection."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> SimEnv:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     # --- state ------------------------------------------------------------------------------
     @property
     def ud(self) -> np.ndarray:
@@ -256,6 +268,9 @@ class SimEnv:
         return np.concatenate([d.qpos[self._arm_q], [d.qpos[self._fingers].sum()]])
 
     def render(self) -> np.ndarray:
+        """The front camera image, (size, size, 3) uint8."""
+        if self._renderer is None:
+            raise TacoError("sim: this environment was made with render=False (or closed)")
         self._sync_model()
         self._renderer.update_scene(self.data, camera="front")
         return self._renderer.render().copy()

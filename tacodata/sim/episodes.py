@@ -55,11 +55,16 @@ def run_episode(task: str, seed: int, *, source: str, size: int = 96, length: in
 def simulate(task: str, seed: int, *, source: str, size: int = 96, length: int | None = None,
              policy_seed: int | None = None, render: bool = True) -> tuple[dict, dict, list[dict]]:
     """:func:`run_episode` plus the per-frame simulator metrics (contacts, forces, progress)."""
-    from tacodata.synthetic import CAMERA
-
     if source not in ("demo", "rollout"):
         raise TacoError(f"sim: source must be demo or rollout, got {source!r}")
-    env = SimEnv(task, size=size, render=render)
+    with SimEnv(task, size=size, render=render) as env:
+        return _record(env, task, seed, source, size, length, policy_seed, render)
+
+
+def _record(env: SimEnv, task: str, seed: int, source: str, size: int, length: int | None,
+            policy_seed: int | None, render: bool) -> tuple[dict, dict, list[dict]]:
+    from tacodata.synthetic import CAMERA
+
     env.reset(seed, length)
     policy = env.expert_action if source == "demo" else BasePolicy(env, seed if policy_seed is None else policy_seed)
     n = env.length
