@@ -475,6 +475,8 @@ def test_mapping_errors(tmp_path, small):
     (tmp_path / "y.yaml").write_text("fps: [unclosed")
     assert_error(*cli("ingest", small / "ok.mcap", "-o", tmp_path / "o", "--mapping", tmp_path / "y.yaml")[::2],
                  "YAML")
+    nofiles = write_mapping(tmp_path / "nf.yaml")
+    assert_error(*cli("ingest", "-o", tmp_path / "o", "--mapping", nofiles)[::2], "no MCAP files")
     narrow = write_mapping(tmp_path / "n.yaml", image_size=[32, 16])
     assert_error(*cli("ingest", small / "ok.mcap", "-o", tmp_path / "o", "--mapping", narrow)[::2], "image_size")
     assert not (tmp_path / "o").exists()

@@ -53,15 +53,18 @@ def ingest(
         return
     con.print(f"[bold]{ds.root}[/bold]: {rep['episodes']} episodes, {rep['frames']} frames at {rep['fps']} fps, "
               f"{rep['dropped_frames']} grid frames dropped")
-    table = Table("file", "stream", "topic", "msgs", "rate Hz", "method", "out of order", "stale frames", box=None)
     for f in rep["files"]:
-        for name, s in f["streams"].items():
-            stale = sum(e["stale_by_stream"][name] for e in f["episodes"])
-            table.add_row(Path(f["path"]).name, name, s["topic"], str(s["messages"]), f"{s['rate_hz']:.1f}",
-                          s["method"], str(s["out_of_order"]), str(stale))
+        kept = sum(e["frames"] for e in f["episodes"])
+        con.print(f"{f['path']}: {len(f['episodes'])} episode(s), {kept} frames"
+                  + (f"; unused topics: {', '.join(f['unused_topics'])}" if f["unused_topics"] else ""))
         if f["damaged"]:
-            con.print(f"[yellow]{f['path']}: damaged ({f['damaged']}); kept the messages before it[/yellow]")
-    con.print(table)
+            con.print(f"[yellow]  damaged ({f['damaged']}); kept the messages before it[/yellow]")
+        table = Table("stream", "topic", "msgs", "Hz", "method", "unsorted", "stale", box=None, padding=(0, 1))
+        for name, st in f["streams"].items():
+            stale = sum(e["stale_by_stream"][name] for e in f["episodes"])
+            table.add_row(name, st["topic"], str(st["messages"]), f"{st['rate_hz']:.1f}", st["method"],
+                          str(st["out_of_order"]), str(stale))
+        con.print(table)
 
 
 def register(app: typer.Typer) -> None:

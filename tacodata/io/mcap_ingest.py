@@ -19,6 +19,7 @@ from tacodata.io.mapping import Mapping
 
 TACTILE_NAMES = [f"{side}.{axis}" for side in ("left", "right") for axis in ("fx", "fy", "fz", "tx", "ty", "tz")]
 NS = rs.NS
+MAX_EPISODE_S = 24 * 3600  # a longer episode means broken timestamps, not a recording
 
 
 @dataclass
@@ -150,6 +151,9 @@ def _episode(series: list[Series], seg: dict, mapping: Mapping, where: str) -> t
         late = series[int(np.argmax(firsts))]
         raise TacoError(f"{where}: the streams do not overlap in time ({late.name} starts at "
                         f"{(late.times[0] - min(firsts)) / NS:.3f} s, after another stream ends)")
+    if t1 - t0 > MAX_EPISODE_S * NS:
+        raise TacoError(f"{where}: the episode would span {(t1 - t0) / NS / 3600:.1f} h; timestamps look wrong "
+                        f"(or split the file with an episode marker topic)")
     g = rs.grid(t0, t1, fps)
     keep = np.ones(len(g), bool)
     dropped, picks = {}, {}
