@@ -42,7 +42,7 @@ def build_base(root: Path, episodes: int, frames: int, size: int):
                               robot_type="fr3")
 
 
-def bench_add_column(work: Path, episodes: int, frames: int, size: int) -> dict:
+def bench_add_column(work: Path, episodes: int, frames: int, size: int, repeat: int) -> dict:
     import tacodata.dataset as td
     from lerobot.datasets.dataset_tools import add_features
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -51,22 +51,25 @@ def bench_add_column(work: Path, episodes: int, frames: int, size: int) -> dict:
     base = build_base(work / "base", episodes, frames, size)
     values = np.random.default_rng(0).uniform(-1, 1, base.num_frames).astype(np.float32)
 
-    t = time.perf_counter()
-    ours = td.with_columns(td.open(base.root), {"progress": values}, work / "ours", stage="bench")
-    t_ours = time.perf_counter() - t
+    # Best of `repeat` runs for each side: the machine's other load only ever adds time.
+    t_ours, t_lr = float("inf"), float("inf")
+    for i in range(repeat):
+        t = time.perf_counter()
+        ours = td.with_columns(td.open(base.root), {"progress": values}, work / f"ours{i}", stage="bench")
+        t_ours = min(t_ours, time.perf_counter() - t)
 
-    lr = LeRobotDataset("bench/base", root=base.root, video_backend=video_backend())
-    t = time.perf_counter()
-    add_features(lr, {"progress": (values.reshape(-1, 1), {"dtype": "float32", "shape": (1,), "names": None})},
-                 output_dir=work / "lerobot", repo_id="bench/lerobot")
-    t_lr = time.perf_counter() - t
+        lr = LeRobotDataset("bench/base", root=base.root, video_backend=video_backend())
+        t = time.perf_counter()
+        add_features(lr, {"progress": (values.reshape(-1, 1), {"dtype": "float32", "shape": (1,), "names": None})},
+                     output_dir=work / f"lerobot{i}", repo_id="bench/lerobot")
+        t_lr = min(t_lr, time.perf_counter() - t)
 
     np.testing.assert_array_equal(ours.column("progress"), values)
     check = LeRobotDataset("bench/ours", root=ours.root, video_backend=video_backend())
     assert float(check[base.num_frames - 1]["progress"]) == float(values[-1])
     return {"frames": base.num_frames, "episodes": episodes, "tacodata_s": t_ours, "lerobot_s": t_lr,
             "speedup": t_lr / t_ours,
-            "lerobot_wrote_stats": "progress" in json.loads((work / "lerobot/meta/stats.json").read_text()),
+            "lerobot_wrote_stats": "progress" in json.loads((work / "lerobot0/meta/stats.json").read_text()),
             "tacodata_wrote_stats": "progress" in json.loads((ours.root / "meta/stats.json").read_text())}
 
 
@@ -111,11 +114,12 @@ def main() -> None:
     ap.add_argument("--append-episodes", type=int, default=10)
     ap.add_argument("--append-frames", type=int, default=300)
     ap.add_argument("--append-size", type=int, default=224)
+    ap.add_argument("--repeat", type=int, default=3, help="best of this many runs (add-column)")
     ap.add_argument("--json", type=Path, help="also write the results here")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_TMP")) as tmp:
         work = Path(tmp)
-        results = {"add_column": bench_add_column(work, args.episodes, args.frames, args.size),
+        results = {"add_column": bench_add_column(work, args.episodes, args.frames, args.size, args.repeat),
                    "append": bench_append(work, args.append_episodes, args.append_frames, args.append_size)}
     print(json.dumps(results, indent=2))
     if args.json:

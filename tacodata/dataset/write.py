@@ -343,7 +343,7 @@ def new_info(fps: int, features: dict, robot_type: str | None) -> dict:
     }
 
 
-def _check_episode(ep: Episode, i: int, features: dict) -> None:
+def _check_episode(ep: Episode, i: int, features: dict, allow_nonfinite: bool = False) -> None:
     user = [k for k in features if k not in RESERVED]
     missing = [k for k in user if k not in ep.columns]
     extra = [k for k in ep.columns if k not in features]
@@ -367,7 +367,7 @@ def _check_episode(ep: Episode, i: int, features: dict) -> None:
         if got != want or arr.dtype != np.dtype(feat["dtype"]):
             raise TacoError(f"episode {i}: {name} must be {feat['dtype']} with shape {list(want)} "
                             f"per frame, got {arr.dtype} {list(got)}")
-        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        if not allow_nonfinite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
             bad = int(np.argmax(~np.isfinite(arr.reshape(length, -1)).all(axis=1)))
             raise TacoError(f"episode {i}: {name} has a non-finite value at frame {bad}")
 
@@ -375,13 +375,14 @@ def _check_episode(ep: Episode, i: int, features: dict) -> None:
 def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | str, *, stage: str,
                     params: dict | None = None, fps: int | None = None,
                     features: dict | None = None, robot_type: str | None = None,
-                    video_info: dict | None = None,
+                    video_info: dict | None = None, allow_nonfinite: bool = False,
                     sidecars: dict[str, pa.Table | dict] | None = None) -> Dataset:
     """A new version: ``src`` (or a new, empty dataset from ``fps``/``features``) plus
     ``episodes``, video encoded straight from the arrays into new mp4 files.
 
     ``video_info`` sets the encoder for a new dataset (lerobot's defaults otherwise); an
-    existing dataset's declared codec settings are always used.
+    existing dataset's declared codec settings are always used. Non-finite float values are
+    refused unless ``allow_nonfinite`` (generated candidates, which filter then rejects).
     """
     from tacodata.dataset.video import DEFAULT_VIDEO_INFO, VideoWriter, probe
 
@@ -396,7 +397,7 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
         info = json.loads(json.dumps(src.info))
     feats = info["features"]
     for i, ep in enumerate(episodes):
-        _check_episode(ep, i, feats)
+        _check_episode(ep, i, feats, allow_nonfinite)
     cams = layout.video_keys(info)
     numeric = numeric_features(feats)
     user_numeric = [k for k in numeric if k not in RESERVED]

@@ -1,0 +1,203 @@
+"""calibrate and filter: constructed candidates pass or fail each check for the right reason."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import tacodata.dataset as td
+from tacodata import synthetic
+from tacodata.robot import FR3_HOME, fk
+from tacodata.stages.calibrate import bounds_kernel, calibrate
+from tacodata.stages.filter import KinematicCheck, Workspace, commanded_poses, select, tactile_reason
+
+from .test_cli import assert_user_error, run
+
+T = 13
+SIZE = 32
+
+
+def gentle(rng, n=T):
+    a = np.zeros((n, 7), np.float32)
+    a[:, :3] = rng.normal(0, 0.002, (n, 3))
+    a[:, 3:6] = rng.normal(0, 0.004, (n, 3))
+    return a
+
+
+def candidate(action, *, tactile=None, progress_end=0.8, seed=0, parent=2, frame=5):
+    rng = np.random.default_rng(seed)
+    cols, _, _ = next(synthetic.episodes(1, 0, length=T, size=SIZE, seed=seed))
+    cols["action"] = np.asarray(action, np.float32)
+    cols["observation.tactile"] = (np.asarray(tactile, np.float32) if tactile is not None
+                                   else rng.normal(0, 0.3, (T, 12)).astype(np.float32))
+    cols["progress_pred"] = np.linspace(0.3, progress_end, T).astype(np.float32)
+    side = {"source": "imagined", "parent_episode": parent, "anchor_frame": frame, "seed": seed,
+            "anchor_progress": 0.3, "anchor_state": [*FR3_HOME.tolist(), 0.04]}
+    return td.Episode(cols, "wipe", side)
+
+
+def write(tmp_path, episodes, name="cands"):
+    feats = {**synthetic.features(SIZE), "progress_pred": {"dtype": "float32", "shape": [1], "names": None}}
+    return td.append_episodes(None, episodes, tmp_path / name, stage="imagine", fps=10, features=feats,
+                              robot_type="fr3", allow_nonfinite=True, sidecars={"robot.json": synthetic.ROBOT_JSON})
+
+
+BOUNDS = {"channels": synthetic.TACTILE_NAMES, "min": [-5.0] * 12, "max": [20.0] * 12, "max_change": [4.0] * 12}
+
+
+# ---- kernels -------------------------------------------------------------------------------------------
+def test_commanded_poses_integrate_deltas():
+    start = fk(FR3_HOME)
+    a = np.zeros((4, 7))
+    a[:, 0] = 0.01
+    a[1, 5] = 0.1  # +0.1 rad about base z between frames 1 and 2
+    poses = commanded_poses(start, a)
+    np.testing.assert_allclose(poses[:, 0, 3] - start[0, 3], [0, 0.01, 0.02, 0.03])
+    rz = np.array([[np.cos(0.1), -np.sin(0.1), 0], [np.sin(0.1), np.cos(0.1), 0], [0, 0, 1]])
+    np.testing.assert_allclose(poses[2, :3, :3], rz @ start[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(poses[3, :3, :3], poses[2, :3, :3])
+
+
+def test_ik_tracks_a_gentle_trajectory_to_tolerance():
+    chk = KinematicCheck(fps=10)
+    a = gentle(np.random.default_rng(1), 30)
+    reason, qs = chk.check(FR3_HOME, a)
+    assert reason is None
+    poses = commanded_poses(fk(FR3_HOME), a)
+    for s in (5, 17, 29):
+        assert np.linalg.norm(fk(qs[s])[:3, 3] - poses[s, :3, 3]) < 1e-3
+    # continuity: warm-started solutions move little between frames
+    assert np.abs(np.diff(qs, axis=0)).max() < 0.1
+
+
+@pytest.mark.parametrize(("make", "expected"), [
+    (lambda a: a.__setitem__((slice(0, 2), 1), 0.2), "joint velocity"),         # 2 m/s sideways
+    (lambda a: a.__setitem__((slice(None), 2), -0.05), "workspace: z"),         # down through z_min
+    (lambda a: a.__setitem__((slice(None), 0), 0.08), "unreachable"),           # out of reach
+    (lambda a: a.__setitem__((slice(6, 7), 1), 0.08), "joint acceleration"),    # one jolt
+])
+def test_kinematic_failures_name_the_check(make, expected):
+    a = np.zeros((T, 7))
+    make(a)
+    ws = Workspace.parse("-5,5,-5,5,0.3,5") if expected == "workspace: z" else Workspace.parse("-5,5,-5,5,-5,5")
+    reason, _ = KinematicCheck(fps=10, workspace=ws).check(FR3_HOME, a)
+    assert reason is not None and reason.startswith(expected), reason
+    assert "at frame" in reason
+
+
+def test_joint_position_limit():
+    chk = KinematicCheck(fps=10)
+    q = np.tile(FR3_HOME, (3, 1))
+    q[2, 3] = -0.05  # joint 4 above its maximum of -0.1518
+    assert chk.limits(q).startswith("joint position: joint 4 = -0.050 rad at frame 2")
+
+
+def test_tactile_reasons():
+    x = np.zeros((5, 12))
+    assert tactile_reason(x, BOUNDS) is None
+    x[3, 8] = 25.0
+    assert tactile_reason(x, BOUNDS) == "tactile: right.fz = 25.000 at frame 3 outside [-5.000, 20.000]"
+    x = np.zeros((5, 12))
+    x[2:, 2] = 10.0
+    assert tactile_reason(x, BOUNDS) == "tactile change: left.fz changes 10.000 at frame 2 (max 4.000)"
+
+
+def test_selection_hand_computed():
+    groups = np.array(["a"] * 5 + ["b"] * 3)
+    valid = np.array([True, True, False, True, True, True, True, False])
+    gain = np.array([0.5, 0.2, 0.9, 0.5, -0.1, 0.3, 0.1, 0.8])
+    seeds = np.array([7, 1, 2, 3, 4, 5, 6, 7])
+    kept = select(groups, valid, gain, seeds, k2=2, tau_p=0.0)
+    # group a: valid with g>=0 are 0 (0.5, seed 7), 1 (0.2), 3 (0.5, seed 3) -> top 2: 3 then 0 (tie on seed)
+    # group b: 5 (0.3), 6 (0.1) -> both
+    assert np.flatnonzero(kept).tolist() == [0, 3, 5, 6]
+    kept = select(groups, valid, gain, seeds, k2=8, tau_p=0.25)
+    assert np.flatnonzero(kept).tolist() == [0, 3, 5]
+
+
+def test_bounds_kernel_ignores_episode_boundaries():
+    x = np.zeros((6, 12))
+    x[3:, 0] = 100.0  # a jump only between episode 0 (3 frames) and episode 1
+    b = bounds_kernel(x, np.array([3, 3]), quantile=0.0, margin=0.0, floor=0.01)
+    assert b["max_change"][0] == 0.01
+    assert b["min"][0] == -0.01 and b["max"][0] == 100.01
+
+
+def test_calibrate_on_demos(lerobot_ds):
+    doc = calibrate(td.open(lerobot_ds), margin=0.0, quantile=0.0, floor=0.0)
+    ds = td.open(lerobot_ds)
+    demos = [e for e, s in enumerate(ds.episodes_sidecar["source"].to_pylist()) if s == "demo"]
+    x = np.concatenate([ds.column("observation.tactile")[ds.episode_slice(e)] for e in demos])
+    np.testing.assert_allclose(doc["min"], x.min(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(doc["max"], x.max(axis=0), rtol=1e-6)
+    assert doc["channels"] == synthetic.TACTILE_NAMES and doc["source"]["episodes"] == len(demos)
+
+
+# ---- the stage, through the CLI ------------------------------------------------------------------------
+def test_filter_end_to_end(tmp_path):
+    rng = np.random.default_rng(0)
+    spike = rng.normal(0, 0.3, (T, 12))
+    spike[7, 2] = 500.0
+    nan = rng.normal(0, 0.3, (T, 12))
+    nan[4, 0] = np.nan
+    fast = np.zeros((T, 7), np.float32)
+    fast[:2, 1] = 0.2
+    episodes = [candidate(gentle(rng), progress_end=0.9, seed=0),    # kept (gain 0.6)
+                candidate(gentle(rng), progress_end=0.5, seed=1),    # kept (gain 0.2)
+                candidate(gentle(rng), progress_end=0.35, seed=2),   # valid, gain 0.05 < τ_p
+                candidate(gentle(rng), tactile=spike, seed=3),       # force spike
+                candidate(fast, seed=4),                             # joint velocity
+                candidate(gentle(rng), progress_end=0.7, seed=5, frame=9)]  # another anchor: kept
+    episodes.append(candidate(gentle(rng), tactile=nan, seed=6))    # NaN
+    cands = write(tmp_path, episodes)
+    bounds = tmp_path / "bounds.json"
+    bounds.write_text(json.dumps(BOUNDS))
+    res = run("filter", cands.root, "--bounds", bounds, "--tau-p", "0.1", "--k2", "2", "-o", tmp_path / "kept")
+    assert res.returncode == 0, res.stderr
+    assert "joint velocity" in res.stdout and "ranked out" in res.stdout
+    kept = td.open(tmp_path / "kept")
+    assert kept.num_episodes == 3
+    side = kept.episodes_sidecar.to_pylist()
+    assert [r["seed"] for r in side] == [0, 1, 5]
+    assert [round(r["gain"], 3) for r in side] == [0.6, 0.2, 0.4]
+    assert all(r["valid"] and r["reason"] == "" for r in side)
+    verdicts = kept.sidecar("verdicts").to_pylist()
+    assert len(verdicts) == 7
+    by_seed = {v["seed"]: v for v in verdicts}
+    assert by_seed[3]["reason"] == "tactile: left.fz = 500.000 at frame 7 outside [-5.000, 20.000]"
+    assert by_seed[6]["reason"] == "non-finite: observation.tactile at frame 4"
+    assert by_seed[2]["valid"] and not by_seed[2]["kept"] and by_seed[2]["reason"].startswith("ranked out")
+    assert by_seed[4]["reason"].startswith("joint velocity") and not by_seed[4]["valid"]
+    assert kept.lineage["params"]["kept"] == 3 and kept.lineage["stage"] == "filter"
+
+
+def test_filter_force_spike_and_nothing_kept(tmp_path):
+    rng = np.random.default_rng(0)
+    spike = rng.normal(0, 0.3, (T, 12))
+    spike[7, 2] = 500.0
+    cands = write(tmp_path, [candidate(gentle(rng), tactile=spike, seed=3)])
+    bounds = tmp_path / "bounds.json"
+    bounds.write_text(json.dumps(BOUNDS))
+    res = run("filter", cands.root, "--bounds", bounds, "-o", tmp_path / "kept")
+    assert_user_error(res, "none of 1 candidates was kept", "tactile 1")
+    assert not (tmp_path / "kept").exists()
+
+
+def test_calibrate_cli_and_bad_inputs(lerobot_ds, tmp_path):
+    res = run("calibrate", lerobot_ds, "-o", tmp_path / "b.json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "b.json").read_text())
+    assert len(doc["min"]) == 12 and all(lo < hi for lo, hi in zip(doc["min"], doc["max"], strict=True))
+    assert_user_error(run("calibrate", lerobot_ds, "-o", tmp_path / "b.json"), "already exists")
+    assert_user_error(run("calibrate", lerobot_ds, "--sources", "imagined", "-o", tmp_path / "c.json"),
+                      "no successful episode")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**BOUNDS, "min": [0.0] * 11}))
+    assert_user_error(run("filter", lerobot_ds, "--bounds", bad, "-o", tmp_path / "k"), "min")
+    assert_user_error(run("filter", lerobot_ds, "--bounds", tmp_path / "b.json", "-o", tmp_path / "k"),
+                      "progress_pred")
+    assert_user_error(run("filter", lerobot_ds, "--bounds", tmp_path / "b.json", "--workspace", "1,2,3",
+                          "-o", tmp_path / "k"), "--workspace")
+    assert not (tmp_path / "k").exists()
