@@ -21,6 +21,8 @@ GROUP = "tacodata.backends"
 BUILTIN: dict[str, str] = {
     "oracle": "tacodata.backends.oracle:OracleProgress",
     "idvm": "tacodata.backends.idvm:IDVMProgress",
+    "sim": "tacodata.backends.sim:SimGenerator",
+    "vtdit": "tacodata.backends.vtdit:VTDiTGenerator",
 }
 
 
@@ -56,6 +58,44 @@ class ProgressModel(Protocol):
     name: str
 
     def predict(self, episode: EpisodeInput) -> tuple[np.ndarray | None, np.ndarray]: ...
+
+
+@dataclass
+class Anchor:
+    """What a generator is conditioned on: one real frame of a failed rollout (I_t, F_t, l)."""
+
+    episode: int  # in the source dataset
+    frame: int  # t, within the episode
+    task: str  # the instruction l
+    image: np.ndarray  # (H, W, 3) uint8, the anchor frame of the first camera
+    tactile: np.ndarray  # (12,) float32, F_t
+    state: np.ndarray | None = None  # observation.state at t, if the dataset has it
+    sim_state: np.ndarray | None = None  # observation.sim_state at t (simulated datasets)
+    progress: float = float("nan")  # p̂[t]
+    fps: int = 10
+
+
+@dataclass
+class Segment:
+    """One imagined candidate of T = H + 1 frames; frame 0 is the anchor frame itself.
+
+    ``extra`` holds generator-specific per-frame columns (e.g. ``action.commanded``, the sim
+    generator's ground-truth commands), each (T, ...) float32.
+    """
+
+    frames: np.ndarray  # (T, H, W, 3) uint8
+    tactile: np.ndarray  # (T, 12) float32
+    state: np.ndarray | None = None  # (T, D) float32
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Generator(Protocol):
+    """Samples k candidate segments of ``horizon`` + 1 frames from an anchor, one per seed."""
+
+    name: str
+
+    def sample(self, anchor: Anchor, seeds: list[int], horizon: int) -> list[Segment]: ...
 
 
 def _entry_points() -> dict[str, str]:
