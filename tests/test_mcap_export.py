@@ -130,3 +130,25 @@ def test_failed_export_removes_its_temp_file(exported, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(TacoError, match="unknown export format"):
         export(exported / "ds", "rlinf", tmp_path / "out")
+
+
+def test_export_of_a_lerobot_recorded_dataset_with_added_columns(lerobot_ds, tmp_path):
+    """A dataset lerobot wrote, plus a per-frame column: every frame and the column reach the file."""
+    from mcap.reader import make_reader
+
+    import tacodata.dataset as td
+    from tacodata.io import export_mcap
+
+    src = td.open(lerobot_ds)
+    progress = np.linspace(0, 1, src.num_frames, dtype=np.float32)
+    ds = td.with_columns(src, {"progress": progress}, tmp_path / "with", stage="test")
+    export_mcap(ds, tmp_path / "x.mcap")
+    with open(tmp_path / "x.mcap", "rb") as fh:
+        rows = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(topics=["/tacodata/frame"])]
+        fh.seek(0)
+        summary = make_reader(fh).get_summary()
+    counts = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
+    assert counts["/camera/front"] == src.num_frames and len(rows) == src.num_frames
+    got = np.array([r["progress"] for r in sorted(rows, key=lambda r: (r["episode_index"], r["frame_index"]))])
+    np.testing.assert_array_equal(got.astype(np.float32), progress)
+    assert [r["frame_index"] for r in rows[:3]] == [0, 1, 2]
