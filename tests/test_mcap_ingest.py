@@ -316,6 +316,16 @@ def test_marker_topic_splits_episodes(tmp_path):
     assert report["episodes"] == 2
 
 
+def test_episode_without_common_data_is_an_error(tmp_path):
+    from tacodata.io import ingest, load_mapping
+
+    write_ros2(tmp_path / "late.mcap", seconds=1.0, cam_gap=(0.0, 0.5), markers=[(0.0, "start"), (0.2, "end")])
+    m = load_mapping(write_mapping(tmp_path / "m.yaml", episodes={"topic": "/episode"}))
+    with pytest.raises(TacoError, match="camera front starts at"):
+        ingest([tmp_path / "late.mcap"], m, tmp_path / "ds")
+    assert not (tmp_path / "ds").exists()
+
+
 def test_max_age_drops_stale_frames_and_reports_them(tmp_path):
     from tacodata.io import ingest, load_mapping
 

@@ -148,9 +148,11 @@ def _episode(series: list[Series], seg: dict, mapping: Mapping, where: str) -> t
     t0 = max(firsts + ([seg["t_start"]] if seg.get("t_start") is not None else []))
     t1 = min(lasts + ([seg["t_end"]] if seg.get("t_end") is not None else []))
     if t1 < t0:
-        late = series[int(np.argmax(firsts))]
-        raise TacoError(f"{where}: the streams do not overlap in time ({late.name} starts at "
-                        f"{(late.times[0] - min(firsts)) / NS:.3f} s, after another stream ends)")
+        late, early, base = series[int(np.argmax(firsts))], series[int(np.argmin(lasts))], min(firsts)
+        span = (f"{late.name} starts at +{(late.times[0] - base) / NS:.3f} s, "
+                f"{early.name} ends at +{(early.times[-1] - base) / NS:.3f} s")
+        raise TacoError(f"{where}: no time span where every stream has data ({span}"
+                        + (", within the episode markers)" if seg.get("t_start") is not None else ")"))
     if t1 - t0 > MAX_EPISODE_S * NS:
         raise TacoError(f"{where}: the episode would span {(t1 - t0) / NS / 3600:.1f} h; timestamps look wrong "
                         f"(or split the file with an episode marker topic)")
