@@ -3,8 +3,9 @@
 
     uv run python benchmarks/bench_sim.py [--episodes 8] [--size 96]
 
-Prints a markdown table (paste it into benchmarks/RESULTS-sim.md). Run it on an idle machine: the
-numbers are wall-clock.
+Prints a markdown table (paste it into benchmarks/RESULTS-sim.md). Each number is the best of
+``--repeat`` runs, after a warm-up that pays the one-off imports (pyarrow's pandas shim, lerobot
+metadata helpers); the numbers are wall-clock, so run it on an idle machine.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import os
 import shutil
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -27,6 +29,11 @@ def physics_fps(task: str, episodes: int) -> float:
         cols, _, _ = simulate(task, i, source="rollout", render=False, policy_seed=i)
         frames += len(cols["action"])
     return frames / (time.perf_counter() - t0)
+
+
+def best(fn, repeat: int):
+    """The run with the highest first value."""
+    return max((fn() for _ in range(repeat)), key=lambda r: r[0] if isinstance(r, tuple) else r)
 
 
 def render_ms(task: str, size: int, n: int = 60) -> float:
@@ -59,16 +66,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--size", type=int, default=96)
+    ap.add_argument("--repeat", type=int, default=2)
     args = ap.parse_args()
+    generate_fps("insert", 2, 32, 2)            # warm-up: one-off imports in this process and the workers
+    r = args.repeat
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
     print("| task | physics only, 1 core (frames/s) | render 64 / 96 / 128 px (ms/frame) "
           f"| generate {args.episodes} episodes at {args.size} px, 1 worker (frames/s, s) | same, 2 workers |")
     print("|---|---|---|---|---|")
     for task in ("wipe_whiteboard", "insert"):
-        phys = physics_fps(task, 4)
-        rend = " / ".join(f"{render_ms(task, s):.1f}" for s in (64, 96, 128))
-        g1, t1 = generate_fps(task, args.episodes, args.size, 1)
-        g2, t2 = generate_fps(task, args.episodes, args.size, 2)
+        phys = best(partial(physics_fps, task, 4), r)
+        rend = " / ".join(f"{min(render_ms(task, s) for _ in range(r)):.1f}" for s in (64, 96, 128))
+        g1, t1 = best(partial(generate_fps, task, args.episodes, args.size, 1), r)
+        g2, t2 = best(partial(generate_fps, task, args.episodes, args.size, 2), r)
         print(f"| {task} | {phys:.0f} | {rend} | {g1:.0f} ({t1:.1f} s) | {g2:.0f} ({t2:.1f} s) |", flush=True)
     print(f"\nload average after: {os.getloadavg()[0]:.1f}")
 

@@ -9,6 +9,8 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -162,6 +164,7 @@ def test_generate_writes_the_contract(sim_ds):
     assert f["observation.state"]["shape"] == [8] and f["action"]["shape"] == [7]
     assert f["observation.sim_state"]["dtype"] == "float64"
     assert ds.robot["action_space"] == "delta_ee" and ds.robot["rotation"] == "euler_xyz"
+    assert ds.robot["workspace"]["min"][2] == 0.0 and ds.robot["workspace"]["max"][0] == 0.8
     side = ds.episodes_sidecar.to_pylist()
     assert [r["source"] for r in side] == ["demo", "rollout", "rollout"]
     for r in side:
@@ -184,12 +187,26 @@ def test_dataset_loads_in_lerobot(sim_ds):
 
 
 def test_stored_sim_state_restores_the_next_frame(sim_ds):
+    from tacodata.sim.env import euler_to_mat
+
     states, actions = sim_ds.column("observation.sim_state"), sim_ds.column("action")
     sl = sim_ds.episode_slice(1)
     for t in range(sl.start + 5, sl.stop - 1, 6):
         env = restore("insert", states[t], render=False)
+        before = env.commanded_pose()
         env.step(actions[t])
         assert np.array_equal(env.get_state(), states[t + 1])
+        # the action is the increment of the commanded pose (CONTRACT §2, delta_ee, euler_xyz, base frame)
+        after = env.commanded_pose()
+        a = actions[t].astype(np.float64)
+        assert np.allclose(after[:3, 3], np.clip(before[:3, 3] + a[:3], *env_workspace()), atol=1e-9)
+        assert np.allclose(after[:3, :3], euler_to_mat(a[3:6]) @ before[:3, :3], atol=1e-9)
+
+
+def env_workspace():
+    from tacodata.sim.env import WORKSPACE
+
+    return WORKSPACE
 
 
 def test_generate_is_deterministic_whatever_the_workers(sim_ds, tmp_path):
@@ -234,3 +251,16 @@ def test_cli_errors_are_one_line_and_exit_2(tmp_path):
         lines = res.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
     assert not (tmp_path / "a").exists()
+
+
+@settings(max_examples=100, deadline=None)
+@given(e=st.tuples(st.floats(-3.1, 3.1), st.floats(-1.5, 1.5), st.floats(-3.1, 3.1)))
+def test_euler_xyz_is_extrinsic_and_round_trips(e):
+    import pinocchio as pin
+
+    from tacodata.sim.env import euler_to_mat, mat_to_euler
+
+    r = euler_to_mat(np.array(e))
+    # Pinocchio's roll-pitch-yaw is Rz(yaw) Ry(pitch) Rx(roll): extrinsic x, then y, then z
+    assert np.allclose(r, pin.rpy.rpyToMatrix(*e))
+    assert np.allclose(euler_to_mat(mat_to_euler(r)), r, atol=1e-9)

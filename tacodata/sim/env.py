@@ -179,6 +179,12 @@ class SimEnv:
     def length(self) -> int:
         return int(self.ud[U_PARAMS][0])
 
+    def commanded_pose(self) -> np.ndarray:
+        """The commanded TCP pose (4x4, base frame) that the next action increments."""
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = _quat_to_mat(self.ud[U_QUAT]), self.ud[U_POS]
+        return pose
+
     def get_state(self) -> np.ndarray:
         """The full integration state (float64), enough to restore this frame exactly."""
         import mujoco

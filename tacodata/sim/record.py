@@ -7,12 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from tacodata.errors import TacoError
+from tacodata.sim.env import WORKSPACE
 
 ROBOT_JSON = {"robot": "fr3", "action_space": "delta_ee", "rotation": "euler_xyz", "frame": "base",
               "tcp": "between the fingertip pads, z along the approach direction",
               "gripper": "command in [0, 1], 1 = closed; observation.state[7] is the opening in m (both fingers)",
               "tactile_frame": "per pad: x towards the fingertip, z the pad normal into the grasp",
-              "fps": 10, "simulator": "mujoco"}
+              "fps": 10, "simulator": "mujoco",
+              "workspace": {"min": WORKSPACE[0].tolist(), "max": WORKSPACE[1].tolist(), "frame": "base", "of": "tcp"}}
 
 
 def episode_seeds(seed: int, n: int) -> list[tuple[int, int]]:
