@@ -579,6 +579,22 @@ def test_fuzzed_files_never_give_a_traceback(tmp_path_factory, small, data):
         assert not (d / "o").exists() and not list(d.glob(".o.*"))
 
 
+def test_joint_positions_by_name_in_every_layout():
+    from types import SimpleNamespace
+
+    from tacodata.io.mcap_read import joint_positions
+
+    want = np.array([3.0, 1.0, 0.03])
+    ros = SimpleNamespace(name=["b", "a", "f1", "f2"], position=[1.0, 3.0, 0.01, 0.02])
+    as_json = {"name": ["b", "a", "f1", "f2"], "position": [1.0, 3.0, 0.01, 0.02]}
+    foxglove = {"joints": [{"name": "f2", "position": 0.02}, {"name": "a", "position": 3.0},
+                           {"name": "b", "position": 1.0}, {"name": "f1", "position": 0.01}]}
+    for msg in (ros, as_json, foxglove):
+        np.testing.assert_allclose(joint_positions(msg, ["a", "b"], ["f1", "f2"]), want)
+    with pytest.raises(KeyError, match="c"):
+        joint_positions(as_json, ["a", "c"], None)
+
+
 def test_recipe_mappings_validate():
     from tacodata.io import load_mapping
 

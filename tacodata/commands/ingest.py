@@ -42,10 +42,10 @@ def ingest(
         n = len(files or m.files)
         job = bar.add_task("reading", total=n + 1)
 
-        def step(path: Path) -> None:
-            bar.update(job, advance=1, description=f"reading {path.name}")
+        def step(what: str) -> None:
+            bar.update(job, advance=1, description=what)
 
-        ds, rep = run(list(files or []), m, out, salvage=salvage, task=task, on_file=step)
+        ds, rep = run(list(files or []), m, out, salvage=salvage, task=task, on_progress=step)
     if report:
         report.write_text(json.dumps(rep, indent=2))
     if as_json:

@@ -252,7 +252,7 @@ def read_episodes(path: Path, mapping: Mapping, *, salvage: bool = False, task: 
 
 
 def ingest(files: list[Path | str], mapping: Mapping, out: Path | str, *, salvage: bool = False,
-           task: str | None = None, on_file: Callable[[Path], None] | None = None):
+           task: str | None = None, on_progress: Callable[[str], None] | None = None):
     """Ingest ``files`` (or the mapping's ``files``) into a new dataset at ``out``.
 
     Returns (Dataset, report). The report (per-stream rates, dropped frames, out-of-order counts)
@@ -267,8 +267,8 @@ def ingest(files: list[Path | str], mapping: Mapping, out: Path | str, *, salvag
         raise TacoError("no MCAP files given (pass files or list them under 'files' in the mapping)")
     episodes, file_reports = [], []
     for path in paths:
-        if on_file:
-            on_file(path)
+        if on_progress:
+            on_progress(f"reading {path.name}")
         eps, rep = read_episodes(path, mapping, salvage=salvage, task=task)
         episodes += eps
         file_reports.append(rep)
@@ -277,6 +277,8 @@ def ingest(files: list[Path | str], mapping: Mapping, out: Path | str, *, salvag
               "files": file_reports}
     params = {"files": [str(p) for p in paths], "mapping": str(mapping.path) if mapping.path else None,
               "fps": mapping.fps}
+    if on_progress:
+        on_progress(f"writing {len(episodes)} episode(s)")
     ds = td.append_episodes(None, episodes, out, stage="ingest", params=params, fps=mapping.fps,
                             features=features(mapping), robot_type=mapping.robot.get("robot"),
                             sidecars={"robot.json": mapping.robot, "ingest.json": report})

@@ -272,8 +272,13 @@ def wrench_paths(msg) -> list[str]:
 
 
 def joint_positions(msg, joints: list[str], gripper: list[str] | None) -> np.ndarray:
-    names = list(get(msg, "name"))
-    pos = list(get(msg, "position"))
+    """Positions of ``joints`` by name (then the summed ``gripper`` fingers) from a JointState-like message."""
+    if not has(msg, "name") and has(msg, "joints"):   # foxglove.JointStates: [{name, position, ...}]
+        names = [str(get(j, "name")) for j in get(msg, "joints")]
+        pos = [get(j, "position") for j in get(msg, "joints")]
+    else:
+        names = list(get(msg, "name"))
+        pos = list(get(msg, "position"))
     if len(pos) != len(names):
         raise ValueError(f"{len(names)} names but {len(pos)} positions")
     index = {n: i for i, n in enumerate(names)}
