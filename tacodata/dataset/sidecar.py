@@ -27,6 +27,8 @@ OPTIONAL_TYPES = {
     "gain": pa.float64(),
     "valid": pa.bool_(),
     "reason": pa.string(),
+    "anchor_progress": pa.float64(),  # imagine: p̂[t] of the real anchor
+    "anchor_state": pa.list_(pa.float64()),  # imagine: observation.state at the anchor
     "keyframe_values": pa.list_(pa.float64()),  # annotate: the value reached at each keyframe
     "estimated_onset": pa.int64(),  # anchor: t* (−1 when the candidate set is empty or not a failed rollout)
 }

@@ -1,0 +1,80 @@
+"""The ``sim`` generator: corrections rolled out in the simulator from the anchor's stored state.
+
+For simulated datasets (with ``observation.sim_state``): each candidate restores the anchor
+frame's exact physics state and runs the scripted expert with seeded perturbations (a constant
+offset of the commanded position, drawn per candidate, plus per-frame noise), so candidates
+range from clean recoveries to repeats of the failure. Video, tactile and state come from the
+simulator; the commanded actions are kept as ``action.commanded`` so the labelling model's
+actions can be scored against them. ``sim:TASK`` names the task; by default it is found from the
+episode's instruction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tacodata.errors import TacoError
+
+
+class SimGenerator:
+    name = "sim"
+
+    def __init__(self, arg: str | None = None, *, offset_std: float = 0.006, noise_std: float = 0.0015):
+        self.task = arg
+        self.offset_std = offset_std
+        self.noise_std = noise_std
+        self._envs: dict = {}
+
+    def _env(self, task: str, size: int):
+        from tacodata.sim import restore  # noqa: F401 - checks the simulator imports
+        from tacodata.sim.env import SimEnv
+
+        key = (task, size)
+        if key not in self._envs:
+            self._envs[key] = SimEnv(task, size=size, render=True)
+        return self._envs[key]
+
+    def _task(self, anchor) -> str:
+        from tacodata.sim.env import TASKS
+
+        if self.task:
+            if self.task not in TASKS:
+                raise TacoError(f"sim generator: unknown task {self.task!r} (known: {', '.join(TASKS)})")
+            return self.task
+        by_instruction = {v: k for k, v in TASKS.items()}
+        if anchor.task not in by_instruction:
+            raise TacoError(f"sim generator: the instruction {anchor.task!r} is not a simulated task's; "
+                            f"name it with sim:TASK ({', '.join(TASKS)})")
+        return by_instruction[anchor.task]
+
+    def sample(self, anchor, seeds: list[int], horizon: int):
+        from tacodata.backends import Segment
+
+        if anchor.sim_state is None:
+            raise TacoError("the sim generator needs observation.sim_state (a dataset from `tacodata sim`)")
+        task = self._task(anchor)
+        env = self._env(task, int(anchor.image.shape[0]))
+        out = []
+        for s in seeds:
+            rng = np.random.default_rng(s)
+            offset = rng.normal(0, self.offset_std, 3)
+            env.set_state(anchor.sim_state)
+            frames, tactile, state, actions = [], [], [], []
+            for i in range(horizon + 1):
+                frames.append(env.render())
+                tactile.append(env.tactile())
+                state.append(env.state())
+                a = env.expert_action(offset)
+                a[:3] += rng.normal(0, self.noise_std, 3)
+                actions.append(a)
+                if i < horizon:
+                    env.step(a)
+            out.append(Segment(frames=np.stack(frames).astype(np.uint8), tactile=np.array(tactile, np.float32),
+                               state=np.array(state, np.float32),
+                               extra={"action.commanded": np.array(actions, np.float32)}))
+        return out
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
