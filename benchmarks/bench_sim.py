@@ -80,7 +80,21 @@ def main() -> None:
         g1, t1 = best(partial(generate_fps, task, args.episodes, args.size, 1), r)
         g2, t2 = best(partial(generate_fps, task, args.episodes, args.size, 2), r)
         print(f"| {task} | {phys:.0f} | {rend} | {g1:.0f} ({t1:.1f} s) | {g2:.0f} ({t2:.1f} s) |", flush=True)
+    quick = min(_quick() for _ in range(r))
+    print(f"\n`tacodata demo --quick` setting (2 demos + 4 rollouts, 30 frames, 64 px, 2 workers): {quick:.1f} s")
     print(f"\nload average after: {os.getloadavg()[0]:.1f}")
+
+
+def _quick() -> float:
+    from tacodata.sim import generate
+
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        t0 = time.perf_counter()
+        generate("wipe_whiteboard", tmp / "ds", demos=2, rollouts=4, seed=0, size=64, length=30, progress=False)
+        return time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":
