@@ -187,10 +187,14 @@ def test_dataset_loads_in_lerobot(sim_ds):
 
 
 def test_stored_sim_state_restores_the_next_frame(sim_ds):
+    from tacodata.sim import restore_frame
     from tacodata.sim.env import euler_to_mat
 
     states, actions = sim_ds.column("observation.sim_state"), sim_ds.column("action")
     sl = sim_ds.episode_slice(1)
+    env = restore_frame(sim_ds, sl.start + 12)
+    assert env.task == "insert" and env.size == 32 and env.t == 12
+    assert np.abs(env.render().astype(int) - sim_ds.frames(1)[12]).mean() < 8     # vs the AV1-decoded frame
     for t in range(sl.start + 5, sl.stop - 1, 6):
         env = restore("insert", states[t], render=False)
         before = env.commanded_pose()
@@ -232,6 +236,14 @@ def test_bad_arguments_are_clear_errors(tmp_path, kwargs, needle):
     with pytest.raises(TacoError, match=needle):
         generate(args.pop("task"), tmp_path / "out", **args, progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_restore_frame_refuses_a_dataset_without_sim_state(lerobot_ds):
+    import tacodata.dataset as td
+    from tacodata.sim import restore_frame
+
+    with pytest.raises(TacoError, match="not a simulator dataset"):
+        restore_frame(td.open(lerobot_ds), 0)
 
 
 def test_restore_refuses_a_wrong_state():

@@ -1,7 +1,7 @@
 """The embedded default: a simulated FR3 with fingertip force–torque sensors in MuJoCo.
 
     ds = generate("wipe_whiteboard", "out/sim", demos=2, rollouts=4, seed=0, size=96)
-    env = restore("wipe_whiteboard", ds.column("observation.sim_state")[10])
+    env = restore_frame(ds, 10)          # or restore(task, ds.column("observation.sim_state")[10])
     env.step(env.expert_action()); env.render(); env.tactile()
 
 Tasks (:data:`TASKS`): ``wipe_whiteboard`` (grasp an eraser, wipe a mark that fades only under
@@ -9,7 +9,7 @@ enough normal force; failure: too little pressure) and ``insert`` (grasp a peg, 
 a chamfered square hole with 1.5 mm clearance; failure: misalignment and jamming).
 """
 
-from tacodata.sim.env import FPS, TASKS, SimEnv, restore
+from tacodata.sim.env import FPS, TASKS, SimEnv, restore, restore_frame
 from tacodata.sim.record import generate
 
 
@@ -27,4 +27,4 @@ def lateral_force(tactile):
     return np.hypot(tactile[..., 7] - tactile[..., 1], tactile[..., 8] - tactile[..., 2])
 
 
-__all__ = ["FPS", "TASKS", "SimEnv", "generate", "lateral_force", "normal_force", "restore"]
+__all__ = ["FPS", "TASKS", "SimEnv", "generate", "lateral_force", "normal_force", "restore", "restore_frame"]

@@ -380,6 +380,22 @@ class SimEnv:
         return np.concatenate([delta, rot, [grip]])
 
 
+def restore_frame(ds, index: int, *, size: int | None = None, render: bool = True) -> SimEnv:
+    """:func:`restore` at global frame ``index`` of a dataset written by ``tacodata sim`` (or
+    derived from one): the task comes from ``meta/tacodata/sim.json``, the image size from the
+    dataset unless ``size`` is given."""
+    from tacodata.dataset.layout import read_json
+
+    path = ds.root / "meta" / "tacodata" / "sim.json"
+    if not path.is_file() or "observation.sim_state" not in ds.features:
+        raise TacoError(f"{ds.root}: not a simulator dataset (no meta/tacodata/sim.json or observation.sim_state)")
+    if not 0 <= index < ds.num_frames:
+        raise TacoError(f"{ds.root}: frame {index} is outside 0..{ds.num_frames - 1}")
+    meta = read_json(path)
+    states = ds.column("observation.sim_state")
+    return restore(meta["task"], states[index], size=size or int(meta.get("size", 96)), render=render)
+
+
 def restore(task: str, sim_state: np.ndarray, *, size: int = 96, render: bool = True) -> SimEnv:
     """A :class:`SimEnv` at a stored ``observation.sim_state`` frame: ``env.expert_action()``,
     ``env.step(a)``, ``env.render()``, ``env.tactile()`` and ``env.state()`` continue from there

@@ -79,17 +79,25 @@ def generate(task: str, out: Path | str, *, demos: int, rollouts: int, seed: int
     episodes = [td.Episode(results[i][0], TASKS[task], results[i][1]) for i in range(n)]
     params = {"task": task, "demos": demos, "rollouts": rollouts, "seed": seed, "size": size,
               "length": length, "fps": FPS}
-    return td.append_episodes(None, episodes, out, stage="sim", params=params, fps=FPS,
-                              features=features(task, size), robot_type="fr3",
-                              sidecars={"robot.json": ROBOT_JSON})
+    import mujoco
+
+    feats = features(task, size)
+    sim_json = {"task": task, "instruction": TASKS[task], "state": "mjSTATE_INTEGRATION",
+                "state_size": feats["observation.sim_state"]["shape"][0], "mujoco": mujoco.__version__,
+                "size": size, "length": length, "seed": seed, "fps": FPS}
+    return td.append_episodes(None, episodes, out, stage="sim", params=params, fps=FPS, features=feats,
+                              robot_type="fr3", sidecars={"robot.json": ROBOT_JSON, "sim.json": sim_json})
 
 
 def _run(jobs: list, workers: int, progress: bool, label: str):
-    """Run jobs in ``workers`` spawned processes (one in-process when 1), with a progress bar."""
+    """Run jobs in ``workers`` spawned processes (one in-process when 1), with a progress bar
+    on stderr."""
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("episodes"), TimeElapsedColumn(), transient=False, disable=not progress)
+                   TextColumn("episodes"), TimeElapsedColumn(), console=Console(stderr=True),
+                   disable=not progress)
     with bar:
         tid = bar.add_task(label, total=len(jobs))
         if workers <= 1 or len(jobs) == 1:
