@@ -201,3 +201,38 @@ def test_calibrate_cli_and_bad_inputs(lerobot_ds, tmp_path):
     assert_user_error(run("filter", lerobot_ds, "--bounds", tmp_path / "b.json", "--workspace", "1,2,3",
                           "-o", tmp_path / "k"), "--workspace")
     assert not (tmp_path / "k").exists()
+
+
+# ---- replay in MuJoCo -------------------------------------------------------------------------------
+def test_replay_passes_gentle_and_rejects_table_collision():
+    from tacodata.stages.replay import Replayer
+
+    chk = KinematicCheck(fps=10)
+    rep = Replayer("wipe_whiteboard", fps=10)
+    gentle_a = np.zeros((20, 7))
+    gentle_a[:, 0] = 0.003
+    down = np.zeros((20, 7))
+    down[:, 2] = -0.04  # straight down through the table top
+    results = {}
+    for name, a in (("gentle", gentle_a), ("down", down)):
+        reason, qs = chk.check(FR3_HOME, a)
+        assert reason is None  # kinematically fine: only the replay sees the table
+        tcp = commanded_poses(chk.tcp(FR3_HOME), a)[:, :3, 3]
+        results[name] = rep.run(qs, tcp)
+    assert results["gentle"].passed and results["gentle"].max_tracking_error < 0.005
+    assert not results["down"].passed
+    assert results["down"].reason.startswith("collision:") and "with the table" in results["down"].reason
+
+
+def test_replay_cli_report(tmp_path):
+    rng = np.random.default_rng(0)
+    down = np.zeros((T, 7), np.float32)
+    down[:, 2] = -0.045
+    cands = write(tmp_path, [candidate(gentle(rng), seed=0), candidate(down, seed=1)])
+    res = run("replay", cands.root, "--report", tmp_path / "r.json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert doc["replayed"] == 2 and doc["passed"] == 1 and doc["replay_pass_rate"] == 0.5
+    assert doc["candidates"][0]["passed"] and "collision" in doc["candidates"][1]["reason"]
+    assert_user_error(run("replay", cands.root, "--report", tmp_path / "r.json"), "already exists")
+    assert_user_error(run("replay", cands.root, "--sample", "0"), "--sample")

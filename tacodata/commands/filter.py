@@ -73,6 +73,40 @@ def filter(  # noqa: A001 - the command's name
     print_table("filter: reasons", rows)
 
 
+def replay(
+    cands: Annotated[Path, typer.Argument(help="Candidates dataset (e.g. the output of filter).", show_default=False)],
+    sample: Annotated[int | None, typer.Option(help="Replay this many candidates, drawn with --seed "
+                                                    "(default: all).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the sample.")] = 0,
+    report: Annotated[Path | None, typer.Option(help="Write the JSON report here (must not exist).")] = None,
+    render: Annotated[Path | None, typer.Option(help="Write an mp4 of each replay into this directory.")] = None,
+    tol: Annotated[float, typer.Option(help="Largest TCP tracking error that passes (m).")] = 0.02,
+    parent: Annotated[Path | None, typer.Option(help="The dataset the anchors came from, when the sidecar lacks "
+                                                     "anchor states.")] = None,
+) -> None:
+    """Replay candidates' joint trajectories on the MuJoCo FR3; the Replay Pass rate.
+
+    Example: [bold]tacodata replay demo/kept --sample 16 --report replay.json --render replays/[/bold]
+    """
+    import tacodata.dataset as td
+    from tacodata.dataset.write import check_target
+    from tacodata.stages.replay import replay as run
+
+    if report is not None:
+        check_target(report)
+    ds = td.open(cands)
+    doc = run(ds, sample=sample, seed=seed, render_dir=render, tol_tracking=tol,
+              parent=td.open(parent) if parent else None, progress=bar("replay"))
+    if report is not None:
+        tmp = report.with_name(f".{report.name}.tmp")
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        tmp.rename(report)
+    rows = [("replayed", str(doc["replayed"])), ("Replay Pass", f"{doc['passed']} ({doc['replay_pass_rate']:.0%})")]
+    rows += [(f"  episode {r['episode_index']}", r["reason"]) for r in doc["candidates"] if not r["passed"]][:20]
+    print_table("replay", rows)
+
+
 def register(app: typer.Typer) -> None:
     app.command()(calibrate)
     app.command()(filter)
+    app.command()(replay)
