@@ -8,6 +8,7 @@ import io
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import cv2
@@ -72,7 +73,7 @@ def write_ros2(path: Path, *, seconds: float = 2.0, cam_hz: float = 30.0, joint_
                ft_hz: float = 1000.0, action_hz: float = 20.0, raw_image: bool = False, size=(24, 32),
                skip_topics=(), empty_topics=(), shuffle_joint_state=False, markers=None,
                cam_gap: tuple[float, float] | None = None, chunk_size: int = 1024 * 1024,
-               log_jitter_ns: int = 0, texture: bool = False) -> Path:
+               log_jitter_ns: int = 0, texture: bool = False, crcs: bool = True) -> Path:
     """A ROS 2 recording: camera, joint states, two wrench streams, an action stream.
 
     ``markers``: list of (t_seconds, text) on ``/episode`` as std_msgs/String.
@@ -83,7 +84,7 @@ def write_ros2(path: Path, *, seconds: float = 2.0, cam_hz: float = 30.0, joint_
 
     rng = np.random.default_rng(0)
     with open(path, "wb") as fh:
-        w = Writer(fh, chunk_size=chunk_size)
+        w = Writer(fh, chunk_size=chunk_size, enable_crcs=crcs)
         sch = {k: w.register_msgdef(k, v) for k, v in MSGDEFS.items()}
 
         def stamps(hz):
@@ -176,14 +177,19 @@ def cli(*args: str) -> tuple[int, str, str]:
     argv = sys.argv
     sys.argv = ["tacodata", *map(str, args)]
     code = 0
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            main()
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    finally:
-        sys.argv = argv
-    return code, out.getvalue(), err.getvalue()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                main()
+        except SystemExit as exc:
+            code = int(exc.code or 0)
+        finally:
+            sys.argv = argv
+    # Warnings raised in tacodata's own code would reach the user's terminal: count them as stderr.
+    shown = "".join(f"{w.filename}:{w.lineno}: {w.category.__name__}: {w.message}\n" for w in caught
+                    if "/tacodata/" in w.filename.replace("\\", "/"))
+    return code, out.getvalue(), err.getvalue() + shown
 
 
 def assert_error(code: int, err: str, *words: str) -> None:
@@ -410,16 +416,20 @@ def _as_dict(msg):
     return {k: _as_dict(getattr(msg, k)) for k in msg.__slots__}
 
 
-def test_json_channels_and_foxglove_json_images(tmp_path):
-    """JSON channels throughout: foxglove.CompressedImage (base64 JPEG), JSON wrench/joints/action."""
+JSON_MAPPING = {
+    "fps": 10, "image_size": [8, 32], "cameras": {"wrist": {"topic": "/cam"}},
+    "state": {"topic": "/js", "joints": [f"j{i}" for i in range(7)]},
+    "tactile": {"left": {"topic": "/ft/l", "field": "vals"}, "right": {"topic": "/ft/r", "field": "vals"}},
+    "action": {"topic": "/act", "fields": ["cmd.x", "cmd.x", "cmd.x", "cmd.x", "cmd.x", "cmd.x", "cmd.g"]},
+}
+
+
+def write_json_recording(path: Path, left_fz=lambda k: 0.0) -> Path:
+    """JSON channels only: foxglove.CompressedImage (base64 PNG), wrench lists, joints, a command."""
     import base64
 
-    import cv2
     from mcap.writer import Writer
 
-    from tacodata.io import from_dict_mapping, ingest
-
-    path = tmp_path / "json.mcap"
     with open(path, "wb") as fh:
         w = Writer(fh)
         w.start()
@@ -435,16 +445,21 @@ def test_json_channels_and_foxglove_json_images(tmp_path):
             w.add_message(cam, t, json.dumps({"timestamp": stamp, "frame_id": "c", "format": "png",
                                               "data": base64.b64encode(buf.tobytes()).decode()}).encode(), t)
             for i, s in enumerate(("l", "r")):
-                w.add_message(ft[s], t, json.dumps({"vals": [k + i, 0, 0, 0, 0, -k]}).encode(), t)
+                fz = left_fz(k) if s == "l" else 0.0
+                w.add_message(ft[s], t, json.dumps({"vals": [k + i, 0, fz, 0, 0, -k]}).encode(), t)
             w.add_message(js, t, json.dumps({"name": [f"j{i}" for i in range(7)],
                                              "position": [k / 10 + i for i in range(7)]}).encode(), t)
             w.add_message(act, t, json.dumps({"cmd": {"x": k, "g": 1}}).encode(), t)
         w.finish()
-    raw = {"fps": 10, "image_size": [8, 32], "cameras": {"wrist": {"topic": "/cam"}},
-           "state": {"topic": "/js", "joints": [f"j{i}" for i in range(7)]},
-           "tactile": {"left": {"topic": "/ft/l", "field": "vals"}, "right": {"topic": "/ft/r", "field": "vals"}},
-           "action": {"topic": "/act", "fields": ["cmd.x", "cmd.x", "cmd.x", "cmd.x", "cmd.x", "cmd.x", "cmd.g"]}}
-    ds, _ = ingest([path], from_dict_mapping(raw, tmp_path), tmp_path / "ds")
+    return path
+
+
+def test_json_channels_and_foxglove_json_images(tmp_path):
+    """JSON channels throughout: foxglove.CompressedImage (base64 PNG), JSON wrench/joints/action."""
+    from tacodata.io import from_dict_mapping, ingest
+
+    path = write_json_recording(tmp_path / "json.mcap")
+    ds, _ = ingest([path], from_dict_mapping(JSON_MAPPING, tmp_path), tmp_path / "ds")
     assert ds.camera_keys == ["observation.images.wrist"]
     frames = ds.frames(0)
     np.testing.assert_allclose(frames.mean(axis=(1, 2, 3)), 10 * np.arange(11), atol=3)  # PNG is lossless
@@ -455,11 +470,26 @@ def test_json_channels_and_foxglove_json_images(tmp_path):
     assert ds.features["observation.state"]["shape"] == [7]
 
 
+@pytest.mark.parametrize("value,words", [(float("nan"), "non-finite"), (float("inf"), "non-finite"),
+                                         (1e300, "beyond float32")])
+def test_non_finite_and_huge_values_are_refused(tmp_path, value, words):
+    import yaml
+
+    path = write_json_recording(tmp_path / "bad.mcap", left_fz=lambda k: value if k == 4 else 1.0)
+    (tmp_path / "m.yaml").write_text(yaml.safe_dump(JSON_MAPPING))
+    code, _, err = cli("ingest", path, "-o", tmp_path / "o", "--mapping", tmp_path / "m.yaml")
+    assert_error(code, err, "tactile left", "message 4", words)
+    assert not (tmp_path / "o").exists()
+
+
 # ---- bad input: one error line, exit 2, nothing written ------------------------------------------------
 @pytest.fixture(scope="module")
 def small(tmp_path_factory):
     d = tmp_path_factory.mktemp("small")
     write_ros2(d / "ok.mcap", seconds=0.5, cam_hz=10, joint_hz=20, ft_hz=100, action_hz=10, size=(8, 32))
+    # Without CRCs, flipped bytes get past the container and reach the message decoders.
+    write_ros2(d / "nocrc.mcap", seconds=0.5, cam_hz=10, joint_hz=20, ft_hz=100, action_hz=10, size=(8, 32),
+               crcs=False)
     write_mapping(d / "map.yaml", image_size=[8, 32])
     return d
 
@@ -559,7 +589,7 @@ def test_subprocess_error_has_no_traceback(tmp_path, small):
 @given(data=st.data())
 def test_fuzzed_files_never_give_a_traceback(tmp_path_factory, small, data):
     """Flipped bytes and cuts anywhere in a valid file: either a dataset or one error line."""
-    raw = (small / "ok.mcap").read_bytes()
+    raw = (small / data.draw(st.sampled_from(["ok.mcap", "nocrc.mcap"]), label="file")).read_bytes()
     buf = bytearray(raw)
     for _ in range(data.draw(st.integers(1, 4), label="flips")):
         pos = data.draw(st.integers(0, len(buf) - 1), label="pos")

@@ -69,6 +69,9 @@ def _extract(kind: str, spec: dict, msgs: list, where: str):
     if not np.isfinite(arr).all():
         bad = int(np.argmax(~np.isfinite(arr).all(axis=1)))
         raise TacoError(f"{where}: message {bad} has a non-finite value")
+    too_big = np.abs(arr) > np.finfo(np.float32).max
+    if too_big.any():
+        raise TacoError(f"{where}: message {int(np.argmax(too_big.any(axis=1)))} has a value beyond float32 range")
     return arr
 
 
@@ -186,8 +189,8 @@ def _episode(series: list[Series], seg: dict, mapping: Mapping, where: str) -> t
                 if i not in cache:
                     try:
                         cache[i] = mr.decode_image(s.values[i], (h, w))
-                    except (KeyError, ValueError, TypeError, AttributeError) as exc:
-                        raise TacoError(f"{where}: {s.name} ({s.topic}) message {i}: {exc}") from None
+                    except Exception as exc:  # noqa: BLE001 - image decoders raise many types on bad data
+                        raise TacoError(f"{where}: {s.name} ({s.topic}) message {i}: {_short(exc)}") from None
                 frames[k] = cache[i]
             cols[f"observation.images.{s.name.split(' ', 1)[1]}"] = frames
         elif s.name.startswith("tactile "):
@@ -198,6 +201,11 @@ def _episode(series: list[Series], seg: dict, mapping: Mapping, where: str) -> t
             cols["action"] = vals[keep].astype(np.float32)
     cols["observation.tactile"] = np.concatenate([tactile["left"], tactile["right"]], axis=1).astype(np.float32)
     return cols, report
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:200] if text else 'no detail'}"
 
 
 def features(mapping: Mapping) -> dict:

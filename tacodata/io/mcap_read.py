@@ -4,6 +4,7 @@ images), with their times. Every failure of the file or a message becomes a Taco
 from __future__ import annotations
 
 import base64
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -125,7 +126,15 @@ class _Decoders:
         if enc == "cdr" and _standard_wrench(schema):
             fn = decode_wrench_stamped_cdr
         elif enc == "cdr":
-            fn = self._ros.decoder_for(enc, schema)
+            import contextlib
+
+            # mcap_ros2's message-definition parser prints its complaints before raising.
+            with contextlib.redirect_stderr(io.StringIO()):
+                try:
+                    fn = self._ros.decoder_for(enc, schema)
+                except Exception as exc:  # noqa: BLE001 - a damaged definition raises anything
+                    raise TacoError(f"topic {channel.topic}: schema {name!r} cannot be parsed "
+                                    f"({type(exc).__name__}: {_short(exc)})") from None
         elif enc == "json":
             fn = json.loads
         elif enc == "protobuf" and name == "foxglove.CompressedImage":
@@ -219,7 +228,11 @@ def read_file(path: Path | str, topics: dict[str, str], *, salvage: bool = False
                 if st is None:
                     st = streams[topic] = Stream(topic, schema.name if schema else "", channel.message_encoding)
                 try:
-                    msg = decoders.decoder(schema, channel)(message.data)
+                    decode = decoders.decoder(schema, channel)
+                except TacoError as exc:
+                    raise TacoError(f"{path}: {exc}") from None
+                try:
+                    msg = decode(message.data)
                     t = message.log_time if topics[topic] == "log" else header_stamp(msg)
                 except TacoError:
                     raise
@@ -315,10 +328,13 @@ def decode_image(msg, size: tuple[int, int]) -> np.ndarray:
         else:
             img = img[..., :3]
     else:
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-        if img is None:
-            raise ValueError("image data could not be decoded (corrupt or unknown format)")
-        img = img[..., ::-1]
+        # Pillow rather than cv2.imdecode: libjpeg's warnings on damaged data would go straight to
+        # stderr from C; Pillow raises instead.
+        from PIL import Image
+
+        with Image.open(io.BytesIO(bytes(data))) as im:
+            im.load()
+            img = np.asarray(im.convert("RGB"))
     h, w = size
     if img.shape[:2] != (h, w):
         img = cv2.resize(np.ascontiguousarray(img), (w, h), interpolation=cv2.INTER_AREA)
