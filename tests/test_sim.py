@@ -276,3 +276,16 @@ def test_euler_xyz_is_extrinsic_and_round_trips(e):
     # Pinocchio's roll-pitch-yaw is Rz(yaw) Ry(pitch) Rx(roll): extrinsic x, then y, then z
     assert np.allclose(r, pin.rpy.rpyToMatrix(*e))
     assert np.allclose(euler_to_mat(mat_to_euler(r)), r, atol=1e-9)
+
+
+def test_previews_show_each_episode(sim_ds, tmp_path):
+    from PIL import Image
+
+    from tacodata.commands.sim import write_previews
+
+    write_previews(sim_ds, "insert", tmp_path / "prev")
+    files = sorted(p.name for p in (tmp_path / "prev").iterdir())
+    rows = sim_ds.episodes_sidecar.to_pylist()
+    assert files == [f"episode_{i:03d}_{r['source']}_{r['outcome']}.png" for i, r in enumerate(rows)]
+    im = np.asarray(Image.open(tmp_path / "prev" / files[0]))
+    assert im.shape[1] == 6 * 160 and im[:160].std() > 10       # six frames on top, not blank

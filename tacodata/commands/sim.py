@@ -19,6 +19,9 @@ def sim(
     length: Annotated[int | None, typer.Option(help="Frames per episode at 10 fps (default 45).",
                                                show_default=False)] = None,
     workers: Annotated[int, typer.Option(help="Parallel processes.")] = 2,
+    preview: Annotated[Path | None, typer.Option(help="Also write one contact-sheet PNG per episode (frames and "
+                                                 "force traces) into this new directory.",
+                                                 show_default=False)] = None,
 ) -> None:
     """Simulate an FR3 with fingertip force-torque sensors and write a LeRobot v3.0 dataset.
 
@@ -32,15 +35,32 @@ def sim(
 
     from rich.console import Console
 
+    from tacodata.errors import TacoError
     from tacodata.sim import generate
 
+    if preview is not None and preview.exists():
+        raise TacoError(f"{preview}: already exists; --preview needs a new directory")
     ds = generate(task, out, demos=demos, rollouts=rollouts, seed=seed, size=size, length=length,
                   workers=workers)
+    if preview is not None:
+        write_previews(ds, task, preview)
     side = ds.episodes_sidecar
     counts = Counter(zip(side["source"].to_pylist(), side["outcome"].to_pylist(), strict=True))
     parts = [f"{src} {outcome} {n}" for (src, outcome), n in sorted(counts.items())]
     Console().print(f"[bold]{ds.root}[/bold]: {ds.num_episodes} episodes, {ds.num_frames} frames at "
                     f"{ds.fps} fps ({', '.join(parts)})")
+
+
+def write_previews(ds, task: str, folder: Path) -> None:
+    """One contact sheet per episode, from the written dataset (decoded video, stored tactile)."""
+    from tacodata.sim.preview import contact_sheet
+
+    folder.mkdir(parents=True)
+    rows = ds.episodes_sidecar.to_pylist()
+    for ep in range(ds.num_episodes):
+        tactile = ds.episode_columns(ep, ["observation.tactile"])["observation.tactile"]
+        name = f"episode_{ep:03d}_{rows[ep]['source']}_{rows[ep]['outcome']}.png"
+        contact_sheet(ds.frames(ep), tactile, rows[ep], task, folder / name)
 
 
 def register(app: typer.Typer) -> None:
