@@ -32,7 +32,6 @@ R_DOWN = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])   # TCP z down, fingers 
 START_POS = np.array([0.42, -0.02, 0.25])
 WIPE_THRESHOLD = 8.0             # N of eraser-board normal force below which the mark does not fade
 WIPE_DEPTH = 0.005               # m the expert commands below first contact
-SUCCESS_ERASED = 0.9
 
 # userdata layout
 U_T, U_POS, U_QUAT, U_GRIP, U_PARAMS, U_MEM = 0, slice(1, 4), slice(4, 8), 8, slice(10, 30), slice(30, 50)
