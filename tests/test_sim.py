@@ -165,8 +165,13 @@ def test_generate_writes_the_contract(sim_ds):
     assert f["observation.sim_state"]["dtype"] == "float64"
     assert ds.robot["action_space"] == "delta_ee" and ds.robot["rotation"] == "euler_xyz"
     assert ds.robot["workspace"]["min"][2] == 0.0 and ds.robot["workspace"]["max"][0] == 0.8
+    from tacodata.dataset.sidecar import BASE_SCHEMA
+
+    raw = ds.sidecar("episodes")                      # the parquet file itself, CONTRACT §2 types
+    assert raw.schema.equals(BASE_SCHEMA), raw.schema
     side = ds.episodes_sidecar.to_pylist()
     assert [r["source"] for r in side] == ["demo", "rollout", "rollout"]
+    assert [r["episode_index"] for r in side] == [0, 1, 2]
     for r in side:
         assert r["outcome"] in ("success", "failure")
         assert (r["failure_onset"] == -1) == (r["outcome"] == "success")
