@@ -128,7 +128,14 @@ class SimEnv:
         self.task, self.size = task, int(size)
         self.model = mujoco.MjModel.from_xml_string(scene_xml(task, self.size))
         self.data = mujoco.MjData(self.model)
-        self._renderer = mujoco.Renderer(self.model, self.size, self.size) if render else None
+        self._renderer = None
+        if render:
+            try:
+                self._renderer = mujoco.Renderer(self.model, self.size, self.size)
+            except Exception as exc:  # no usable GL: say what to do instead of a traceback
+                raise TacoError(f"sim: cannot render offscreen with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                                f"({exc}); install Mesa's EGL (libegl1 libgl1-mesa-dri) or OSMesa (libosmesa6) "
+                                "and set MUJOCO_GL=egl or osmesa") from None
         m = self.model
         self._sens = {n: m.sensor(n).adr[0] for n in ("left_f", "left_t", "right_f", "right_t")}
         self._arm_q = np.array([m.joint(f"fr3_joint{i}").qposadr[0] for i in range(1, 8)])
