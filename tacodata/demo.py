@@ -14,11 +14,12 @@ from tacodata.dataset.write import check_target
 
 
 def _make_source(out: Path, quick: bool, seed: int):
-    """The embedded default's data: synthetic visuo-tactile episodes."""
-    from tacodata import synthetic
+    """The embedded default's data: the simulated FR3 wiping a whiteboard (tacodata.sim)."""
+    from tacodata.sim import generate
 
-    n_demos, n_rollouts, length = (2, 4, 30) if quick else (8, 16, 60)
-    return synthetic.write(out, n_demos, n_rollouts, length=length, seed=seed)
+    if quick:
+        return generate("wipe_whiteboard", out, demos=2, rollouts=4, seed=seed, size=64, length=30, progress=False)
+    return generate("wipe_whiteboard", out, demos=8, rollouts=16, seed=seed, size=96, progress=False)
 
 
 def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
@@ -37,7 +38,7 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
     check_target(out)
     t0 = time.perf_counter()
     versions: list[tuple[str, td.Dataset, str]] = []
-    with con.status("embedded default: recording episodes"):
+    with con.status("embedded default: simulating the FR3 (MuJoCo)"):
         src = _make_source(out / "source", quick, seed)
     side = src.episodes_sidecar.to_pylist()
     kinds = Counter((r["source"], r["outcome"]) for r in side)
