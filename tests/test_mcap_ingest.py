@@ -543,6 +543,19 @@ def test_mapping_files_relative_to_mapping(tmp_path, small):
     assert report["frames"] == 6 and report["files"][0]["path"] == str(tmp_path / "rec" / "a.mcap")
 
 
+def test_several_files_are_several_episodes(tmp_path, small):
+    import tacodata.dataset as td
+
+    write_ros2(tmp_path / "b.mcap", seconds=1.0, cam_hz=10, joint_hz=20, ft_hz=100, action_hz=10, size=(8, 32))
+    code, out, err = cli("ingest", small / "ok.mcap", tmp_path / "b.mcap", "-o", tmp_path / "o", "--mapping",
+                         small / "map.yaml", "--task", "wipe the table")
+    assert code == 0, err
+    ds = td.open(tmp_path / "o")
+    assert ds.lengths.tolist() == [6, 11] and ds.tasks == ["wipe the table"]
+    report = json.loads((tmp_path / "o" / "meta" / "tacodata" / "ingest.json").read_text())
+    assert [Path(f["path"]).name for f in report["files"]] == ["ok.mcap", "b.mcap"]
+
+
 def test_existing_output_and_not_mcap(tmp_path, small):
     (tmp_path / "exists").mkdir()
     code, _, err = cli("ingest", small / "ok.mcap", "-o", tmp_path / "exists", "--mapping", small / "map.yaml")
