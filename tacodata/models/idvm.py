@@ -1,0 +1,335 @@
+"""The inverse dynamics and value model (IDVM) of the paper's Section 3.1 and Appendix B.
+
+One RGB frame I_t and its tactile reading F_t (12,) give an action â_t (7,) and a signed progress
+p̂_t: (â_t, p̂_t) = U(I_t, F_t). The visual pathway is a backbone's patch-feature map followed by a
+direction-aware decoder (four dilated-convolution branches and angle-sensitive pooling), the
+tactile pathway an MLP 12 → 128 → 256; the two embeddings are concatenated and feed an action head
+(hidden 512 → 7) and a progress head (hidden 256 → 1). Loss: SmoothL1(â, a) + (p̂ − p)².
+
+Backbones: ``cnn`` (a small CNN trained from scratch with the rest; the default, practical on a
+CPU) and ``dinov2:PATH`` (DINOv2 with registers through ``transformers``, frozen, loaded from a
+local directory only: nothing is downloaded). Checkpoints are a directory with ``model.safetensors``
+(the trained weights; a frozen DINOv2 is not copied, its path is recorded) and ``config.json``
+(architecture, input normalization, training record). Nothing is unpickled (CONTRACT §7).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from tacodata.errors import TacoError
+
+FORMAT = "tacodata-idvm"
+VERSION = 1
+WEIGHTS = "model.safetensors"
+CONFIG = "config.json"
+IMAGENET_MEAN = [0.485, 0.456, 0.406]
+IMAGENET_STD = [0.229, 0.224, 0.225]
+
+
+@dataclass
+class IDVMConfig:
+    """Architecture and input normalization; saved as JSON next to the weights."""
+
+    backbone: str = "cnn"  # "cnn" or "dinov2:/local/path"
+    image_size: int = 64
+    use_tactile: bool = True
+    camera: str | None = None
+    cnn_width: int = 64
+    decoder_width: int = 64
+    dilations: tuple[int, ...] = (1, 2, 3, 4)
+    angle_bins: int = 8
+    visual_dim: int = 1024
+    tactile_hidden: int = 128
+    tactile_dim: int = 256
+    action_hidden: int = 512
+    progress_hidden: int = 256
+    action_dim: int = 7
+    image_mean: list[float] = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    image_std: list[float] = field(default_factory=lambda: [0.25, 0.25, 0.25])
+    tactile_mean: list[float] = field(default_factory=lambda: [0.0] * 12)
+    tactile_std: list[float] = field(default_factory=lambda: [1.0] * 12)
+    action_mean: list[float] = field(default_factory=lambda: [0.0] * 7)
+    action_std: list[float] = field(default_factory=lambda: [1.0] * 7)
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "config") -> IDVMConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise TacoError(f"{where}: unknown IDVM config keys {unknown}")
+        d = dict(d)
+        if "dilations" in d:
+            d["dilations"] = tuple(int(x) for x in d["dilations"])
+        cfg = cls(**d)
+        cfg.check(where)
+        return cfg
+
+    def check(self, where: str = "config") -> None:
+        if self.backbone != "cnn" and not self.backbone.startswith("dinov2:"):
+            raise TacoError(f"{where}: backbone must be 'cnn' or 'dinov2:PATH', got {self.backbone!r}")
+        if self.image_size < 16 or self.image_size > 1024:
+            raise TacoError(f"{where}: image size must be 16–1024 px, got {self.image_size}")
+        if self.backbone.startswith("dinov2:") and self.image_size % 14:
+            raise TacoError(f"{where}: the dinov2 backbone needs an image size divisible by 14 "
+                            f"(patch size), got {self.image_size}")
+        if len(self.dilations) != 4:
+            raise TacoError(f"{where}: the direction-aware decoder has four branches, got dilations {self.dilations}")
+        for name, n in (("image_mean", 3), ("image_std", 3), ("tactile_mean", 12), ("tactile_std", 12),
+                        ("action_mean", self.action_dim), ("action_std", self.action_dim)):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (n,) or not np.isfinite(v).all():
+                raise TacoError(f"{where}: {name} must be {n} finite numbers")
+            if name.endswith("std") and (v <= 0).any():
+                raise TacoError(f"{where}: {name} must be positive")
+
+
+# ---- visual pathway ------------------------------------------------------------------------------
+class SmallCNN(nn.Module):
+    """A four-block CNN: (B, 3, S, S) → a (B, C, S/8, S/8) feature map, trained from scratch."""
+
+    def __init__(self, width: int = 128):
+        super().__init__()
+        chans = [3, width // 4, width // 2, width // 2, width]
+        strides = [2, 2, 1, 2]
+        layers = []
+        for cin, cout, s in zip(chans[:-1], chans[1:], strides, strict=True):
+            layers += [nn.Conv2d(cin, cout, 3, stride=s, padding=1), nn.GroupNorm(8, cout), nn.GELU()]
+        self.net = nn.Sequential(*layers)
+        self.out_channels = width
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class Dinov2Backbone(nn.Module):
+    """Frozen DINOv2-with-registers patch features (B, 768, S/14, S/14), from a local directory."""
+
+    def __init__(self, path: str):
+        super().__init__()
+        p = Path(path).expanduser()
+        try:
+            import transformers  # noqa: F401
+        except ImportError:
+            raise TacoError("idvm: the dinov2 backbone needs the 'transformers' package, which is not installed "
+                            "(use the default --backbone cnn)") from None
+        if not (p / "config.json").is_file():
+            raise TacoError(f"idvm: {p}: no DINOv2 weights there (expected a local transformers model directory "
+                            "with config.json and the weights; nothing is downloaded)")
+        from transformers import AutoModel
+
+        try:
+            model = AutoModel.from_pretrained(str(p), local_files_only=True)
+        except (OSError, ValueError) as exc:
+            raise TacoError(f"idvm: {p}: cannot load DINOv2 from there: {exc}") from None
+        cfg = model.config
+        self.skip = 1 + int(getattr(cfg, "num_register_tokens", 0))  # CLS and registers before the patches
+        self.patch = int(cfg.patch_size)
+        self.out_channels = int(cfg.hidden_size)
+        model.requires_grad_(False).eval()
+        self._frozen = [model]  # a plain list: not a submodule, so not trained and not saved
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        model = self._frozen[0]
+        if next(model.parameters()).device != x.device:
+            model.to(x.device)
+        with torch.no_grad():
+            tokens = model(pixel_values=x).last_hidden_state[:, self.skip:]
+        h, w = x.shape[-2] // self.patch, x.shape[-1] // self.patch
+        return tokens.transpose(1, 2).reshape(x.shape[0], -1, h, w)
+
+
+def angle_bins(h: int, w: int, bins: int, device=None) -> torch.Tensor:
+    """(bins, h·w) averaging weights: cell (i, j) belongs to the sector of its angle about the centre."""
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32) - (h - 1) / 2,
+                            torch.arange(w, dtype=torch.float32) - (w - 1) / 2, indexing="ij")
+    ang = torch.atan2(ys, xs)  # (-pi, pi]
+    idx = ((ang + math.pi) / (2 * math.pi) * bins).long().clamp_(0, bins - 1).reshape(-1)
+    onehot = F.one_hot(idx, bins).T.float()  # (bins, h*w)
+    return (onehot / onehot.sum(1, keepdim=True).clamp_min(1.0)).to(device)
+
+
+class DirectionAwareDecoder(nn.Module):
+    """Four dilated 3×3 branches (growing receptive fields), fused, then angle-sensitive pooling.
+
+    Pooling averages the fused map over ``bins`` angular sectors about the image centre (so the
+    embedding keeps where a feature is, not only that it is there), plus a global mean and max;
+    a linear layer maps the pooled vector to the visual embedding.
+    """
+
+    def __init__(self, in_ch: int, width: int, out_dim: int, dilations=(1, 2, 3, 4), bins: int = 8):
+        super().__init__()
+        self.reduce = nn.Sequential(nn.Conv2d(in_ch, width, 1), nn.GroupNorm(8, width), nn.GELU())
+        self.branches = nn.ModuleList(
+            nn.Sequential(nn.Conv2d(width, width // 2, 3, padding=d, dilation=d), nn.GroupNorm(8, width // 2),
+                          nn.GELU()) for d in dilations)
+        self.fuse = nn.Sequential(nn.Conv2d(len(dilations) * (width // 2), width, 1), nn.GroupNorm(8, width))
+        self.bins = bins
+        self.proj = nn.Sequential(nn.Linear((bins + 2) * width, out_dim), nn.LayerNorm(out_dim), nn.GELU())
+
+    def forward(self, fmap: torch.Tensor) -> torch.Tensor:
+        x = self.reduce(fmap)
+        x = F.gelu(x + self.fuse(torch.cat([b(x) for b in self.branches], dim=1)))
+        b, c, h, w = x.shape
+        flat = x.reshape(b, c, h * w)
+        sectors = torch.einsum("bcn,kn->bkc", flat, angle_bins(h, w, self.bins, x.device))
+        pooled = torch.cat([sectors.reshape(b, -1), flat.mean(-1), flat.amax(-1)], dim=1)
+        return self.proj(pooled)
+
+
+# ---- the model -------------------------------------------------------------------------------------
+def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.GELU(), nn.Linear(hidden, d_out))
+
+
+class IDVM(nn.Module):
+    """U(I_t, F_t) → (normalized action (B, 7), signed progress (B,)).
+
+    ``forward`` takes images as float (B, 3, S, S) in [0, 1] and raw tactile (B, 12); input
+    normalization (from the config) happens inside, so a checkpoint is self-contained.
+    """
+
+    def __init__(self, config: IDVMConfig):
+        super().__init__()
+        config.check()
+        self.config = config
+        if config.backbone == "cnn":
+            self.backbone = SmallCNN(config.cnn_width)
+        else:
+            self.backbone = Dinov2Backbone(config.backbone.partition(":")[2])
+        self.decoder = DirectionAwareDecoder(self.backbone.out_channels, config.decoder_width, config.visual_dim,
+                                             config.dilations, config.angle_bins)
+        fused = config.visual_dim
+        if config.use_tactile:
+            self.tactile = _mlp(12, config.tactile_hidden, config.tactile_dim)
+            fused += config.tactile_dim
+        self.action_head = _mlp(fused, config.action_hidden, config.action_dim)
+        self.progress_head = _mlp(fused, config.progress_hidden, 1)
+        for name in ("image_mean", "image_std", "tactile_mean", "tactile_std", "action_mean", "action_std"):
+            t = torch.tensor(getattr(config, name), dtype=torch.float32)
+            self.register_buffer(name, t.reshape(1, 3, 1, 1) if name.startswith("image") else t.reshape(1, -1),
+                                 persistent=False)
+
+    def forward(self, images: torch.Tensor, tactile: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        z = self.decoder(self.backbone((images - self.image_mean) / self.image_std))
+        if self.config.use_tactile:
+            z = torch.cat([z, self.tactile((tactile - self.tactile_mean) / self.tactile_std)], dim=1)
+        return self.action_head(z), self.progress_head(z).squeeze(-1)
+
+    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return (actions - self.action_mean) / self.action_std
+
+    def denormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return actions * self.action_std + self.action_mean
+
+
+def loss_fn(model: IDVM, images, tactile, actions, progress) -> tuple[torch.Tensor, dict]:
+    """L_IDV = SmoothL1(â, a) + (p̂ − p)², the action term on standardized actions."""
+    a_hat, p_hat = model(images, tactile)
+    la = F.smooth_l1_loss(a_hat, model.normalize_actions(actions))
+    lp = F.mse_loss(p_hat, progress)
+    return la + lp, {"action": float(la.detach()), "progress": float(lp.detach())}
+
+
+def prepare_images(frames: np.ndarray, size: int) -> torch.Tensor:
+    """(N, H, W, 3) uint8 → (N, 3, size, size) float in [0, 1] (antialiased resize when needed)."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
+    if x.shape[-2:] != (size, size):
+        x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    return x
+
+
+@torch.no_grad()
+def predict_arrays(model: IDVM, frames: np.ndarray, tactile: np.ndarray, *, batch_size: int = 64,
+                   device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """Actions (N, 7) in the dataset's units and progress (N,), float32, in mini-batches."""
+    model.eval()
+    n = len(frames)
+    actions = np.empty((n, model.config.action_dim), dtype=np.float32)
+    progress = np.empty(n, dtype=np.float32)
+    for s in range(0, n, batch_size):
+        img = prepare_images(frames[s:s + batch_size], model.config.image_size).to(device)
+        tac = torch.as_tensor(np.asarray(tactile[s:s + batch_size], dtype=np.float32), device=device)
+        a, p = model(img, tac)
+        actions[s:s + batch_size] = model.denormalize_actions(a).cpu().numpy()
+        progress[s:s + batch_size] = p.cpu().numpy()
+    return actions, progress
+
+
+# ---- checkpoints -------------------------------------------------------------------------------------
+def save_checkpoint(model: IDVM, path: Path, training: dict | None = None) -> Path:
+    """Write ``path/model.safetensors`` and ``path/config.json``; ``path`` must not exist."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    if path.exists():
+        raise TacoError(f"{path}: already exists (choose a new checkpoint path)")
+    staging = path.with_name(f".{path.name}.staging")
+    if staging.exists():
+        raise TacoError(f"{staging}: a staging directory from an interrupted run is in the way; remove it")
+    staging.mkdir(parents=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(staging / WEIGHTS), metadata={"format": FORMAT})
+    cfg = asdict(model.config)
+    cfg["dilations"] = list(cfg["dilations"])
+    doc = {"format": FORMAT, "version": VERSION, "config": cfg, "training": training or {}}
+    (staging / CONFIG).write_text(json.dumps(doc, indent=2) + "\n")
+    staging.rename(path)
+    return path
+
+
+def read_config(path: Path) -> dict:
+    """The checkpoint's config.json document, checked for format and version."""
+    path = Path(path)
+    if not path.is_dir():
+        raise TacoError(f"{path}: no IDVM checkpoint there (expected a directory written by `tacodata idvm train`)")
+    cfile = path / CONFIG
+    try:
+        doc = json.loads(cfile.read_text())
+    except FileNotFoundError:
+        raise TacoError(f"{path}: no {CONFIG} (not an IDVM checkpoint)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise TacoError(f"{cfile}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise TacoError(f"{cfile}: not an IDVM checkpoint (format is not {FORMAT!r})")
+    if doc.get("version") != VERSION:
+        raise TacoError(f"{cfile}: checkpoint version {doc.get('version')!r}, this tacodata reads {VERSION}")
+    if not isinstance(doc.get("config"), dict):
+        raise TacoError(f"{cfile}: no config object")
+    return doc
+
+
+def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[IDVM, dict]:
+    """(model in eval mode, config.json document). Safetensors only: no code runs on load."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    doc = read_config(path)
+    cfg = IDVMConfig.from_dict(doc["config"], str(path / CONFIG))
+    model = IDVM(cfg)
+    wfile = path / WEIGHTS
+    if not wfile.is_file():
+        raise TacoError(f"{path}: no {WEIGHTS}")
+    try:
+        state = load_file(str(wfile))
+    except (SafetensorError, OSError) as exc:
+        raise TacoError(f"{wfile}: unreadable safetensors file ({exc})") from None
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    extra = sorted(set(state) - set(expected))
+    if missing or extra:
+        raise TacoError(f"{wfile}: weights do not match the config (missing {missing[:3]}, unexpected {extra[:3]})")
+    for k, v in state.items():
+        if v.shape != expected[k].shape:
+            raise TacoError(f"{wfile}: {k} has shape {tuple(v.shape)}, the config needs {tuple(expected[k].shape)}")
+    model.load_state_dict(state)
+    return model.to(device).eval(), doc
