@@ -728,3 +728,20 @@ def test_fast_wrench_decoder_matches_mcap_ros2(vals, frame, sec, nsec):
     for q in ("force", "torque"):
         for a in "xyz":
             assert fast["wrench"][q][a] == getattr(getattr(ref.wrench, q), a)
+
+
+def test_rerun_decodes_the_hand_registered_ros2_messages(small, tmp_path):
+    """An independent ROS 2 decoder (Rerun's MCAP importer) reads the test recordings: the
+    hand-written message definitions are real ROS 2 ones, not just self-consistent."""
+    import shutil
+
+    exe = Path(sys.executable).parent / "rerun"
+    exe = str(exe) if exe.exists() else shutil.which("rerun")
+    r = subprocess.run([exe, "mcap", "convert", str(small / "ok.mcap"), "-o", str(tmp_path / "r.rrd")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([exe, "rrd", "print", str(tmp_path / "r.rrd")], capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in r.stdout.splitlines() if "McapChannel" not in ln]
+    assert any("- /camera/front -" in ln and "EncodedImage:blob" in ln and "6 rows" in ln for ln in lines)
+    assert any("- /joint_states/position -" in ln and "Scalars:scalars" in ln for ln in lines)
+    assert any("- /action -" in ln and "Scalars:scalars" in ln for ln in lines)
