@@ -91,49 +91,60 @@ def main() -> None:
     import lerobot.scripts.lerobot_dataset_viz  # noqa: F401 - imports (torch, lerobot) are not timed
     import rerun as rr
 
+    import tacodata.dataset as td
     import viewer  # noqa: F401
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-view-"))
+    rows, notes = [], []
     try:
-        root = make_dataset(tmp / "ds", size=args.size, length=args.length, fps=args.fps)
-        import tacodata.dataset as td
-
-        mp4 = td.open(root).video_path(td.open(root).camera_keys[0], 0)[0]
-        mp4_bytes = mp4.stat().st_size
-        ours, theirs, ours_size, theirs_size = [], [], 0, 0
-        for r in range(args.repeat):
-            out = tmp / f"tacodata-{r}.rrd"
-            ours.append(run_tacodata(root, out, 0))
-            ours_size = out.stat().st_size
-            secs, path = run_lerobot(root, tmp / f"lerobot-{r}", 0, args.num_workers)
-            theirs.append(secs)
-            theirs_size = path.stat().st_size
-            print(f"run {r}: tacodata {ours[-1]:.3f} s {ours_size / 1e6:.2f} MB | "
-                  f"lerobot-dataset-viz {secs:.2f} s {theirs_size / 1e6:.1f} MB")
-        t_ours, t_theirs = statistics.median(ours), statistics.median(theirs)
+        for scenario, n_eps, ep in (("own mp4", 1, 0), ("packed mp4 (5 episodes)", 5, 2)):
+            root = make_dataset(tmp / f"ds{n_eps}", size=args.size, length=args.length, fps=args.fps,
+                                episodes=n_eps)
+            ds = td.open(root)
+            mp4 = ds.video_path(ds.camera_keys[0], ep)[0]
+            share = mp4.stat().st_size * ds.lengths[ep] / ds.num_frames  # the episode's part of the file
+            ours, theirs, ours_size, theirs_size = [], [], 0, 0
+            for r in range(args.repeat):
+                out = tmp / f"tacodata-{n_eps}-{r}.rrd"
+                ours.append(run_tacodata(root, out, ep))
+                ours_size = out.stat().st_size
+                secs, path = run_lerobot(root, tmp / f"lerobot-{n_eps}-{r}", ep, args.num_workers)
+                theirs.append(secs)
+                theirs_size = path.stat().st_size
+                print(f"{scenario} run {r}: tacodata {ours[-1]:.3f} s {ours_size / 1e6:.2f} MB | "
+                      f"lerobot-dataset-viz {secs:.2f} s {theirs_size / 1e6:.1f} MB")
+            t_ours, t_theirs = statistics.median(ours), statistics.median(theirs)
+            rows += [
+                f"| {scenario} | lerobot-dataset-viz (`visualize_dataset`, per-frame `rr.Image`) | {t_theirs:.2f} | "
+                f"{theirs_size / 1e6:.1f} | {theirs_size / share:.1f}× |",
+                f"| {scenario} | tacodata (`AssetVideo` + `VideoFrameReference`, `send_columns`) | {t_ours:.3f} | "
+                f"{ours_size / 1e6:.3f} | {ours_size / share:.2f}× |",
+            ]
+            notes.append(f"* {scenario}: speed-up **{t_theirs / t_ours:.0f}×** (target ≥ 20×); tacodata's file is "
+                         f"**{ours_size / share:.2f}×** the episode's mp4 bytes ({share / 1e6:.3f} MB; target ≤ 1.5×), "
+                         f"lerobot-dataset-viz's {theirs_size / ours_size:.0f}× larger than tacodata's. Runs (s): "
+                         f"tacodata {', '.join(f'{x:.3f}' for x in ours)}; lerobot-dataset-viz "
+                         f"{', '.join(f'{x:.2f}' for x in theirs)}.")
         lines = [
             "## `tacodata view` vs lerobot-dataset-viz (one episode to a .rrd file)",
             "",
-            f"Episode: {args.length} frames at {args.fps} fps, {args.size}×{args.size} AV1 (lerobot defaults), "
-            f"12-D tactile, 8-D state, 7-D action; its mp4: {mp4_bytes / 1e6:.3f} MB. "
-            f"Median of {args.repeat} runs, each from opening the dataset to the closed .rrd file. "
+            f"Episode: {args.length} frames at {args.fps} fps, {args.size}×{args.size} AV1 (lerobot's default "
+            "encoder settings), 12-D tactile, 8-D state, 7-D action. \"own mp4\": the dataset holds just this "
+            "episode, so its mp4 file is the episode's. \"packed mp4\": five such episodes share one mp4, as "
+            "LeRobot v3.0 stores them, and episode 2 is shown; its mp4 bytes are its share of the file "
+            "(file size × its frames / all frames); tacodata copies the episode's packets into a clip, "
+            "lerobot-dataset-viz decodes just that episode. "
+            f"Median of {args.repeat} runs, each from opening the dataset to the closed .rrd file "
+            "(imports not timed). "
             f"Machine: {os.cpu_count()} CPU cores, {platform.machine()}, Python {platform.python_version()}, "
             f"rerun-sdk {rr.__version__}, lerobot {lerobot.__version__}; lerobot DataLoader "
-            f"num_workers={args.num_workers}.",
+            f"num_workers={args.num_workers}, batch_size=32.",
             "",
-            "| path | time (s) | .rrd (MB) | .rrd / episode mp4 |",
-            "|---|---:|---:|---:|",
-            f"| lerobot-dataset-viz (`visualize_dataset`, per-frame `rr.Image`) | {t_theirs:.2f} | "
-            f"{theirs_size / 1e6:.1f} | {theirs_size / mp4_bytes:.1f}× |",
-            f"| tacodata (`AssetVideo` + `VideoFrameReference`, `send_columns`) | {t_ours:.3f} | "
-            f"{ours_size / 1e6:.3f} | {ours_size / mp4_bytes:.2f}× |",
+            "| video | path | time (s) | .rrd (MB) | .rrd / episode's mp4 bytes |",
+            "|---|---|---:|---:|---:|",
+            *rows,
             "",
-            f"Speed-up: **{t_theirs / t_ours:.0f}×** (target ≥ 20×). File: **{ours_size / mp4_bytes:.2f}×** the "
-            f"episode's mp4 bytes (target ≤ 1.5×); lerobot-dataset-viz's file is "
-            f"{theirs_size / ours_size:.0f}× larger than tacodata's.",
-            "",
-            f"Runs (s): tacodata {', '.join(f'{x:.3f}' for x in ours)}; "
-            f"lerobot-dataset-viz {', '.join(f'{x:.2f}' for x in theirs)}.",
+            *notes,
             "",
             "Reproduce: `uv run python benchmarks/bench_view.py "
             f"--size {args.size} --length {args.length} --fps {args.fps} --repeat {args.repeat}`.",

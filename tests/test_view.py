@@ -98,15 +98,19 @@ def annotated(lerobot_ds, tmp_path_factory) -> td.Dataset:
                            out, stage="test-annotate", params={}, sidecars={"anchors": anchors})
 
 
-def candidates_of(parent: td.Dataset, out: Path, *, anchor=(3, 6), k=3, horizon=8, lineage=True) -> td.Dataset:
-    """A candidates dataset as imagine + filter write it (CONTRACT §2 sidecar columns)."""
-    verdicts = [(True, "ok", 0.2), (False, "tactile: frame 4 right.fz 41.0 > bound 20.0", 0.3), (True, "ok", -0.05)]
+VERDICTS = [(True, "ok", 0.2), (False, "tactile: frame 4 right.fz 41.0 > bound 20.0", 0.3),
+            (True, "ranked out: gain below τ_p", -0.05)]
+
+
+def candidates_of(parent: td.Dataset, out: Path, *, anchor=(3, 6), k=3, horizon=8, lineage=True,
+                  filtered=True) -> td.Dataset:
+    """A candidates dataset as imagine (+ filter's columns when ``filtered``) writes it (CONTRACT §2)."""
     eps = []
     for j, (cols, task, _side) in enumerate(synthetic.episodes(0, k, length=horizon + 1, size=32, seed=7)):
-        valid, reason, gain = verdicts[j % 3]
-        eps.append(td.Episode(cols, task, {"source": "imagined", "outcome": "unknown", "parent_episode": anchor[0],
-                                           "anchor_frame": anchor[1], "seed": 100 + j, "gain": gain,
-                                           "valid": valid, "reason": reason}))
+        valid, reason, gain = VERDICTS[j % 3]
+        side = {"source": "imagined", "outcome": "unknown", "parent_episode": anchor[0],
+                "anchor_frame": anchor[1], "seed": 100 + j, "gain": gain}
+        eps.append(td.Episode(cols, task, {**side, "valid": valid, "reason": reason} if filtered else side))
     td.append_episodes(None, eps, out, stage="imagine", params={}, fps=parent.fps,
                        features=synthetic.features(32), robot_type="fr3")
     if lineage:  # imagine records its input as parents[0]; append_episodes(None, ...) cannot yet.
@@ -297,6 +301,43 @@ def test_candidates_parent_option_and_missing_parent(annotated, tmp_path):
     with pytest.raises(TacoError, match="anchor_frame 500 outside parent episode 3"):
         write_recording(bad.root, tmp_path / "z.rrd", parent=annotated.root)
     assert not (tmp_path / "z.rrd").exists()
+
+
+def filter_output(cands: td.Dataset, out: Path) -> td.Dataset:
+    """What ``tacodata filter`` writes: the kept candidates, plus every candidate's verdict."""
+    from tacodata.dataset.sidecar import rows_to_table
+
+    side = cands.episodes_sidecar.to_pylist()
+    verdicts = [{**{k: v for k, v in r.items() if k != "episode_index"}, "candidate_index": i,
+                 "valid": VERDICTS[i][0], "reason": VERDICTS[i][1], "gain": VERDICTS[i][2], "kept": i == 0}
+                for i, r in enumerate(side)]
+    kept = [{**side[0], "episode_index": 0, "valid": True, "reason": "ok", "gain": 0.2}]
+    return td.select_episodes(cands, [0], out, stage="filter", params={},
+                              sidecars={"episodes": rows_to_table(kept), "verdicts": pa.Table.from_pylist(verdicts)})
+
+
+def test_filter_output_and_verdicts(annotated, tmp_path):
+    cands = candidates_of(annotated, tmp_path / "cands", filtered=False)
+    kept = filter_output(cands, tmp_path / "kept")
+    # The filter output's parent is the candidates dataset; the real context is found past it.
+    summary = write_recording(kept.root, tmp_path / "kept.rrd")
+    assert (summary.anchors, summary.candidates) == (1, 1)
+    assert "kept" in text_of(tmp_path / "kept.rrd", "/anchor_3_6/candidate_0/info")
+    assert rows_of(chunks(tmp_path / "kept.rrd"), "/anchor_3_6/real/camera/front",
+                   "VideoFrameReference:timestamp") == annotated.lengths[3]
+    # Every candidate with the filter's verdict: the candidates dataset plus --verdicts.
+    out = tmp_path / "all.rrd"
+    res = cli("view", str(cands.root), "--verdicts", str(kept.root), "--save", str(out))
+    assert res.returncode == 0, res.stderr
+    texts = [text_of(out, f"/anchor_3_6/candidate_{j}/info") for j in range(3)]
+    assert "**verdict**: kept" in texts[0]
+    assert "**verdict**: rejected" in texts[1] and "right.fz 41.0" in texts[1]
+    assert "**verdict**: valid, not kept" in texts[2] and "ranked out" in texts[2]
+    without = tmp_path / "plain.rrd"
+    write_recording(cands.root, without)
+    assert "not filtered" in text_of(without, "/anchor_3_6/candidate_1/info")
+    res = cli("view", str(cands.root), "--verdicts", str(annotated.root), "--save", str(tmp_path / "bad.rrd"))
+    assert res.returncode == 2 and "no meta/tacodata/verdicts.parquet" in res.stderr
 
 
 # ---- the command ------------------------------------------------------------------------------

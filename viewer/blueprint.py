@@ -103,4 +103,5 @@ def blueprint(episodes: list[EpisodeView], anchors: list[AnchorView], fps: float
     tabs = [episode_layout(e) for e in episodes] + [anchor_layout(a) for a in anchors]
     root = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, active_tab=0)
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
-                         rrb.TimePanel(state="expanded", timeline="frame", fps=fps, play_state="paused"), auto_views=False)
+                         rrb.TimePanel(state="expanded", timeline="frame", fps=fps, play_state="paused"),
+                         auto_views=False)

@@ -81,17 +81,13 @@ def _value(row: dict, key: str, kind):
     return None if v is None else kind(v)
 
 
-def resolve_parent(ds, parent: Path | str | None):
-    """The dataset the candidates were imagined from: ``parent`` or lineage ``parents[0].path``."""
+def _lineage_parent(ds):
+    """The dataset at lineage.json ``parents[0].path`` (as stored, else beside ``ds``), or None."""
     import tacodata.dataset as td
 
-    if parent is not None:
-        return td.open(parent)
-    lineage = ds.lineage or {}
-    parents = lineage.get("parents") or []
+    parents = (ds.lineage or {}).get("parents") or []
     if not parents or not parents[0].get("path"):
-        raise TacoError(f"{ds.root}: a candidates dataset without a parent in meta/tacodata/lineage.json; "
-                        f"pass --parent DIR (the dataset the candidates were imagined from)")
+        return None
     stored = Path(parents[0]["path"])
     for option in (stored, ds.root.parent / stored, ds.root.parent / stored.name):
         if (option / "meta" / "info.json").is_file():
@@ -100,14 +96,68 @@ def resolve_parent(ds, parent: Path | str | None):
                     f"pass --parent DIR")
 
 
-def plan(ds, episodes: list[int] | None = None, parent: Path | str | None = None) -> Plan:
-    """Split the chosen episodes into real ones and imagined ones grouped by anchor."""
+def _all_imagined(ds) -> bool:
+    return set(ds.episodes_sidecar["source"].to_pylist()) == {"imagined"}
+
+
+def resolve_parent(ds, parent: Path | str | None):
+    """The real dataset the candidates were imagined from: ``parent``, else the lineage chain.
+
+    The chain is followed through ``parents[0].path`` past versions that hold only imagined
+    episodes (a filter output's parent is the candidates dataset, whose parent is the real one).
+    """
+    import tacodata.dataset as td
+
+    if parent is not None:
+        return td.open(parent)
+    current, seen = ds, {ds.root.resolve()}
+    while True:
+        found = _lineage_parent(current)
+        if found is None:
+            raise TacoError(f"{ds.root}: a candidates dataset without a real parent in meta/tacodata/lineage.json; "
+                            f"pass --parent DIR (the dataset the candidates were imagined from)")
+        if found.root.resolve() in seen:
+            raise TacoError(f"{ds.root}: the lineage chain loops at {found.root}; pass --parent DIR")
+        seen.add(found.root.resolve())
+        if not _all_imagined(found):
+            return found
+        current = found
+
+
+def verdict_rows(verdicts: Path | str, num_episodes: int, where) -> dict[int, dict]:
+    """A filter output's ``meta/tacodata/verdicts.parquet`` as {candidate_index: row}."""
+    import tacodata.dataset as td
+
+    table = td.open(verdicts).sidecar("verdicts")
+    if table is None:
+        raise TacoError(f"{verdicts}: no meta/tacodata/verdicts.parquet (is it the output of tacodata filter?)")
+    if "candidate_index" not in table.column_names:
+        raise TacoError(f"{verdicts}/meta/tacodata/verdicts.parquet: missing column candidate_index")
+    rows = {int(r["candidate_index"]): r for r in table.to_pylist()}
+    bad = [i for i in rows if not 0 <= i < num_episodes]
+    if bad:
+        raise TacoError(f"{verdicts}/meta/tacodata/verdicts.parquet: candidate_index {bad[0]} is not an episode "
+                        f"of {where} ({num_episodes} episodes); were these verdicts made from it?")
+    return rows
+
+
+def plan(ds, episodes: list[int] | None = None, parent: Path | str | None = None,
+         verdicts: Path | str | None = None) -> Plan:
+    """Split the chosen episodes into real ones and imagined ones grouped by anchor.
+
+    ``verdicts``: a filter output whose ``verdicts.parquet`` gives each candidate of ``ds`` its
+    ``valid``, ``reason``, ``gain`` and ``kept``. Without it, ``kept`` is the sidecar's ``kept``
+    if present, else ``valid`` (a filter output holds only kept candidates).
+    """
     side = ds.episodes_sidecar
     chosen = list(range(ds.num_episodes)) if not episodes else list(dict.fromkeys(int(e) for e in episodes))
     for e in chosen:
         if not 0 <= e < ds.num_episodes:
             raise TacoError(f"{ds.root}: no episode {e} (dataset has {ds.num_episodes}, 0..{ds.num_episodes - 1})")
     rows = side.to_pylist()
+    if verdicts is not None:
+        for i, v in verdict_rows(verdicts, ds.num_episodes, ds.root).items():
+            rows[i].update({k: v[k] for k in ("valid", "reason", "gain", "kept") if k in v})
     is_cand = "parent_episode" in side.column_names and "anchor_frame" in side.column_names
     real, groups = [], {}
     for e in chosen:
@@ -161,7 +211,7 @@ def _episode_name(ds, e: int) -> str:
 
 
 def write_recording(path: Path | str, out: Path | str, *, episodes: list[int] | None = None,
-                    parent: Path | str | None = None) -> Summary:
+                    parent: Path | str | None = None, verdicts: Path | str | None = None) -> Summary:
     """Write ``out`` (.rrd) for the dataset at ``path``; refuses to overwrite an existing file."""
     import tacodata.dataset as td
 
@@ -175,7 +225,7 @@ def write_recording(path: Path | str, out: Path | str, *, episodes: list[int] | 
     ds = td.open(path)
     if not ds.camera_keys and TACTILE not in ds.features:
         raise TacoError(f"{ds.root}: nothing to show (no camera and no {TACTILE})")
-    p = plan(ds, episodes, parent)
+    p = plan(ds, episodes, parent, verdicts)
     anchors_table = ds.sidecar("anchors")
     parent_anchors = p.parent.sidecar("anchors") if p.parent is not None else None
 

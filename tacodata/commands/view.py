@@ -21,6 +21,9 @@ def view(
     parent: Annotated[Path | None, typer.Option(
         "--parent", help="For a candidates dataset: the dataset the candidates were imagined from "
                          "(default: lineage.json parents[0].path).", show_default=False)] = None,
+    verdicts: Annotated[Path | None, typer.Option(
+        "--verdicts", help="For a candidates dataset: the filter output whose verdicts.parquet gives every "
+                           "candidate its verdict, reason, gain and kept mark.", show_default=False)] = None,
     web_port: Annotated[int, typer.Option("--web-port", help="HTTP port of the web viewer.")] = 9090,
     grpc_port: Annotated[int, typer.Option("--grpc-port", help="gRPC port the web viewer reads from.")] = 9876,
 ) -> None:
@@ -31,6 +34,7 @@ def view(
     Without --save or --web the native viewer opens (it needs a display).
 
     Example: [bold]tacodata view tacodata-demo/sim --episode 3 --save ep3.rrd[/bold]
+    Example: [bold]tacodata view tacodata-demo/candidates --verdicts tacodata-demo/kept --web[/bold]
     """
     import os
     import sys
@@ -52,7 +56,7 @@ def view(
         out = Path(tmpdir.name) / f"{Path(path).name or 'dataset'}.rrd"
     try:
         with con.status("logging to Rerun…"):
-            summary = write_recording(path, out, episodes=episode, parent=parent)
+            summary = write_recording(path, out, episodes=episode, parent=parent, verdicts=verdicts)
         size = out.stat().st_size
         con.print(f"{len(summary.episodes)} episodes, {summary.anchors} anchors, {summary.candidates} candidates, "
                   f"{summary.frames} frames; {summary.video_files} video file(s) by reference "
