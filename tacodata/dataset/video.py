@@ -19,6 +19,7 @@ from tacodata.errors import TacoError
 # Canonical stream codec names (what PyAV reports when reading) → encoder names.
 _ENCODERS = {"av1": "libsvtav1", "h264": "h264", "hevc": "hevc", "libsvtav1": "libsvtav1",
              "libaom-av1": "libaom-av1", "libx264": "h264"}
+MIN_SVTAV1_WIDTH = 32
 # lerobot 0.6.1's RGB encoder defaults for a new dataset.
 DEFAULT_VIDEO_INFO = {"video.codec": "av1", "video.pix_fmt": "yuv420p", "video.g": 2,
                       "video.crf": 30, "video.preset": 12, "video.fast_decode": 0,
@@ -62,6 +63,9 @@ class VideoWriter:
         quiet_video_stack()
         av.logging.set_level(av.logging.ERROR)
         codec, pix_fmt, opts = codec_settings(video_info)
+        if codec == "libsvtav1" and width < MIN_SVTAV1_WIDTH:
+            # SVT-AV1 dies with SIGFPE (no Python exception) on frames 24 px wide or narrower.
+            raise TacoError(f"video frames {width} px wide are too narrow for AV1 (at least {MIN_SVTAV1_WIDTH} px)")
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.fps = fps

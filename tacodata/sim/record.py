@@ -65,8 +65,8 @@ def generate(task: str, out: Path | str, *, demos: int, rollouts: int, seed: int
         raise TacoError(f"sim: unknown task {task!r} (known: {', '.join(TASKS)})")
     if demos < 0 or rollouts < 0 or demos + rollouts == 0:
         raise TacoError(f"sim: need at least one episode (demos={demos}, rollouts={rollouts})")
-    if not 16 <= size <= 640:
-        raise TacoError(f"sim: --size must be between 16 and 640 px, got {size}")
+    if not 32 <= size <= 640:
+        raise TacoError(f"sim: --size must be between 32 and 640 px (AV1 needs at least 32), got {size}")
     if length is not None and not 20 <= length <= 1000:
         raise TacoError(f"sim: --length must be between 20 and 1000 frames, got {length}")
     out = check_target(Path(out))
