@@ -20,6 +20,9 @@ class OracleProgress:
             raise TacoError(f"the oracle backend takes no argument (got {arg!r})")
 
     def predict(self, episode) -> tuple[None, np.ndarray]:
+        if getattr(episode, "dataset", None) is None:
+            raise TacoError("the oracle cannot label imagined segments (they have no annotated progress); "
+                            "label them with a value model, e.g. --model idvm:CKPT")
         if "progress" not in episode.dataset.features:
             raise TacoError(f"{episode.dataset.root}: the oracle copies 'progress'; run `tacodata annotate` first")
         return None, episode.column("progress").astype(np.float32)

@@ -7,6 +7,14 @@
 """
 
 from tacodata.dataset.core import Dataset, open
-from tacodata.dataset.write import Episode, append_episodes, concatenate, select_episodes, with_columns
+from tacodata.dataset.write import (
+    Episode,
+    append_episodes,
+    concatenate,
+    select_episodes,
+    with_columns,
+    with_files,
+)
 
-__all__ = ["Dataset", "Episode", "append_episodes", "concatenate", "open", "select_episodes", "with_columns"]
+__all__ = ["Dataset", "Episode", "append_episodes", "concatenate", "open", "select_episodes", "with_columns",
+           "with_files"]

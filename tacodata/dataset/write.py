@@ -807,3 +807,22 @@ def concatenate(parts: list[tuple[Dataset, dict[str, np.ndarray]]], out: Path | 
         info["total_tasks"] = len(tasks)
         finish(tmp, info, all_stats, stage, params or {}, parents or [ds for ds, _ in parts])
     return Dataset(out)
+
+
+# ---- 5. new version with extra files (trainer sidecars in other tools' conventions) -----------------
+def with_files(src: Dataset, files: dict[str, pa.Table], out: Path | str, *, stage: str,
+               params: dict | None = None) -> Dataset:
+    """A new version of ``src`` (every file hard-linked) plus parquet ``files`` at relative paths
+    inside the dataset, e.g. ``meta/advantages_tacodata.parquet``."""
+    out = check_target(Path(out))
+    for rel in files:
+        p = Path(rel)
+        if p.is_absolute() or ".." in p.parts or rel in (layout.INFO, layout.STATS, LINEAGE):
+            raise TacoError(f"{rel}: not a path a sidecar may take inside a dataset")
+    with staging(out) as tmp:
+        link_tree(src.root, tmp, skip=[LINEAGE, *files])
+        for rel, table in files.items():
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(table, tmp / rel)
+        finish_lineage(tmp, stage, params or {}, [src])
+    return Dataset(out)

@@ -21,6 +21,8 @@ from tacodata.errors import TacoError
 
 # Columns tacodata derives per version; they are not carried into an aggregate unless every part has them.
 DERIVED = ("progress", "progress_pred", "advantage", "action_pred")
+# The policy's inputs and targets: corrections must carry them (with every camera).
+CORE = ("observation.tactile", "observation.state", "action")
 
 
 # ---- kernels ------------------------------------------------------------------------------------------
@@ -95,10 +97,13 @@ def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed:
     sources = set(corrections.episodes_sidecar["source"].to_pylist())
     if sources - {"imagined"}:
         raise TacoError(f"{corrections.root}: corrections must be imagined episodes, found {sorted(sources)}")
-    need = [k for k in src.features if k not in DERIVED and src.features[k]["dtype"] != "video"]
-    missing = [k for k in need if k not in corrections.features]
+    core = [k for k in CORE if k in src.features] + src.camera_keys
+    missing = [k for k in core if k not in corrections.features]
     if missing:
         raise TacoError(f"{corrections.root}: corrections lack feature(s) {', '.join(missing)} of {src.root}")
+    # Other features (derived columns, simulator state, ...) are carried only where both inputs have them.
+    need = [k for k in src.features if k not in DERIVED and src.features[k]["dtype"] != "video"
+            and k in corrections.features]
     keep = [k for k in need if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")]
     keep += [k for k in ("progress_pred",) if k in src.features and k in corrections.features]
     keep.append("advantage")

@@ -1,0 +1,22 @@
+# Toast Bread (TACO paper, Appendix A): a real-robot recipe with the paper's parameters
+# (T = 49, K1 = 32, K2 = 8). Point data.path at your LeRobot v3.0 dataset of demos and rollouts
+# (relative to this file), with keyframes in its episodes sidecar or a keyframe file.
+name: toast_bread
+description: Toast Bread
+instruction: put two slices of bread into the toaster
+subtasks:
+  - grasp the first slice
+  - insert the first slice into the toaster
+  - grasp the second slice
+  - insert the second slice
+iterations: 3
+data:
+  path: data/toast_bread
+anchor: {window: 10, eps: 0.01, max_anchors: 10}
+imagine: {k1: 32, horizon: 48, seed: 0}
+calibrate: {sources: [demo], quantile: 0.001, margin: 0.25}
+filter: {k2: 8, tau_p: 0.05, workspace: [0.2, 0.8, -0.45, 0.45, 0.0, 0.6]}
+label: {ratio: "1:1"}
+backends:
+  value: {type: idvm, train: {epochs: 20, batch_size: 64, image_size: 224, backbone: cnn}}
+  generator: {type: vtdit, train: {}}

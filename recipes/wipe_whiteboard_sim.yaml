@@ -1,0 +1,16 @@
+# The simulated whiteboard wipe (tacodata sim wipe_whiteboard): small enough for a CPU.
+name: wipe_whiteboard_sim
+description: Simulated FR3 wipes a mark; failures press too lightly.
+instruction: wipe the mark off the whiteboard with the eraser
+subtasks: [grasp the eraser, wipe off the mark]
+iterations: 2
+data:
+  sim: {task: wipe_whiteboard, demos: 6, rollouts: 12, size: 64, seed: 0}
+anchor: {window: 3, eps: 0.01, max_anchors: 3}
+imagine: {k1: 8, horizon: 12, seed: 0}
+calibrate: {sources: [demo], quantile: 0.001, margin: 0.25}
+filter: {k2: 4, tau_p: 0.0}
+label: {ratio: "1:1"}
+backends:
+  value: {type: idvm, train: {steps: 300, batch_size: 32, image_size: 64}}
+  generator: {type: sim}
