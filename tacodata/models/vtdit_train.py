@@ -32,6 +32,7 @@ class TrainOptions:
     val_fraction: float = 0.2  # share of demonstration episodes held out (0: none)
     stride: int = 1  # between window starts
     device: str | None = None
+    threads: int | None = None  # torch CPU threads while training (None: torch's default)
 
 
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
@@ -107,6 +108,16 @@ def tactile_nrmse(model: VTDiT, episodes: list[dict], wins: list[tuple[int, int]
 def train(ds, out: Path, cfg: VTDiTConfig, opts: TrainOptions,
           on_step: Callable[[str, int, int, dict], None] | None = None) -> tuple[Path, dict]:
     """Train on ``ds``'s demonstrations and write a checkpoint to ``out``; returns (path, record)."""
+    before = torch.get_num_threads()
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    try:
+        return _train(ds, out, cfg, opts, on_step)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _train(ds, out, cfg, opts, on_step):
     out = Path(out)
     if out.exists():
         raise TacoError(f"{out}: already exists (choose a new checkpoint path)")

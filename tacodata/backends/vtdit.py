@@ -1,0 +1,77 @@
+"""The ``vtdit`` generator backend: ``vtdit:CKPT`` samples candidates from a trained checkpoint.
+
+The anchor image is resized to the model's size to condition the first latent frame; decoded
+frames are resized back to the anchor's size, and frame 0 and tactile row 0 are the anchor's own
+image and F_0 (not their reconstructions). A horizon that is not a multiple of 4 is sampled at
+the next multiple of 4 and cut, since the autoencoder groups frames in fours.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tacodata.backends import Anchor, Segment
+from tacodata.errors import TacoError
+
+
+class VTDiTGenerator:
+    """Joint video–tactile flow model; one batched sampling pass per anchor, one noise draw per seed."""
+
+    name = "vtdit"
+
+    def __init__(self, arg: str | None, device: str | None = None, steps: int | None = None):
+        import torch
+
+        from tacodata.models.vtdit import load_checkpoint
+
+        if not arg:
+            raise TacoError("vtdit: a checkpoint is needed, e.g. 'vtdit:ckpt/vtdit' (train one with "
+                            "`tacodata vtdit train`)")
+        self.path = Path(arg)
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.model, self.meta = load_checkpoint(self.path, self.device)
+        self.steps = steps
+
+    def sample(self, anchor: Anchor, seeds: list[int], horizon: int) -> list[Segment]:
+        import torch
+
+        from tacodata.models.vtdit_train import resize_frames
+
+        image = np.asarray(anchor.image)
+        f0 = np.asarray(anchor.tactile, dtype=np.float32)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise TacoError(f"vtdit: the anchor image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+        if f0.shape != (12,) or not np.isfinite(f0).all():
+            raise TacoError(f"vtdit: the anchor tactile reading must be 12 finite values, got shape {f0.shape}")
+        if int(horizon) < 1:
+            raise TacoError(f"vtdit: horizon must be at least 1, got {horizon}")
+        if not seeds:
+            return []
+        horizon = int(horizon)
+        num = 1 + 4 * -(-horizon // 4)
+        size = self.model.cfg.image_size
+        small = resize_frames(image[None], size)[0]
+        img = torch.as_tensor(small, device=self.device).permute(2, 0, 1).float() / 255.0
+        tac0 = torch.as_tensor(f0, device=self.device)
+        frames, tactile = self.model.sample(img, tac0, anchor.task, [int(s) for s in seeds], num, self.steps)
+        frames = (frames[:, : horizon + 1].clamp(0, 1) * 255).round().to(torch.uint8)
+        frames = frames.permute(0, 1, 3, 4, 2).cpu().numpy()
+        tactile = tactile[:, : horizon + 1].cpu().numpy().astype(np.float32)
+        out = []
+        h, w = image.shape[:2]
+        for fr, tac in zip(frames, tactile, strict=True):
+            fr = _resize_to(fr, h, w)
+            fr[0] = image
+            tac[0] = f0
+            out.append(Segment(frames=fr, tactile=tac))
+        return out
+
+
+def _resize_to(frames: np.ndarray, h: int, w: int) -> np.ndarray:
+    import cv2
+
+    if frames.shape[1:3] == (h, w):
+        return frames.copy()
+    return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR) for f in frames])
