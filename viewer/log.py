@@ -236,7 +236,7 @@ def log_episode(rec, ds, episode: int, prefix: str, assets: VideoAssets, *, offs
     # Markers: anchors and failure onset on the progress plot, and as text events.
     curve = pred if pred is not None else progress
     events: list[tuple[int, str, str]] = []
-    onset = int(side.get("failure_onset") or -1)
+    onset = -1 if side.get("failure_onset") is None else int(side["failure_onset"])
     if 0 <= onset < length:
         entity = f"{prefix}/progress/failure_onset"
         rec.log(entity, rr.SeriesPoints(names="failure onset", colors=ONSET_COLOR, markers="cross",
@@ -288,5 +288,8 @@ def log_episode(rec, ds, episode: int, prefix: str, assets: VideoAssets, *, offs
         lines.append(f"* **keyframes**: {', '.join(map(str, side['keyframes']))}")
     if onset >= 0:
         lines.append(f"* **failure onset**: frame {onset}")
+    t_star = side.get("estimated_onset")  # written by anchor
+    if t_star is not None and t_star >= 0:
+        lines.append(f"* **estimated onset t\\***: frame {t_star}")
     rec.log(f"{prefix}/info", rr.TextDocument("\n".join(lines), media_type="text/markdown"), static=True)
     return logged

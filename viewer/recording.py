@@ -1,7 +1,7 @@
 """Build a Rerun recording of a dataset: which episodes and anchors to show, then log and save.
 
     from viewer import write_recording
-    summary = write_recording("tacodata-demo/sim", "sim.rrd", episodes=[0, 3])
+    summary = write_recording("tacodata-demo/labelled", "labelled.rrd", episodes=[0, 3])
 
 A dataset whose episodes sidecar has imagined rows with ``parent_episode`` and ``anchor_frame``
 is a candidates dataset: its imagined episodes are grouped by anchor (parent episode, anchor
@@ -193,7 +193,8 @@ def _view(ds, prefix: str, name: str, logged: dict) -> EpisodeView:
 def _expected_view(ds, prefix: str, name: str, episode: int, anchors=None) -> EpisodeView:
     """The view of an episode before logging it (the blueprint must go first into the file)."""
     side = ds.episodes_sidecar
-    onset = int(side["failure_onset"][episode].as_py() or -1)
+    onset = side["failure_onset"][episode].as_py()
+    onset = -1 if onset is None else int(onset)
     has_anchor = anchors is not None and "episode_index" in anchors.column_names and \
         episode in set(anchors["episode_index"].to_pylist())
     return EpisodeView(

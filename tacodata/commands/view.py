@@ -33,8 +33,8 @@ def view(
 
     Without --save or --web the native viewer opens (it needs a display).
 
-    Example: [bold]tacodata view tacodata-demo/sim --episode 3 --save ep3.rrd[/bold]
-    Example: [bold]tacodata view tacodata-demo/candidates --verdicts tacodata-demo/kept --web[/bold]
+    Example: [bold]tacodata view tacodata-demo/labelled --episode 3 --save ep3.rrd[/bold]
+    Example: [bold]tacodata view CANDS --verdicts KEPT --web[/bold]
     """
     import os
     import sys
@@ -58,8 +58,10 @@ def view(
         with con.status("logging to Rerun…"):
             summary = write_recording(path, out, episodes=episode, parent=parent, verdicts=verdicts)
         size = out.stat().st_size
-        con.print(f"{len(summary.episodes)} episodes, {summary.anchors} anchors, {summary.candidates} candidates, "
-                  f"{summary.frames} frames; {summary.video_files} video file(s) by reference "
+        shown = [f"{len(summary.episodes)} episodes"]
+        if summary.candidates:
+            shown.append(f"{summary.candidates} candidates of {summary.anchors} anchors")
+        con.print(f"{', '.join(shown)}, {summary.frames} frames; {summary.video_files} video asset(s) by reference "
                   f"({summary.video_bytes / 1e6:.2f} MB); recording {size / 1e6:.2f} MB")
         if save:
             con.print(f"saved [bold]{out}[/bold]  (open with: rerun {out})")
