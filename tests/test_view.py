@@ -419,3 +419,36 @@ def test_cli_web_serves_on_localhost_only(annotated):
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def test_two_cameras_no_stage_columns(tmp_path):
+    """A plain dataset (no progress, anchors or labels) with two cameras: both videos, no progress plot."""
+    feats = synthetic.features(32)
+    feats["observation.images.wrist"] = dict(feats[synthetic.CAMERA])
+    eps = []
+    for cols, task, side in synthetic.episodes(1, 1, length=12, size=32, seed=3):
+        cols["observation.images.wrist"] = cols[synthetic.CAMERA][:, ::-1].copy()
+        eps.append(td.Episode(cols, task, {**side, "failure_onset": -1}))
+    ds = td.append_episodes(None, eps, tmp_path / "two", stage="test", params={}, fps=10, features=feats)
+    out = tmp_path / "two.rrd"
+    summary = write_recording(ds.root, out)
+    found = chunks(out)
+    for e in range(2):
+        for cam in ("front", "wrist"):
+            assert rows_of(found, f"/episode_{e}/camera/{cam}", "VideoFrameReference:timestamp") == 12
+        assert not any(ent.startswith(f"/episode_{e}/progress") for ent, _, _ in found)
+    assert summary.video_files == 2  # one mp4 per camera, each logged once
+    text = rrd("print", "-vvv", str(out))
+    assert "progress, advantage, anchors" not in text and "episode 1 · rollout" in text
+
+
+def test_missing_mp4_is_a_clear_error(annotated, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(annotated.root, copy)
+    mp4 = td.open(copy).video_path("observation.images.front", 0)[0]
+    mp4.unlink()
+    with pytest.raises(TacoError, match="video file missing"):
+        write_recording(copy, tmp_path / "x.rrd")
+    assert not (tmp_path / "x.rrd").exists() and not list(tmp_path.glob(".*.partial"))
