@@ -237,7 +237,7 @@ def write_recording(path: Path | str, out: Path | str, *, episodes: list[int] | 
         root = f"/anchor_{a.parent_episode}_{a.anchor_frame}"
         real = _expected_view(p.parent, f"{root}/real", f"real ep {a.parent_episode}", a.parent_episode,
                               parent_anchors)
-        real.progress = real.progress or any(True for _ in a.candidates)
+        real.progress = True  # the anchor marker and the candidates' progress_pred go on its progress plot
         cands = [_expected_view(ds, f"{root}/candidate_{c.episode}", c.label(), c.episode) for c in a.candidates]
         anchor_views.append(AnchorView(f"anchor: ep {a.parent_episode} @ frame {a.anchor_frame} "
                                        f"({len(a.candidates)} candidates)", real, cands))
