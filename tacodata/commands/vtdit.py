@@ -73,7 +73,7 @@ def train(
             text = "  ".join(f"{k} {v:.4f}" for k, v in info.items())
             prog.update(bars[phase], completed=step, info=text)
 
-        path, rec = run(ds, out, cfg, opts, on_step=on_step)
+        path, rec, _ = run(ds, out, cfg, opts, on_step=on_step)
     first, last = rec["loss_first_last"]
     rows = [("checkpoint", str(path)), ("dataset", f"{rec['dataset']} ({rec['dataset_id']})"),
             ("episodes train / held out", f"{len(rec['train_episodes'])} / {len(rec['val_episodes'])}"),

@@ -106,8 +106,8 @@ def tactile_nrmse(model: VTDiT, episodes: list[dict], wins: list[tuple[int, int]
 
 
 def train(ds, out: Path, cfg: VTDiTConfig, opts: TrainOptions,
-          on_step: Callable[[str, int, int, dict], None] | None = None) -> tuple[Path, dict]:
-    """Train on ``ds``'s demonstrations and write a checkpoint to ``out``; returns (path, record)."""
+          on_step: Callable[[str, int, int, dict], None] | None = None) -> tuple[Path, dict, VTDiT]:
+    """Train on ``ds``'s demonstrations and write a checkpoint to ``out``: (path, record, model in eval mode)."""
     before = torch.get_num_threads()
     if opts.threads:
         torch.set_num_threads(opts.threads)
@@ -219,4 +219,4 @@ def _train(ds, out, cfg, opts, on_step):
         "loss_first_last": [first, last], "history": hist[:: max(1, len(hist) // 200)],
         "tactile_mean": t_mean.tolist(), "tactile_std": t_std.tolist(), "heldout": evaluation,
     }
-    return save_checkpoint(model, out, record), record
+    return save_checkpoint(model, out, record), record, model
