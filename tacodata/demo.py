@@ -61,6 +61,12 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
     y = lab.column("advantage")
     versions.append(("labelled", lab, f"advantage y=1 on {y.mean():.0%} of {len(y)} frames"))
 
+    with con.status("view: saving a Rerun recording"):
+        from viewer import write_recording
+
+        write_recording(lab.root, out / "tacodata-demo.rrd")
+    versions.append(("recording", lab, f"Rerun: {out / 'tacodata-demo.rrd'} (open with `rerun` or tacodata view)"))
+
     summary = {
         "episodes": src.num_episodes, "frames": src.num_frames, "demos": kinds[("demo", "success")],
         "rollouts": n_roll, "rollout_success_rate": kinds[("rollout", "success")] / max(1, n_roll),

@@ -376,13 +376,15 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
                     params: dict | None = None, fps: int | None = None,
                     features: dict | None = None, robot_type: str | None = None,
                     video_info: dict | None = None, allow_nonfinite: bool = False,
-                    sidecars: dict[str, pa.Table | dict] | None = None) -> Dataset:
+                    sidecars: dict[str, pa.Table | dict] | None = None,
+                    parents: list[Dataset] | None = None) -> Dataset:
     """A new version: ``src`` (or a new, empty dataset from ``fps``/``features``) plus
     ``episodes``, video encoded straight from the arrays into new mp4 files.
 
     ``video_info`` sets the encoder for a new dataset (lerobot's defaults otherwise); an
     existing dataset's declared codec settings are always used. Non-finite float values are
     refused unless ``allow_nonfinite`` (generated candidates, which filter then rejects).
+    ``parents`` names the versions a new dataset derives from (default: ``src``), for lineage.
     """
     from tacodata.dataset.video import DEFAULT_VIDEO_INFO, VideoWriter, probe
 
@@ -430,13 +432,12 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
     # Where the new files go: after the last existing file of each kind.
     if src is not None:
         et = src.episode_table
-        data_pos = layout.next_file(*max(zip(et["data/chunk_index"].to_pylist(), et["data/file_index"].to_pylist())),
-                                    chunks_size)
-        meta_pos = layout.next_file(*max(zip(et["meta/episodes/chunk_index"].to_pylist(),
-                                             et["meta/episodes/file_index"].to_pylist())), chunks_size)
-        video_pos = {c: layout.next_file(*max(zip(et[f"videos/{c}/chunk_index"].to_pylist(),
-                                                  et[f"videos/{c}/file_index"].to_pylist())), chunks_size)
-                     for c in cams}
+        def after_last(prefix: str) -> tuple[int, int]:
+            pairs = zip(et[f"{prefix}/chunk_index"].to_pylist(), et[f"{prefix}/file_index"].to_pylist(), strict=True)
+            return layout.next_file(*max(pairs), chunks_size)
+
+        data_pos, meta_pos = after_last("data"), after_last("meta/episodes")
+        video_pos = {c: after_last(f"videos/{c}") for c in cams}
     else:
         data_pos, meta_pos, video_pos = (0, 0), (0, 0), {c: (0, 0) for c in cams}
 
@@ -539,7 +540,7 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
         info["total_episodes"] = base_ep + len(episodes)
         info["total_frames"] = base_frame + n_new
         info["total_tasks"] = len(tasks)
-        finish(tmp, info, all_stats, stage, params or {}, [src] if src else [])
+        finish(tmp, info, all_stats, stage, params or {}, parents if parents is not None else ([src] if src else []))
     return Dataset(out)
 
 

@@ -159,7 +159,7 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
     result = td.append_episodes(None, episodes, out, stage="imagine", params=params, fps=src.fps, features=feats,
                                 robot_type=src.info.get("robot_type"), allow_nonfinite=True,
                                 video_info=src.features[camera].get("info"),
-                                sidecars={"robot.json": src.robot} if src.robot else None)
+                                sidecars={"robot.json": src.robot} if src.robot else None, parents=[src])
     shutil.rmtree(work, ignore_errors=True)
     return result
 
