@@ -279,3 +279,20 @@ def test_cli_train_needs_demonstrations(tmp_path):
     res = _cli("train", ds.root, "-o", tmp_path / "ck")
     assert res.returncode == 2 and "no demonstration episodes" in res.stderr
     assert not (tmp_path / "ck").exists()
+
+
+def test_cli_sample_writes_a_strip(trained, sim_demos, tmp_path):
+    import cv2
+
+    path, _, _ = trained
+    out = tmp_path / "strip.png"
+    res = _cli("sample", sim_demos.root, "--model", path, "--episode", 1, "--frame", 4, "--seeds", "0,1",
+               "--horizon", 8, "--cell", 32, "-o", out)
+    assert res.returncode == 0, res.stderr
+    img = cv2.imread(str(out))
+    assert img.shape == (3 * 34, 9 * 32 + 64, 3)  # real row + 2 candidates; 9 frames + the force plot
+    real = sim_demos.frames(1)[4]
+    first = cv2.cvtColor(img[35:67, :32], cv2.COLOR_BGR2RGB)  # candidate 1, frame 0 = the anchor
+    assert np.array_equal(first[:, 2:], cv2.resize(real, (32, 32), interpolation=cv2.INTER_NEAREST)[:, 2:])
+    res = _cli("sample", sim_demos.root, "--model", path, "--frame", 999, "-o", tmp_path / "x.png")
+    assert res.returncode == 2 and "--frame 999" in res.stderr and not (tmp_path / "x.png").exists()

@@ -75,3 +75,42 @@ def _resize_to(frames: np.ndarray, h: int, w: int) -> np.ndarray:
     if frames.shape[1:3] == (h, w):
         return frames.copy()
     return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR) for f in frames])
+
+
+def contact_strip(real: tuple[np.ndarray, np.ndarray], candidates: list[tuple[np.ndarray, np.ndarray]],
+                  out: Path, cell: int = 64) -> Path:
+    """A PNG: the real continuation, then one row per candidate; a last column plots fz (left, right)."""
+    import cv2
+
+    rows = [real, *candidates]
+    n = max(len(f) for f, _ in rows)
+    fz = [2, 8]  # left.fz, right.fz
+    lo = min(float(t[:, fz].min()) for _, t in rows)
+    hi = max(float(t[:, fz].max()) for _, t in rows)
+    span = max(hi - lo, 1e-6)
+    width = 2 * cell
+
+    def plot(tac: np.ndarray, color, img: np.ndarray) -> None:
+        for ch, shade in zip(fz, (1.0, 0.6), strict=True):
+            xs = np.linspace(4, width - 4, n)[: len(tac)]
+            ys = cell - 4 - (tac[:, ch] - lo) / span * (cell - 8)
+            pts = np.stack([xs, ys], axis=1).round().astype(np.int32)
+            cv2.polylines(img, [pts], False, tuple(int(c * shade) for c in color), 1, cv2.LINE_AA)
+
+    strip = []
+    for r, (frames, tac) in enumerate(rows):
+        cells = [cv2.resize(f, (cell, cell), interpolation=cv2.INTER_NEAREST) for f in frames]
+        cells += [np.full((cell, cell, 3), 255, np.uint8)] * (n - len(frames))
+        panel = np.full((cell, width, 3), 255, np.uint8)
+        plot(real[1], (170, 170, 170), panel)
+        if r:
+            plot(tac, (200, 60, 30), panel)
+        line = np.concatenate(cells + [panel], axis=1)
+        line[:, :2] = (0, 0, 0) if r == 0 else (255, 255, 255)
+        strip.append(np.pad(line, ((1, 1), (0, 0), (0, 0)), constant_values=255))
+    image = np.concatenate(strip, axis=0)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+        raise TacoError(f"{out}: could not write the PNG")
+    return out
