@@ -185,16 +185,29 @@ def test_progress_command_writes_idvm_predictions(wipe, ckpt, tmp_path):
 
 
 def test_bad_input(wipe, ckpt, tmp_path):
+    from tacodata.backends import resolve
+    from tacodata.commands.idvm import evaluate as eval_cmd
+    from tacodata.models.evaluate import evaluate
+    from tacodata.models.train import TrainOptions, train
+
     raw, ann = wipe
+    # through the CLI: one error line, exit 2, nothing written
     assert_user_error(cli("idvm", "train", raw.root, "-o", tmp_path / "x"), "progress", "annotate")
     assert not (tmp_path / "x").exists()
-    assert_user_error(cli("idvm", "train", ann.root, "-o", ckpt), "already exists")
     assert_user_error(cli("idvm", "eval", ann.root, "--model", f"idvm:{tmp_path / 'none'}"), "no IDVM checkpoint")
-    assert_user_error(cli("idvm", "eval", ann.root, "--model", "idvm"), "needs a checkpoint")
     assert_user_error(cli("idvm", "eval", ann.root, "--model", "nosuch"), "unknown backend", "idvm", "oracle")
-    assert_user_error(cli("idvm", "eval", raw.root, "--model", f"idvm:{ckpt}", "--split", "val"),
-                      "not the dataset")
-    assert_user_error(cli("idvm", "eval", raw.root, "--model", f"idvm:{ckpt}"), "annotate")
+    # the same checks in process
+    with pytest.raises(TacoError, match="already exists"):
+        train(ann, ckpt, TrainOptions(steps=1))
+    with pytest.raises(TacoError, match="--steps"):
+        train(ann, tmp_path / "y", TrainOptions(steps=0))
+    with pytest.raises(TacoError, match="needs a checkpoint"):
+        resolve("idvm")
+    with pytest.raises(TacoError, match="not the dataset"):
+        eval_cmd(raw.root, model=f"idvm:{ckpt}", split="val")
+    with pytest.raises(TacoError, match="annotate"):
+        evaluate(raw, resolve("oracle"))
+    assert not (tmp_path / "y").exists()
 
 
 def test_damaged_checkpoints_are_refused(ckpt, tmp_path):

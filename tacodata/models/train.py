@@ -205,7 +205,8 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
             optim.step()
             sched.step()
             step += 1
-            running = float(loss) if running is None else 0.9 * running + 0.1 * float(loss)
+            lv = float(loss.detach())
+            running = lv if running is None else 0.9 * running + 0.1 * lv
             end_of_epoch = step % per_epoch == 0 or step == total
             info = {"loss": running}
             if end_of_epoch:
