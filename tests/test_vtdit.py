@@ -260,24 +260,30 @@ def test_cli_train_writes_a_checkpoint(sim_demos, tmp_path):
     assert (out / "model.safetensors").is_file()
 
 
-@pytest.mark.parametrize("extra,needle", [(["--horizon", 6], "multiple of 4"),
-                                          (["--horizon", 200], "no training window"),
-                                          (["--camera", "observation.images.side"], "not in the dataset")])
-def test_cli_train_bad_input(sim_demos, tmp_path, extra, needle):
+def test_cli_train_bad_input_is_one_error_line(sim_demos, tmp_path):
     out = tmp_path / "ck"
-    res = _cli("train", sim_demos.root, "-o", out, "--steps", 1, "--ae-steps", 0, *extra)
+    res = _cli("train", sim_demos.root, "-o", out, "--steps", 1, "--ae-steps", 0, "--horizon", 6)
     assert res.returncode == 2, res.stderr
     lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "multiple of 4" in lines[0], res.stderr
     assert not out.exists()
 
 
-def test_cli_train_needs_demonstrations(tmp_path):
+@pytest.mark.parametrize("cfg,needle", [(dict(horizon=200), "no training window"),
+                                        (dict(camera="observation.images.side"), "not in the dataset")])
+def test_train_bad_input(sim_demos, tmp_path, cfg, needle):
+    out = tmp_path / "ck"
+    with pytest.raises(TacoError, match=needle):
+        train(sim_demos, out, VTDiTConfig(**{**TINY, **cfg}), TrainOptions(steps=1, ae_steps=0))
+    assert not out.exists()
+
+
+def test_train_needs_demonstrations(tmp_path):
     import tacodata.synthetic as synthetic
 
     ds = synthetic.write(tmp_path / "roll", n_demos=0, n_rollouts=2, length=12, size=32)
-    res = _cli("train", ds.root, "-o", tmp_path / "ck")
-    assert res.returncode == 2 and "no demonstration episodes" in res.stderr
+    with pytest.raises(TacoError, match="no demonstration episodes"):
+        train(ds, tmp_path / "ck", VTDiTConfig(**TINY), TrainOptions(steps=1, ae_steps=0))
     assert not (tmp_path / "ck").exists()
 
 
@@ -294,5 +300,10 @@ def test_cli_sample_writes_a_strip(trained, sim_demos, tmp_path):
     real = sim_demos.frames(1)[4]
     first = cv2.cvtColor(img[35:67, :32], cv2.COLOR_BGR2RGB)  # candidate 1, frame 0 = the anchor
     assert np.array_equal(first[:, 2:], cv2.resize(real, (32, 32), interpolation=cv2.INTER_NEAREST)[:, 2:])
-    res = _cli("sample", sim_demos.root, "--model", path, "--frame", 999, "-o", tmp_path / "x.png")
-    assert res.returncode == 2 and "--frame 999" in res.stderr and not (tmp_path / "x.png").exists()
+    from tacodata.commands.vtdit import sample
+
+    with pytest.raises(TacoError, match="--frame 999"):
+        sample(sim_demos.root, path, tmp_path / "x.png", frame=999)
+    with pytest.raises(TacoError, match="--seeds must be"):
+        sample(sim_demos.root, path, tmp_path / "x.png", seeds="1,a")
+    assert not (tmp_path / "x.png").exists()
