@@ -34,8 +34,8 @@ def synth_episodes(n: int, length: int, size: int, seed: int):
 
 
 def build_base(root: Path, episodes: int, frames: int, size: int):
-    from tacodata import synthetic
     import tacodata.dataset as td
+    from tacodata import synthetic
 
     eps = synth_episodes(episodes, frames, size, 0)
     return td.append_episodes(None, eps, root, stage="bench", fps=10, features=synthetic.features(size),
@@ -43,9 +43,10 @@ def build_base(root: Path, episodes: int, frames: int, size: int):
 
 
 def bench_add_column(work: Path, episodes: int, frames: int, size: int, repeat: int) -> dict:
-    import tacodata.dataset as td
     from lerobot.datasets.dataset_tools import add_features
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    import tacodata.dataset as td
     from tacodata._quiet import video_backend
 
     base = build_base(work / "base", episodes, frames, size)
@@ -74,8 +75,9 @@ def bench_add_column(work: Path, episodes: int, frames: int, size: int, repeat: 
 
 
 def bench_append(work: Path, episodes: int, frames: int, size: int) -> dict:
-    import tacodata.dataset as td
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    import tacodata.dataset as td
     from tacodata._quiet import quiet_video_stack, video_backend
 
     quiet_video_stack()

@@ -12,7 +12,6 @@ import ctypes.util
 import importlib.util
 import logging
 import os
-import sys
 
 _done = False
 

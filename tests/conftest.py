@@ -21,8 +21,8 @@ def make_lerobot_dataset(root: Path, n_demos: int = 2, n_rollouts: int = 3, *, l
     """
     import numpy as np
     import pyarrow.parquet as pq
-
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     from tacodata import synthetic
     from tacodata._quiet import quiet_video_stack
     from tacodata.dataset.layout import write_json
@@ -66,6 +66,7 @@ def tree_digest(root: Path) -> str:
 def load_lerobot(root: Path, **kwargs):
     """Load a dataset with lerobot's own loader, offline, decoding with what works here."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     from tacodata._quiet import video_backend
 
     return LeRobotDataset("test/out", root=root, video_backend=video_backend(), **kwargs)

@@ -23,7 +23,8 @@ def push(
     """
     from rich.console import Console
 
-    from tacodata.dataset.hub import CODEBASE_TAG, plan, push as run
+    from tacodata.dataset.hub import CODEBASE_TAG, plan
+    from tacodata.dataset.hub import push as run
 
     if "/" not in repo_id or repo_id.count("/") != 1 or not all(repo_id.split("/")):
         from tacodata.errors import TacoError

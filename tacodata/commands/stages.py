@@ -38,7 +38,8 @@ def annotate(
     import numpy as np
 
     import tacodata.dataset as td
-    from tacodata.stages.annotate import annotate as run, load_keyframes
+    from tacodata.stages.annotate import annotate as run
+    from tacodata.stages.annotate import load_keyframes
 
     ds = td.open(src)
     kf = load_keyframes(keyframes) if keyframes else None
@@ -124,7 +125,8 @@ def label(
     import numpy as np
 
     import tacodata.dataset as td
-    from tacodata.stages.label import label as run, parse_ratio
+    from tacodata.stages.label import label as run
+    from tacodata.stages.label import parse_ratio
 
     ds = td.open(src)
     corr = td.open(corrections) if corrections else None
