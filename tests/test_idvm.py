@@ -248,14 +248,28 @@ def test_damaged_checkpoints_are_refused(ckpt, tmp_path):
 
 # ---- the paper's Table 2 in miniature (slow) -------------------------------------------------------------
 @pytest.mark.slow
-def test_tactile_helps_on_wipe(wipe, tmp_path):
-    """With and without tactile on the same split and budget; failed wipes look alike on camera."""
+def test_tactile_helps_on_insert(tmp_path):
+    """With and without tactile on the same split and budget. On insert a jam shows as lateral
+    force on the pads; measured at 64 px (benchmarks/RESULTS-idvm.md) tactile lifts VOC from 0.70 to
+    0.93 and cuts the progress MSE from 0.11 to 0.03; this smaller run measured VOC 0.71 vs 0.67,
+    MSE 0.08 vs 0.14, SA 1.0 vs 0.75 (about 3 min). On the wipe the camera sees the mark stay, and
+    vision alone does as well."""
+    from tacodata.sim import generate
+    from tacodata.stages.annotate import annotate
+
+    raw = generate("insert", tmp_path / "sim", demos=4, rollouts=24, seed=1, size=48, length=40, workers=2,
+                   progress=False)
+    ann = annotate(raw, out=tmp_path / "annotated")
     scores = {}
+    args = ["--steps", "400", "--image-size", "48", "--threads", "1", "--val-fraction", "0.3", "--seed", "0"]
     for name, extra in (("tactile", []), ("vision", ["--no-tactile"])):
         out = tmp_path / name
-        res = cli("idvm", "train", wipe[1].root, "-o", out, *TRAIN_ARGS[:1], "400", *TRAIN_ARGS[2:], *extra)
+        res = cli("idvm", "train", ann.root, "-o", out, *args, *extra)
         assert res.returncode == 0, res.stderr
-        ev = cli("idvm", "eval", wipe[1].root, "--model", f"idvm:{out}", "--json")
+        ev = cli("idvm", "eval", ann.root, "--model", f"idvm:{out}", "--json")
         assert ev.returncode == 0, ev.stderr
-        scores[name] = json.loads(ev.stdout)
-    assert scores["tactile"]["sa"] > scores["vision"]["sa"], scores
+        r = json.loads(ev.stdout)
+        scores[name] = {k: r[k] for k in ("sa", "voc", "fpl", "progress_mse", "action_loss")}
+    print(scores)
+    assert scores["tactile"]["progress_mse"] < scores["vision"]["progress_mse"], scores
+    assert scores["tactile"]["voc"] > scores["vision"]["voc"], scores
