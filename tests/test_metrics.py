@@ -47,7 +47,7 @@ def test_ranks_and_spearman_by_hand():
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(finite, min_size=2, max_size=40))
+@given(st.lists(st.integers(-50, 50), min_size=2, max_size=40))  # integers: 3x + 1 keeps every tie and order
 def test_spearman_properties(xs):
     x = np.array(xs, dtype=np.float64)
     t = np.arange(len(x))
