@@ -20,7 +20,7 @@ class OracleProgress:
             raise TacoError(f"the oracle backend takes no argument (got {arg!r})")
 
     def predict(self, episode) -> tuple[None, np.ndarray]:
-        if getattr(episode, "dataset", None) is None:
+        if getattr(episode, "imagined", False):
             raise TacoError("the oracle cannot label imagined segments (they have no annotated progress); "
                             "label them with a value model, e.g. --model idvm:CKPT")
         if "progress" not in episode.dataset.features:

@@ -33,19 +33,46 @@ def candidate_seeds(seed: int, episode: int, frame: int, k1: int) -> list[int]:
     return [int(s) for s in np.random.SeedSequence([seed, episode, frame]).generate_state(k1)]
 
 
+class SegmentDataset:
+    """A generated segment as a one-episode, in-memory dataset: what a progress model reads of a
+    dataset (cameras, features, ``frames(episode, camera)``, ``column(name)``)."""
+
+    root = "<imagined segment>"
+
+    def __init__(self, frames: np.ndarray, columns: dict[str, np.ndarray], camera: str, fps: int):
+        self._frames, self._columns = frames, columns
+        self.camera_keys, self.fps = [camera], fps
+        self.features = {camera: {"dtype": "video", "shape": list(frames.shape[1:])},
+                         **{k: {"dtype": str(v.dtype), "shape": list(v.shape[1:]) or [1]} for k, v in columns.items()}}
+        self.lengths = np.array([len(frames)])
+        self.num_episodes, self.num_frames = 1, len(frames)
+
+    def frames(self, episode: int = 0, camera: str | None = None) -> np.ndarray:
+        return self._frames
+
+    def column(self, name: str) -> np.ndarray:
+        if name not in self._columns:
+            raise TacoError(f"an imagined segment has no column {name!r} (it has: {', '.join(self._columns)})")
+        return self._columns[name]
+
+    def episode_slice(self, episode: int = 0) -> slice:
+        return slice(0, self.num_frames)
+
+
 class SegmentInput:
     """A generated segment seen by a progress model (the EpisodeInput interface)."""
 
-    def __init__(self, frames: np.ndarray, tactile: np.ndarray, state: np.ndarray | None, fps: int):
-        self.frames, self.tactile, self._state, self.fps = frames, tactile, state, fps
-        self.length = len(frames)
+    imagined = True
+    episode = 0
+
+    def __init__(self, frames: np.ndarray, tactile: np.ndarray, state: np.ndarray | None, fps: int,
+                 camera: str = "observation.images.front"):
+        cols = {"observation.tactile": tactile} | ({"observation.state": state} if state is not None else {})
+        self.dataset = SegmentDataset(frames, cols, camera, fps)
+        self.frames, self.tactile, self.length = frames, tactile, len(frames)
 
     def column(self, name: str) -> np.ndarray:
-        if name == "observation.tactile":
-            return self.tactile
-        if name == "observation.state" and self._state is not None:
-            return self._state
-        raise TacoError(f"an imagined segment has no column {name!r} (a model can read frames, tactile, state)")
+        return self.dataset.column(name)
 
 
 def unit_key(config: dict, episode: int, frame: int) -> str:
@@ -95,7 +122,7 @@ def run_anchor(src, generator, labeler, anchor_row: dict, *, k1: int, horizon: i
             state = np.asarray(seg.state, dtype=np.float32).copy()
             if anchor.state is not None:
                 state[0] = anchor.state
-        actions, progress = labeler.predict(SegmentInput(frames, tactile, state, src.fps))
+        actions, progress = labeler.predict(SegmentInput(frames, tactile, state, src.fps, camera))
         if actions is None:
             actions = seg.extra.get("action.commanded")
             if actions is None:

@@ -1,0 +1,125 @@
+"""imagine with the sim generator and a (tiny, freshly trained) IDVM labeller; resume after a kill."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import tacodata.dataset as td
+
+from .conftest import load_lerobot, tree_digest
+from .test_cli import assert_user_error, run
+
+K1, H = 2, 5
+
+
+@pytest.fixture(scope="module")
+def anchored(tmp_path_factory):
+    """A small simulated wipe dataset, annotated, IDVM-labelled and anchored (2 anchors per failure)."""
+    from tacodata.backends import resolve
+    from tacodata.models.train import TrainOptions, train
+    from tacodata.sim import generate
+    from tacodata.stages.anchor import anchor
+    from tacodata.stages.annotate import annotate
+    from tacodata.stages.progress import progress
+
+    base = tmp_path_factory.mktemp("imagine")
+    src = generate("wipe_whiteboard", base / "sim", demos=1, rollouts=3, seed=3, size=32, length=30,
+                   progress=False, workers=1)
+    ann = annotate(src, out=base / "annotated", subtasks=2)
+    train(ann, base / "idvm", TrainOptions(steps=20, batch_size=16, image_size=32, val_fraction=0.0))
+    spec = f"idvm:{base / 'idvm'}"
+    prog = progress(ann, resolve(spec), out=base / "progress", spec=spec)
+    # a permissive threshold so every rollout has anchors, whatever the tiny model predicts
+    anc = anchor(prog, out=base / "anchored", window=2, eps=10.0, max_anchors=2)
+    side = anc.episodes_sidecar.to_pylist()
+    if not any(r["source"] == "rollout" and r["outcome"] == "failure" for r in side):
+        pytest.skip("seed 3 gave no failed rollout")  # pragma: no cover - guards the fixture's assumption
+    return {"anchored": anc, "model": spec, "base": base}
+
+
+def test_imagine_sim_candidates(anchored, tmp_path):
+    anc = anchored["anchored"]
+    before = tree_digest(anc.root)
+    res = run("imagine", anc.root, "--generator", "sim", "--model", anchored["model"], "--k1", K1,
+              "--horizon", H, "--seed", 7, "-o", tmp_path / "cands")
+    assert res.returncode == 0, res.stderr
+    assert tree_digest(anc.root) == before
+    cands = td.open(tmp_path / "cands")
+    anchors = anc.sidecar("anchors").to_pylist()
+    assert cands.num_episodes == K1 * len(anchors) and set(cands.lengths) == {H + 1}
+    side = cands.episodes_sidecar.to_pylist()
+    assert {r["source"] for r in side} == {"imagined"}
+    assert [(r["parent_episode"], r["anchor_frame"]) for r in side] == [
+        (a["episode_index"], a["frame_index"]) for a in anchors for _ in range(K1)]
+    from tacodata.stages.imagine import candidate_seeds
+
+    a0 = anchors[0]
+    assert [r["seed"] for r in side[:K1]] == candidate_seeds(7, a0["episode_index"], a0["frame_index"], K1)
+    assert len({r["seed"] for r in side}) == len(side)  # independent seeds
+    # frame 0 is the real anchor frame: tactile, state and (decoded) image
+    row = anc.episode_slice(a0["episode_index"]).start + a0["frame_index"]
+    np.testing.assert_array_equal(cands.column("observation.tactile")[0], anc.column("observation.tactile")[row])
+    np.testing.assert_array_equal(cands.column("observation.state")[0], anc.column("observation.state")[row])
+    real = anc.frames(a0["episode_index"])[a0["frame_index"]].astype(int)
+    assert np.abs(cands.frames(0)[0].astype(int) - real).mean() < 8
+    assert side[0]["anchor_progress"] == pytest.approx(float(anc.column("progress_pred")[row]))
+    # the IDVM labels every frame; the sim's ground-truth commands are kept beside
+    assert cands.features["action"]["shape"] == [7] and cands.features["action.commanded"]["shape"] == [7]
+    p = cands.column("progress_pred")
+    assert np.isfinite(p).all()
+    assert side[0]["gain"] == pytest.approx(float(p[H] - side[0]["anchor_progress"]), abs=1e-5)
+    # the candidates move: the commanded actions are not all zero and frames change
+    assert np.abs(cands.column("action.commanded")).sum() > 0
+    assert cands.lineage["parents"][0]["id"] == anc.lineage["id"]
+    assert len(load_lerobot(cands.root)) == cands.num_frames
+    assert not (tmp_path / ".cands.work").exists()
+
+
+def test_imagine_resumes_after_kill(anchored, tmp_path):
+    """Kill imagine after its first finished anchor; the rerun finishes with the same result."""
+    anc = anchored["anchored"]
+    args = [sys.executable, "-m", "tacodata.cli", "imagine", str(anc.root), "--generator", "sim", "--model",
+            anchored["model"], "--k1", str(K1), "--horizon", str(H), "-o"]
+    full = subprocess.run(args + [str(tmp_path / "full")], capture_output=True, text=True, timeout=600)
+    assert full.returncode == 0, full.stderr
+    work = tmp_path / ".killed.work"
+    proc = subprocess.Popen(args + [str(tmp_path / "killed")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(work.glob("*.npz")):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    units = list(work.glob("*.npz"))
+    assert units, "no unit finished before the deadline"
+    assert not (tmp_path / "killed").exists()
+    stamp = {u: u.stat().st_mtime_ns for u in units}
+    res = subprocess.run(args + [str(tmp_path / "killed")], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert all(not u.exists() or u.stat().st_mtime_ns == t for u, t in stamp.items())  # reused, not redone
+    a, b = td.open(tmp_path / "full"), td.open(tmp_path / "killed")
+    for col in ("observation.tactile", "observation.state", "action", "progress_pred", "action.commanded"):
+        np.testing.assert_array_equal(a.column(col), b.column(col))
+    assert a.episodes_sidecar.to_pylist() == b.episodes_sidecar.to_pylist()
+    np.testing.assert_array_equal(a.frames(1), b.frames(1))
+
+
+def test_imagine_bad_inputs(anchored, tmp_path):
+    anc = anchored["anchored"]
+    base = anchored["base"]
+    assert_user_error(run("imagine", base / "annotated", "--generator", "sim", "--model", anchored["model"],
+                          "-o", tmp_path / "o"), "no anchors")
+    assert_user_error(run("imagine", anc.root, "--generator", "nope", "--model", anchored["model"],
+                          "-o", tmp_path / "o"), "unknown backend 'nope'")
+    assert_user_error(run("imagine", anc.root, "--generator", "sim", "--model", "oracle", "--k1", "1",
+                          "--horizon", "2", "-o", tmp_path / "o"), "oracle cannot label")
+    assert_user_error(run("imagine", anc.root, "--generator", "sim", "--model", anchored["model"], "--k1", "0",
+                          "-o", tmp_path / "o"), "--k1")
+    assert not (tmp_path / "o").exists()
