@@ -1,25 +1,44 @@
-"""The demo job (CONTRACT §6): data from the embedded default, then every stage that exists.
+"""The demo job (CONTRACT §6): one full iteration of the TACO loop on the embedded default.
 
-Versions are written side by side under the output directory, each a complete LeRobot dataset:
-``source → annotated → progress → anchored → labelled``.
+It is ``tacodata run`` with a built-in recipe: the simulated FR3 wiping a whiteboard, the IDVM
+trained from scratch as the value model, the ``sim`` generator for the corrections, then filter
+and label; it ends with a Rerun recording of the kept corrections and a summary table.
 """
 
 from __future__ import annotations
 
 import time
-from collections import Counter
 from pathlib import Path
 
 from tacodata.dataset.write import check_target
 
 
-def _make_source(out: Path, quick: bool, seed: int):
-    """The embedded default's data: the simulated FR3 wiping a whiteboard (tacodata.sim)."""
-    from tacodata.sim import generate
+def demo_recipe(quick: bool, seed: int) -> dict:
+    from tacodata.loop import DEFAULTS, _merge
 
     if quick:
-        return generate("wipe_whiteboard", out, demos=2, rollouts=4, seed=seed, size=64, length=30, progress=False)
-    return generate("wipe_whiteboard", out, demos=8, rollouts=16, seed=seed, size=96, progress=False)
+        over = {"data": {"sim": {"task": "wipe_whiteboard", "demos": 2, "rollouts": 4, "size": 64, "length": 30,
+                                 "seed": seed}},
+                "anchor": {"window": 3, "eps": 0.01, "max_anchors": 2},
+                "imagine": {"k1": 4, "horizon": 8, "seed": seed},
+                "calibrate": {"sources": ["demo"], "quantile": 0.0, "margin": 0.5, "floor": 0.05},
+                "filter": {"k2": 2, "tau_p": 0.0},
+                "backends": {"value": {"type": "idvm", "train": {"steps": 120, "batch_size": 32, "image_size": 64,
+                                                                 "val_fraction": 0.0, "seed": seed}},
+                             "generator": {"type": "sim"}}}
+    else:
+        over = {"data": {"sim": {"task": "wipe_whiteboard", "demos": 8, "rollouts": 16, "size": 96, "seed": seed}},
+                "anchor": {"window": 3, "eps": 0.01, "max_anchors": 3},
+                "imagine": {"k1": 8, "horizon": 16, "seed": seed},
+                "calibrate": {"sources": ["demo"], "quantile": 0.001, "margin": 0.5, "floor": 0.05},
+                "filter": {"k2": 4, "tau_p": 0.0},
+                "label": {"ratio": "1:1", "seed": seed},
+                "backends": {"value": {"type": "idvm", "train": {"steps": 600, "batch_size": 32, "image_size": 64,
+                                                                 "seed": seed}},
+                             "generator": {"type": "sim"}}}
+    recipe = _merge(DEFAULTS, {"name": "demo", "subtasks": ["grasp the eraser", "wipe off the mark"], **over})
+    recipe["iterations"] = 1
+    return recipe
 
 
 def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
@@ -27,58 +46,48 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
     from rich.table import Table
 
     import tacodata.dataset as td
-    from tacodata.backends import resolve
-    from tacodata.stages.anchor import anchor
-    from tacodata.stages.annotate import annotate
-    from tacodata.stages.label import label
-    from tacodata.stages.progress import progress
+    from tacodata.commands._ui import bar
+    from tacodata.loop import Loop
 
     con = Console(stderr=True)
     out = Path(out)
     check_target(out)
     t0 = time.perf_counter()
-    versions: list[tuple[str, td.Dataset, str]] = []
-    with con.status("embedded default: simulating the FR3 (MuJoCo)"):
-        src = _make_source(out / "source", quick, seed)
+    loop = Loop(demo_recipe(quick, seed), out, log=lambda m: con.print(f"  {m}", highlight=False),
+                progress=bar("imagine"))
+    summary = loop.run()[0]
+    d = out / "iter-1"
+    src = td.open(d / "source")
     side = src.episodes_sidecar.to_pylist()
-    kinds = Counter((r["source"], r["outcome"]) for r in side)
-    n_roll = sum(v for (s, _), v in kinds.items() if s == "rollout")
-    versions.append(("source", src, f"{kinds[('demo', 'success')]} demos, {n_roll} rollouts "
-                                    f"({kinds[('rollout', 'success')]} succeed)"))
-    with con.status("annotate: progress targets from the simulator's keyframes"):
-        ann = annotate(src, out=out / "annotated")
-    versions.append(("annotated", ann, "progress target from keyframes"))
-    with con.status("progress: oracle value model"):
-        prog = progress(ann, resolve("oracle"), out=out / "progress", spec="oracle")
-    versions.append(("progress", prog, "progress_pred (oracle backend)"))
-    with con.status("anchor: failure-adjacent states"):
-        anc = anchor(prog, out=out / "anchored", window=3, eps=0.01, max_anchors=10)
-    n_anchors = anc.sidecar("anchors").num_rows
-    failed = kinds[("rollout", "failure")]
-    versions.append(("anchored", anc, f"{n_anchors} anchors in {failed} failed rollouts"))
-    with con.status("label: advantage labels"):
-        lab = label(anc, out=out / "labelled")
-    y = lab.column("advantage")
-    versions.append(("labelled", lab, f"advantage y=1 on {y.mean():.0%} of {len(y)} frames"))
-
+    rollouts = [r for r in side if r["source"] == "rollout"]
+    demos = sum(1 for r in side if r["source"] == "demo")
+    success = sum(1 for r in rollouts if r["outcome"] == "success") / max(1, len(rollouts))
+    kept_path = d / "kept"
+    rrd = out / "tacodata-demo.rrd"
     with con.status("view: saving a Rerun recording"):
         from viewer import write_recording
 
-        write_recording(lab.root, out / "tacodata-demo.rrd")
-    versions.append(("recording", lab, f"Rerun: {out / 'tacodata-demo.rrd'} (open with `rerun` or tacodata view)"))
+        target = kept_path if kept_path.exists() else d / "labelled"
+        write_recording(target, rrd)
 
-    summary = {
-        "episodes": src.num_episodes, "frames": src.num_frames, "demos": kinds[("demo", "success")],
-        "rollouts": n_roll, "rollout_success_rate": kinds[("rollout", "success")] / max(1, n_roll),
-        "anchors": n_anchors, "label_positive_share": float(y.mean()),
-        "seconds": round(time.perf_counter() - t0, 1),
-    }
-    table = Table(title=f"tacodata demo → {out}", title_justify="left")
-    for col in ("version", "lineage id", "what"):
-        table.add_column(col)
-    for name, ds, what in versions:
-        table.add_row(name, ds.lineage["id"], what)
+    table = Table(title=f"tacodata demo → {out}", title_justify="left", show_header=False)
+    table.add_column(style="bold")
+    table.add_column()
+    rows = [
+        ("episodes", f"{src.num_episodes} simulated ({demos} demos, {len(rollouts)} rollouts), {src.num_frames} frames"),
+        ("rollout success", f"{success:.0%} ({summary['failed_rollouts']} failed)"),
+        ("anchors", f"{summary['anchors']} failure-adjacent states (value model: IDVM)"),
+        ("candidates", f"{summary['candidates']} imagined by the sim generator"),
+        ("kept", f"{summary['kept']} after FR3 kinematic + tactile filtering and gain ranking"),
+        ("training set", f"{summary['train_episodes']} episodes, {summary['train_frames']} frames, "
+                         f"y=1 on {summary['label_positive_share']:.0%}"),
+        ("recording", f"{rrd}  (rerun {rrd})"),
+        ("versions", f"{d}/{{source,annotated,progress,anchored,candidates,kept,labelled}}"),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
     Console().print(table)
-    con.print(f"rollout success rate {summary['rollout_success_rate']:.0%}; done in {summary['seconds']} s. "
-              f"Next: tacodata info {out / 'labelled'}  ·  tacodata log {out / 'labelled'}")
-    return summary
+    seconds = round(time.perf_counter() - t0, 1)
+    con.print(f"done in {seconds} s. Next: tacodata info {d / 'labelled'}  ·  tacodata log {d / 'labelled'}  ·  "
+              f"tacodata view {kept_path if kept_path.exists() else d / 'labelled'}")
+    return {**summary, "rollout_success_rate": success, "seconds": seconds, "recording": str(rrd)}
