@@ -201,6 +201,8 @@ def test_bad_input(wipe, ckpt, tmp_path):
         train(ann, ckpt, TrainOptions(steps=1))
     with pytest.raises(TacoError, match="--steps"):
         train(ann, tmp_path / "y", TrainOptions(steps=0))
+    with pytest.raises(TacoError, match="transformers|no DINOv2 weights"):  # before any frame is decoded
+        train(ann, tmp_path / "y", TrainOptions(steps=1, backbone=f"dinov2:{tmp_path}", image_size=224))
     with pytest.raises(TacoError, match="needs a checkpoint"):
         resolve("idvm")
     with pytest.raises(TacoError, match="not the dataset"):

@@ -110,20 +110,26 @@ class SmallCNN(nn.Module):
         return self.net(x)
 
 
+def check_dinov2(path: str) -> Path:
+    """The local DINOv2 directory, or a clear error when transformers or the weights are missing."""
+    p = Path(path).expanduser()
+    try:
+        import transformers  # noqa: F401
+    except ImportError:
+        raise TacoError("idvm: the dinov2 backbone needs the 'transformers' package, which is not installed "
+                        "(use the default --backbone cnn)") from None
+    if not (p / "config.json").is_file():
+        raise TacoError(f"idvm: {p}: no DINOv2 weights there (expected a local transformers model directory "
+                        "with config.json and the weights; nothing is downloaded)")
+    return p
+
+
 class Dinov2Backbone(nn.Module):
     """Frozen DINOv2-with-registers patch features (B, 768, S/14, S/14), from a local directory."""
 
     def __init__(self, path: str):
         super().__init__()
-        p = Path(path).expanduser()
-        try:
-            import transformers  # noqa: F401
-        except ImportError:
-            raise TacoError("idvm: the dinov2 backbone needs the 'transformers' package, which is not installed "
-                            "(use the default --backbone cnn)") from None
-        if not (p / "config.json").is_file():
-            raise TacoError(f"idvm: {p}: no DINOv2 weights there (expected a local transformers model directory "
-                            "with config.json and the weights; nothing is downloaded)")
+        p = check_dinov2(path)
         from transformers import AutoModel
 
         try:

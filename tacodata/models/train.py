@@ -106,7 +106,15 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
     """Train, save the checkpoint directory ``out`` (must not exist), return (path, training record)."""
     import torch
 
-    from tacodata.models.idvm import IDVM, IMAGENET_MEAN, IMAGENET_STD, IDVMConfig, loss_fn, save_checkpoint
+    from tacodata.models.idvm import (
+        IDVM,
+        IMAGENET_MEAN,
+        IMAGENET_STD,
+        IDVMConfig,
+        check_dinov2,
+        loss_fn,
+        save_checkpoint,
+    )
 
     out = Path(out)
     if out.exists():
@@ -131,6 +139,8 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
     train_eps, val_eps = split_episodes(outcomes, opts.val_fraction, opts.seed)
     cfg = IDVMConfig(backbone=opts.backbone, image_size=opts.image_size, use_tactile=opts.use_tactile, camera=camera)
     cfg.check("idvm train")
+    if opts.backbone.startswith("dinov2:"):
+        check_dinov2(opts.backbone.partition(":")[2])  # before minutes of frame decoding
 
     if opts.threads is not None:
         if opts.threads < 1:
