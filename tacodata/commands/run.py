@@ -37,12 +37,12 @@ def run(
     loop = Loop(r, out, runner=runner, log=lambda m: con.print(f"  {m}", highlight=False), progress=bar("anchors"))
     summaries = loop.run(iterations)
     table = Table(title=f"tacodata run {r['name']} → {out}", title_justify="left")
-    cols = ["iteration", "episodes", "failed_rollouts", "anchors", "candidates", "kept", "train_episodes",
-            "label_positive_share"]
-    for c in cols:
-        table.add_column(c.replace("_", " "))
+    cols = {"iteration": "iter", "episodes": "episodes", "failed_rollouts": "failed", "anchors": "anchors",
+            "candidates": "candidates", "kept": "kept", "train_episodes": "train eps", "label_positive_share": "y=1"}
+    for head in cols.values():
+        table.add_column(head, justify="right")
     for s in summaries:
-        table.add_row(*(str(s.get(c, "")) for c in cols))
+        table.add_row(*(f"{s[c]:.0%}" if c == "label_positive_share" else str(s.get(c, "")) for c in cols))
     Console().print(table)
 
 

@@ -1,0 +1,111 @@
+"""tacodata run: two iterations of the loop on a tiny simulated recipe; resuming; recipe errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import tacodata.dataset as td
+
+from .conftest import load_lerobot
+from .test_cli import assert_user_error, run
+
+RECIPE = """
+name: tiny
+subtasks: [grasp the eraser, wipe off the mark]
+iterations: 2
+data:
+  sim: {task: wipe_whiteboard, demos: 2, rollouts: 3, size: 32, length: 30, seed: 3}
+anchor: {window: 2, eps: 0.05, max_anchors: 2}
+imagine: {k1: 3, horizon: 5}
+calibrate: {margin: 0.5}
+filter: {k2: 2, tau_p: -10}
+label: {ratio: "1:1"}
+backends:
+  value: {type: idvm, train: {steps: 20, batch_size: 16, image_size: 32, val_fraction: 0.0}}
+  generator: {type: sim}
+"""
+
+
+@pytest.fixture(scope="module")
+def two_iterations(tmp_path_factory):
+    base = tmp_path_factory.mktemp("run")
+    (base / "tiny.yaml").write_text(RECIPE)
+    res = run("run", base / "tiny.yaml", "-o", base / "out")
+    assert res.returncode == 0, res.stderr
+    return base, res
+
+
+def test_two_iterations_write_every_version(two_iterations):
+    base, res = two_iterations
+    out = base / "out"
+    for k in (1, 2):
+        for name in ("source", "annotated", "progress", "anchored", "labelled"):
+            assert (out / f"iter-{k}" / name / "meta" / "tacodata" / "lineage.json").is_file()
+        assert (out / f"iter-{k}" / "idvm").is_dir()
+    summary = json.loads((out / "summary.json").read_text())
+    assert [s["iteration"] for s in summary] == [1, 2]
+    it1 = td.open(out / "iter-1/labelled")
+    it2 = td.open(out / "iter-2/labelled")
+    train = td.open(out / "iter-2/train")
+    # D_train aggregates: iteration 1's labelled set, then iteration 2's
+    assert train.num_episodes == it1.num_episodes + it2.num_episodes == summary[1]["train_episodes"]
+    np.testing.assert_array_equal(train.column("advantage"),
+                                  np.concatenate([it1.column("advantage"), it2.column("advantage")]))
+    sources = train.episodes_sidecar["source"].to_pylist()
+    assert sources.count("demo") == 2  # demonstrations only once
+    assert td.open(out / "iter-2/source").episodes_sidecar["source"].to_pylist() == ["rollout"] * 3
+    if summary[0]["kept"]:
+        assert "imagined" in sources
+        kept = td.open(out / "iter-1/kept")
+        assert kept.sidecar("verdicts").num_rows == summary[0]["candidates"]
+    # the value model of iteration 2 is refitted on the real data of both iterations
+    assert (out / "iter-2/real").is_dir() and td.open(out / "iter-2/real").num_episodes == 5 + 3
+    lr = load_lerobot(train.root, delta_timestamps={"observation.tactile": [-i / 10 for i in range(7, -1, -1)],
+                                                    "action": [i / 10 for i in range(30)]})
+    item = lr[len(lr) - 1]
+    assert item["observation.tactile"].shape == (8, 12) and item["action"].shape == (30, 7)
+    assert "advantage" in item
+
+
+def test_rerun_resumes_without_redoing(two_iterations):
+    base, _ = two_iterations
+    before = {p: td.open(p).lineage["id"] for p in sorted((base / "out").glob("iter-*/*"))
+              if (p / "meta" / "info.json").is_file()}
+    res = run("run", base / "tiny.yaml", "-o", base / "out")
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.count("reusing") >= 2 * 8
+    after = {p: td.open(p).lineage["id"] for p in before}
+    assert after == before
+
+
+def test_recipe_errors(tmp_path):
+    bad = tmp_path / "r.yaml"
+    bad.write_text("name: x\nsubtasks: [a]\ndata: {path: ../elsewhere}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "leaves the recipe's directory")
+    bad.write_text("name: x\nsubtasks: [a]\ndata: {sim: {task: fly}}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "data")
+    bad.write_text("name: x\nsubtasks: [a]\ndata: {path: /abs}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "relative")
+    bad.write_text("name: [\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "not valid YAML")
+    assert_user_error(run("run", tmp_path / "none.yaml", "-o", tmp_path / "o"), "file not found")
+    assert not (tmp_path / "o").exists()
+
+
+def test_shipped_recipes_validate():
+    from pathlib import Path
+
+    from tacodata.loop import load_recipe
+
+    paths = sorted((Path(__file__).parents[1] / "recipes").glob("*.yaml"))
+    names = {p.stem for p in paths}
+    assert {"wipe_whiteboard_sim", "insert_sim", "insert_flower", "wipe_whiteboard", "twist_bottle_cap",
+            "play_xylophone", "toast_bread", "move_hanoi_rings"} <= names
+    for p in paths:
+        r = load_recipe(p)
+        assert r["subtasks"] and r["imagine"]["k1"] >= 1
+    paper = load_recipe(Path(__file__).parents[1] / "recipes/play_xylophone.yaml")
+    assert len(paper["subtasks"]) == 4 and paper["imagine"] == {"k1": 32, "horizon": 48, "seed": 0}
