@@ -17,6 +17,26 @@ import time
 from pathlib import Path
 
 
+def detection_latency(ds, model, episodes) -> float | None:
+    """Mean frames from the annotated onset to the first p̂ < 0, over failed episodes (not a paper
+    metric: how soon the sign of p̂ reports the failure; an episode that never turns negative
+    counts its remaining length)."""
+    import numpy as np
+
+    from tacodata.backends import EpisodeInput
+
+    side = ds.episodes_sidecar.to_pylist()
+    lat = []
+    for e in episodes:
+        onset = side[e]["failure_onset"]
+        if side[e]["outcome"] != "failure" or onset < 0:
+            continue
+        _, p = model.predict(EpisodeInput(ds, e))
+        neg = np.flatnonzero(p[onset:] < 0)
+        lat.append(int(neg[0]) if len(neg) else len(p) - onset)
+    return float(np.mean(lat)) if lat else None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/idvm"))
@@ -62,14 +82,17 @@ def main() -> None:
         t0 = time.perf_counter()
         _, rec = train(ds, ck, opts)
         wall = time.perf_counter() - t0
-        res = evaluate(ds, resolve(f"idvm:{ck}"), rec["val_episodes"])
+        backend = resolve(f"idvm:{ck}")
+        res = evaluate(ds, backend, rec["val_episodes"])
         res.pop("per_episode")
+        res["latency"] = detection_latency(ds, backend, rec["val_episodes"])
         results["runs"][name] = {**res, "train_seconds": round(rec["seconds"], 1), "wall_seconds": round(wall, 1),
                                  "steps": rec["steps"], "epochs": rec["epochs"], "val_episodes": rec["val_episodes"]}
         print(name, json.dumps(results["runs"][name]), flush=True)
     val = results["runs"]["tactile"]["val_episodes"]
     o = evaluate(ds, resolve("oracle"), val)
     o.pop("per_episode")
+    o["latency"] = detection_latency(ds, resolve("oracle"), val)
     results["runs"]["oracle"] = o
     (args.out / f"results-{args.steps}.json").write_text(json.dumps(results, indent=2))
 
@@ -78,12 +101,12 @@ def main() -> None:
 
     print(f"\n{ds.num_episodes} episodes ({ds.num_frames} frames, {args.size} px); held-out: {len(val)} episodes "
           f"({o['successes']} success, {o['failures']} failure)\n")
-    print("| model | train time | Action Loss | progress MSE | SA | VOC | FPL | mean abs(t* − onset) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| model | train time | Action Loss | progress MSE | SA | VOC | FPL | mean abs(t* − onset) | latency |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, r in results["runs"].items():
         t = f"{r['train_seconds']:.0f} s, {r['steps']} steps" if "train_seconds" in r else "–"
         print(f"| {name} | {t} | {f(r['action_loss'])} | {f(r['progress_mse'])} | {f(r['sa'])} | {f(r['voc'])} "
-              f"| {f(r['fpl'])} | {f(r.get('onset_error_mean'))} |")
+              f"| {f(r['fpl'])} | {f(r.get('onset_error_mean'))} | {f(r['latency'])} |")
 
 
 if __name__ == "__main__":
