@@ -18,6 +18,7 @@ from tacodata.errors import TacoError
 
 class SimGenerator:
     name = "sim"
+    resources = {"num_cpus": 1, "num_gpus": 0}  # one MuJoCo scene (physics and software rendering) per worker
 
     def __init__(self, arg: str | None = None, *, offset_std: float = 0.006, noise_std: float = 0.0015):
         self.task = arg

@@ -11,13 +11,14 @@ T = TypeVar("T")
 def bar(description: str):
     """A wrapper that shows a rich progress bar (on stderr) while iterating."""
 
-    def wrap(items: Iterable[T]) -> Iterator[T]:
+    def wrap(items: Iterable[T], total: int | None = None) -> Iterator[T]:
         from rich.console import Console
         from rich.progress import track
 
-        items = list(items)
-        yield from track(items, description=description, console=Console(stderr=True), transient=True,
-                         total=len(items))
+        if total is None:
+            items = list(items)
+            total = len(items)
+        yield from track(items, description=description, console=Console(stderr=True), transient=True, total=total)
 
     return wrap
 

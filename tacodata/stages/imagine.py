@@ -145,11 +145,48 @@ def run_anchor(src, generator, labeler, anchor_row: dict, *, k1: int, horizon: i
     return arrays
 
 
+class _Worker:
+    """Runs anchors and writes their unit files (in this process or in a Ray actor)."""
+
+    def __init__(self, src, generator, labeler, *, k1: int, horizon: int, seed: int, camera: str, work: str,
+                 config: dict):
+        self.src, self.generator, self.labeler = src, generator, labeler
+        self.k1, self.horizon, self.seed, self.camera = k1, horizon, seed, camera
+        self.work, self.config = Path(work), config
+
+    def __call__(self, row: dict) -> dict:
+        path = self.work / f"{unit_key(self.config, row['episode_index'], row['frame_index'])}.npz"
+        if not path.is_file():
+            _save_unit(path, run_anchor(self.src, self.generator, self.labeler, row, k1=self.k1, horizon=self.horizon,
+                                        seed=self.seed, camera=self.camera))
+        return {**row, "path": str(path)}
+
+
+class _RemoteFactory:
+    """Builds a worker from specs inside a Ray actor (backends are set up once per actor)."""
+
+    def __init__(self, root: str, generator_spec: str, model_spec: str, **kwargs):
+        self.root, self.generator_spec, self.model_spec, self.kwargs = root, generator_spec, model_spec, kwargs
+
+    def __call__(self) -> _Worker:
+        import tacodata.dataset as td
+        from tacodata.backends import Generator, ProgressModel, resolve
+
+        return _Worker(td.open(self.root), resolve(self.generator_spec, Generator),
+                       resolve(self.model_spec, ProgressModel), **self.kwargs)
+
+
 def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 48, seed: int = 0,
-            generator_spec: str = "", model_spec: str = "", progress=None, on_unit=None):
-    """Candidates for every anchor of ``src`` (a dataset written by anchor, with progress_pred)."""
+            generator_spec: str = "", model_spec: str = "", progress=None, on_unit=None, runner=None):
+    """Candidates for every anchor of ``src`` (a dataset written by anchor, with progress_pred).
+
+    ``runner`` (``tacodata.runners``) decides where the anchors run; the default runs them here.
+    A Ray runner builds the generator and the model from ``generator_spec``/``model_spec`` in
+    each actor.
+    """
     import tacodata.dataset as td
     from tacodata.dataset.write import check_target
+    from tacodata.runners import LocalRunner
 
     out = check_target(Path(out))
     if k1 < 1 or horizon < 1:
@@ -161,7 +198,8 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
     if not src.camera_keys:
         raise TacoError(f"{src.root}: the dataset has no camera to condition the generator on")
     camera = src.camera_keys[0]
-    rows = anchors.to_pylist()
+    rows = [{"episode_index": int(r["episode_index"]), "frame_index": int(r["frame_index"])}
+            for r in anchors.to_pylist()]
     if not rows:
         raise TacoError(f"{src.root}: the anchors table is empty (no failed rollout has a stall)")
     config = {"source": (src.lineage or {}).get("id") or str(Path(src.root).resolve()),
@@ -170,16 +208,22 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
     work = out.parent / f".{out.name}.work"
     work.mkdir(parents=True, exist_ok=True)
     (work / "config.json").write_text(json.dumps(config, indent=2))
-    units = []
-    iterator = rows if progress is None else progress(rows)
-    for r in iterator:
-        path = work / f"{unit_key(config, r['episode_index'], r['frame_index'])}.npz"
-        if not path.is_file():
-            _save_unit(path, run_anchor(src, generator, labeler, r, k1=k1, horizon=horizon, seed=seed,
-                                        camera=camera))
-        units.append(path)
+    runner = runner or LocalRunner()
+    opts = {"k1": k1, "horizon": horizon, "seed": seed, "camera": camera, "work": str(work), "config": config}
+    if isinstance(runner, LocalRunner):
+        def factory():
+            return _Worker(src, generator, labeler, **opts)
+    else:
+        if not generator_spec or not model_spec:
+            raise TacoError("a distributed runner needs the generator and model specs")
+        factory = _RemoteFactory(str(Path(src.root).resolve()), generator_spec, model_spec, **opts)
+    results = runner.map(factory, rows, resources=getattr(generator, "resources", None))
+    done = {}
+    for rec in (results if progress is None else progress(results, total=len(rows))):
+        done[(rec["episode_index"], rec["frame_index"])] = Path(rec["path"])
         if on_unit is not None:
-            on_unit(r, path)
+            on_unit(rec, Path(rec["path"]))
+    units = [done[(r["episode_index"], r["frame_index"])] for r in rows]
 
     episodes, feats = _episodes(src, units, camera)
     params = {**config, "anchors": len(rows), "candidates": len(episodes)}
