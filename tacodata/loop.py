@@ -223,7 +223,7 @@ class Loop:
             try:
                 cands = self._step("imagine", d / "candidates", lambda p: imagine(
                     anc, gen, model, out=p, k1=im["k1"], horizon=im["horizon"], seed=im["seed"] + k - 1,
-                    generator_spec=gspec, model_spec=spec, progress=self.progress))
+                    generator_spec=gspec, model_spec=spec, progress=self.progress, runner=self._runner))
             finally:
                 if hasattr(gen, "close"):
                     gen.close()
@@ -244,7 +244,7 @@ class Loop:
             ws = Workspace.parse(",".join(map(str, f["workspace"]))) if f["workspace"] else None
             try:
                 kept = self._step("filter", d / "kept", lambda p: filter_candidates(
-                    cands, out=p, bounds=bounds, k2=f["k2"], tau_p=f["tau_p"], workspace=ws)[0])
+                    cands, out=p, bounds=bounds, k2=f["k2"], tau_p=f["tau_p"], workspace=ws, runner=self._runner)[0])
             except TacoError as exc:
                 if "none of" not in str(exc):
                     raise
@@ -268,8 +268,15 @@ class Loop:
         return ann, train, summary
 
     def run(self, iterations: int | None = None) -> list[dict]:
-        if self.runner != "local":
-            raise TacoError(f"runner {self.runner!r} is not available in this build; use --runner local")
+        from tacodata.runners import get_runner
+
+        self._runner = get_runner(self.runner)
+        try:
+            return self._run(iterations)
+        finally:
+            self._runner.close()
+
+    def _run(self, iterations: int | None) -> list[dict]:
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "recipe.json").write_text(json.dumps({k: v for k, v in self.r.items() if not k.startswith("_")},
                                                          indent=2))

@@ -109,3 +109,24 @@ def test_shipped_recipes_validate():
         assert r["subtasks"] and r["imagine"]["k1"] >= 1
     paper = load_recipe(Path(__file__).parents[1] / "recipes/play_xylophone.yaml")
     assert len(paper["subtasks"]) == 4 and paper["imagine"] == {"k1": 32, "horizon": 48, "seed": 0}
+
+
+def test_ray_runner_gives_identical_outputs(two_iterations):
+    """The same recipe with imagine and filter work on a local Ray instance (started by the run)."""
+    base, _ = two_iterations
+    res = run("run", base / "tiny.yaml", "-o", base / "ray", "--runner", "ray")
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr
+    for k in (1, 2):
+        for name in ("candidates", "kept", "labelled"):
+            a, b = base / "out" / f"iter-{k}" / name, base / "ray" / f"iter-{k}" / name
+            if not a.exists():
+                assert not b.exists()
+                continue
+            da, db = td.open(a), td.open(b)
+            for col in ("observation.tactile", "observation.state", "action"):
+                np.testing.assert_array_equal(da.column(col), db.column(col))
+            assert da.episodes_sidecar.to_pylist() == db.episodes_sidecar.to_pylist()
+    np.testing.assert_array_equal(td.open(base / "out/iter-2/train").column("advantage"),
+                                  td.open(base / "ray/iter-2/train").column("advantage"))
+    assert_user_error(run("run", base / "tiny.yaml", "-o", base / "x", "--runner", "spark"), "unknown runner")

@@ -15,7 +15,8 @@ def run(
     out: Annotated[Path, typer.Option("-o", "--out", help="Directory for every version of every iteration.",
                                       show_default=False)],
     iterations: Annotated[int | None, typer.Option(help="Iterations (default: the recipe's).")] = None,
-    runner: Annotated[str | None, typer.Option(help="local (default: the recipe's).")] = None,
+    runner: Annotated[str | None, typer.Option(help="local, ray (a local Ray instance) or ray:ADDRESS "
+                                                    "(default: the recipe's).")] = None,
 ) -> None:
     """Run the recipe's loop: annotate → progress → anchor → imagine → filter → label, per iteration.
 

@@ -30,6 +30,9 @@ class RayRunner:
     name = "ray"
 
     def __init__(self, address: str | None = None, *, num_cpus: int | None = None):
+        # Workers share this environment (same machine or the same image on a cluster): no uv
+        # runtime-env packaging of the working directory.
+        os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
         try:
             import ray
         except ImportError:
@@ -37,7 +40,6 @@ class RayRunner:
         self.ray = ray
         self._started = False
         if not ray.is_initialized():
-            os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")  # the workers share this environment
             kwargs = {"address": address} if address else {"num_cpus": num_cpus or os.cpu_count() or 1}
             try:
                 ray.init(include_dashboard=False, log_to_driver=False, logging_level="ERROR",
@@ -50,7 +52,11 @@ class RayRunner:
             resources: dict | None = None) -> Iterator[dict]:
         import json
 
+        import logging
+
         ray = self.ray
+        for name in ("ray", "ray.data"):
+            logging.getLogger(name).setLevel(logging.WARNING)
         items = [json.dumps(it) for it in items]
         if not items:
             return

@@ -292,8 +292,33 @@ def anchor_context(cands, parent=None) -> tuple[np.ndarray, np.ndarray]:
     return q0, p0
 
 
+class _KinematicWorker:
+    def __init__(self, cands, q0: np.ndarray, checker: KinematicCheck, action_space: str):
+        self.cands, self.q0, self.checker, self.action_space = cands, np.asarray(q0), checker, action_space
+        self.actions = cands.column("action")
+
+    def __call__(self, item: dict) -> dict:
+        batch = item["episodes"]
+        acts = np.stack([self.actions[self.cands.episode_slice(e)] for e in batch])
+        found, _ = self.checker.check_batch(self.q0[batch], acts, self.action_space)
+        return {"episodes": batch, "reasons": found}
+
+
+class _KinematicFactory:
+    """Builds a kinematic worker inside a Ray actor (Pinocchio model set up once per actor)."""
+
+    def __init__(self, root: str, q0: list, fps: float, workspace: tuple, action_space: str):
+        self.root, self.q0, self.fps, self.workspace, self.action_space = root, q0, fps, workspace, action_space
+
+    def __call__(self) -> _KinematicWorker:
+        import tacodata.dataset as td
+
+        chk = KinematicCheck(fps=self.fps, workspace=Workspace(tuple(self.workspace[0]), tuple(self.workspace[1])))
+        return _KinematicWorker(td.open(self.root), np.asarray(self.q0), chk, self.action_space)
+
+
 def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: float = 0.0,
-                      workspace: Workspace | None = None, parent=None, progress=None):
+                      workspace: Workspace | None = None, parent=None, progress=None, runner=None):
     """Verdicts for every candidate; a new version with the retained ones (CONTRACT §4)."""
     import tacodata.dataset as td
     from tacodata.dataset.sidecar import rows_to_table
@@ -321,14 +346,22 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
         gain[e] = float(pp[-1]) - float(p0[e]) if np.isfinite(pp[-1]) else np.nan
         reasons[e] = (nonfinite_reason({"observation.tactile": tac, "action": act, "progress_pred": pp})
                       or tactile_reason(tac, bounds) or "")
-    # Kinematics in batches of equal-length candidates (all of them, for one imagine run).
+    # Kinematics in batches of equal-length candidates (all of them, for one imagine run), on the runner.
     pending = [e for e in range(n) if not reasons[e]]
     batches = [[e for e in pending if cands.lengths[e] == length] for length in np.unique(cands.lengths[pending])]
     batches = [b[i:i + 256] for b in batches for i in range(0, len(b), 256)]
-    for batch in (batches if progress is None else progress(batches)):
-        acts = np.stack([actions[cands.episode_slice(e)] for e in batch])
-        found, _ = checker.check_batch(q0[batch], acts, action_space)
-        for e, r in zip(batch, found, strict=True):
+    from tacodata.runners import LocalRunner
+
+    runner = runner or LocalRunner()
+    if isinstance(runner, LocalRunner):
+        def factory():
+            return _KinematicWorker(cands, q0, checker, action_space)
+    else:
+        factory = _KinematicFactory(str(Path(cands.root).resolve()), q0.tolist(), checker.fps,
+                                    (checker.workspace.lo, checker.workspace.hi), action_space)
+    results = runner.map(factory, [{"episodes": [int(e) for e in b]} for b in batches])
+    for rec in (results if progress is None else progress(results, total=len(batches))):
+        for e, r in zip(rec["episodes"], rec["reasons"], strict=True):
             reasons[e] = r or ""
     valid = np.array([r == "" for r in reasons])
     groups = np.array([f"{r.get('parent_episode')}:{r.get('anchor_frame')}" for r in side])
