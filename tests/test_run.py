@@ -130,3 +130,23 @@ def test_ray_runner_gives_identical_outputs(two_iterations):
     np.testing.assert_array_equal(td.open(base / "out/iter-2/train").column("advantage"),
                                   td.open(base / "ray/iter-2/train").column("advantage"))
     assert_user_error(run("run", base / "tiny.yaml", "-o", base / "x", "--runner", "spark"), "unknown runner")
+
+
+def test_lerobot_train_runs_on_the_training_set(two_iterations, tmp_path):
+    """lerobot's own trainer (ACT, CPU, offline) takes a few steps on the aggregated set."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    base, _ = two_iterations
+    exe = Path(sys.executable).parent / "lerobot-train"
+    cmd = [str(exe), "--dataset.repo_id=local/train", f"--dataset.root={base / 'out/iter-2/train'}",
+           "--policy.type=act", "--policy.device=cpu", "--policy.pretrained_backbone_weights=null",
+           "--policy.push_to_hub=false", "--wandb.enable=false", "--steps=2", "--batch_size=2", "--num_workers=0",
+           "--save_checkpoint=false", f"--output_dir={tmp_path / 'act'}", "--log_freq=1"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
+                         env={**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"})
+    log = res.stdout + res.stderr
+    assert res.returncode == 0, log[-3000:]
+    assert "step:2" in log and "End of training" in log
