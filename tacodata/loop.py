@@ -172,12 +172,21 @@ class Loop:
         path = d / "vtdit"
 
         def make(path):
-            from tacodata.models import vtdit_train  # provided by the vtdit backend
+            from dataclasses import fields
+
+            from tacodata.models.vtdit import VTDiTConfig
+            from tacodata.models.vtdit_train import TrainOptions, train
 
             data = real[0] if len(real) == 1 else self._concat_real(real, d / "real")
+            options = dict(g.get("train", {}))
+            arch = {f.name for f in fields(VTDiTConfig)}
+            # the generator samples the horizon it was trained on
+            cfg = VTDiTConfig(**{"horizon": self.r["imagine"]["horizon"],
+                                 **{k: v for k, v in options.items() if k in arch}})
+            opts = TrainOptions(**{k: v for k, v in options.items() if k not in arch})
             tmp = path.with_name(f".{path.name}.tmp")
             shutil.rmtree(tmp, ignore_errors=True)
-            vtdit_train(data, tmp, **g.get("train", {}))
+            train(data, tmp, cfg, opts)
             tmp.rename(path)
             return path
 
