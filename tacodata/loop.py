@@ -48,13 +48,9 @@ def _merge(base: dict, over: dict) -> dict:
 
 def inside(root: Path, rel: str, where: str) -> Path:
     """A path from a recipe, resolved inside the recipe's directory (CONTRACT §7)."""
-    p = Path(rel)
-    if p.is_absolute():
-        raise TacoError(f"{where}: path {rel!r} must be relative to the recipe's directory")
-    full = (root / p).resolve()
-    if not full.is_relative_to(root.resolve()):
-        raise TacoError(f"{where}: path {rel!r} leaves the recipe's directory")
-    return full
+    from tacodata.paths import resolve_inside
+
+    return resolve_inside(root, rel, where, "recipe")
 
 
 def load_recipe(path: Path) -> dict:

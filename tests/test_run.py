@@ -84,7 +84,7 @@ def test_rerun_resumes_without_redoing(two_iterations):
 def test_recipe_errors(tmp_path):
     bad = tmp_path / "r.yaml"
     bad.write_text("name: x\nsubtasks: [a]\ndata: {path: ../elsewhere}\n")
-    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "leaves the recipe's directory")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "escapes the recipe's directory")
     bad.write_text("name: x\nsubtasks: [a]\ndata: {sim: {task: fly}}\n")
     assert_user_error(run("run", bad, "-o", tmp_path / "o"), "data")
     bad.write_text("name: x\nsubtasks: [a]\ndata: {path: /abs}\n")

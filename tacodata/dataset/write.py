@@ -132,6 +132,25 @@ def write_episode_row_groups(table: pa.Table, path: Path, features: dict) -> Non
             writer.write_table(table.slice(int(a), int(b - a)), row_group_size=int(b - a))
 
 
+def write_data_files(tmp: Path, table: pa.Table, lengths: np.ndarray, info: dict,
+                     start: tuple[int, int]) -> tuple[list[int], list[int]]:
+    """Write episodes' rows (consecutive, of ``lengths``) as data files from ``start`` on, a new
+    file whenever the declared size would be exceeded; returns each episode's (chunk, file)."""
+    limit = float(info.get("data_files_size_in_mb") or layout.DEFAULT_DATA_FILE_SIZE_MB) * MB
+    chunks_size = int(info.get("chunks_size") or layout.DEFAULT_CHUNK_SIZE)
+    per_row = max(1.0, table.nbytes / max(1, table.num_rows))
+    chunks, files, pos, start_row, acc = [], [], start, 0, 0
+    for n in lengths:
+        if acc and (acc + n) * per_row > limit:
+            write_episode_row_groups(table.slice(start_row, acc), tmp / layout.data_file(info, *pos), info["features"])
+            pos, start_row, acc = layout.next_file(*pos, chunks_size), start_row + acc, 0
+        chunks.append(pos[0])
+        files.append(pos[1])
+        acc += int(n)
+    write_episode_row_groups(table.slice(start_row, acc), tmp / layout.data_file(info, *pos), info["features"])
+    return chunks, files
+
+
 def stats_columns(name: str, per_ep: dict[str, np.ndarray]) -> dict[str, pa.Array]:
     """``stats/<name>/<stat>`` columns (lists of doubles; count as list of int64)."""
     out = {}
@@ -453,20 +472,7 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
                                            f"{SIDECAR_DIR}/episodes.parquet",
                                            *[f"{SIDECAR_DIR}/{k if '.' in k else k + '.parquet'}"
                                              for k in (sidecars or {})]])
-        # Data parquet: new files, rotated at the declared size.
-        limit = float(info.get("data_files_size_in_mb") or layout.DEFAULT_DATA_FILE_SIZE_MB) * MB
-        per_row = max(1.0, table.nbytes / max(1, table.num_rows))
-        data_chunk, data_file = [], []
-        pos, start_row, acc = data_pos, 0, 0
-        for n in lengths:
-            if acc and (acc + n) * per_row > limit:
-                write_episode_row_groups(table.slice(start_row, acc), tmp / layout.data_file(info, *pos), feats)
-                pos, start_row, acc = layout.next_file(*pos, chunks_size), start_row + acc, 0
-            data_chunk.append(pos[0])
-            data_file.append(pos[1])
-            acc += int(n)
-        write_episode_row_groups(table.slice(start_row, acc), tmp / layout.data_file(info, *pos), feats)
-        ep_rows["data/chunk_index"], ep_rows["data/file_index"] = data_chunk, data_file
+        ep_rows["data/chunk_index"], ep_rows["data/file_index"] = write_data_files(tmp, table, lengths, info, data_pos)
 
         # Video: encode straight from arrays into new files.
         video_stats: dict[str, list] = {c: [] for c in cams}
@@ -612,17 +618,7 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
             "index": pa.array(np.arange(n, dtype=np.int64)),
             "task_index": pa.array(task_map[data["task_index"].to_numpy()]),
         })
-        limit = float(info.get("data_files_size_in_mb") or layout.DEFAULT_DATA_FILE_SIZE_MB) * MB
-        per_row = max(1.0, data.nbytes / max(1, n))
-        data_chunk, data_file, pos, start_row, acc = [], [], (0, 0), 0, 0
-        for ln in lengths:
-            if acc and (acc + ln) * per_row > limit:
-                write_episode_row_groups(data.slice(start_row, acc), tmp / layout.data_file(info, *pos), feats)
-                pos, start_row, acc = layout.next_file(*pos, chunks_size), start_row + acc, 0
-            data_chunk.append(pos[0])
-            data_file.append(pos[1])
-            acc += int(ln)
-        write_episode_row_groups(data.slice(start_row, acc), tmp / layout.data_file(info, *pos), feats)
+        data_chunk, data_file = write_data_files(tmp, data, lengths, info, (0, 0))
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         cols = {
             "episode_index": pa.array(np.arange(len(keep), dtype=np.int64)),

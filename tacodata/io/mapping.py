@@ -72,14 +72,10 @@ def validate(raw: object, where: str = "mapping") -> dict:
 
 
 def resolve_inside(root: Path, rel: str, where: str) -> Path:
-    """``rel`` resolved inside ``root``; absolute paths and ``..`` escapes are refused (CONTRACT §7)."""
-    p = Path(rel)
-    if p.is_absolute():
-        raise TacoError(f"{where}: path {rel!r} is absolute; paths in a mapping are relative to its directory")
-    full = (root / p).resolve()
-    if not full.is_relative_to(root.resolve()):
-        raise TacoError(f"{where}: path {rel!r} escapes the mapping's directory {root}")
-    return full
+    """``rel`` resolved inside the mapping's directory ``root`` (CONTRACT §7)."""
+    from tacodata.paths import resolve_inside as inside
+
+    return inside(root, rel, where, "mapping")
 
 
 def from_dict(raw: object, root: Path | str = ".", where: str = "mapping") -> Mapping:
