@@ -59,8 +59,8 @@ def bench_add_column(work: Path, episodes: int, frames: int, size: int, repeat: 
         ours = td.with_columns(td.open(base.root), {"progress": values}, work / f"ours{i}", stage="bench")
         t_ours = min(t_ours, time.perf_counter() - t)
 
+        t = time.perf_counter()  # both sides start from the path: open, add, write
         lr = LeRobotDataset("bench/base", root=base.root, video_backend=video_backend())
-        t = time.perf_counter()
         add_features(lr, {"progress": (values.reshape(-1, 1), {"dtype": "float32", "shape": (1,), "names": None})},
                      output_dir=work / f"lerobot{i}", repo_id="bench/lerobot")
         t_lr = min(t_lr, time.perf_counter() - t)
