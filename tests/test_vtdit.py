@@ -218,6 +218,8 @@ def test_other_horizons_and_anchor_sizes(trained, sim_demos):
     assert segs[0].frames.shape == (7, 40, 48, 3) and segs[0].tactile.shape == (7, 12)
     assert np.array_equal(segs[0].frames[0], anchor.image)
     assert gen.sample(anchor, [], horizon=8) == []
+    with pytest.warns(UserWarning, match="longer than the 8 frames"):
+        assert gen.sample(anchor, [0], horizon=12)[0].frames.shape == (13, 40, 48, 3)
 
 
 def test_bad_generator_input(trained, sim_demos, tmp_path):

@@ -3,7 +3,8 @@
 The anchor image is resized to the model's size to condition the first latent frame; decoded
 frames are resized back to the anchor's size, and frame 0 and tactile row 0 are the anchor's own
 image and F_0 (not their reconstructions). A horizon that is not a multiple of 4 is sampled at
-the next multiple of 4 and cut, since the autoencoder groups frames in fours.
+the next multiple of 4 and cut, since the autoencoder groups frames in fours. Longer horizons than
+the checkpoint was trained on run (RoPE has no fixed length) but degrade, so they warn.
 """
 
 from __future__ import annotations
@@ -50,6 +51,12 @@ class VTDiTGenerator:
         if not seeds:
             return []
         horizon = int(horizon)
+        if horizon > self.model.cfg.horizon:
+            import warnings
+
+            warnings.warn(f"vtdit: horizon {horizon} is longer than the {self.model.cfg.horizon} frames {self.path} "
+                          f"was trained on; samples degrade beyond it (train with --horizon {horizon})",
+                          stacklevel=2)
         num = 1 + 4 * -(-horizon // 4)
         size = self.model.cfg.image_size
         small = resize_frames(image[None], size)[0]
