@@ -188,7 +188,11 @@ def test_same_seed_same_sample_different_seeds_differ(trained, sim_demos):
         assert np.array_equal(x.frames, y.frames) and np.array_equal(x.tactile, y.tactile)
     assert not np.array_equal(a[0].tactile, a[1].tactile)
     assert not np.array_equal(a[0].frames[1:], a[1].frames[1:])
-    alone = gen.sample(anchor, [8], horizon=8)[0]  # a seed's candidate does not depend on its batch-mates
+    anchor.task = "open the drawer"  # the instruction conditions the flow
+    other = gen.sample(anchor, [7], horizon=8)[0]
+    assert not np.allclose(other.tactile, a[0].tactile, atol=1e-3)
+    # a seed's candidate does not depend on its batch-mates
+    alone = gen.sample(_anchor(sim_demos, ep=1, frame=10), [8], horizon=8)[0]
     np.testing.assert_allclose(alone.tactile, a[1].tactile, atol=1e-4)
     assert np.abs(alone.frames.astype(int) - a[1].frames).max() <= 1
 
