@@ -150,3 +150,37 @@ def test_lerobot_train_runs_on_the_training_set(two_iterations, tmp_path):
     log = res.stdout + res.stderr
     assert res.returncode == 0, log[-3000:]
     assert "step:2" in log and "End of training" in log
+
+
+def test_run_killed_mid_imagine_resumes_to_the_same_result(tmp_path):
+    """SIGKILL `tacodata run` while imagine is writing units; the rerun reuses them and matches a clean run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text(RECIPE.replace("iterations: 2", "iterations: 1").replace("k1: 3", "k1: 8"))
+    args = [sys.executable, "-m", "tacodata.cli", "run", str(recipe), "-o"]
+    clean = subprocess.run(args + [str(tmp_path / "clean")], capture_output=True, text=True, timeout=900)
+    assert clean.returncode == 0, clean.stderr
+    work = tmp_path / "killed" / "iter-1" / ".candidates.work"
+    proc = subprocess.Popen(args + [str(tmp_path / "killed")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and not list(work.glob("*.npz")) and proc.poll() is None:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    units = {u: u.stat().st_mtime_ns for u in work.glob("*.npz")}
+    assert units, "the run finished or stalled before imagine wrote a unit"
+    assert not (tmp_path / "killed" / "iter-1" / "candidates").exists()
+    res = subprocess.run(args + [str(tmp_path / "killed")], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr
+    assert "reusing" in res.stderr
+    for name in ("candidates", "labelled"):
+        a, b = td.open(tmp_path / "clean/iter-1" / name), td.open(tmp_path / "killed/iter-1" / name)
+        for col in ("observation.tactile", "action", "progress_pred"):
+            np.testing.assert_array_equal(a.column(col), b.column(col))
+        assert a.episodes_sidecar.to_pylist() == b.episodes_sidecar.to_pylist()
