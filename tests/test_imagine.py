@@ -123,3 +123,40 @@ def test_imagine_bad_inputs(anchored, tmp_path):
     assert_user_error(run("imagine", anc.root, "--generator", "sim", "--model", anchored["model"], "--k1", "0",
                           "-o", tmp_path / "o"), "--k1")
     assert not (tmp_path / "o").exists()
+
+
+def test_imagine_through_tacodata_serve(anchored, tmp_path):
+    """`tacodata serve sim` on 127.0.0.1 and `--generator remote:URL` give the local candidates."""
+    import json
+    import socket
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = subprocess.Popen([sys.executable, "-m", "tacodata.cli", "serve", "sim", "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        deadline = time.time() + 120
+        while True:
+            try:
+                with urllib.request.urlopen(url + "/health", timeout=5) as r:
+                    assert json.loads(r.read()) == {"generator": "sim"}
+                break
+            except OSError:
+                assert time.time() < deadline and server.poll() is None, "the server did not start"
+                time.sleep(0.2)
+        anc = anchored["anchored"]
+        for gen, out in (("sim", "local"), (f"remote:{url}", "remote")):
+            res = run("imagine", anc.root, "--generator", gen, "--model", anchored["model"], "--k1", K1,
+                      "--horizon", H, "-o", tmp_path / out)
+            assert res.returncode == 0, res.stderr
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=30)
+    a, b = td.open(tmp_path / "local"), td.open(tmp_path / "remote")
+    for col in ("observation.tactile", "observation.state", "action", "progress_pred", "action.commanded"):
+        np.testing.assert_array_equal(a.column(col), b.column(col))
+    np.testing.assert_array_equal(a.frames(1), b.frames(1))
+    assert [r["seed"] for r in a.episodes_sidecar.to_pylist()] == [r["seed"] for r in b.episodes_sidecar.to_pylist()]

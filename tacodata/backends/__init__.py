@@ -23,6 +23,7 @@ BUILTIN: dict[str, str] = {
     "idvm": "tacodata.backends.idvm:IDVMProgress",
     "sim": "tacodata.backends.sim:SimGenerator",
     "vtdit": "tacodata.backends.vtdit:VTDiTGenerator",
+    "remote": "tacodata.backends.remote:RemoteGenerator",
 }
 
 
