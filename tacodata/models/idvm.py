@@ -15,7 +15,6 @@ local directory only: nothing is downloaded). Checkpoints are a directory with `
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -273,69 +272,26 @@ def predict_arrays(model: IDVM, frames: np.ndarray, tactile: np.ndarray, *, batc
 # ---- checkpoints -------------------------------------------------------------------------------------
 def save_checkpoint(model: IDVM, path: Path, training: dict | None = None) -> Path:
     """Write ``path/model.safetensors`` and ``path/config.json``; ``path`` must not exist."""
-    from safetensors.torch import save_file
+    from tacodata.models import checkpoint
 
-    path = Path(path)
-    if path.exists():
-        raise TacoError(f"{path}: already exists (choose a new checkpoint path)")
-    staging = path.with_name(f".{path.name}.staging")
-    if staging.exists():
-        raise TacoError(f"{staging}: a staging directory from an interrupted run is in the way; remove it")
-    staging.mkdir(parents=True)
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(staging / WEIGHTS), metadata={"format": FORMAT})
     cfg = asdict(model.config)
     cfg["dilations"] = list(cfg["dilations"])
-    doc = {"format": FORMAT, "version": VERSION, "config": cfg, "training": training or {}}
-    (staging / CONFIG).write_text(json.dumps(doc, indent=2) + "\n")
-    staging.rename(path)
-    return path
+    return checkpoint.save(model, cfg, path, fmt=FORMAT, version=VERSION, training=training)
 
 
 def read_config(path: Path) -> dict:
     """The checkpoint's config.json document, checked for format and version."""
-    path = Path(path)
-    if not path.is_dir():
-        raise TacoError(f"{path}: no IDVM checkpoint there (expected a directory written by `tacodata idvm train`)")
-    cfile = path / CONFIG
-    try:
-        doc = json.loads(cfile.read_text())
-    except FileNotFoundError:
-        raise TacoError(f"{path}: no {CONFIG} (not an IDVM checkpoint)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise TacoError(f"{cfile}: not valid JSON ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise TacoError(f"{cfile}: not an IDVM checkpoint (format is not {FORMAT!r})")
-    if doc.get("version") != VERSION:
-        raise TacoError(f"{cfile}: checkpoint version {doc.get('version')!r}, this tacodata reads {VERSION}")
-    if not isinstance(doc.get("config"), dict):
-        raise TacoError(f"{cfile}: no config object")
-    return doc
+    from tacodata.models import checkpoint
+
+    return checkpoint.read_doc(path, fmt=FORMAT, version=VERSION, kind="an IDVM", command="tacodata idvm train")
 
 
 def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[IDVM, dict]:
     """(model in eval mode, config.json document). Safetensors only: no code runs on load."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from tacodata.models import checkpoint
 
     path = Path(path)
     doc = read_config(path)
-    cfg = IDVMConfig.from_dict(doc["config"], str(path / CONFIG))
-    model = IDVM(cfg)
-    wfile = path / WEIGHTS
-    if not wfile.is_file():
-        raise TacoError(f"{path}: no {WEIGHTS}")
-    try:
-        state = load_file(str(wfile))
-    except (SafetensorError, OSError) as exc:
-        raise TacoError(f"{wfile}: unreadable safetensors file ({exc})") from None
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    extra = sorted(set(state) - set(expected))
-    if missing or extra:
-        raise TacoError(f"{wfile}: weights do not match the config (missing {missing[:3]}, unexpected {extra[:3]})")
-    for k, v in state.items():
-        if v.shape != expected[k].shape:
-            raise TacoError(f"{wfile}: {k} has shape {tuple(v.shape)}, the config needs {tuple(expected[k].shape)}")
-    model.load_state_dict(state)
+    model = IDVM(IDVMConfig.from_dict(doc["config"], str(path / CONFIG)))
+    checkpoint.load_weights(model, path)
     return model.to(device).eval(), doc

@@ -26,7 +26,6 @@ runs the paper's T = 49, d = 3072 on GPUs; the defaults train in minutes on two 
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import re
 from dataclasses import asdict, dataclass, fields
@@ -427,60 +426,19 @@ class VTDiT(nn.Module):
 # ---- checkpoints -------------------------------------------------------------------------------
 def save_checkpoint(model: VTDiT, path: Path, training: dict | None = None) -> Path:
     """Write ``path/model.safetensors`` and ``path/config.json``; ``path`` must not exist."""
-    from safetensors.torch import save_file
+    from tacodata.models import checkpoint
 
-    path = Path(path)
-    if path.exists():
-        raise TacoError(f"{path}: already exists (choose a new checkpoint path)")
-    staging = path.with_name(f".{path.name}.staging")
-    if staging.exists():
-        raise TacoError(f"{staging}: a staging directory from an interrupted run is in the way; remove it")
-    staging.mkdir(parents=True)
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(staging / WEIGHTS), metadata={"format": FORMAT})
     cfg = asdict(model.cfg)
     cfg["ae_channels"] = list(cfg["ae_channels"])
-    doc = {"format": FORMAT, "version": VERSION, "config": cfg, "training": training or {}}
-    (staging / CONFIG).write_text(json.dumps(doc, indent=2) + "\n")
-    staging.rename(path)
-    return path
+    return checkpoint.save(model, cfg, path, fmt=FORMAT, version=VERSION, training=training)
 
 
 def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> tuple[VTDiT, dict]:
     """(model in eval mode, config.json document). Safetensors only: nothing is unpickled."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from tacodata.models import checkpoint
 
     path = Path(path)
-    if not path.is_dir():
-        raise TacoError(f"{path}: no vtdit checkpoint there (expected a directory written by `tacodata vtdit train`)")
-    cfile = path / CONFIG
-    try:
-        doc = json.loads(cfile.read_text())
-    except FileNotFoundError:
-        raise TacoError(f"{path}: no {CONFIG} (not a vtdit checkpoint)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise TacoError(f"{cfile}: not valid JSON ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise TacoError(f"{cfile}: not a vtdit checkpoint (format is not {FORMAT!r})")
-    if doc.get("version") != VERSION:
-        raise TacoError(f"{cfile}: checkpoint version {doc.get('version')!r}, this tacodata reads {VERSION}")
-    if not isinstance(doc.get("config"), dict):
-        raise TacoError(f"{cfile}: no config object")
-    model = VTDiT(VTDiTConfig.from_dict(doc["config"], str(cfile)))
-    wfile = path / WEIGHTS
-    if not wfile.is_file():
-        raise TacoError(f"{path}: no {WEIGHTS}")
-    try:
-        state = load_file(str(wfile))
-    except (SafetensorError, OSError) as exc:
-        raise TacoError(f"{wfile}: unreadable safetensors file ({exc})") from None
-    expected = model.state_dict()
-    missing, extra = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
-    if missing or extra:
-        raise TacoError(f"{wfile}: weights do not match the config (missing {missing[:3]}, unexpected {extra[:3]})")
-    for k, v in state.items():
-        if v.shape != expected[k].shape:
-            raise TacoError(f"{wfile}: {k} has shape {tuple(v.shape)}, the config needs {tuple(expected[k].shape)}")
-    model.load_state_dict(state)
+    doc = checkpoint.read_doc(path, fmt=FORMAT, version=VERSION, kind="a vtdit", command="tacodata vtdit train")
+    model = VTDiT(VTDiTConfig.from_dict(doc["config"], str(path / CONFIG)))
+    checkpoint.load_weights(model, path)
     return model.to(device).eval(), doc
