@@ -39,8 +39,7 @@ def anchored(tmp_path_factory):
     # a permissive threshold so every rollout has anchors, whatever the tiny model predicts
     anc = anchor(prog, out=base / "anchored", window=2, eps=10.0, max_anchors=2)
     side = anc.episodes_sidecar.to_pylist()
-    if not any(r["source"] == "rollout" and r["outcome"] == "failure" for r in side):
-        pytest.skip("seed 3 gave no failed rollout")  # pragma: no cover - guards the fixture's assumption
+    assert any(r["source"] == "rollout" and r["outcome"] == "failure" for r in side), "seed 3 gave no failed rollout"
     return {"anchored": anc, "model": spec, "base": base}
 
 
