@@ -74,7 +74,8 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
     table.add_column(style="bold")
     table.add_column()
     rows = [
-        ("episodes", f"{src.num_episodes} simulated ({demos} demos, {len(rollouts)} rollouts), {src.num_frames} frames"),
+        ("episodes", f"{src.num_episodes} simulated ({demos} demos, {len(rollouts)} rollouts), "
+                     f"{src.num_frames} frames"),
         ("rollout success", f"{success:.0%} ({summary['failed_rollouts']} failed)"),
         ("anchors", f"{summary['anchors']} failure-adjacent states (value model: IDVM)"),
         ("candidates", f"{summary['candidates']} imagined by the sim generator"),

@@ -18,13 +18,14 @@ from tacodata.errors import TacoError
 
 @pytest.fixture(scope="module")
 def anchor():
-    from tacodata.sim import SimEnv, TASKS
+    from tacodata.sim import TASKS, SimEnv
 
     with SimEnv("wipe_whiteboard", size=32) as env:
         env.reset(seed=4, length=30)
         for _ in range(8):
             env.step(env.expert_action())
-        return Anchor(episode=0, frame=8, task=TASKS["wipe_whiteboard"], image=env.render(), tactile=env.tactile().astype(np.float32),
+        return Anchor(episode=0, frame=8, task=TASKS["wipe_whiteboard"], image=env.render(),
+                      tactile=env.tactile().astype(np.float32),
                       state=env.state().astype(np.float32), sim_state=env.get_state(), progress=0.3, fps=10)
 
 

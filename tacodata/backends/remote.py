@@ -79,7 +79,8 @@ def decode_request(body: bytes):
     horizon = meta.get("horizon")
     if not isinstance(horizon, int) or not 1 <= horizon <= MAX_HORIZON:
         raise ValueError(f"horizon must be an integer in 1..{MAX_HORIZON}")
-    anchor = Anchor(episode=int(meta.get("episode", 0)), frame=int(meta.get("frame", 0)), task=str(meta.get("task", "")),
+    anchor = Anchor(episode=int(meta.get("episode", 0)), frame=int(meta.get("frame", 0)),
+                    task=str(meta.get("task", "")),
                     image=image, tactile=tactile, state=a.get("state"), sim_state=a.get("sim_state"),
                     progress=float(meta.get("progress", float("nan"))), fps=int(meta.get("fps", 10)))
     return anchor, [int(s) for s in seeds], horizon

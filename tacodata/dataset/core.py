@@ -147,7 +147,7 @@ class Dataset:
             raise TacoError(f"{self.root}: {name!r} is a {feat['dtype']} feature; use frames()")
         parts, index = [], []
         for path in self.data_files:
-            table = read_parquet(path, columns=[name, "index"]) if name != "index" else read_parquet(path, columns=["index"])
+            table = read_parquet(path, columns=[name, "index"] if name != "index" else ["index"])
             if name not in table.column_names:
                 raise TacoError(f"{path}: missing column {name!r} declared in info.json")
             parts.append(arrow_to_numpy(table[name], tuple(feat["shape"]), f"{path}:{name}"))

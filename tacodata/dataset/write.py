@@ -668,7 +668,8 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
 
         # Numeric stats exact from the kept frames; video stats copied per episode.
         numeric = numeric_features(feats)
-        columns = {name: src.column(name)[mask] for name in numeric if name not in ("episode_index", "index", "task_index")}
+        columns = {name: src.column(name)[mask] for name in numeric
+                   if name not in ("episode_index", "index", "task_index")}
         columns["episode_index"] = remap[frame_ep[mask]]
         columns["index"] = np.arange(n, dtype=np.int64)
         columns["task_index"] = task_map[src.column("task_index")[mask]]

@@ -51,7 +51,6 @@ class RayRunner:
     def map(self, factory: Callable[[], Callable[[dict], dict]], items: Iterable[dict], *,
             resources: dict | None = None) -> Iterator[dict]:
         import json
-
         import logging
 
         ray = self.ray

@@ -23,7 +23,8 @@ def progress(src, model, *, out: Path, spec: str | None = None, progress=None):
         sl = src.episode_slice(e)
         p = np.asarray(p, dtype=np.float32).reshape(-1)
         if len(p) != sl.stop - sl.start:
-            raise TacoError(f"backend {model.name}: {len(p)} predictions for episode {e} of {sl.stop - sl.start} frames")
+            raise TacoError(f"backend {model.name}: {len(p)} predictions for episode {e} "
+                            f"of {sl.stop - sl.start} frames")
         if not np.isfinite(p).all():
             raise TacoError(f"backend {model.name}: non-finite progress for episode {e}")
         pred[sl] = p

@@ -64,7 +64,8 @@ class Replayer:
             m.geom_contype[g] |= 2
         self._excluded = set()
         self._reset(FR3_HOME, 0.0)
-        self._excluded = {pair for pair, _ in self._contacts() if pair[0] in self.arm_geoms and pair[1] in self.arm_geoms}
+        self._excluded = {pair for pair, _ in self._contacts()
+                          if pair[0] in self.arm_geoms and pair[1] in self.arm_geoms}
         self.renderer = mujoco.Renderer(m, render_size, render_size) if render_size else None
 
     def _reset(self, q0: np.ndarray, grip: float) -> None:
@@ -91,7 +92,8 @@ class Replayer:
             a1, a2 = g1 in self.arm_geoms, g2 in self.arm_geoms
             if (a1 and g2 in self.ground) or (a2 and g1 in self.ground):
                 arm, ground = (g1, g2) if a1 else (g2, g1)
-                return f"collision: {self._body(arm)} with the {self.mj.mj_id2name(m, self.mj.mjtObj.mjOBJ_GEOM, ground)}"
+                name = self.mj.mj_id2name(m, self.mj.mjtObj.mjOBJ_GEOM, ground)
+                return f"collision: {self._body(arm)} with the {name}"
             if a1 and a2 and (g1, g2) not in self._excluded:
                 return f"self-collision: {self._body(g1)} with {self._body(g2)}"
         return None
@@ -174,7 +176,8 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
                 else:
                     tcp = commanded_poses(chk.tcp(q0[e]), act, action_space)[:, :3, 3]
                     res = rep.run(qs, tcp, act[:, 6], render=bool(render_dir))
-                    row.update(passed=res.passed, reason=res.reason, max_tracking_error_m=round(res.max_tracking_error, 5))
+                    row.update(passed=res.passed, reason=res.reason,
+                               max_tracking_error_m=round(res.max_tracking_error, 5))
                     if render_dir and res.frames is not None:
                         _write_mp4(Path(render_dir) / f"candidate-{int(e):05d}.mp4", res.frames, cands.fps)
             results.append(row)
