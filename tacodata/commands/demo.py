@@ -15,7 +15,7 @@ def demo(
     quick: Annotated[bool, typer.Option("--quick", help="Few, short episodes.")] = False,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
 ) -> None:
-    """Build a small visuo-tactile dataset and run every stage that exists on it.
+    """One full iteration of the TACO loop on the simulated FR3, ending with a Rerun recording.
 
     Example: [bold]tacodata demo --quick[/bold]
     """
