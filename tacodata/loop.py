@@ -133,19 +133,24 @@ class Loop:
             return f"idvm:{v['checkpoint']}", resolve(f"idvm:{v['checkpoint']}")
         path = d / "idvm"
 
-        def make(path):
+        def fit(data, tmp):
             from tacodata.models.train import TrainOptions, train
 
-            data = real[0] if len(real) == 1 else self._concat_real(real, d / "real")
-            opts = TrainOptions(**{**{"steps": 300, "batch_size": 32, "image_size": 64}, **v.get("train", {})})
-            tmp = path.with_name(f".{path.name}.tmp")
-            shutil.rmtree(tmp, ignore_errors=True)
-            train(data, tmp, opts)
-            tmp.rename(path)
-            return path
+            defaults = {"steps": 300, "batch_size": 32, "image_size": 64}
+            train(data, tmp, TrainOptions(**{**defaults, **v.get("train", {})}))
 
-        self._step("idvm train", path, make)
+        self._step("idvm train", path, lambda p: self._fit(fit, real, d, p))
         return f"idvm:{path}", resolve(f"idvm:{path}")
+
+    def _fit(self, fit, real: list, d: Path, path: Path) -> Path:
+        """Train a model on the real data of every iteration so far into ``path``, via a
+        temporary directory renamed when the checkpoint is complete."""
+        data = real[0] if len(real) == 1 else self._concat_real(real, d / "real")
+        tmp = path.with_name(f".{path.name}.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        fit(data, tmp)
+        tmp.rename(path)
+        return path
 
     def _concat_real(self, real: list, path: Path):
         import tacodata.dataset as td
@@ -167,26 +172,20 @@ class Loop:
             return f"vtdit:{g['checkpoint']}", resolve(f"vtdit:{g['checkpoint']}")
         path = d / "vtdit"
 
-        def make(path):
+        def fit(data, tmp):
             from dataclasses import fields
 
             from tacodata.models.vtdit import VTDiTConfig
             from tacodata.models.vtdit_train import TrainOptions, train
 
-            data = real[0] if len(real) == 1 else self._concat_real(real, d / "real")
             options = dict(g.get("train", {}))
             arch = {f.name for f in fields(VTDiTConfig)}
             # the generator samples the horizon it was trained on
             cfg = VTDiTConfig(**{"horizon": self.r["imagine"]["horizon"],
                                  **{k: v for k, v in options.items() if k in arch}})
-            opts = TrainOptions(**{k: v for k, v in options.items() if k not in arch})
-            tmp = path.with_name(f".{path.name}.tmp")
-            shutil.rmtree(tmp, ignore_errors=True)
-            train(data, tmp, cfg, opts)
-            tmp.rename(path)
-            return path
+            train(data, tmp, cfg, TrainOptions(**{k: v for k, v in options.items() if k not in arch}))
 
-        self._step("vtdit train", path, make)
+        self._step("vtdit train", path, lambda p: self._fit(fit, real, d, p))
         return f"vtdit:{path}", resolve(f"vtdit:{path}")
 
     # ---- one iteration ---------------------------------------------------------------------------

@@ -220,6 +220,26 @@ def order_episode_columns(table: pa.Table) -> pa.Table:
     return table.select(head + videos + statcols + rest + tail)
 
 
+def write_episode_meta_and_stats(tmp: Path, info: dict, episodes: pa.Table, columns: dict[str, np.ndarray],
+                                 lengths: np.ndarray, tasks: list[str]) -> dict:
+    """For a version whose episodes are all rewritten: exact stats of the numeric ``columns``
+    (per episode into the episode rows, globally returned for stats.json), video stats
+    aggregated from the rows' per-episode ones, one meta/episodes file, tasks.parquet, and the
+    totals in ``info``. Returns the stats.json document."""
+    glob, per = exact_stats(columns, lengths)
+    stat_cols = {}
+    for name in columns:
+        stat_cols.update(stats_columns(name, per[name]))
+    et = order_episode_columns(set_columns(episodes, stat_cols))
+    write_episodes_meta(tmp, et, (0, 0), int(info.get("chunks_size") or layout.DEFAULT_CHUNK_SIZE))
+    all_stats = dict(glob)
+    for cam in layout.video_keys(info):
+        all_stats[cam] = stats.to_json(stats.aggregate(episode_stats_from_table(et, cam)))
+    layout.write_tasks(tmp, tasks)
+    info.update(total_episodes=et.num_rows, total_frames=int(np.sum(lengths)), total_tasks=len(tasks))
+    return all_stats
+
+
 def finish(tmp: Path, info: dict, all_stats: dict, stage: str, params: dict,
            parents: list[Dataset]) -> None:
     info = dict(info)
@@ -673,19 +693,8 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
         columns["episode_index"] = remap[frame_ep[mask]]
         columns["index"] = np.arange(n, dtype=np.int64)
         columns["task_index"] = task_map[src.column("task_index")[mask]]
-        glob, per = exact_stats(columns, lengths)
-        for name in numeric:
-            cols.update(stats_columns(name, per[name]))
-        et = order_episode_columns(set_columns(et, cols))
-        write_episodes_meta(tmp, et, (0, 0), chunks_size)
-        all_stats = dict(glob)
-        for cam in cams:
-            all_stats[cam] = stats.to_json(stats.aggregate(episode_stats_from_table(et, cam)))
-        layout.write_tasks(tmp, tasks)
+        all_stats = write_episode_meta_and_stats(tmp, info, set_columns(et, cols), columns, lengths, tasks)
         write_sidecars(tmp, sidecars)
-        info["total_episodes"] = len(keep)
-        info["total_frames"] = n
-        info["total_tasks"] = len(tasks)
         finish(tmp, info, all_stats, stage, params or {}, [src])
     return Dataset(out)
 
@@ -788,21 +797,9 @@ def concatenate(parts: list[tuple[Dataset, dict[str, np.ndarray]]], out: Path | 
 
         lengths = np.concatenate([ds.lengths for ds, _ in parts])
         full = {name: np.concatenate(v) for name, v in columns.items()}
-        glob, per = exact_stats(full, lengths)
         et = pa.concat_tables(ep_tables, promote_options="permissive")
-        stat_cols = {}
-        for name in numeric:
-            stat_cols.update(stats_columns(name, per[name]))
-        et = order_episode_columns(set_columns(et, stat_cols))
-        write_episodes_meta(tmp, et, (0, 0), chunks_size)
-        all_stats = dict(glob)
-        for cam in cams:
-            all_stats[cam] = stats.to_json(stats.aggregate(episode_stats_from_table(et, cam)))
-        layout.write_tasks(tmp, tasks)
+        all_stats = write_episode_meta_and_stats(tmp, info, et, full, lengths, tasks)
         write_sidecars(tmp, {"episodes": validate_episodes(rows_to_table(side_rows), ep_off, "episodes sidecar")})
-        info["total_episodes"] = ep_off
-        info["total_frames"] = frame_off
-        info["total_tasks"] = len(tasks)
         finish(tmp, info, all_stats, stage, params or {}, parents or [ds for ds, _ in parts])
     return Dataset(out)
 
