@@ -14,7 +14,7 @@ from tacodata.dataset.write import check_target
 
 
 def demo_recipe(quick: bool, seed: int) -> dict:
-    from tacodata.loop import DEFAULTS, _merge
+    from tacodata.loop import DEFAULTS, merge_recipe
 
     if quick:
         over = {"data": {"sim": {"task": "wipe_whiteboard", "demos": 2, "rollouts": 4, "size": 64, "length": 30,
@@ -36,7 +36,7 @@ def demo_recipe(quick: bool, seed: int) -> dict:
                 "backends": {"value": {"type": "idvm", "train": {"steps": 600, "batch_size": 32, "image_size": 64,
                                                                  "seed": seed}},
                              "generator": {"type": "sim"}}}
-    recipe = _merge(DEFAULTS, {"name": "demo", "subtasks": ["grasp the eraser", "wipe off the mark"], **over})
+    recipe = merge_recipe(DEFAULTS, {"name": "demo", "subtasks": ["grasp the eraser", "wipe off the mark"], **over})
     recipe["iterations"] = 1
     return recipe
 

@@ -39,10 +39,10 @@ DEFAULTS = {
 }
 
 
-def _merge(base: dict, over: dict) -> dict:
+def merge_recipe(base: dict, over: dict) -> dict:
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merge(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+        out[k] = merge_recipe(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
     return out
 
 
@@ -68,7 +68,7 @@ def load_recipe(path: Path) -> dict:
     if not isinstance(doc, dict):
         raise TacoError(f"{path}: a recipe is a mapping")
     validate(doc, "recipe", str(path))
-    recipe = _merge(DEFAULTS, doc)
+    recipe = merge_recipe(DEFAULTS, doc)
     recipe["_dir"] = str(path.resolve().parent)
     recipe["_path"] = str(path.resolve())
     data = recipe["data"]
