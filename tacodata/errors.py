@@ -1,9 +1,34 @@
-"""The one exception type for mistakes a user can cause (CONTRACT §5).
+"""The exceptions for mistakes a user can cause (CONTRACT §5).
 
-The CLI prints it as a single ``error: ...`` line and exits with status 2; library callers can
-catch it like any exception.
+Every one is a :class:`TacoError`: the CLI prints it as a single ``error: ...`` line and exits
+with status 2; library callers can catch it like any exception, or catch a subclass to react to
+one kind of problem without matching message text.
 """
 
 
 class TacoError(Exception):
     """Bad input: a missing or malformed file, a wrong shape, an existing output path, ..."""
+
+
+class BadInput(TacoError):
+    """An input file, value or parameter that cannot be used as given."""
+
+
+class MissingColumn(BadInput):
+    """A per-frame feature (or a sidecar column) a stage needs is absent."""
+
+
+class MissingSidecar(BadInput):
+    """A ``meta/tacodata`` sidecar a stage needs is absent or does not match the episodes."""
+
+
+class OutputExists(TacoError):
+    """The output path of a new version (or file) already exists; versions are never overwritten."""
+
+
+class NothingKept(TacoError):
+    """A stage selected no episodes; ``reasons`` counts why each was dropped (reason -> episodes)."""
+
+    def __init__(self, message: str, reasons: dict[str, int] | None = None):
+        super().__init__(message)
+        self.reasons: dict[str, int] = dict(reasons or {})

@@ -122,16 +122,13 @@ class VideoAssets:
 
     def _holds(self, ds, camera: str, episode: int) -> set[int]:
         """Episodes stored in the same mp4 file as ``episode``."""
-        t = ds.episodes
-        chunk, file = t[f"videos/{camera}/chunk_index"].to_numpy(), t[f"videos/{camera}/file_index"].to_numpy()
-        same = (chunk == chunk[episode]) & (file == file[episode])
-        return set(np.flatnonzero(same).tolist())
+        return set(ds.video_file_episodes(camera, episode))
 
     def episode(self, ds, camera: str, episode: int) -> tuple[str, np.ndarray]:
         """(asset entity, the episode's L frame timestamps in ns inside that asset)."""
         import rerun as rr
 
-        path, start, stop = ds.video_path(camera, episode)
+        path, start, stop = ds.video_file(camera, episode)
         if not path.is_file():
             raise TacoError(f"{path}: video file missing")
         length = int(ds.lengths[episode])
@@ -252,7 +249,7 @@ def log_episode(rec, ds, episode: int, prefix: str, assets: VideoAssets, *, offs
         if rows.num_rows:
             at = np.asarray(rows["frame_index"].to_numpy(), dtype=np.int64)
             if ((at < 0) | (at >= length)).any():
-                raise TacoError(f"{ds.root}/meta/tacodata/anchors.parquet: episode {episode} has an anchor "
+                raise TacoError(f"{ds.sidecar_path('anchors')}: episode {episode} has an anchor "
                                 f"outside its {length} frames")
             if "progress_pred" in rows.column_names:
                 val = np.asarray(rows["progress_pred"].to_numpy(zero_copy_only=False), dtype=np.float64)

@@ -82,16 +82,17 @@ def _value(row: dict, key: str, kind):
 
 
 def _lineage_parent(ds):
-    """The dataset at lineage.json ``parents[0].path`` (as stored, else beside ``ds``), or None."""
+    """The dataset ``ds`` was made from (see :func:`tacodata.dataset.lineage_parent`), or None
+    when its lineage names no parent; a parent named but not found is an error."""
     import tacodata.dataset as td
+    from tacodata.dataset.lineage import stored_parent
 
-    parents = (ds.lineage or {}).get("parents") or []
-    if not parents or not parents[0].get("path"):
+    found = td.lineage_parent(ds)
+    if found is not None:
+        return td.open(found)
+    stored = stored_parent(ds.root)
+    if stored is None:
         return None
-    stored = Path(parents[0]["path"])
-    for option in (stored, ds.root.parent / stored, ds.root.parent / stored.name):
-        if (option / "meta" / "info.json").is_file():
-            return td.open(option)
     raise TacoError(f"{ds.root}: parent dataset {stored} (lineage.json parents[0].path) not found; "
                     f"pass --parent DIR")
 
@@ -114,7 +115,7 @@ def resolve_parent(ds, parent: Path | str | None):
     while True:
         found = _lineage_parent(current)
         if found is None:
-            raise TacoError(f"{ds.root}: a candidates dataset without a real parent in meta/tacodata/lineage.json; "
+            raise TacoError(f"{ds.root}: a candidates dataset without a real parent in {ds.sidecar_path('lineage.json')}; "
                             f"pass --parent DIR (the dataset the candidates were imagined from)")
         if found.root.resolve() in seen:
             raise TacoError(f"{ds.root}: the lineage chain loops at {found.root}; pass --parent DIR")
@@ -128,15 +129,17 @@ def verdict_rows(verdicts: Path | str, num_episodes: int, where) -> dict[int, di
     """A filter output's ``meta/tacodata/verdicts.parquet`` as {candidate_index: row}."""
     import tacodata.dataset as td
 
-    table = td.open(verdicts).sidecar("verdicts")
+    vds = td.open(verdicts)
+    table = vds.sidecar("verdicts")
+    where_v = vds.sidecar_path("verdicts")
     if table is None:
-        raise TacoError(f"{verdicts}: no meta/tacodata/verdicts.parquet (is it the output of tacodata filter?)")
+        raise TacoError(f"{verdicts}: no {where_v.relative_to(vds.root)} (is it the output of tacodata filter?)")
     if "candidate_index" not in table.column_names:
-        raise TacoError(f"{verdicts}/meta/tacodata/verdicts.parquet: missing column candidate_index")
+        raise TacoError(f"{where_v}: missing column candidate_index")
     rows = {int(r["candidate_index"]): r for r in table.to_pylist()}
     bad = [i for i in rows if not 0 <= i < num_episodes]
     if bad:
-        raise TacoError(f"{verdicts}/meta/tacodata/verdicts.parquet: candidate_index {bad[0]} is not an episode "
+        raise TacoError(f"{where_v}: candidate_index {bad[0]} is not an episode "
                         f"of {where} ({num_episodes} episodes); were these verdicts made from it?")
     return rows
 

@@ -21,9 +21,12 @@ def info(path: DirArg, as_json: Annotated[bool, typer.Option("--json", help="Pri
     from rich.table import Table
 
     import tacodata.dataset as td
+    from tacodata.dataset.sidecar import default_episodes
 
     ds = td.open(path).check()
-    side = ds.episodes_sidecar
+    problem = ds.sidecar_problem()
+    # A broken sidecar is reported, not fatal: info is how one finds out what is wrong.
+    side = default_episodes(ds.num_episodes) if problem else ds.episodes_sidecar
     sources = Counter(side["source"].to_pylist())
     outcomes = Counter(side["outcome"].to_pylist())
     lineage = ds.lineage or {}
@@ -32,12 +35,15 @@ def info(path: DirArg, as_json: Annotated[bool, typer.Option("--json", help="Pri
         "tasks": ds.tasks, "sources": dict(sources), "outcomes": dict(outcomes),
         "robot": ds.robot, "lineage_id": lineage.get("id"), "stage": lineage.get("stage"),
         "features": {k: {"dtype": f["dtype"], "shape": f["shape"]} for k, f in ds.features.items()},
+        "warnings": [problem] if problem else [],
     }
     if as_json:
         print(json.dumps(summary, indent=2))
         return
     con = Console()
     con.print(f"[bold]{ds.root}[/bold]  {ds.num_episodes} episodes, {ds.num_frames} frames at {ds.fps} fps")
+    if problem:
+        con.print(f"[bold yellow]warning:[/bold yellow] {problem}", highlight=False, soft_wrap=True)
     con.print(f"lineage id: {lineage.get('id', '(none: not written by tacodata)')}"
               + (f"  stage: {lineage['stage']}" if lineage.get("stage") else ""))
     con.print("sources: " + (", ".join(f"{k} {v}" for k, v in sorted(sources.items())) or "-"))
@@ -65,7 +71,7 @@ def log(path: DirArg) -> None:
     con = Console()
     for i, (root, record) in enumerate(chain(path)):
         if record is None:
-            note = "(no lineage.json: the first version)" if (root / "meta" / "info.json").is_file() else "(missing)"
+            note = "(no lineage.json: the first version)" if td.is_dataset(root) else "(missing)"
             con.print(f"{'  ' * i}{root}  {note}")
             continue
         params = ", ".join(f"{k}={v}" for k, v in record.get("params", {}).items())

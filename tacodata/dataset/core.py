@@ -10,16 +10,16 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from tacodata.dataset import layout
-from tacodata.dataset.layout import SIDECAR_DIR, read_json, read_parquet
+from tacodata.dataset.layout import read_json, read_parquet, sidecar_path
 from tacodata.dataset.lineage import read_lineage
-from tacodata.errors import TacoError
+from tacodata.errors import BadInput, MissingColumn, MissingSidecar
 
 
 def arrow_to_numpy(col: pa.ChunkedArray | pa.Array, shape: tuple[int, ...], where: str) -> np.ndarray:
     """A parquet column as (N,) for shape (1,) features, else (N, *shape); no per-row Python."""
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
     if arr.null_count:
-        raise TacoError(f"{where}: {arr.null_count} missing values")
+        raise BadInput(f"{where}: {arr.null_count} missing values")
     if pa.types.is_fixed_size_list(arr.type) or pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type):
         flat = pc.list_flatten(arr)
         while pa.types.is_list(flat.type) or pa.types.is_fixed_size_list(flat.type):
@@ -27,11 +27,11 @@ def arrow_to_numpy(col: pa.ChunkedArray | pa.Array, shape: tuple[int, ...], wher
         values = flat.to_numpy(zero_copy_only=False)
         size = int(np.prod(shape))
         if values.size != len(arr) * size:
-            raise TacoError(f"{where}: expected {size} values per frame (shape {list(shape)}), "
+            raise BadInput(f"{where}: expected {size} values per frame (shape {list(shape)}), "
                             f"got {values.size} for {len(arr)} frames")
         return values.reshape((len(arr), *shape))
     if tuple(shape) not in ((1,), ()):
-        raise TacoError(f"{where}: expected shape {list(shape)} per frame, got scalars")
+        raise BadInput(f"{where}: expected shape {list(shape)} per frame, got scalars")
     return arr.to_numpy(zero_copy_only=False)
 
 
@@ -102,22 +102,22 @@ class Dataset:
         where = self.root / layout.EPISODES_DIR
         n = self.num_episodes
         if n != int(self.info["total_episodes"]):
-            raise TacoError(f"{where}: {n} episodes, info.json says {self.info['total_episodes']}")
+            raise BadInput(f"{where}: {n} episodes, info.json says {self.info['total_episodes']}")
         if not np.array_equal(self.episode_index, np.arange(n)):
-            raise TacoError(f"{where}: episode_index must be 0..{n - 1} without gaps")
+            raise BadInput(f"{where}: episode_index must be 0..{n - 1} without gaps")
         if (self.lengths <= 0).any():
             bad = int(self.episode_index[np.argmax(self.lengths <= 0)])
-            raise TacoError(f"{where}: episode {bad} has no frames")
+            raise BadInput(f"{where}: episode {bad} has no frames")
         starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])
         if not (np.array_equal(self.from_index, starts)
                 and np.array_equal(self.to_index, starts + self.lengths)):
-            raise TacoError(f"{where}: dataset_from_index/to_index do not follow the lengths")
+            raise BadInput(f"{where}: dataset_from_index/to_index do not follow the lengths")
         if self.num_frames != int(self.info["total_frames"]):
-            raise TacoError(f"{where}: {self.num_frames} frames, info.json says {self.info['total_frames']}")
+            raise BadInput(f"{where}: {self.num_frames} frames, info.json says {self.info['total_frames']}")
 
     def _row(self, episode: int) -> int:
         if not 0 <= episode < self.num_episodes:
-            raise TacoError(f"{self.root}: no episode {episode} (dataset has {self.num_episodes})")
+            raise BadInput(f"{self.root}: no episode {episode} (dataset has {self.num_episodes})")
         return int(episode)
 
     def episode_slice(self, episode: int) -> slice:
@@ -142,24 +142,24 @@ class Dataset:
             return self._columns[name]
         feat = self.features.get(name)
         if feat is None:
-            raise TacoError(f"{self.root}: no feature {name!r} (has: {', '.join(self.features)})")
+            raise MissingColumn(f"{self.root}: no feature {name!r} (has: {', '.join(self.features)})")
         if feat["dtype"] in ("video", "image"):
-            raise TacoError(f"{self.root}: {name!r} is a {feat['dtype']} feature; use frames()")
+            raise BadInput(f"{self.root}: {name!r} is a {feat['dtype']} feature; use frames()")
         parts, index = [], []
         for path in self.data_files:
             table = read_parquet(path, columns=[name, "index"] if name != "index" else ["index"])
             if name not in table.column_names:
-                raise TacoError(f"{path}: missing column {name!r} declared in info.json")
+                raise MissingColumn(f"{path}: missing column {name!r} declared in info.json")
             parts.append(arrow_to_numpy(table[name], tuple(feat["shape"]), f"{path}:{name}"))
             index.append(table["index"].to_numpy())
         values = np.concatenate(parts) if parts else np.zeros((0,))
         idx = np.concatenate(index)
         if len(idx) != self.num_frames:
-            raise TacoError(f"{self.root / 'data'}: {len(idx)} rows, the episodes hold {self.num_frames}")
+            raise BadInput(f"{self.root / 'data'}: {len(idx)} rows, the episodes hold {self.num_frames}")
         if not np.array_equal(idx, np.arange(len(idx))):
             order = np.argsort(idx, kind="stable")
             if not np.array_equal(idx[order], np.arange(len(idx))):
-                raise TacoError(f"{self.root / 'data'}: the index column is not 0..{len(idx) - 1}")
+                raise BadInput(f"{self.root / 'data'}: the index column is not 0..{len(idx) - 1}")
             values = values[order]
         self._columns[name] = values
         return values
@@ -178,59 +178,72 @@ class Dataset:
                 meta = pq.read_metadata(path)
                 schema = meta.schema.to_arrow_schema()
             except FileNotFoundError:
-                raise TacoError(f"{path}: data file missing") from None
+                raise BadInput(f"{path}: data file missing") from None
             except (pa.ArrowException, OSError) as exc:
-                raise TacoError(f"{path}: unreadable parquet ({str(exc).splitlines()[0]})") from None
+                raise BadInput(f"{path}: unreadable parquet ({str(exc).splitlines()[0]})") from None
             rows += meta.num_rows
             for name, feat in self.features.items():
                 if feat["dtype"] in ("video", "image"):
                     continue
                 if name not in schema.names:
-                    raise TacoError(f"{path}: missing column {name!r} declared in info.json")
+                    raise MissingColumn(f"{path}: missing column {name!r} declared in info.json")
                 if len(feat["shape"]) > 1 or feat["dtype"] == "string":
                     continue
                 got, want = schema.field(name).type, arrow_type(feat)
                 same = got == want or (pa.types.is_list(got) and pa.types.is_fixed_size_list(want)
                                        and got.value_type == want.value_type)
                 if not same:
-                    raise TacoError(f"{path}: column {name!r} is {got}, info.json declares "
+                    raise BadInput(f"{path}: column {name!r} is {got}, info.json declares "
                                     f"{feat['dtype']} with shape {list(feat['shape'])}")
         if rows != self.num_frames:
-            raise TacoError(f"{self.root / 'data'}: {rows} rows, the episodes hold {self.num_frames}")
+            raise BadInput(f"{self.root / 'data'}: {rows} rows, the episodes hold {self.num_frames}")
         for camera in self.camera_keys:
             for col in ("chunk_index", "file_index", "from_timestamp", "to_timestamp"):
                 if f"videos/{camera}/{col}" not in self._episode_table.column_names:
-                    raise TacoError(f"{self.root / layout.EPISODES_DIR}: missing column videos/{camera}/{col}")
+                    raise BadInput(f"{self.root / layout.EPISODES_DIR}: missing column videos/{camera}/{col}")
             pairs = set(zip(self._episode_table[f"videos/{camera}/chunk_index"].to_pylist(),
                             self._episode_table[f"videos/{camera}/file_index"].to_pylist(), strict=True))
             for chunk, file in sorted(pairs):
                 path = self.root / layout.video_file(self.info, camera, chunk, file)
                 if not path.is_file():
-                    raise TacoError(f"{path}: video file missing")
+                    raise BadInput(f"{path}: video file missing")
         return self
 
     def require(self, *names: str) -> None:
         """Fail with a clear error when features a stage needs are absent."""
         missing = [n for n in names if n not in self.features]
         if missing:
-            raise TacoError(f"{self.root}: missing feature(s) {', '.join(missing)}")
+            raise MissingColumn(f"{self.root}: missing feature(s) {', '.join(missing)}")
 
     def episode_columns(self, episode: int, names: list[str]) -> dict[str, np.ndarray]:
         sl = self.episode_slice(episode)
         return {n: self.column(n)[sl] for n in names}
 
     # ---- video ----------------------------------------------------------------------------
-    def video_path(self, camera: str, episode: int) -> tuple[Path, float, float]:
+    def video_file(self, camera: str, episode: int) -> tuple[Path, float, float]:
         """(mp4 file, from_timestamp, to_timestamp) of one episode of one camera."""
         if camera not in self.camera_keys:
-            raise TacoError(f"{self.root}: no camera {camera!r} (has: {', '.join(self.camera_keys) or 'none'})")
+            raise BadInput(f"{self.root}: no camera {camera!r} (has: {', '.join(self.camera_keys) or 'none'})")
         row = self._row(episode)
+        chunk, file = self._video_files(camera)[row]
         t = self._episode_table
-        chunk = t[f"videos/{camera}/chunk_index"][row].as_py()
-        file = t[f"videos/{camera}/file_index"][row].as_py()
         start = float(t[f"videos/{camera}/from_timestamp"][row].as_py())
         stop = float(t[f"videos/{camera}/to_timestamp"][row].as_py())
-        return self.root / layout.video_file(self.info, camera, chunk, file), start, stop
+        return self.root / layout.video_file(self.info, camera, int(chunk), int(file)), start, stop
+
+    video_path = video_file  # the earlier name
+
+    def _video_files(self, camera: str) -> np.ndarray:
+        """(E, 2) (chunk, file) of each episode's mp4 for ``camera``."""
+        t = self._episode_table
+        return np.stack([t[f"videos/{camera}/chunk_index"].to_numpy(),
+                         t[f"videos/{camera}/file_index"].to_numpy()], axis=1).astype(np.int64)
+
+    def video_file_episodes(self, camera: str, episode: int) -> list[int]:
+        """The episodes stored in the same mp4 file as ``episode`` of ``camera`` (itself included)."""
+        self.video_file(camera, episode)  # checks camera and episode
+        files = self._video_files(camera)
+        return np.flatnonzero((files == files[episode]).all(axis=1)).tolist()
 
     def frames(self, episode: int, camera: str | None = None) -> np.ndarray:
         """Decode one episode of one camera (default: the first) as (L, H, W, 3) uint8."""
@@ -238,21 +251,64 @@ class Dataset:
 
         camera = camera or (self.camera_keys[0] if self.camera_keys else None)
         if camera is None:
-            raise TacoError(f"{self.root}: the dataset has no camera")
-        path, start, stop = self.video_path(camera, episode)
+            raise BadInput(f"{self.root}: the dataset has no camera")
+        path, start, stop = self.video_file(camera, episode)
         if not path.is_file():
-            raise TacoError(f"{path}: video file missing")
+            raise BadInput(f"{path}: video file missing")
         out = decode_range(path, start, stop, self.fps)
         length = int(self.lengths[self._row(episode)])
         if len(out) != length:
-            raise TacoError(f"{path}: episode {episode} decodes to {len(out)} frames, expected {length}")
+            raise BadInput(f"{path}: episode {episode} decodes to {len(out)} frames, expected {length}")
         return out
 
     # ---- tacodata sidecars ----------------------------------------------------------------
+    def sidecar_path(self, name: str) -> Path:
+        """Where sidecar ``name`` lives: ``meta/tacodata/<name>`` (``.parquet`` added when the
+        name has no suffix: ``"episodes"``, ``"anchors"``, ``"verdicts"``; ``"robot.json"`` as is)."""
+        return sidecar_path(self.root, name)
+
     def sidecar(self, name: str) -> pa.Table | None:
-        """``meta/tacodata/<name>.parquet`` if present."""
-        path = self.root / SIDECAR_DIR / f"{name}.parquet"
+        """The parquet sidecar ``name`` (e.g. ``"anchors"``) if present."""
+        path = self.sidecar_path(name)
         return read_parquet(path) if path.is_file() else None
+
+    def sidecar_problem(self) -> str | None:
+        """What is wrong with the episodes sidecar, in one line, or None when it is sound.
+
+        The sidecar is missing when another tool rewrote the dataset (lerobot-edit-dataset, for
+        one, drops ``meta/tacodata/``) or when lerobot recorded it; its rows stop matching the
+        episodes when episodes were removed or added without it.
+        """
+        from tacodata.dataset.sidecar import validate_episodes
+
+        path = self.sidecar_path("episodes")
+        if not path.is_file():
+            how = ("another tool rewrote the dataset without meta/tacodata/ (lerobot-edit-dataset drops it)"
+                   if self.sidecar_path("lineage.json").is_file() else
+                   "not written by tacodata, or meta/tacodata/ was dropped (lerobot-edit-dataset does)")
+            return (f"{path}: missing ({how}); every episode reads as source 'rollout', outcome 'unknown'; "
+                    f"re-run the stage that wrote it on the original dataset, or ingest/annotate this one")
+        try:
+            validate_episodes(read_parquet(path), self.num_episodes, path)
+        except BadInput as exc:
+            return (f"{exc} (the episodes changed without the sidecar, e.g. through lerobot-edit-dataset); "
+                    f"re-run the stage that wrote it on the original dataset")
+        return None
+
+    def require_sidecar(self, stage: str, name: str = "episodes") -> pa.Table:
+        """The sidecar ``name`` that ``stage`` needs; MissingSidecar (one line: what is wrong
+        and how to fix it) when it is absent or, for the episodes sidecar, does not match the
+        episodes."""
+        if name == "episodes":
+            problem = self.sidecar_problem()
+            if problem:
+                raise MissingSidecar(f"{stage} needs the episodes sidecar: {problem}")
+            return self.episodes_sidecar
+        table = self.sidecar(name)
+        if table is None:
+            raise MissingSidecar(f"{stage} needs {self.sidecar_path(name)}, which is missing; "
+                                 f"run the stage that writes it first (or on the original dataset)")
+        return table
 
     @cached_property
     def episodes_sidecar(self) -> pa.Table:
@@ -262,11 +318,11 @@ class Dataset:
         table = self.sidecar("episodes")
         if table is None:
             return default_episodes(self.num_episodes)
-        return validate_episodes(table, self.num_episodes, self.root / SIDECAR_DIR / "episodes.parquet")
+        return validate_episodes(table, self.num_episodes, self.sidecar_path("episodes"))
 
     @property
     def robot(self) -> dict | None:
-        path = self.root / SIDECAR_DIR / "robot.json"
+        path = self.sidecar_path("robot.json")
         return read_json(path) if path.is_file() else None
 
     @property

@@ -13,7 +13,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tacodata.errors import TacoError
+from tacodata.errors import BadInput, MissingColumn
 
 CODEBASE_VERSION = "v3.0"
 INFO = "meta/info.json"
@@ -37,9 +37,9 @@ def read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
-        raise TacoError(f"{path}: file not found") from None
+        raise BadInput(f"{path}: file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise TacoError(f"{path}: not valid JSON ({exc})") from None
+        raise BadInput(f"{path}: not valid JSON ({exc})") from None
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -48,27 +48,27 @@ def write_json(path: Path, obj: Any) -> None:
 
 
 def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
-    """Read one parquet file; a truncated or foreign file is a TacoError naming it."""
+    """Read one parquet file; a truncated or foreign file is a BadInput naming it."""
     try:
         return pq.ParquetFile(path).read(columns=columns)
     except FileNotFoundError:
-        raise TacoError(f"{path}: file not found") from None
+        raise BadInput(f"{path}: file not found") from None
     except (pa.ArrowException, OSError) as exc:
-        raise TacoError(f"{path}: unreadable parquet ({str(exc).splitlines()[0]})") from None
+        raise BadInput(f"{path}: unreadable parquet ({str(exc).splitlines()[0]})") from None
 
 
 def load_info(root: Path) -> dict:
     """info.json of a v3.0 dataset, checked for the keys tacodata relies on."""
     if not root.exists():
-        raise TacoError(f"{root}: no such directory")
+        raise BadInput(f"{root}: no such directory")
     if not root.is_dir():
-        raise TacoError(f"{root}: not a directory")
+        raise BadInput(f"{root}: not a directory")
     path = root / INFO
     if not path.is_file():
-        raise TacoError(f"{root}: not a LeRobot dataset (no {INFO})")
+        raise BadInput(f"{root}: not a LeRobot dataset (no {INFO})")
     info = read_json(path)
     if not isinstance(info, dict):
-        raise TacoError(f"{path}: expected a JSON object")
+        raise BadInput(f"{path}: expected a JSON object")
     version = info.get("codebase_version")
     if version != CODEBASE_VERSION:
         hint = (
@@ -76,18 +76,36 @@ def load_info(root: Path) -> dict:
             if isinstance(version, str) and version.startswith("v2")
             else ""
         )
-        raise TacoError(
+        raise BadInput(
             f"{path}: codebase_version is {version!r}; tacodata reads LeRobot {CODEBASE_VERSION}{hint}"
         )
     for key in ("fps", "features", "total_episodes", "total_frames"):
         if key not in info:
-            raise TacoError(f"{path}: missing key {key!r}")
+            raise BadInput(f"{path}: missing key {key!r}")
     if not isinstance(info["features"], dict):
-        raise TacoError(f"{path}: 'features' must be an object")
+        raise BadInput(f"{path}: 'features' must be an object")
     for name, feat in info["features"].items():
         if not isinstance(feat, dict) or "dtype" not in feat or "shape" not in feat:
-            raise TacoError(f"{path}: feature {name!r} needs 'dtype' and 'shape'")
+            raise BadInput(f"{path}: feature {name!r} needs 'dtype' and 'shape'")
     return info
+
+
+def is_dataset(path: Path | str) -> bool:
+    """Whether ``path`` is a LeRobot v3.0 dataset directory (it has ``meta/info.json``).
+
+    A cheap test for callers that accept either a dataset or something else; opening the
+    dataset still checks everything else.
+    """
+    return (Path(path) / INFO).is_file()
+
+
+def sidecar_path(root: Path | str, name: str) -> Path:
+    """Where sidecar ``name`` lives under ``root``: ``meta/tacodata/<name>``, with ``.parquet``
+    added when ``name`` has no suffix (``"episodes"`` -> ``episodes.parquet``, ``"robot.json"``
+    as is)."""
+    if not name or "/" in name or name in (".", ".."):
+        raise BadInput(f"{name!r}: not a sidecar name (a file name such as 'episodes' or 'robot.json')")
+    return Path(root) / SIDECAR_DIR / (name if "." in name else f"{name}.parquet")
 
 
 def data_file(info: dict, chunk: int, file: int) -> str:
@@ -120,15 +138,15 @@ def load_episode_table(root: Path) -> pa.Table:
     """All rows of meta/episodes/*/*.parquet in episode order, stats columns included."""
     paths = sorted((root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
     if not paths:
-        raise TacoError(f"{root}: not a LeRobot dataset (no {EPISODES_DIR}/*/*.parquet)")
+        raise BadInput(f"{root}: not a LeRobot dataset (no {EPISODES_DIR}/*/*.parquet)")
     tables = [read_parquet(p) for p in paths]
     try:
         table = pa.concat_tables(tables, promote_options="permissive")
     except pa.ArrowException as exc:
-        raise TacoError(f"{root / EPISODES_DIR}: inconsistent episode files ({exc})") from None
+        raise BadInput(f"{root / EPISODES_DIR}: inconsistent episode files ({exc})") from None
     for col in ("episode_index", "length", "dataset_from_index", "dataset_to_index"):
         if col not in table.column_names:
-            raise TacoError(f"{root / EPISODES_DIR}: missing column {col!r}")
+            raise MissingColumn(f"{root / EPISODES_DIR}: missing column {col!r}")
     return table.sort_by("episode_index")
 
 
@@ -137,10 +155,10 @@ def load_tasks(root: Path) -> list[str]:
     table = read_parquet(root / TASKS)
     names = [n for n in table.column_names if n != "task_index"]
     if "task_index" not in table.column_names or not names:
-        raise TacoError(f"{root / TASKS}: expected columns 'task' and 'task_index'")
+        raise BadInput(f"{root / TASKS}: expected columns 'task' and 'task_index'")
     pairs = sorted(zip(table["task_index"].to_pylist(), table[names[0]].to_pylist(), strict=True))
     if [i for i, _ in pairs] != list(range(len(pairs))):
-        raise TacoError(f"{root / TASKS}: task_index must be 0..{len(pairs) - 1}")
+        raise BadInput(f"{root / TASKS}: task_index must be 0..{len(pairs) - 1}")
     return [t for _, t in pairs]
 
 
@@ -189,4 +207,4 @@ def arrow_type(feature: dict) -> pa.DataType:
         return base
     if len(shape) == 1:
         return pa.list_(base, int(shape[0]))
-    raise TacoError(f"features of shape {shape} are not supported for writing")
+    raise BadInput(f"features of shape {shape} are not supported for writing")

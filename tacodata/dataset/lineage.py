@@ -13,7 +13,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from tacodata import __version__
-from tacodata.dataset.layout import SIDECAR_DIR, read_json, write_json
+from tacodata.dataset.layout import SIDECAR_DIR, is_dataset, read_json, write_json
 
 LINEAGE = f"{SIDECAR_DIR}/lineage.json"
 _inode_digests: dict[tuple[int, int, int, int], str] = {}
@@ -67,24 +67,45 @@ def read_lineage(root: Path) -> dict | None:
     return read_json(path) if path.is_file() else None
 
 
-def chain(root: Path) -> list[tuple[Path, dict | None]]:
-    """The versions from ``root`` back to the first one (following first parents).
+def stored_parent(root: Path | str) -> Path | None:
+    """``parents[0].path`` of ``root``'s lineage.json as written, or None (no lineage, no parent)."""
+    parents = (read_lineage(Path(root)) or {}).get("parents") or []
+    return Path(parents[0]["path"]) if parents and parents[0].get("path") else None
 
-    A parent path is tried as stored, then relative to the child's parent directory, so a
-    relocated tree still resolves.
+
+def lineage_parent(ds_or_path) -> Path | None:
+    """The directory of the version ``ds_or_path`` (a Dataset or a path) was made from, or None.
+
+    The one resolver of lineage parents: ``parents[0].path`` of lineage.json is tried as
+    stored, then relative to the child's directory, then by its name beside the child, so a
+    chain of versions under one directory still resolves after the whole directory moved.
+    None when there is no lineage, no parent, or no dataset at any of those places.
     """
+    root = Path(ds_or_path) if isinstance(ds_or_path, str | os.PathLike) else Path(ds_or_path.root)
+    stored = stored_parent(root)
+    if stored is None:
+        return None
+    for option in (stored, root.parent / stored, root.parent / stored.name):
+        if is_dataset(option):
+            return option
+    return None
+
+
+def chain(root: Path) -> list[tuple[Path, dict | None]]:
+    """The versions from ``root`` back to the first one (following first parents, see
+    :func:`lineage_parent`); a parent that cannot be found ends the chain as (stored path, None)."""
     out: list[tuple[Path, dict | None]] = []
     seen: set[Path] = set()
-    current: Path | None = root
+    current: Path | None = Path(root)
     while current is not None and current.resolve() not in seen:
         seen.add(current.resolve())
         record = read_lineage(current)
         out.append((current, record))
-        if not record or not record.get("parents"):
+        stored = stored_parent(current)
+        if stored is None:
             break
-        stored = Path(record["parents"][0]["path"])
-        candidates = [stored, current.parent / stored.name]
-        current = next((c for c in candidates if (c / "meta" / "info.json").is_file()), None)
-        if current is None:
+        found = lineage_parent(current)
+        if found is None:
             out.append((stored, None))
+        current = found
     return out

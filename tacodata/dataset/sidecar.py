@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from tacodata.errors import TacoError
+from tacodata.errors import BadInput, MissingColumn
 
 SOURCES = ("demo", "rollout", "imagined")
 OUTCOMES = ("success", "failure", "unknown")
@@ -61,16 +61,16 @@ def validate_episodes(table: pa.Table, num_episodes: int, where: Path | str) -> 
     """Check a sidecar against the contract; returns it sorted by episode_index."""
     missing = [n for n in BASE_SCHEMA.names if n not in table.column_names]
     if missing:
-        raise TacoError(f"{where}: missing column(s) {', '.join(missing)}")
+        raise MissingColumn(f"{where}: missing column(s) {', '.join(missing)}")
     table = table.sort_by("episode_index")
     idx = table["episode_index"].to_numpy()
     if not np.array_equal(idx, np.arange(num_episodes)):
-        raise TacoError(f"{where}: needs one row per episode 0..{num_episodes - 1}, "
+        raise BadInput(f"{where}: needs one row per episode 0..{num_episodes - 1}, "
                         f"has {table.num_rows} rows")
     for col, allowed in (("source", SOURCES), ("outcome", OUTCOMES)):
         values = table[col].to_pylist()
         bad = [(i, v) for i, v in enumerate(values) if v not in allowed]
         if bad:
             i, v = bad[0]
-            raise TacoError(f"{where}: episode {i}: {col} {v!r} is not one of {', '.join(allowed)}")
+            raise BadInput(f"{where}: episode {i}: {col} {v!r} is not one of {', '.join(allowed)}")
     return table

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from tacodata._quiet import quiet_video_stack
-from tacodata.errors import TacoError
+from tacodata.errors import BadInput
 
 # Canonical stream codec names (what PyAV reports when reading) → encoder names.
 _ENCODERS = {"av1": "libsvtav1", "h264": "h264", "hevc": "hevc", "libsvtav1": "libsvtav1",
@@ -35,7 +35,7 @@ def codec_settings(video_info: dict | None) -> tuple[str, str, dict[str, str]]:
     info = {**DEFAULT_VIDEO_INFO, **{k: v for k, v in (video_info or {}).items() if v is not None}}
     codec = _ENCODERS.get(str(info["video.codec"]))
     if codec is None:
-        raise TacoError(f"video codec {info['video.codec']!r} is not supported for writing")
+        raise BadInput(f"video codec {info['video.codec']!r} is not supported for writing")
     opts: dict[str, str] = {}
     if info.get("video.g") is not None:
         opts["g"] = str(info["video.g"])
@@ -65,7 +65,7 @@ class VideoWriter:
         codec, pix_fmt, opts = codec_settings(video_info)
         if codec == "libsvtav1" and width < MIN_SVTAV1_WIDTH:
             # SVT-AV1 dies with SIGFPE (no Python exception) on frames 24 px wide or narrower.
-            raise TacoError(f"video frames {width} px wide are too narrow for AV1 (at least {MIN_SVTAV1_WIDTH} px)")
+            raise BadInput(f"video frames {width} px wide are too narrow for AV1 (at least {MIN_SVTAV1_WIDTH} px)")
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.fps = fps
@@ -83,9 +83,9 @@ class VideoWriter:
     def write(self, frames: np.ndarray) -> tuple[float, float]:
         """Append (L, H, W, 3) uint8 frames; returns the episode's (from, to) timestamps."""
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-            raise TacoError(f"video frames must be (L, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
+            raise BadInput(f"video frames must be (L, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
         if tuple(frames.shape[1:3]) != self.size:
-            raise TacoError(f"video frames are {frames.shape[1:3]}, the dataset's camera is {self.size}")
+            raise BadInput(f"video frames are {frames.shape[1:3]}, the dataset's camera is {self.size}")
         start = self.frames
         for img in frames:
             frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
@@ -127,9 +127,9 @@ def decode_range(path: Path, start_s: float, stop_s: float, fps: int) -> np.ndar
                     break
                 out.append(frame.to_ndarray(format="rgb24"))
     except (av.FFmpegError, OSError) as exc:
-        raise TacoError(f"{path}: cannot decode video ({exc})") from None
+        raise BadInput(f"{path}: cannot decode video ({exc})") from None
     if not out:
-        raise TacoError(f"{path}: no frames between {start_s:.4f}s and {stop_s:.4f}s")
+        raise BadInput(f"{path}: no frames between {start_s:.4f}s and {stop_s:.4f}s")
     return np.stack(out)
 
 

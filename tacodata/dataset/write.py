@@ -10,10 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import shutil
-import uuid
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,55 +23,11 @@ from tacodata.dataset.core import Dataset
 from tacodata.dataset.layout import RESERVED, SIDECAR_DIR, STAT_NAMES
 from tacodata.dataset.lineage import LINEAGE, content_id, write_lineage
 from tacodata.dataset.sidecar import rows_to_table, validate_episodes
-from tacodata.errors import TacoError
+from tacodata.dataset.staging import check_target, link_file, link_tree
+from tacodata.dataset.staging import staged_dir as staging
+from tacodata.errors import BadInput, NothingKept
 
 MB = 1024 * 1024
-
-
-# ---- staging -------------------------------------------------------------------------------
-def check_target(out: Path) -> Path:
-    out = Path(out)
-    if out.exists() or out.is_symlink():
-        raise TacoError(f"{out}: already exists; stages write a new version, pick a new path")
-    return out
-
-
-@contextlib.contextmanager
-def staging(out: Path) -> Iterator[Path]:
-    """A fresh directory beside ``out``; renamed to ``out`` on success, removed on failure."""
-    out = check_target(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.staging-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        yield tmp
-        check_target(out)
-        os.rename(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def link_file(src: Path, dst: Path) -> None:
-    """Hard-link ``src`` to ``dst`` (copy where linking is impossible)."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.link(src, dst)
-    except OSError:
-        shutil.copy2(src, dst)
-
-
-def link_tree(src_root: Path, dst_root: Path, skip: Iterable[str] = ()) -> None:
-    """Hard-link every file of ``src_root`` into ``dst_root`` except the relative paths and
-    directory prefixes in ``skip``."""
-    skips = tuple(skip)
-    for dirpath, _, filenames in os.walk(src_root):
-        for name in filenames:
-            path = Path(dirpath) / name
-            rel = path.relative_to(src_root).as_posix()
-            if any(rel == s or rel.startswith(s.rstrip("/") + "/") for s in skips):
-                continue
-            link_file(path, dst_root / rel)
 
 
 # ---- shared pieces ----------------------------------------------------------------------------
@@ -82,10 +35,10 @@ def feature_for(values: np.ndarray, names: list[str] | None = None) -> dict:
     """The info.json feature of a per-frame column given as (N,) or (N, D) array."""
     arr = np.asarray(values)
     if arr.dtype == np.float64:
-        raise TacoError("columns must be float32, int64 or bool arrays (got float64)")
+        raise BadInput("columns must be float32, int64 or bool arrays (got float64)")
     shape = [1] if arr.ndim == 1 else list(arr.shape[1:])
     if len(shape) != 1:
-        raise TacoError(f"columns must be (N,) or (N, D); got {arr.shape}")
+        raise BadInput(f"columns must be (N,) or (N, D); got {arr.shape}")
     return {"dtype": str(arr.dtype), "shape": shape, "names": names}
 
 
@@ -294,11 +247,11 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
     feats = {}
     for name, values in columns.items():
         if name in RESERVED or src.features.get(name, {}).get("dtype") in ("video", "image"):
-            raise TacoError(f"column {name!r} cannot be replaced")
+            raise BadInput(f"column {name!r} cannot be replaced")
         if "/" in name:
-            raise TacoError(f"column name {name!r} must not contain '/'")
+            raise BadInput(f"column name {name!r} must not contain '/'")
         if len(values) != n:
-            raise TacoError(f"column {name!r} has {len(values)} values; {src.root} has {n} frames")
+            raise BadInput(f"column {name!r} has {len(values)} values; {src.root} has {n} frames")
         feats[name] = feature_for(values, (names or {}).get(name))
     data_cols = {name: column_array(values, feats[name]) for name, values in columns.items()}
     info = json.loads(json.dumps(src.info))
@@ -387,28 +340,28 @@ def _check_episode(ep: Episode, i: int, features: dict, allow_nonfinite: bool = 
     missing = [k for k in user if k not in ep.columns]
     extra = [k for k in ep.columns if k not in features]
     if missing or extra:
-        raise TacoError(f"episode {i}: missing {missing or 'nothing'}, unknown {extra or 'nothing'}")
+        raise BadInput(f"episode {i}: missing {missing or 'nothing'}, unknown {extra or 'nothing'}")
     length = ep.length
     if length == 0:
-        raise TacoError(f"episode {i}: no frames")
+        raise BadInput(f"episode {i}: no frames")
     for name in user:
         feat, arr = features[name], np.asarray(ep.columns[name])
         if len(arr) != length:
-            raise TacoError(f"episode {i}: {name} has {len(arr)} frames, others have {length}")
+            raise BadInput(f"episode {i}: {name} has {len(arr)} frames, others have {length}")
         if feat["dtype"] == "video":
             want = tuple(feat["shape"])
             if arr.dtype != np.uint8 or arr.shape[1:] != want:
-                raise TacoError(f"episode {i}: {name} must be (L, {', '.join(map(str, want))}) uint8, "
+                raise BadInput(f"episode {i}: {name} must be (L, {', '.join(map(str, want))}) uint8, "
                                 f"got {arr.shape} {arr.dtype}")
             continue
         want = tuple(feat["shape"])
         got = arr.shape[1:] or (1,)
         if got != want or arr.dtype != np.dtype(feat["dtype"]):
-            raise TacoError(f"episode {i}: {name} must be {feat['dtype']} with shape {list(want)} "
+            raise BadInput(f"episode {i}: {name} must be {feat['dtype']} with shape {list(want)} "
                             f"per frame, got {arr.dtype} {list(got)}")
         if not allow_nonfinite and arr.dtype.kind == "f" and not np.isfinite(arr).all():
             bad = int(np.argmax(~np.isfinite(arr.reshape(length, -1)).all(axis=1)))
-            raise TacoError(f"episode {i}: {name} has a non-finite value at frame {bad}")
+            raise BadInput(f"episode {i}: {name} has a non-finite value at frame {bad}")
 
 
 def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | str, *, stage: str,
@@ -429,10 +382,10 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
 
     out = check_target(Path(out))
     if not episodes:
-        raise TacoError("no episodes to append")
+        raise BadInput("no episodes to append")
     if src is None:
         if fps is None or features is None:
-            raise TacoError("a new dataset needs fps and features")
+            raise BadInput("a new dataset needs fps and features")
         info = new_info(fps, features, robot_type)
     else:
         info = json.loads(json.dumps(src.info))
@@ -585,10 +538,10 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
     out = check_target(Path(out))
     keep = sorted(set(int(k) for k in keep))
     if not keep:
-        raise TacoError("no episodes selected")
+        raise NothingKept("no episodes selected")
     bad = [k for k in keep if not 0 <= k < src.num_episodes]
     if bad:
-        raise TacoError(f"{src.root}: no episode {bad[0]} (dataset has {src.num_episodes})")
+        raise BadInput(f"{src.root}: no episode {bad[0]} (dataset has {src.num_episodes})")
     info = json.loads(json.dumps(src.info))
     feats = info["features"]
     cams = layout.video_keys(info)
@@ -717,15 +670,15 @@ def concatenate(parts: list[tuple[Dataset, dict[str, np.ndarray]]], out: Path | 
     cams = layout.video_keys(info)
     for ds, extra in parts:
         if ds.fps != first.fps:
-            raise TacoError(f"{ds.root}: fps {ds.fps} differs from {first.root} ({first.fps})")
+            raise BadInput(f"{ds.root}: fps {ds.fps} differs from {first.root} ({first.fps})")
         for cam in cams:
             a, b = first.features[cam], ds.features.get(cam)
             if b is None or a["shape"] != b["shape"] or (a.get("info") or {}).get("video.codec") != (
                     b.get("info") or {}).get("video.codec"):
-                raise TacoError(f"{ds.root}: camera {cam!r} missing or unlike {first.root}'s (shape, codec)")
+                raise BadInput(f"{ds.root}: camera {cam!r} missing or unlike {first.root}'s (shape, codec)")
         for name in keep:
             if name not in extra and name not in ds.features:
-                raise TacoError(f"{ds.root}: missing feature {name!r}")
+                raise BadInput(f"{ds.root}: missing feature {name!r}")
     feats = {}
     for name in keep:
         given = next((extra[name] for _, extra in parts if name in extra), None)
@@ -813,7 +766,7 @@ def with_files(src: Dataset, files: dict[str, pa.Table], out: Path | str, *, sta
     for rel in files:
         p = Path(rel)
         if p.is_absolute() or ".." in p.parts or rel in (layout.INFO, layout.STATS, LINEAGE):
-            raise TacoError(f"{rel}: not a path a sidecar may take inside a dataset")
+            raise BadInput(f"{rel}: not a path a sidecar may take inside a dataset")
     with staging(out) as tmp:
         link_tree(src.root, tmp, skip=[LINEAGE, *files])
         for rel, table in files.items():

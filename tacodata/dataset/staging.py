@@ -1,0 +1,109 @@
+"""Atomic output: one staging-and-rename scheme for dataset versions and single files alike.
+
+A new version (or a file such as ``bounds.json`` or a checkpoint) is built under a hidden
+name beside its target, ``.<name>.staging-<8 hex>``, and renamed into place only when it is
+complete, so a reader never sees a half-written output and an interrupted run leaves nothing
+that looks finished. The rename stays on one file system because the staging path is a sibling.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+from tacodata.errors import OutputExists
+
+STAGING_MARK = ".staging-"
+
+
+def staging_name(target: Path) -> Path:
+    """A fresh hidden sibling of ``target`` to build it in."""
+    return target.parent / f".{target.name}{STAGING_MARK}{uuid.uuid4().hex[:8]}"
+
+
+def check_target(out: Path | str) -> Path:
+    """``out`` as a Path; OutputExists if something is already there (versions are never overwritten)."""
+    out = Path(out)
+    if out.exists() or out.is_symlink():
+        raise OutputExists(f"{out}: already exists; stages write a new version, pick a new path")
+    return out
+
+
+@contextlib.contextmanager
+def staged_dir(target: Path | str) -> Iterator[Path]:
+    """A fresh directory beside ``target``; renamed to ``target`` on success, removed on failure.
+
+    ``target`` must not exist, before or after (OutputExists).
+    """
+    target = check_target(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = staging_name(target)
+    tmp.mkdir()
+    try:
+        yield tmp
+        check_target(target)
+        os.rename(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+@contextlib.contextmanager
+def staged_file(target: Path | str, *, overwrite: bool = True) -> Iterator[Path]:
+    """A path beside ``target`` to write one file to; it replaces ``target`` atomically on
+    success (``os.replace``) and is removed on failure. With ``overwrite=False`` an existing
+    ``target`` is OutputExists."""
+    target = Path(target)
+    if not overwrite:
+        check_target(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = staging_name(target)
+    try:
+        yield tmp
+        if not overwrite:
+            check_target(target)
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+
+
+def atomic_write_text(path: Path | str, text: str, *, overwrite: bool = True) -> Path:
+    """Write ``text`` to ``path`` so that readers see the old file or the whole new one."""
+    with staged_file(path, overwrite=overwrite) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def atomic_write_json(path: Path | str, obj: Any, *, overwrite: bool = True) -> Path:
+    """:func:`atomic_write_text` of ``obj`` as indented JSON."""
+    return atomic_write_text(path, json.dumps(obj, indent=4) + "\n", overwrite=overwrite)
+
+
+def link_file(src: Path, dst: Path) -> None:
+    """Hard-link ``src`` to ``dst`` (copy where linking is impossible)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def link_tree(src_root: Path, dst_root: Path, skip: Iterable[str] = ()) -> None:
+    """Hard-link every file of ``src_root`` into ``dst_root`` except the relative paths and
+    directory prefixes in ``skip``."""
+    skips = tuple(skip)
+    for dirpath, _, filenames in os.walk(src_root):
+        for name in filenames:
+            path = Path(dirpath) / name
+            rel = path.relative_to(src_root).as_posix()
+            if any(rel == s or rel.startswith(s.rstrip("/") + "/") for s in skips):
+                continue
+            link_file(path, dst_root / rel)
