@@ -115,7 +115,8 @@ def resolve_parent(ds, parent: Path | str | None):
     while True:
         found = _lineage_parent(current)
         if found is None:
-            raise TacoError(f"{ds.root}: a candidates dataset without a real parent in {ds.sidecar_path('lineage.json')}; "
+            raise TacoError(f"{ds.root}: a candidates dataset without a real parent in "
+                            f"{ds.sidecar_path('lineage.json')}; "
                             f"pass --parent DIR (the dataset the candidates were imagined from)")
         if found.root.resolve() in seen:
             raise TacoError(f"{ds.root}: the lineage chain loops at {found.root}; pass --parent DIR")
