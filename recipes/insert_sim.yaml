@@ -5,7 +5,7 @@ instruction: insert the peg into the hole
 subtasks: [grasp the peg, insert the peg]
 iterations: 2
 data:
-  sim: {task: insert, demos: 6, rollouts: 12, size: 64, seed: 0}
+  sim: {task: insert, demos: 6, annotated: 12, rollouts: 12, size: 64, seed: 0}
 anchor: {window: 3, eps: 0.01, max_anchors: 3}
 imagine: {k1: 8, horizon: 12, seed: 0}
 filter: {k2: 4, tau_p: 0.0}

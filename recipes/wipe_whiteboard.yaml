@@ -1,15 +1,21 @@
 # Wipe Whiteboard (TACO paper, Appendix A): a real-robot recipe with the paper's parameters
-# (T = 49, K1 = 32, K2 = 8). Point data.path at your LeRobot v3.0 dataset of demos and rollouts
-# (relative to this file), with keyframes in its episodes sidecar or a keyframe file.
+# (T = 49, K1 = 32, K2 = 8, two iterations as in the paper). data.path is your annotated set: a LeRobot
+# v3.0 dataset of demos (and annotated successes and failures, if you have them)
+# (relative to this file), with keyframes in its episodes sidecar or a keyframe file. data.rollouts
+# lists each iteration's policy rollouts, which need only their outcome (sidecar or outcomes JSON);
+# add the next one when you have collected it and rerun: `tacodata run` resumes.
 name: wipe_whiteboard
 description: Wipe Whiteboard
 instruction: pick up the eraser and wipe off the star
 subtasks:
   - grasp the eraser
   - wipe off the star
-iterations: 3
+iterations: 2
 data:
   path: data/wipe_whiteboard
+  rollouts:
+    - data/wipe_whiteboard-rollouts-1
+    - {path: data/wipe_whiteboard-rollouts-2, outcomes: data/wipe_whiteboard-rollouts-2.outcomes.json}
 anchor: {window: 10, eps: 0.01, max_anchors: 10}
 imagine: {k1: 32, horizon: 48, seed: 0}
 calibrate: {sources: [demo], quantile: 0.001, margin: 0.25}

@@ -5,7 +5,7 @@ instruction: wipe the mark off the whiteboard with the eraser
 subtasks: [grasp the eraser, wipe off the mark]
 iterations: 2
 data:
-  sim: {task: wipe_whiteboard, demos: 6, rollouts: 12, size: 64, seed: 0}
+  sim: {task: wipe_whiteboard, demos: 6, annotated: 12, rollouts: 12, size: 64, seed: 0}
 anchor: {window: 3, eps: 0.01, max_anchors: 3}
 imagine: {k1: 8, horizon: 12, seed: 0}
 calibrate: {sources: [demo], quantile: 0.001, margin: 0.25}

@@ -194,12 +194,12 @@ class RemoteGenerator:
     name = "remote"
     resources = {"num_cpus": 0.25, "num_gpus": 0}
 
-    def __init__(self, arg: str | None = None, *, timeout: float = 600.0):
+    def __init__(self, arg: str | None = None, *, timeout: float = 600.0, token: str | None = None):
         if not arg or not arg.startswith(("http://", "https://")):
             raise TacoError("the remote generator needs a URL: --generator remote:http://HOST:PORT")
         self.url = arg.rstrip("/")
         self.timeout = timeout
-        self.token = os.environ.get(TOKEN_ENV)
+        self.token = token or os.environ.get(TOKEN_ENV)
 
     def _request(self, path: str, data: bytes | None = None) -> bytes:
         import urllib.error

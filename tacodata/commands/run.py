@@ -17,34 +17,51 @@ def run(
     iterations: Annotated[int | None, typer.Option(help="Iterations (default: the recipe's).")] = None,
     runner: Annotated[str | None, typer.Option(help="local, ray (a local Ray instance) or ray:ADDRESS "
                                                     "(default: the recipe's).")] = None,
+    check: Annotated[bool, typer.Option("--check", help="Validate every path, the columns each stage needs, the "
+                                                        "backends and checkpoints; print the plan; write nothing.")
+                     ] = False,
 ) -> None:
-    """Run the recipe's loop: annotate → progress → anchor → imagine → filter → label, per iteration.
+    """Run the recipe's loop (Algorithm 1): the annotated set once, then per iteration its
+    outcome-only rollouts through progress → anchor → imagine → filter → label → D_train.
 
-    Rerunning the same command resumes where it stopped.
+    Rerunning the same command resumes where it stopped; with more data.rollouts listed, it
+    runs the iterations that now have data.
 
-    Example: [bold]tacodata run recipes/wipe_whiteboard_sim.yaml -o runs/wipe --iterations 2[/bold]
+    Example: [bold]tacodata run recipes/wipe_whiteboard_sim.yaml -o runs/wipe --check[/bold]
     """
     from rich.console import Console
     from rich.table import Table
 
-    from tacodata.loop import Loop, load_recipe
+    from tacodata.errors import TacoError
+    from tacodata.loop import Loop, load_recipe, plan
 
     con = Console(stderr=True)
     r = load_recipe(recipe)
     if iterations is not None and iterations < 1:
-        from tacodata.errors import TacoError
-
         raise TacoError(f"--iterations must be at least 1, got {iterations}")
+    if check:
+        for line in plan(r, out, iterations):
+            print(line)
+        print("check: ok (nothing written)")
+        return
     loop = Loop(r, out, runner=runner, log=lambda m: con.print(f"  {m}", highlight=False), progress=bar("anchors"))
     summaries = loop.run(iterations)
     table = Table(title=f"tacodata run {r['name']} → {out}", title_justify="left")
-    cols = {"iteration": "iter", "episodes": "episodes", "failed_rollouts": "failed", "anchors": "anchors",
-            "candidates": "candidates", "kept": "kept", "train_episodes": "train eps", "label_positive_share": "y=1"}
+    cols = {"iteration": "iter", "rollouts": "rollouts", "rollout_success": "success", "anchors": "anchors",
+            "candidates": "candidates", "kept": "kept", "replay_pass": "replay", "train_episodes": "train eps",
+            "label_positive_share": "y=1"}
     for head in cols.values():
         table.add_column(head, justify="right")
     for s in summaries:
-        table.add_row(*(f"{s[c]:.0%}" if c == "label_positive_share" else str(s.get(c, "")) for c in cols))
+        table.add_row(*(f"{s[c]:.0%}" if c in ("label_positive_share", "rollout_success", "replay_pass")
+                        and s.get(c) is not None else str(s.get(c, "")) for c in cols))
     Console().print(table)
+    for s in summaries:
+        if s.get("rejections"):
+            shares = ", ".join(f"{k} {v}" for k, v in sorted(s["rejections"].items(), key=lambda kv: -kv[1]))
+            con.print(f"  iteration {s['iteration']} filter rejections: {shares}", highlight=False)
+    if loop.pending:
+        con.print(f"[bold]next:[/bold] {loop.pending['message']}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:

@@ -101,6 +101,16 @@ def _shift(x, pad: int, gen):
     return torch.stack([xp[i, :, oy[i]:oy[i] + h, ox[i]:ox[i] + w] for i in range(b)])
 
 
+def one_cycle(optim, lr: float, total: int):
+    """OneCycle with at least one warm-up step; a constant rate below 3 steps, where OneCycle's two
+    phases cannot both be non-empty (torch divides by their lengths)."""
+    import torch
+
+    if total < 3:
+        return torch.optim.lr_scheduler.LambdaLR(optim, lambda step: 1.0)
+    return torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=lr, total_steps=total, pct_start=max(0.1, 2 / total))
+
+
 def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dict], None] | None = None,
           load_progress=None) -> tuple[Path, dict]:
     """Train, save the checkpoint directory ``out`` (must not exist), return (path, training record)."""
@@ -172,7 +182,7 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
     total = opts.steps if opts.steps is not None else opts.epochs * per_epoch
     params = [p for p in model.parameters() if p.requires_grad]
     optim = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(optim, max_lr=opts.lr, total_steps=total, pct_start=0.1)
+    sched = one_cycle(optim, opts.lr, total)
     t_tr = {k: torch.as_tensor(v) for k, v in tr.items()}
 
     def batch(data: dict, idx, aug: bool):

@@ -26,6 +26,7 @@ class EpisodeKeyframes:
     frames: tuple[int, ...]
     values: tuple[float, ...]
     failure_onset: int = -1
+    source: str | None = None  # demo | rollout, when the file says
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,7 @@ def _resolve(entry: dict, subtasks: int, where: str) -> EpisodeKeyframes:
             frames.append(int(k))
             values.append(j / subtasks)
     onset = int(entry.get("failure_onset", -1) if entry.get("failure_onset") is not None else -1)
-    return EpisodeKeyframes(ep, entry["outcome"], tuple(frames), tuple(values), onset)
+    return EpisodeKeyframes(ep, entry["outcome"], tuple(frames), tuple(values), onset, entry.get("source"))
 
 
 def parse_keyframes(obj: dict, where: str = "keyframes") -> Keyframes:
@@ -183,6 +184,51 @@ def annotate(src, keyframes: Keyframes | None = None, *, out: Path, subtasks: in
         target[src.episode_slice(e)] = progress_target(length, ek.frames, ek.values, ek.outcome, ek.failure_onset)
         side[e].update(outcome=ek.outcome, failure_onset=ek.failure_onset if ek.outcome == "failure" else -1,
                        keyframes=list(ek.frames), keyframe_values=list(ek.values))
+        if ek.source:
+            side[e]["source"] = ek.source
     return td.with_columns(src, {"progress": target}, out, stage="annotate",
                            params={"subtasks": keyframes.subtasks, "source": where},
+                           sidecars={"episodes": rows_to_table(side)})
+
+
+# ---- outcome-only rollouts ------------------------------------------------------------------------
+def load_outcomes(path: Path) -> dict[int, str]:
+    """An outcomes file (schemas/outcomes.schema.json) → {episode_index: success | failure}."""
+    from tacodata.schemas import validate
+
+    try:
+        obj = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise TacoError(f"{path}: file not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise TacoError(f"{path}: not valid JSON ({exc})") from None
+    validate(obj, "outcomes", str(path))
+    out: dict[int, str] = {}
+    for entry in obj["episodes"]:
+        e = int(entry["episode_index"])
+        if e in out:
+            raise TacoError(f"{path}: episode {e} appears twice")
+        out[e] = entry["outcome"]
+    return out
+
+
+def outcomes(src, doc: dict[int, str], *, out: Path, where: str = "outcomes"):
+    """A new version whose episodes sidecar marks every episode a rollout with the given outcome,
+    and nothing else: no keyframes, no onset (what a policy's rollouts carry, Algorithm 1)."""
+    import tacodata.dataset as td
+    from tacodata.dataset.sidecar import rows_to_table
+
+    extra = sorted(set(doc) - set(range(src.num_episodes)))
+    if extra:
+        raise TacoError(f"{where}: episode {extra[0]} is not in {src.root} ({src.num_episodes} episodes)")
+    missing = [e for e in range(src.num_episodes) if e not in doc]
+    if missing:
+        raise TacoError(f"{where}: episode {missing[0]} has no outcome (every episode needs one)")
+    side = src.episodes_sidecar.to_pylist()
+    imagined = [r["episode_index"] for r in side if r["source"] == "imagined"]
+    if imagined:
+        raise TacoError(f"{src.root}: episode {imagined[0]} is imagined; outcomes are for policy rollouts")
+    for r in side:
+        r.update(source="rollout", outcome=doc[r["episode_index"]], failure_onset=-1, keyframes=[])
+    return td.with_columns(src, {}, out, stage="outcomes", params={"source": str(where)},
                            sidecars={"episodes": rows_to_table(side)})

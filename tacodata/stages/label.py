@@ -2,7 +2,8 @@
 
 - demos and successful rollouts: y = 1 on every frame;
 - failed rollouts: y = 1 for t < t*, y = 0 for t ≥ t*, with t* = min A from ``anchor``;
-  y = 0 on every frame when A is empty;
+  y = 0 on every frame when A is empty; in an annotated set that no anchor stage has seen,
+  t* is the annotated failure onset;
 - retained imagined corrections: y = 1 on every frame.
 
 With ``corrections`` the output is the aggregated training set: the labelled input followed by
@@ -72,9 +73,16 @@ def labels_for(ds) -> np.ndarray:
     """The advantage column of a dataset written by anchor (or with no failed rollouts)."""
     from tacodata.stages.anchor import onsets
 
-    side = ds.episodes_sidecar.to_pylist()
+    side = ds.require_sidecar("label").to_pylist()
     needs_onset = any(r["source"] == "rollout" and r["outcome"] == "failure" for r in side)
-    t_star = onsets(ds) if needs_onset else {}
+    if not needs_onset:
+        t_star = {}
+    elif ds.sidecar("anchors") is None and all(r["failure_onset"] >= 0 for r in side
+                                               if r["source"] == "rollout" and r["outcome"] == "failure"):
+        # an annotated set (no anchor stage): its failures carry their annotated onset
+        t_star = {r["episode_index"]: int(r["failure_onset"]) for r in side}
+    else:
+        t_star = onsets(ds)
     y = np.empty(ds.num_frames, dtype=np.int64)
     for r in side:
         e = r["episode_index"]
