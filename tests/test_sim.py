@@ -57,11 +57,55 @@ def test_keyframes_and_onsets_are_consistent(physics, task):
         n = len(cols["action"])
         ks = side["keyframes"]
         assert all(0 < a < b < n for a, b in zip(ks, ks[1:], strict=False)) and all(0 <= k < n for k in ks)
+        vals = side["keyframe_values"]
+        assert len(vals) == len(ks) and all(0 < v <= 1 for v in vals) and vals == sorted(vals)
         if side["outcome"] == "success":
-            assert len(ks) == 2 and side["failure_onset"] == -1
+            assert len(ks) == 2 and side["failure_onset"] == -1 and vals == [0.5, 1.0]
             assert mets[ks[0]]["grasped"]
         else:
-            assert len(ks) <= 1 and (not ks or ks[0] < side["failure_onset"] < n)
+            # the completed subtask, then the true partial progress reached at the onset
+            onset = side["failure_onset"]
+            assert len(ks) <= 2 and (not ks or ks[-1] <= onset < n)
+            if len(ks) == 2:
+                assert ks[1] == onset and 0.5 < vals[1] < 1.0
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_oracle_finds_the_failure_onsets_of_simulated_failures(physics, task):
+    """The annotated target rises up to the onset and stalls there, so the stall rule's first
+    hit t* lies one window before the onset (FPL 1 at the anchor's and the recipes' windows);
+    with completion frames only (the old keyframes) it fires right after the grasp."""
+    from tacodata.models.metrics import detected_onset, fpl
+    from tacodata.sim.episodes import judge
+    from tacodata.stages.annotate import progress_target
+
+    fails = [(c, s, m) for c, s, m in physics[task]["rollout"] if s["outcome"] == "failure"]
+    assert fails
+    targets = [progress_target(len(c["action"]), s["keyframes"], s["keyframe_values"], "failure",
+                               s["failure_onset"]) for c, s, _ in fails]
+    onsets = [s["failure_onset"] for _, s, _ in fails]
+    for window in (5, 3):
+        assert fpl(targets, onsets, window=window, eps=0.01, tolerance=5) == 1.0
+        assert [detected_onset(t, window, 0.01) for t in targets] == [o - window for o in onsets]
+    old = [judge(task, m, len(c["action"]), keyframes="subtasks") for c, _, m in fails]
+    assert all("keyframe_values" not in o for o in old)
+    flat = [progress_target(len(c["action"]), o["keyframes"], [0.5] * len(o["keyframes"]), "failure",
+                            o["failure_onset"]) for (c, _, _), o in zip(fails, old, strict=True)]
+    assert fpl(flat, onsets, window=5, eps=0.01, tolerance=5) < 0.5
+
+
+def test_progress_truth_rises_while_the_task_progresses(physics):
+    from tacodata.sim.episodes import progress_truth
+
+    for task in TASKS:
+        for cols, side, mets in physics[task]["demo"] + physics[task]["rollout"]:
+            p = progress_truth(task, mets)
+            assert (np.diff(p) >= 0).all() and p[0] == 0
+            if side["outcome"] == "success":
+                assert p[-1] > 0.99
+            else:
+                onset = side["failure_onset"]
+                assert p[onset] < 1.0 and p[onset] > p[max(side["keyframes"][0], 1)]
 
 
 def test_failure_onset_is_the_contact_transition(physics):
@@ -167,8 +211,10 @@ def test_generate_writes_the_contract(sim_ds):
     assert ds.robot["workspace"]["min"][2] == 0.0 and ds.robot["workspace"]["max"][0] == 0.8
     from tacodata.dataset.sidecar import BASE_SCHEMA
 
+    import pyarrow as pa
+
     raw = ds.sidecar("episodes")                      # the parquet file itself, CONTRACT §2 types
-    assert raw.schema.equals(BASE_SCHEMA), raw.schema
+    assert raw.schema.equals(BASE_SCHEMA.append(pa.field("keyframe_values", pa.list_(pa.float64())))), raw.schema
     side = ds.episodes_sidecar.to_pylist()
     assert [r["source"] for r in side] == ["demo", "rollout", "rollout"]
     assert [r["episode_index"] for r in side] == [0, 1, 2]

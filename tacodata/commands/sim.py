@@ -19,6 +19,9 @@ def sim(
     length: Annotated[int | None, typer.Option(help="Frames per episode at 10 fps (default 45).",
                                                show_default=False)] = None,
     workers: Annotated[int, typer.Option(help="Parallel processes.")] = 2,
+    keyframes: Annotated[str, typer.Option(help="'progress': a failure's keyframes carry the true partial progress "
+                                           "it reached at its onset; 'subtasks': completion frames only (how "
+                                           "earlier datasets were written).")] = "progress",
     preview: Annotated[Path | None, typer.Option(help="Also write one contact-sheet PNG per episode (frames and "
                                                  "force traces) into this new directory.",
                                                  show_default=False)] = None,
@@ -41,7 +44,7 @@ def sim(
     if preview is not None and preview.exists():
         raise TacoError(f"{preview}: already exists; --preview needs a new directory")
     ds = generate(task, out, demos=demos, rollouts=rollouts, seed=seed, size=size, length=length,
-                  workers=workers)
+                  workers=workers, keyframes=keyframes)
     if preview is not None:
         write_previews(ds, task, preview)
     side = ds.episodes_sidecar

@@ -142,6 +142,7 @@ class SimEnv:
         self._fingers = np.array([m.joint(f"{s}_finger").qposadr[0] for s in ("left", "right")])
         gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
         self._pads = {gid("left_pad"), gid("right_pad")}
+        self._tcp = m.site("tcp").id
         if task == "wipe_whiteboard":
             from tacodata.sim.scene import MARK_CELLS
 
@@ -314,7 +315,9 @@ class SimEnv:
                 contact = True
         out["grasped"] = len(pads_touching) == 2
         out["contact"] = contact
+        out["tcp"] = d.site_xpos[self._tcp].copy()
         if self.task == "wipe_whiteboard":
+            out["mark_x"] = float(self.ud[U_PARAMS][3])
             out["normal_force"] = normal
             out["erased"] = float(1 - np.mean(np.clip(self.ud[U_MEM][:len(self._marks)], 0, 1)))
         else:
@@ -323,6 +326,7 @@ class SimEnv:
             out["peg_bottom"] = float(obj[2] - PEG_HALF[2])
             out["hole_error"] = float(np.linalg.norm(obj[:2] - self.ud[U_PARAMS][3:5]))
             out["lateral_force"] = float(np.linalg.norm(lateral))
+            out["hole"] = self.ud[U_PARAMS][3:5].copy()
         return out
 
     # --- control ------------------------------------------------------------------------------

@@ -44,25 +44,27 @@ class BasePolicy:
 
 
 def run_episode(task: str, seed: int, *, source: str, size: int = 96, length: int | None = None,
-                policy_seed: int | None = None, render: bool = True) -> tuple[dict, dict]:
+                policy_seed: int | None = None, render: bool = True,
+                keyframes: str = "progress") -> tuple[dict, dict]:
     """(columns, sidecar) of one episode; ``source`` is ``demo`` (expert) or ``rollout``
     (the perturbed base policy seeded with ``policy_seed``)."""
     columns, side, _ = simulate(task, seed, source=source, size=size, length=length,
-                                policy_seed=policy_seed, render=render)
+                                policy_seed=policy_seed, render=render, keyframes=keyframes)
     return columns, side
 
 
 def simulate(task: str, seed: int, *, source: str, size: int = 96, length: int | None = None,
-             policy_seed: int | None = None, render: bool = True) -> tuple[dict, dict, list[dict]]:
+             policy_seed: int | None = None, render: bool = True,
+             keyframes: str = "progress") -> tuple[dict, dict, list[dict]]:
     """:func:`run_episode` plus the per-frame simulator metrics (contacts, forces, progress)."""
     if source not in ("demo", "rollout"):
         raise TacoError(f"sim: source must be demo or rollout, got {source!r}")
     with SimEnv(task, size=size, render=render) as env:
-        return _record(env, task, seed, source, size, length, policy_seed, render)
+        return _record(env, task, seed, source, size, length, policy_seed, render, keyframes)
 
 
 def _record(env: SimEnv, task: str, seed: int, source: str, size: int, length: int | None,
-            policy_seed: int | None, render: bool) -> tuple[dict, dict, list[dict]]:
+            policy_seed: int | None, render: bool, keyframes: str = "progress") -> tuple[dict, dict, list[dict]]:
     from tacodata.synthetic import CAMERA
 
     env.reset(seed, length)
@@ -88,14 +90,22 @@ def _record(env: SimEnv, task: str, seed: int, source: str, size: int, length: i
         "action": np.array(action, np.float32),
         "observation.sim_state": np.array(sim, np.float64),
     }
-    side = judge(task, mets, n)
+    side = judge(task, mets, n, keyframes)
     side["source"] = source
     return columns, side, mets
 
 
-def judge(task: str, mets: list[dict], length: int) -> dict:
-    """Outcome, keyframes (subtask completion frames) and failure onset from per-frame
-    simulator metrics."""
+def judge(task: str, mets: list[dict], length: int, keyframes: str = "progress") -> dict:
+    """Outcome, keyframes and failure onset from per-frame simulator metrics.
+
+    ``keyframes="progress"`` (the default) gives every keyframe its value: a success has the two
+    subtask completions at 0.5 and 1; a failure has the true partial progress it reached
+    (:func:`progress_truth`) as an explicit ``[frame, value]`` pair at its onset, so the annotated
+    target rises while the task progresses and stalls where it stalls. ``"subtasks"`` is the
+    behaviour of datasets written before explicit values: completion frames only, no values.
+    """
+    if keyframes not in KEYFRAME_MODES:
+        raise TacoError(f"sim: keyframes must be one of {', '.join(KEYFRAME_MODES)}, got {keyframes!r}")
     ph = phase_frames(task, length)
     z0 = mets[0]["object"][2]
     lifted = [m["grasped"] and m["object"][2] > z0 + 0.01 for m in mets]
@@ -108,7 +118,7 @@ def judge(task: str, mets: list[dict], length: int) -> dict:
         ok = done[-1]
     k2 = next((t for t, v in enumerate(done) if v and (k1 is not None and t > k1)), None)
     ok = bool(ok and k1 is not None and k2 is not None)
-    keyframes = [k for k in (k1, k2) if k is not None] if ok else ([k1] if k1 is not None else [])
+    frames = [k for k in (k1, k2) if k is not None] if ok else ([k1] if k1 is not None else [])
     onset = -1
     if not ok:
         if k1 is None:
@@ -122,5 +132,71 @@ def judge(task: str, mets: list[dict], length: int) -> dict:
 
             rim = [t for t in range(k1, length) if mets[t]["contact"] and mets[t]["peg_bottom"] > HOLE_TOP - 0.012]
             onset = rim[0] if rim else ph["insert"]
-        onset = max(onset, keyframes[-1] + 1 if keyframes else 0)
-    return {"outcome": "success" if ok else "failure", "failure_onset": int(onset), "keyframes": keyframes}
+        onset = max(onset, frames[-1] + 1 if frames else 0)
+    out = {"outcome": "success" if ok else "failure", "failure_onset": int(onset), "keyframes": frames}
+    if keyframes == "subtasks":
+        return out
+    values = [0.5 * (j + 1) for j in range(len(frames))]
+    if not ok and 0 < onset < length:
+        truth = progress_truth(task, mets, k1)
+        reached = float(np.max(truth[:onset + 1]))
+        if reached > (values[-1] if values else 0.0) + 1e-6:
+            frames, values = [*frames, int(onset)], [*values, round(reached, 6)]
+    out["keyframes"], out["keyframe_values"] = [int(f) for f in frames], [float(v) for v in values]
+    return out
+
+
+KEYFRAME_MODES = ("progress", "subtasks")
+APPROACH_SHARE = 0.4        # of the second subtask: bringing the object to where the work starts
+
+
+def progress_truth(task: str, mets: list[dict], k1: int | None = None) -> np.ndarray:
+    """The task's true progress per frame in [0, 1], read from the simulator: 0 to 0.5 while the
+    gripper reaches and lifts the object (the reach measured as the closing distance to it),
+    then 0.5 plus half of the second subtask's completion: carrying the object to where the work
+    starts (:data:`APPROACH_SHARE`, the closing distance to the board's stroke start or the hole
+    entrance) and the work itself (the fraction of the mark erased, or the insertion depth below
+    the chamfer). Non-decreasing: progress made is not undone by moving away afterwards."""
+    n = len(mets)
+    if k1 is None:
+        z0 = mets[0]["object"][2]
+        k1 = next((t for t, m in enumerate(mets) if m["grasped"] and m["object"][2] > z0 + 0.01), None)
+    p = np.zeros(n)
+    tcp = np.array([m["tcp"] for m in mets])
+    obj = np.array([m["object"] for m in mets])
+    reach = np.linalg.norm(tcp - obj, axis=1)
+    p[:] = 0.45 * np.clip(1 - reach / max(reach[0], 1e-9), 0, 1)
+    if k1 is not None:
+        p[k1:] = 0.5
+        target = _work_start(task, mets[0])
+        d = np.linalg.norm(obj[k1:] - target, axis=1)
+        approach = np.maximum.accumulate(np.clip(1 - d / max(d[0], 1e-9), 0, 1))
+        work = np.maximum.accumulate([_work_done(task, m) for m in mets[k1:]])
+        p[k1:] = 0.5 + 0.5 * (APPROACH_SHARE * approach + (1 - APPROACH_SHARE) * work)
+    return np.maximum.accumulate(np.clip(p, 0, 1))
+
+
+def _work_start(task: str, met0: dict) -> np.ndarray:
+    """Where the held object's centre is when the work begins: on the board at the stroke's
+    start, or in the hole's entrance."""
+    if task == "wipe_whiteboard":
+        from tacodata.sim.scene import BOARD_HALF, ERASER_HALF
+
+        return np.array([met0["mark_x"], -0.16, 2 * BOARD_HALF[2] + ERASER_HALF[2]])
+    from tacodata.sim.scene import CHAMFER, HOLE_TOP, PEG_HALF
+
+    return np.array([*met0["hole"], HOLE_TOP - CHAMFER + PEG_HALF[2]])
+
+
+def _work_done(task: str, met: dict) -> float:
+    """Fraction of the work done: the mark erased (1 at the success threshold), or how far the
+    peg's bottom went below the chamfer towards the inserted depth (counted only with the peg
+    over the hole: inside the chamfer's outer edge)."""
+    if task == "wipe_whiteboard":
+        return float(np.clip(met["erased"] / SUCCESS_ERASED, 0, 1))
+    from tacodata.sim.scene import CHAMFER, HOLE_HALF, HOLE_TOP, PEG_HALF
+
+    if met["hole_error"] > HOLE_HALF + CHAMFER - PEG_HALF[0]:
+        return 0.0
+    top = HOLE_TOP - CHAMFER
+    return float(np.clip((top - met["peg_bottom"]) / (top - INSERT_DEPTH), 0, 1))

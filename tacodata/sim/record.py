@@ -29,8 +29,9 @@ def episode_seeds(seed: int, n: int) -> list[tuple[int, int]]:
 def _job(args: tuple) -> tuple[int, dict, dict]:
     from tacodata.sim.episodes import run_episode
 
-    i, task, source, scene_seed, policy_seed, size, length = args
-    cols, side = run_episode(task, scene_seed, source=source, size=size, length=length, policy_seed=policy_seed)
+    i, task, source, scene_seed, policy_seed, size, length, keyframes = args
+    cols, side = run_episode(task, scene_seed, source=source, size=size, length=length, policy_seed=policy_seed,
+                             keyframes=keyframes)
     return i, cols, side
 
 
@@ -51,11 +52,12 @@ def features(task: str, size: int) -> dict:
 
 
 def generate(task: str, out: Path | str, *, demos: int, rollouts: int, seed: int = 0, size: int = 96,
-             length: int | None = None, workers: int = 2, progress: bool = True):
+             length: int | None = None, workers: int = 2, progress: bool = True, keyframes: str = "progress"):
     """Simulate ``demos`` expert episodes and ``rollouts`` base-policy episodes of ``task`` and
     write them (demos first) as a new dataset at ``out``. Returns the opened Dataset.
 
-    The same arguments give the same episodes whatever ``workers`` is.
+    The same arguments give the same episodes whatever ``workers`` is. ``keyframes="subtasks"``
+    writes the sidecar as versions before explicit keyframe values did (completion frames only).
     """
     import tacodata.dataset as td
     from tacodata.dataset.write import check_target
@@ -69,9 +71,13 @@ def generate(task: str, out: Path | str, *, demos: int, rollouts: int, seed: int
         raise TacoError(f"sim: --size must be between 32 and 640 px (AV1 needs at least 32), got {size}")
     if length is not None and not 20 <= length <= 1000:
         raise TacoError(f"sim: --length must be between 20 and 1000 frames, got {length}")
+    from tacodata.sim.episodes import KEYFRAME_MODES
+
+    if keyframes not in KEYFRAME_MODES:
+        raise TacoError(f"sim: --keyframes must be one of {', '.join(KEYFRAME_MODES)}, got {keyframes!r}")
     out = check_target(Path(out))
     n = demos + rollouts
-    jobs = [(i, task, "demo" if i < demos else "rollout", s, p, size, length)
+    jobs = [(i, task, "demo" if i < demos else "rollout", s, p, size, length, keyframes)
             for i, (s, p) in enumerate(episode_seeds(seed, n))]
     results: dict[int, tuple[dict, dict]] = {}
     for i, cols, side in _run(jobs, workers, progress, f"simulating {task}"):
@@ -79,6 +85,8 @@ def generate(task: str, out: Path | str, *, demos: int, rollouts: int, seed: int
     episodes = [td.Episode(results[i][0], TASKS[task], results[i][1]) for i in range(n)]
     params = {"task": task, "demos": demos, "rollouts": rollouts, "seed": seed, "size": size,
               "length": length, "fps": FPS}
+    if keyframes != "subtasks":          # omitted in the old mode, so it writes the old datasets exactly
+        params["keyframes"] = keyframes
     import mujoco
 
     feats = features(task, size)
