@@ -1,0 +1,126 @@
+"""The ``taco`` policy's configuration, registered with lerobot's config registry.
+
+Importing this module registers the type name ``taco``; lerobot finds the model in the sibling
+``modeling_taco`` and the processors in ``processor_taco`` by its naming convention
+(``policies/factory.py``), so ``lerobot-train --policy.type=taco
+--policy.discover_packages_path=tacodata.policy`` trains it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+
+STATE_KEY = "observation.state"
+TACTILE_KEY = "observation.tactile"
+LABEL_KEY = "advantage"
+
+
+@PreTrainedConfig.register_subclass("taco")
+@dataclass
+class TacoConfig(PreTrainedConfig):
+    """CFG-RL policy of the paper's §3.3 at CPU scale.
+
+    A small CNN with spatial softmax (the image "trunk", frozen after a warm start) and the state
+    give the prefix z; a flow-matching action expert predicts a chunk of ``chunk_size`` actions,
+    conditioned through adaRMSNorm on c = c_sigma + lambda_f c_f + lambda_y c_y(y~).
+    """
+
+    # Inputs and outputs.
+    chunk_size: int = 8                 # actions predicted per chunk
+    n_action_steps: int = 4             # of which this many are executed before re-planning
+    tactile_history: int = 8            # tactile frames (current and the 7 before) behind c_f
+    image_size: int = 64                # images are resized to this before the CNN
+    use_tactile: bool = True            # False: c_f is left out (lambda_f = 0)
+    use_advantage: bool = True          # False: plain BC on the same data (no label, no guidance)
+    use_time: bool = True               # the frame fraction t / episode length as an input
+    episode_length: int = 45            # for the frame fraction when the caller gives none
+
+    # CFG-RL.
+    guidance: float = 1.5               # w in u = u_null + w (u_1 - u_null)
+    label_dropout: float = 0.1          # p_drop: y is replaced by the learned null label
+    lambda_f: float = 1.0
+    lambda_y: float = 1.0
+    flow_steps: int = 10                # Euler steps from sigma = 1 to 0
+
+    # Knowledge insulation: the image trunk (CNN, spatial softmax, prefix MLP) gets no updates.
+    freeze_trunk: bool = False
+    augment_shift: int = 4              # random image shift (px at image_size) in training
+
+    # Sizes.
+    cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 32, 32])
+    prefix_dim: int = 128
+    cond_dim: int = 128
+    expert_dim: int = 128
+    expert_blocks: int = 3
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+    optimizer_lr: float = 1e-3
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 10.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.n_action_steps < 1 or self.n_action_steps > self.chunk_size:
+            raise ValueError(f"n_action_steps must be in [1, chunk_size={self.chunk_size}], got {self.n_action_steps}")
+        if self.tactile_history < 1:
+            raise ValueError(f"tactile_history must be >= 1, got {self.tactile_history}")
+        if self.flow_steps < 1:
+            raise ValueError(f"flow_steps must be >= 1, got {self.flow_steps}")
+        if not 0 <= self.label_dropout < 1:
+            raise ValueError(f"label_dropout must be in [0, 1), got {self.label_dropout}")
+        if len(self.cnn_channels) != 4:
+            raise ValueError("cnn_channels must list 4 layers")
+        self.cnn_channels = [int(c) for c in self.cnn_channels]
+
+    # ---- lerobot's hooks ---------------------------------------------------------------------
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
+                           grad_clip_norm=self.optimizer_grad_clip_norm)
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        """Keep only the inputs the model reads (cameras, state, tactile): lerobot infers every
+        ``observation.*`` column as an input, ``observation.sim_state`` included."""
+        if not self.input_features:
+            raise ValueError("taco: no input features (give a dataset or input_features)")
+        keep = {k: ft for k, ft in self.input_features.items()
+                if ft.type is FeatureType.VISUAL or k in (STATE_KEY, TACTILE_KEY)}
+        if not any(ft.type is FeatureType.VISUAL for ft in keep.values()):
+            raise ValueError("taco: the policy needs at least one camera among the inputs")
+        if STATE_KEY not in keep:
+            raise ValueError(f"taco: the policy needs {STATE_KEY!r} among the inputs")
+        if self.use_tactile and TACTILE_KEY not in keep:
+            raise ValueError(f"taco: use_tactile needs {TACTILE_KEY!r} among the inputs "
+                             "(or set use_tactile=false)")
+        self.input_features = keep
+        if not self.output_features or "action" not in self.output_features:
+            raise ValueError("taco: the policy needs an 'action' output feature")
+
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        # lerobot applies one window to every observation key; the model keeps the last frame of
+        # images and state and the whole window of tactile.
+        if self.use_tactile and self.tactile_history > 1:
+            return list(range(1 - self.tactile_history, 1))
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

@@ -1,0 +1,100 @@
+"""A trained ``taco`` policy behind the simulator's ``SimPolicy`` interface (``reset``, ``act``).
+
+    policy = load_sim_policy("runs/wipe/pi1")          # seed: the flow's noise, reset per episode
+    tacodata.sim.deploy.evaluate("wipe_whiteboard", policy, episodes=30, seed=1000)
+
+The adapter runs lerobot's own loop (CONTRACT of ``notes/policy.md``): preprocessor →
+``select_action`` → postprocessor. The tactile history and the action-chunk queue live in the
+policy and are cleared by ``reset()``; the frame fraction comes from the observation's
+``frame_index`` / ``episode_length``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from tacodata.errors import TacoError
+
+
+def load_policy(path, *, device: str = "cpu"):
+    """(policy, preprocessor, postprocessor) of a trained ``taco`` directory, in eval mode."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import tacodata.policy.configuration_taco  # noqa: F401  (registers the type name)
+    from tacodata.policy.modeling_taco import TacoPolicy
+
+    path = Path(path)
+    cfg_file = path / "config.json"
+    if not cfg_file.is_file() or not (path / "model.safetensors").is_file():
+        raise TacoError(f"{path}: not a trained policy directory (config.json and model.safetensors needed)")
+    try:
+        kind = json.loads(cfg_file.read_text()).get("type")
+    except json.JSONDecodeError as exc:
+        raise TacoError(f"{cfg_file}: not JSON ({exc})") from None
+    if kind != "taco":
+        raise TacoError(f"{path}: a {kind!r} policy; tacodata deploys 'taco' policies")
+    cfg = PreTrainedConfig.from_pretrained(path)
+    cfg.device = device
+    policy = TacoPolicy.from_pretrained(path, config=cfg)
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(path),
+                                         preprocessor_overrides={"device_processor": {"device": device}})
+    return policy, pre, post
+
+
+class SimPolicyAdapter:
+    """``reset()`` / ``act(obs) -> (A,) float32`` for ``tacodata.sim.deploy``."""
+
+    def __init__(self, policy, pre, post, *, seed: int = 0, guidance: float | None = None):
+        import torch
+
+        self.policy, self.pre, self.post = policy, pre, post
+        self.seed = int(seed)
+        self.guidance = guidance
+        self._torch = torch
+        self.reset()
+
+    @property
+    def config(self):
+        return self.policy.config
+
+    def reset(self) -> None:
+        """New episode: empty tactile history and action queue; the same noise sequence for the
+        same seed, so an episode's rollout does not depend on the episodes before it."""
+        self.policy.reset()
+        self.policy.generator = self._torch.Generator().manual_seed(self.seed)
+
+    def act(self, obs: dict) -> np.ndarray:
+        torch = self._torch
+        cfg = self.policy.config
+        batch = {}
+        for key in self.policy.camera_keys:
+            if key not in obs:
+                raise TacoError(f"policy: the observation has no {key!r}")
+            img = np.asarray(obs[key])
+            if img.ndim != 3 or img.shape[-1] != 3:
+                raise TacoError(f"policy: {key} must be (H, W, 3) uint8, got shape {img.shape}")
+            batch[key] = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float().div_(255.0)
+        batch["observation.state"] = torch.as_tensor(np.asarray(obs["observation.state"], np.float32))[None]
+        if cfg.use_tactile:
+            batch["observation.tactile"] = torch.as_tensor(np.asarray(obs["observation.tactile"], np.float32))[None]
+        if "task" in obs:
+            batch["task"] = [obs["task"]]
+        batch = self.pre(batch)
+        if cfg.use_time and "frame_index" in obs and "episode_length" in obs:
+            batch["frame_fraction"] = torch.tensor([obs["frame_index"] / max(int(obs["episode_length"]), 1)])
+        kwargs = {} if self.guidance is None else {"guidance": self.guidance}
+        action = self.policy.select_action(batch, **kwargs)
+        action = self.post(action)
+        return action[0].detach().cpu().numpy().astype(np.float32)
+
+
+def load_sim_policy(path, *, seed: int = 0, guidance: float | None = None, device: str = "cpu") -> SimPolicyAdapter:
+    """A trained policy directory as a ``SimPolicy``. ``guidance`` overrides the trained w."""
+    if guidance is not None and (not np.isfinite(guidance) or guidance < 1.0):
+        raise TacoError(f"policy: guidance must be >= 1, got {guidance}")
+    policy, pre, post = load_policy(path, device=device)
+    return SimPolicyAdapter(policy, pre, post, seed=seed, guidance=guidance)

@@ -1,0 +1,255 @@
+"""``train_policy``: train the ``taco`` policy on a tacodata output, CPU-fast, same model as lerobot-train.
+
+The model, the processors (lerobot's ``make_pre_post_processors``) and the loss are the ones
+``lerobot-train --policy.type=taco`` uses; only the data path differs: the episodes are decoded
+once into memory at the policy's image size, and the tactile windows and action chunks are cut
+with lerobot's padding rule (indices clamped to the episode, ``action_is_pad`` past its end),
+so a few thousand steps run in minutes on a CPU instead of decoding video every step.
+
+The output directory is what ``TacoPolicy.from_pretrained`` and ``make_pre_post_processors(...,
+pretrained_path=...)`` load: ``config.json``, ``model.safetensors``, the two processor files,
+plus ``training.json``. It is staged in a hidden sibling directory and renamed into place.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tacodata.errors import TacoError
+
+REQUIRED = ("observation.state", "action")
+
+
+@dataclass
+class TrainResult:
+    path: Path
+    steps: int
+    seconds: float
+    final_loss: float
+
+
+def _check_inputs(dataset, out: Path, *, steps: int, guidance: float, use_advantage: bool, use_tactile: bool,
+                  init) -> None:
+    if steps < 1:
+        raise TacoError(f"policy train: --steps must be >= 1, got {steps}")
+    if not np.isfinite(guidance) or guidance < 1.0:
+        raise TacoError(f"policy train: --guidance must be >= 1 (w in u_null + w (u_1 - u_null)), got {guidance}")
+    if out.exists():
+        raise TacoError(f"{out}: already exists; choose a new output directory")
+    if not out.parent.exists():
+        raise TacoError(f"{out.parent}: parent directory does not exist")
+    for k in REQUIRED:
+        if k not in dataset.features:
+            raise TacoError(f"{dataset.root}: no {k!r} column; the policy needs it")
+    if not dataset.camera_keys:
+        raise TacoError(f"{dataset.root}: no camera; the policy needs images")
+    if use_tactile and "observation.tactile" not in dataset.features:
+        raise TacoError(f"{dataset.root}: no 'observation.tactile' column (use --no-tactile to train without)")
+    if use_advantage and "advantage" not in dataset.features:
+        raise TacoError(f"{dataset.root}: no 'advantage' column; label it first (tacodata label) or "
+                        "use --no-advantage for plain behaviour cloning")
+    if dataset.num_frames == 0:
+        raise TacoError(f"{dataset.root}: the dataset has no frames")
+    if init is not None:
+        cfg_file = Path(init) / "config.json"
+        if not cfg_file.is_file() or not (Path(init) / "model.safetensors").is_file():
+            raise TacoError(f"{init}: not a trained policy directory (config.json and model.safetensors needed)")
+        kind = json.loads(cfg_file.read_text()).get("type")
+        if kind != "taco":
+            raise TacoError(f"{init}: a {kind!r} policy; --init needs a 'taco' policy")
+
+
+class FrameBank:
+    """Every frame of the dataset in memory, and lerobot-style windows cut from it."""
+
+    def __init__(self, ds, image_size: int, chunk: int, history: int, use_advantage: bool):
+        import torch
+
+        from tacodata.models.idvm import prepare_images
+
+        self.cameras = list(ds.camera_keys)
+        imgs = {k: [] for k in self.cameras}
+        for e in range(ds.num_episodes):
+            for k in self.cameras:
+                x = prepare_images(ds.frames(e, k), image_size)
+                imgs[k].append(x.mul_(255.0).round_().to(torch.uint8))
+        self.images = {k: torch.cat(v) for k, v in imgs.items()}
+        self.state = torch.as_tensor(ds.column("observation.state").astype(np.float32))
+        self.tactile = (torch.as_tensor(ds.column("observation.tactile").astype(np.float32))
+                        if "observation.tactile" in ds.features else None)
+        self.action = torch.as_tensor(ds.column("action").astype(np.float32))
+        self.label = (torch.as_tensor(ds.column("advantage").astype(np.int64).reshape(-1))
+                      if use_advantage else None)
+        n = ds.num_frames
+        start, stop = np.zeros(n, np.int64), np.zeros(n, np.int64)
+        for e in range(ds.num_episodes):
+            sl = ds.episode_slice(e)
+            start[sl], stop[sl] = sl.start, sl.stop
+        self.start, self.stop = torch.as_tensor(start), torch.as_tensor(stop)
+        pos = torch.arange(n) - self.start
+        self.fraction = pos.float() / (self.stop - self.start).float()
+        self.n, self.chunk, self.history = n, chunk, history
+
+    def batch(self, idx):
+        import torch
+
+        start, stop = self.start[idx, None], self.stop[idx, None]
+        a_idx = idx[:, None] + torch.arange(self.chunk)[None]
+        pad = a_idx >= stop
+        a_idx = torch.minimum(a_idx, stop - 1)
+        out = {k: v[idx].float().div_(255.0) for k, v in self.images.items()}
+        out["observation.state"] = self.state[idx]
+        out["action"] = self.action[a_idx]
+        out["action_is_pad"] = pad
+        if self.tactile is not None:
+            t_idx = torch.maximum(idx[:, None] + torch.arange(1 - self.history, 1)[None], start)
+            out["observation.tactile"] = self.tactile[t_idx]
+        extra = {"frame_fraction": self.fraction[idx]}
+        if self.label is not None:
+            extra["advantage"] = self.label[idx]
+        return out, extra
+
+
+def _metadata(root: Path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    return LeRobotDatasetMetadata("local/taco", root=root)
+
+
+def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_advantage: bool = True,
+                 use_tactile: bool = True, init=None, seed: int = 0, batch_size: int = 64,
+                 chunk_size: int | None = None, n_action_steps: int | None = None, flow_steps: int | None = None,
+                 lr: float | None = None, threads: int | None = None, progress=None) -> Path:
+    """Train the ``taco`` policy on ``dataset`` (a path or an opened tacodata Dataset) into the
+    new directory ``out``; returns ``out``.
+
+    ``init``: a trained ``taco`` policy directory to warm-start from; its weights, architecture
+    and normalisation statistics are kept and its image trunk is frozen (knowledge insulation),
+    so only the tactile encoder, the adaptation layers and the action expert are updated.
+    ``progress``: an optional callback ``progress(step, steps, loss)``.
+    """
+    import torch
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+    from safetensors.torch import load_model
+
+    import tacodata.dataset as td
+    from tacodata.policy.configuration_taco import TacoConfig
+    from tacodata.policy.modeling_taco import TacoPolicy
+
+    ds = dataset if isinstance(dataset, td.Dataset) else _open(dataset)
+    out = Path(out)
+    _check_inputs(ds, out, steps=steps, guidance=guidance, use_advantage=use_advantage,
+                  use_tactile=use_tactile, init=init)
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    rng = torch.Generator().manual_seed(seed)
+    t0 = time.perf_counter()
+    lengths = ds.lengths
+
+    if init is not None:
+        cfg = PreTrainedConfig.from_pretrained(init)
+        cfg.device = "cpu"
+        cfg.pretrained_path = None
+    else:
+        cfg = TacoConfig(device="cpu", push_to_hub=False)
+        features = dataset_to_policy_features(_metadata(ds.root).features)
+        cfg.output_features = {k: f for k, f in features.items() if k == "action"}
+        cfg.input_features = {k: f for k, f in features.items() if k != "action"}
+        cfg.episode_length = int(np.median(lengths)) if len(lengths) else cfg.episode_length
+    cfg.guidance = float(guidance)
+    cfg.use_advantage = bool(use_advantage)
+    cfg.use_tactile = bool(use_tactile)
+    for name, value in (("chunk_size", chunk_size), ("n_action_steps", n_action_steps),
+                        ("flow_steps", flow_steps), ("optimizer_lr", lr)):
+        if value is not None:
+            if init is not None and name == "chunk_size" and value != cfg.chunk_size:
+                raise TacoError(f"{init}: chunk_size {cfg.chunk_size} is fixed by the warm start")
+            setattr(cfg, name, value)
+    cfg.__post_init__()
+    _check_features(cfg, ds)
+
+    policy = TacoPolicy(cfg)
+    if init is not None:
+        load_model(policy, str(Path(init) / "model.safetensors"), strict=True)
+        policy.freeze_trunk()
+        pre, post = make_pre_post_processors(cfg, pretrained_path=str(init))
+    else:
+        pre, post = make_pre_post_processors(cfg, dataset_stats=_metadata(ds.root).stats)
+    policy.train()
+
+    bank = FrameBank(ds, cfg.image_size, cfg.chunk_size, cfg.tactile_history, cfg.use_advantage)
+    optim_cfg = cfg.get_optimizer_preset()
+    optimizer = optim_cfg.build(policy.get_optim_params())
+    losses = []
+    for step in range(steps):
+        idx = torch.randint(0, bank.n, (batch_size,), generator=rng)
+        obs, extra = bank.batch(idx)
+        batch = pre(obs)
+        batch.update(extra)
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), optim_cfg.grad_clip_norm)
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        if progress is not None:
+            progress(step + 1, steps, losses[-1])
+    seconds = time.perf_counter() - t0
+
+    stage = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial-"))
+    try:
+        policy.eval()
+        policy.save_pretrained(stage)
+        pre.save_pretrained(stage)
+        post.save_pretrained(stage)
+        tail = losses[-max(1, min(50, len(losses))):]
+        doc = {"dataset": str(Path(ds.root).resolve()), "steps": steps, "batch_size": batch_size, "seed": seed,
+               "guidance": cfg.guidance, "use_advantage": cfg.use_advantage, "use_tactile": cfg.use_tactile,
+               "init": str(Path(init).resolve()) if init is not None else None,
+               "frozen": ["model.trunk"] if cfg.freeze_trunk else [],
+               "parameters": sum(p.numel() for p in policy.parameters()),
+               "trainable_parameters": sum(p.numel() for p in policy.get_optim_params()),
+               "frames": int(ds.num_frames), "episodes": int(ds.num_episodes),
+               "seconds": round(seconds, 2), "final_loss": float(np.mean(tail)),
+               "loss_every_100": [round(float(np.mean(losses[i:i + 100])), 5) for i in range(0, len(losses), 100)]}
+        (stage / "training.json").write_text(json.dumps(doc, indent=2) + "\n")
+        stage.rename(out)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    return out
+
+
+def _open(path):
+    import tacodata.dataset as td
+
+    p = Path(path)
+    if not (p / "meta" / "info.json").is_file():
+        raise TacoError(f"{p}: not a LeRobot dataset (no meta/info.json)")
+    return td.open(p)
+
+
+def _check_features(cfg, ds) -> None:
+    """A warm start must see the same inputs and action size it was trained on."""
+    try:
+        cfg.validate_features()
+    except ValueError as exc:
+        raise TacoError(f"{ds.root}: {exc}") from None
+    for key, ft in {**cfg.input_features, **cfg.output_features}.items():
+        if key not in ds.features:
+            raise TacoError(f"{ds.root}: the policy reads {key!r}, which the dataset lacks")
+        shape = tuple(ds.features[key]["shape"])
+        if ds.features[key].get("dtype") in ("video", "image"):
+            continue
+        if tuple(ft.shape) != shape:
+            raise TacoError(f"{ds.root}: {key!r} has shape {shape}, the policy expects {tuple(ft.shape)}")
