@@ -6,6 +6,8 @@ against a recording stand-in for ``huggingface_hub.HfApi`` (the only test double
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -41,6 +43,7 @@ def test_dry_run_prints_every_file_and_uploads_nothing(chain_dir):
     for name, size in plan(chain_dir / "a-second")[0].files:
         assert f"{name}  {size}" in res.stdout
     assert "nothing uploaded" in res.stdout and "v3.0" in res.stdout
+    assert "README.md" in res.stdout and "task_categories" in res.stdout and "### Lineage" in res.stdout
 
 
 def test_offline_is_a_clear_error(chain_dir):
@@ -55,7 +58,10 @@ class RecordingApi:
     def __getattr__(self, name):
         def call(*args, **kwargs):
             self.calls.append((name, args, kwargs))
-            if name == "upload_folder":
+            if name == "upload_folder":  # the folder is temporary: record what it holds at upload time
+                root = Path(kwargs["folder_path"])
+                kwargs["files"] = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+                kwargs["readme"] = (root / "README.md").read_text()
                 return type("Info", (), {"oid": f"c{len(self.calls)}"})()
             return None
         return call
@@ -67,7 +73,12 @@ def test_push_commits_each_version_and_tags_it(chain_dir, monkeypatch):
     plans = plan(chain_dir)
     done = push(plans, "me/wipe", branch="iter1", api=api)
     uploads = [kw for name, _, kw in api.calls if name == "upload_folder"]
-    assert [u["folder_path"] for u in uploads] == [str(p.root) for p in plans]
+    # one commit per version: exactly its files plus its dataset card
+    assert [u["files"] for u in uploads] == [sorted(n for n, _ in p.files) for p in plans]
+    for u, p in zip(uploads, plans, strict=True):
+        assert u["readme"] == p.card and "LeRobot" in p.card and "tacodata" in p.card
+        assert p.lineage_id in p.card and "codebase_version" in p.card  # lineage and lerobot's info.json summary
+    assert not any(Path(u["folder_path"]).exists() for u in uploads)  # temporary folders removed
     assert all(u["revision"] == "iter1" and u["delete_patterns"] == "*" for u in uploads)
     tags = [kw["tag"] for name, _, kw in api.calls if name == "create_tag"]
     assert tags == [plans[0].tag, plans[1].tag, "v3.0"]

@@ -40,6 +40,9 @@ def push(
         if dry_run:
             for name, size in v.files:
                 con.print(f"  {name}  {size}", highlight=False)
+            if i == len(plans) - 1:
+                con.print(f"[bold]README.md[/bold] (the dataset card of {v.root.name}):", highlight=False)
+                con.print(v.card, highlight=False, markup=False)
     if dry_run:
         con.print(f"dry run: nothing uploaded ({len(plans)} version(s))")
         return

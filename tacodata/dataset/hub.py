@@ -3,12 +3,16 @@
 Each version becomes one commit on the branch whose tree is exactly that version (files of an
 earlier version that this one lacks are deleted in the same commit), tagged
 ``tacodata-<lineage id>``; the last version pushed also gets lerobot's codebase tag ``v3.0``, so
-``LeRobotDataset(repo_id)`` loads it. Tokens come from huggingface_hub's login or environment
-and are never printed or written anywhere.
+``LeRobotDataset(repo_id)`` loads it. Each commit also carries the version's ``README.md``: the
+dataset card a Hub user expects (lerobot's own card, with its tags and the ``info.json``
+summary) plus tacodata's part: the episodes by source and outcome, and the lineage chain with
+each stage's parameters. Tokens come from huggingface_hub's login or environment and are never
+printed or written anywhere.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +29,7 @@ class VersionPlan:
     lineage_id: str
     stage: str
     files: list[tuple[str, int]]  # (path in repo, bytes)
+    card: str = ""  # README.md of the commit
 
     @property
     def tag(self) -> str:
@@ -41,11 +46,11 @@ def versions_in(path: Path) -> list[Path]:
     import tacodata.dataset as td
 
     path = Path(path)
-    if (path / "meta" / "info.json").is_file():
+    if td.is_dataset(path):
         return [path]
     if not path.is_dir():
         raise TacoError(f"{path}: no such directory")
-    found = [p for p in sorted(path.iterdir()) if (p / "meta" / "info.json").is_file() and not p.name.startswith(".")]
+    found = [p for p in sorted(path.iterdir()) if td.is_dataset(p) and not p.name.startswith(".")]
     if not found:
         raise TacoError(f"{path}: neither a dataset nor a directory of dataset versions")
     records = {p: (td.open(p).lineage or {}) for p in found}
@@ -76,8 +81,43 @@ def plan(path: Path) -> list[VersionPlan]:
             for name in sorted(filenames):
                 p = Path(dirpath) / name
                 files.append((p.relative_to(root).as_posix(), p.stat().st_size))
-        out.append(VersionPlan(root, lineage["id"], lineage.get("stage", ""), files))
+        card = dataset_card(ds)
+        files = [(n, b) for n, b in files if n != "README.md"] + [("README.md", len(card.encode()))]
+        out.append(VersionPlan(root, lineage["id"], lineage.get("stage", ""), files, card))
     return out
+
+
+CARD_TAGS = ["tacodata", "tactile", "force-torque", "taco", "cfg-rl"]
+
+
+def dataset_card(ds, repo_id: str | None = None) -> str:
+    """lerobot's dataset card for ``ds`` plus tacodata's section (sources, outcomes, lineage)."""
+    import json
+    from collections import Counter
+
+    from lerobot.datasets.utils import DatasetInfo, create_lerobot_dataset_card
+
+    from tacodata.dataset.lineage import chain
+
+    robot = (ds.robot or {}).get("robot")
+    tags = CARD_TAGS + ([robot] if robot else [])
+    card = create_lerobot_dataset_card(tags=tags, dataset_info=DatasetInfo.from_dict(ds.info), license="apache-2.0",
+                                       repo_id=repo_id)
+    lines = ["", "## tacodata", "",
+             "Curated with [tacodata](https://github.com/tacodata/tacodata) (the data side of TACO). "
+             "`meta/tacodata/` holds the episode sidecars and the lineage; the `advantage` column, where "
+             "present, is the CFG-RL label y.", ""]
+    side = ds.episodes_sidecar.to_pylist()
+    counts = Counter((r["source"], r["outcome"]) for r in side)
+    lines += ["| source | outcome | episodes |", "|---|---|---|"]
+    lines += [f"| {s} | {o} | {n} |" for (s, o), n in sorted(counts.items())]
+    lines += ["", "### Lineage (newest first)", ""]
+    for path, rec in chain(ds.root):
+        rec = rec or {"stage": f"not found: {path}"}
+        params = json.dumps(rec.get("params") or {}, sort_keys=True, default=str)
+        lines.append(f"- `{rec.get('id', '?')}` **{rec.get('stage', 'external')}** "
+                     f"({rec.get('created', '')}): `{params}`")
+    return str(card) + "\n".join(lines) + "\n"
 
 
 def push(plans: list[VersionPlan], repo_id: str, *, branch: str | None = None, private: bool | None = None,
@@ -95,9 +135,11 @@ def push(plans: list[VersionPlan], repo_id: str, *, branch: str | None = None, p
         if branch:
             api.create_branch(repo_id, repo_type="dataset", branch=branch, exist_ok=True)
         for i, v in enumerate(plans):
-            info = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=str(v.root), revision=branch,
-                                     commit_message=f"tacodata {v.stage} {v.lineage_id}", delete_patterns="*",
-                                     ignore_patterns=[f"{d}/**" for d in SKIP_DIRS] + [".*", "**/.*"])
+            with _with_card(v) as folder:
+                info = api.upload_folder(repo_id=repo_id, repo_type="dataset", folder_path=str(folder),
+                                         revision=branch, commit_message=f"tacodata {v.stage} {v.lineage_id}",
+                                         delete_patterns="*",
+                                         ignore_patterns=[f"{d}/**" for d in SKIP_DIRS] + [".*", "**/.*"])
             oid = getattr(info, "oid", None)
             api.create_tag(repo_id, repo_type="dataset", tag=v.tag, revision=oid, exist_ok=True)
             if i == len(plans) - 1:
@@ -111,3 +153,24 @@ def push(plans: list[VersionPlan], repo_id: str, *, branch: str | None = None, p
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise TacoError(f"push to {repo_id} failed after {len(done)} of {len(plans)} versions: {msg}") from None
     return done
+
+
+@contextlib.contextmanager
+def _with_card(v: VersionPlan):
+    """A temporary folder beside the version holding its files (hard links, or copies across file
+    systems) and the card, so one commit uploads both and the version itself is never touched."""
+    import shutil
+    import tempfile
+
+    with tempfile.TemporaryDirectory(dir=v.root.parent, prefix=f".{v.root.name}.push-") as tmp:
+        for name, _ in v.files:
+            if name == "README.md":
+                continue
+            src, dst = v.root / name, Path(tmp) / name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copy2(src, dst)
+        (Path(tmp) / "README.md").write_text(v.card)
+        yield Path(tmp)

@@ -1,0 +1,242 @@
+"""Recipes for ``tacodata run``: loading (schema, defaults, paths inside the recipe's directory,
+backends named), and ``--check`` (:func:`plan`), which validates everything a run will need and
+writes nothing."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from tacodata.errors import TacoError
+
+DEFAULTS = {
+    "iterations": 1,
+    "anchor": {"window": 5, "eps": 0.01, "max_anchors": 10},
+    "imagine": {"k1": 32, "horizon": 48, "seed": 0},
+    "calibrate": {"sources": ["demo"], "quantile": 0.001, "margin": 0.25, "floor": 0.05},
+    "filter": {"k2": 8, "tau_p": 0.0, "workspace": None},
+    "label": {"ratio": None, "seed": 0},
+    "backends": {"value": {"type": "idvm", "train": {}, "refit": "rollouts"},
+                 "generator": {"type": "sim", "train": {}, "refit": "real"}},
+    "runner": "local",
+}
+SIM_DEFAULTS = {"demos": 4, "annotated": 8, "rollouts": 8, "size": 96, "length": None, "seed": 0}
+IDVM_TRAIN_DEFAULTS = {"steps": 300, "batch_size": 32, "image_size": 64}
+INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+# derived per version; not carried between the annotated set and the rollouts
+DERIVED = ("progress", "progress_pred", "advantage", "action_pred")
+# generators the loop trains itself when the recipe gives no checkpoint
+TRAINABLE = ("vtdit",)
+NEEDED = ("observation.tactile", "action")
+
+
+def merge_recipe(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge_recipe(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return out
+
+
+def inside(root: Path, rel: str, where: str) -> Path:
+    """A path from a recipe, resolved inside the recipe's directory (CONTRACT §7)."""
+    from tacodata.paths import resolve_inside
+
+    return resolve_inside(root, rel, where, "recipe")
+
+
+def load_recipe(path: Path) -> dict:
+    """A recipe, schema-checked, merged over the defaults, its paths resolved and its backends
+    named (unknown backend → error before any work)."""
+    import yaml
+
+    from tacodata.schemas import validate
+
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise TacoError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise TacoError(f"{path}: is a directory, not a recipe file") from None
+    except yaml.YAMLError as exc:
+        raise TacoError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(doc, dict):
+        raise TacoError(f"{path}: a recipe is a mapping")
+    for b in ("value", "generator"):
+        if "token" in ((doc.get("backends") or {}).get(b) or {}):
+            raise TacoError(f"{path}: backends.{b}.token: a token never goes in a recipe file; "
+                            f"name the environment variable that holds it with token_env")
+    validate(doc, "recipe", str(path))
+    recipe = merge_recipe(DEFAULTS, doc)
+    root = path.resolve().parent
+    recipe["_dir"], recipe["_path"] = str(root), str(path.resolve())
+    data = recipe["data"]
+    for key in ("path", "keyframes"):
+        if key in data:
+            data[key] = str(inside(root, data[key], f"{path}: data.{key}"))
+    if "rollouts" in data and "path" not in data:
+        raise TacoError(f"{path}: data.rollouts needs data.path (the annotated set); a sim recipe makes its own")
+    rollouts = []
+    for i, item in enumerate(data.get("rollouts") or []):
+        item = {"path": item} if isinstance(item, str) else dict(item)
+        item["path"] = str(inside(root, item["path"], f"{path}: data.rollouts[{i}]"))
+        if item.get("outcomes"):
+            item["outcomes"] = str(inside(root, item["outcomes"], f"{path}: data.rollouts[{i}].outcomes"))
+        rollouts.append(item)
+    data["rollouts"] = rollouts
+    if "sim" in data:
+        data["sim"] = {**SIM_DEFAULTS, **data["sim"]}
+    for b in ("value", "generator"):
+        spec = recipe["backends"][b]
+        if spec.get("checkpoint"):
+            spec["checkpoint"] = str(inside(root, spec["checkpoint"], f"{path}: backends.{b}.checkpoint"))
+        check_backend(b, spec, str(path))
+    return recipe
+
+
+def check_backend(role: str, spec: dict, where: str) -> None:
+    """The backend's name is registered (built in or an installed plug-in)."""
+    from tacodata.backends import available
+
+    names = available()
+    if spec["type"] not in names:
+        raise TacoError(f"{where}: backends.{role}.type: unknown backend {spec['type']!r}; "
+                        f"available: {', '.join(sorted(names))}")
+    if spec["type"] == "remote" and not spec.get("url"):
+        raise TacoError(f"{where}: backends.{role}: the remote generator needs url: http://HOST:PORT")
+    env = spec.get("token_env")
+    if env and env not in os.environ:
+        raise TacoError(f"{where}: backends.{role}.token_env: environment variable {env} is not set")
+
+
+def backend_spec(spec: dict) -> str:
+    """The registry spec string a recipe's backend entry names: ``type[:checkpoint|url|arg]``."""
+    arg = spec.get("checkpoint") or spec.get("url") or spec.get("arg")
+    return f"{spec['type']}:{arg}" if arg else spec["type"]
+
+
+def build_backend(spec: dict):
+    from tacodata.backends import resolve
+
+    if spec["type"] == "remote":
+        from tacodata.backends.remote import RemoteGenerator
+
+        token = os.environ[spec["token_env"]] if spec.get("token_env") else None
+        return RemoteGenerator(spec["url"], token=token)
+    return resolve(backend_spec(spec))
+
+
+# ---- checks ---------------------------------------------------------------------------------------------
+def check_rollouts(ds, where: str) -> None:
+    """A rollouts dataset carries an outcome (success/failure) for every episode, and nothing else is needed."""
+    side = ds.require_sidecar(f"{where} (rollouts)")
+    bad = [(r["episode_index"], r["source"], r["outcome"]) for r in side.to_pylist()
+           if r["source"] != "rollout" or r["outcome"] not in ("success", "failure")]
+    if bad:
+        e, s, o = bad[0]
+        raise TacoError(f"{ds.root} ({where}): episode {e} is source={s!r}, outcome={o!r}; rollouts need "
+                        f"source 'rollout' and outcome success/failure (or give data.rollouts[i].outcomes)")
+
+
+def check_same_source(prog, src, k: int) -> None:
+    """A reused iteration was computed from the same rollouts the recipe names now."""
+    import tacodata.dataset as td
+
+    parent = td.lineage_parent(prog)
+    if parent is not None and src.lineage and prog.lineage:
+        want = src.lineage["id"]
+        got = (prog.lineage.get("parents") or [{}])[0].get("id")
+        if got and got != want:
+            raise TacoError(f"{prog.root}: iteration {k} was computed from other rollouts ({parent}); "
+                            f"the recipe now names {src.root}. Use a new -o directory")
+
+
+def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
+    """``tacodata run --check``: validate paths, columns, backends and checkpoints; the plan as
+    lines. Writes nothing."""
+    from tacodata.stages.annotate import load_keyframes, load_outcomes
+
+    r = recipe
+    total = iterations or r["iterations"]
+    data = r["data"]
+    lines = [f"recipe {r['name']}: {total} iteration(s) → {out}"]
+    if Path(out).exists() and not Path(out).is_dir():
+        raise TacoError(f"{out}: exists and is not a directory")
+    if "path" in data:
+        ann = _open(data["path"], "data.path")
+        if data.get("keyframes"):
+            kf = load_keyframes(Path(data["keyframes"]))
+            lines.append(f"annotated set: {ann.root} ({ann.num_episodes} episodes, keyframes {data['keyframes']},"
+                         f" {len(kf.episodes)} annotated)")
+        else:
+            ann.require_sidecar("annotate (data.path)")
+            lines.append(f"annotated set: {ann.root} ({ann.num_episodes} episodes, keyframes from its sidecar)")
+        _require(ann, "data.path")
+        for i, item in enumerate(data["rollouts"][:total]):
+            ro = _open(item["path"], f"data.rollouts[{i}]")
+            _require(ro, f"data.rollouts[{i}]", like=ann)
+            if item.get("outcomes"):
+                load_outcomes(Path(item["outcomes"]))
+                how = f"outcomes {item['outcomes']}"
+            else:
+                check_rollouts(ro, f"data.rollouts[{i}]")
+                how = "outcomes from its sidecar"
+            lines.append(f"iteration {i + 1}: rollouts {ro.root} ({ro.num_episodes} episodes, {how})")
+        for i in range(len(data["rollouts"]), total):
+            lines.append(f"iteration {i + 1}: no rollouts yet (data.rollouts[{i}]); run stops before it")
+    else:
+        s = data["sim"]
+        lines.append(f"annotated set: simulated {s['task']}: {s['demos']} demos + {s['annotated']} annotated "
+                     f"scripted episodes")
+        for k in range(1, total + 1):
+            lines.append(f"iteration {k}: {s['rollouts']} outcome-only simulated rollouts")
+    v, g = r["backends"]["value"], r["backends"]["generator"]
+    for role, spec in (("value", v), ("generator", g)):
+        if spec.get("checkpoint"):
+            _check_checkpoint(spec, role)
+    if v["type"] == "oracle":
+        raise TacoError("backends.value.type: oracle reads the annotated `progress` column, which "
+                        "outcome-only rollouts do not have; use idvm (or an idvm checkpoint)")
+    given_v = v.get("checkpoint") or v["type"] != "idvm"
+    lines.append(f"value model: {backend_spec(v) if given_v else 'idvm trained on the annotated set'}; "
+                 f"refit between iterations: {v.get('refit', 'none') if v['type'] == 'idvm' else 'none'}")
+    given_g = g["type"] not in TRAINABLE or g.get("checkpoint")
+    lines.append(f"generator: {backend_spec(g) if given_g else g['type'] + ' trained on the annotated set'}; "
+                 f"refit: {'nothing to fit' if given_g else g.get('refit', 'none')}")
+    lines.append("stages per iteration: progress → anchor → imagine → filter → label → aggregate (D_train)")
+    return lines
+
+
+def _open(path: str, where: str):
+    import tacodata.dataset as td
+
+    p = Path(path)
+    if not p.exists():
+        raise TacoError(f"{where}: {p} does not exist")
+    if not td.is_dataset(p):
+        raise TacoError(f"{where}: {p} is not a LeRobot v3.0 dataset")
+    return td.open(p)
+
+
+def _require(ds, where: str, like=None) -> None:
+    missing = [k for k in NEEDED if k not in ds.features]
+    if not ds.camera_keys:
+        missing.append("a camera (observation.images.*)")
+    if missing:
+        raise TacoError(f"{where}: {ds.root} lacks {', '.join(missing)}")
+    if like is not None:
+        other = [k for k in like.camera_keys if k not in ds.camera_keys]
+        if other:
+            raise TacoError(f"{where}: {ds.root} lacks camera {other[0]} of the annotated set")
+
+
+def _check_checkpoint(spec: dict, role: str) -> None:
+    p = Path(spec["checkpoint"])
+    if not p.exists():
+        raise TacoError(f"backends.{role}.checkpoint: {p} does not exist")
+    try:
+        build_backend(spec)
+    except TacoError as exc:
+        raise TacoError(f"backends.{role}.checkpoint: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - any failure to load is a bad checkpoint
+        raise TacoError(f"backends.{role}.checkpoint: {p} cannot be loaded ({type(exc).__name__}: {exc})") from None
