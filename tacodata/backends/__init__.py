@@ -23,6 +23,7 @@ BUILTIN: dict[str, str] = {
     "idvm": "tacodata.backends.idvm:IDVMProgress",
     "sim": "tacodata.backends.sim:SimGenerator",
     "vtdit": "tacodata.backends.vtdit:VTDiTGenerator",
+    "wan": "tacodata.backends.wan:WanGenerator",
     "remote": "tacodata.backends.remote:RemoteGenerator",
 }
 

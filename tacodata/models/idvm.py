@@ -7,9 +7,11 @@ tactile pathway an MLP 12 → 128 → 256; the two embeddings are concatenated a
 (hidden 512 → 7) and a progress head (hidden 256 → 1). Loss: SmoothL1(â, a) + (p̂ − p)².
 
 Backbones: ``cnn`` (a small CNN trained from scratch with the rest; the default, practical on a
-CPU) and ``dinov2:PATH`` (DINOv2 with registers through ``transformers``, frozen, loaded from a
-local directory only: nothing is downloaded). Checkpoints are a directory with ``model.safetensors``
-(the trained weights; a frozen DINOv2 is not copied, its path is recorded) and ``config.json``
+CPU) and ``dinov2:PATH`` (``Dinov2WithRegistersModel`` through ``transformers``, loaded from a
+local directory only: nothing is downloaded; frozen, or with its last ``tune_blocks`` blocks and
+final norm fine-tuned). Checkpoints are a directory with ``model.safetensors`` (the trained weights,
+fine-tuned DINOv2 blocks included; the frozen rest of DINOv2 is not copied, its path is recorded) and
+``config.json``
 (architecture, input normalization, training record). Nothing is unpickled (CONTRACT §7).
 """
 
@@ -39,6 +41,7 @@ class IDVMConfig:
     """Architecture and input normalization; saved as JSON next to the weights."""
 
     backbone: str = "cnn"  # "cnn" or "dinov2:/local/path"
+    tune_blocks: int = 0  # dinov2: fine-tune its last N transformer blocks (0: all frozen)
     image_size: int = 64
     use_tactile: bool = True
     camera: str | None = None
@@ -77,6 +80,10 @@ class IDVMConfig:
             raise TacoError(f"{where}: backbone must be 'cnn' or 'dinov2:PATH', got {self.backbone!r}")
         if self.image_size < 16 or self.image_size > 1024:
             raise TacoError(f"{where}: image size must be 16–1024 px, got {self.image_size}")
+        if not isinstance(self.tune_blocks, int) or self.tune_blocks < 0:
+            raise TacoError(f"{where}: tune_blocks must be a non-negative integer, got {self.tune_blocks!r}")
+        if self.tune_blocks and not self.backbone.startswith("dinov2:"):
+            raise TacoError(f"{where}: tune_blocks fine-tunes DINOv2 blocks; the {self.backbone!r} backbone has none")
         if self.backbone.startswith("dinov2:") and self.image_size % 14:
             raise TacoError(f"{where}: the dinov2 backbone needs an image size divisible by 14 "
                             f"(patch size), got {self.image_size}")
@@ -124,32 +131,62 @@ def check_dinov2(path: str) -> Path:
 
 
 class Dinov2Backbone(nn.Module):
-    """Frozen DINOv2-with-registers patch features (B, 768, S/14, S/14), from a local directory."""
+    """DINOv2-with-registers patch features (B, C, S/14, S/14), from a local directory.
 
-    def __init__(self, path: str):
+    Frozen by default; with ``tune_blocks`` = N the last N transformer blocks and the final norm are
+    submodules (trained and saved in the IDVM checkpoint), while the embeddings and earlier blocks
+    stay frozen outside the module tree (neither trained nor saved; the checkpoint records the path).
+    """
+
+    def __init__(self, path: str, tune_blocks: int = 0):
         super().__init__()
         p = check_dinov2(path)
         from transformers import AutoModel
+        from transformers.utils import logging as hf_logging
 
+        hf_logging.disable_progress_bar()
         try:
             model = AutoModel.from_pretrained(str(p), local_files_only=True)
         except (OSError, ValueError) as exc:
             raise TacoError(f"idvm: {p}: cannot load DINOv2 from there: {exc}") from None
         cfg = model.config
+        layers = getattr(getattr(model, "encoder", None), "layer", None)
+        if layers is None or not hasattr(model, "embeddings") or not hasattr(cfg, "patch_size"):
+            raise TacoError(f"idvm: {p}: not a DINOv2 model (model type {getattr(cfg, 'model_type', '?')!r})")
+        if tune_blocks > len(layers):
+            raise TacoError(f"idvm: tune_blocks {tune_blocks} but {p} has only {len(layers)} blocks")
         self.skip = 1 + int(getattr(cfg, "num_register_tokens", 0))  # CLS and registers before the patches
         self.patch = int(cfg.patch_size)
         self.out_channels = int(cfg.hidden_size)
         model.requires_grad_(False).eval()
         self._frozen = [model]  # a plain list: not a submodule, so not trained and not saved
+        n = int(tune_blocks)
+        self._frozen_layers = list(layers[:len(layers) - n])
+        if n:
+            self.tuned = nn.ModuleList(layers[len(layers) - n:])
+            self.norm = model.layernorm
+            self.tuned.requires_grad_(True)
+            self.norm.requires_grad_(True)
+        else:
+            self.tuned, self.norm = None, None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         model = self._frozen[0]
-        if next(model.parameters()).device != x.device:
+        if next(model.embeddings.parameters()).device != x.device:
             model.to(x.device)
         with torch.no_grad():
-            tokens = model(pixel_values=x).last_hidden_state[:, self.skip:]
-        h, w = x.shape[-2] // self.patch, x.shape[-1] // self.patch
-        return tokens.transpose(1, 2).reshape(x.shape[0], -1, h, w)
+            h = model.embeddings(x)
+            for layer in self._frozen_layers:
+                h = layer(h)
+            if self.tuned is None:
+                h = model.layernorm(h)
+        if self.tuned is not None:
+            for layer in self.tuned:
+                h = layer(h)
+            h = self.norm(h)
+        tokens = h[:, self.skip:]
+        gh, gw = x.shape[-2] // self.patch, x.shape[-1] // self.patch
+        return tokens.transpose(1, 2).reshape(x.shape[0], -1, gh, gw)
 
 
 def angle_bins(h: int, w: int, bins: int, device=None) -> torch.Tensor:
@@ -209,7 +246,7 @@ class IDVM(nn.Module):
         if config.backbone == "cnn":
             self.backbone = SmallCNN(config.cnn_width)
         else:
-            self.backbone = Dinov2Backbone(config.backbone.partition(":")[2])
+            self.backbone = Dinov2Backbone(config.backbone.partition(":")[2], config.tune_blocks)
         self.decoder = DirectionAwareDecoder(self.backbone.out_channels, config.decoder_width, config.visual_dim,
                                              config.dilations, config.angle_bins)
         fused = config.visual_dim

@@ -1,0 +1,78 @@
+"""The ``wan`` generator backend: ``wan:CKPT`` samples from a checkpoint of ``tacodata wan train``.
+
+The model is Wan2.2-TI2V-5B (diffusers) with LoRA and tactile tokens (``tacodata.models.wan``);
+the checkpoint names the local diffusers directory of the base weights. Like ``vtdit``: the anchor
+image is resized to the model's resolution, decoded frames are resized back, frame 0 and tactile
+row 0 are the anchor's own, and a horizon that is not a multiple of 4 is sampled at the next one
+and cut. On a GPU host, ``tacodata serve wan:CKPT`` shares it and ``remote:URL`` samples it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from tacodata.backends import Anchor, Segment
+from tacodata.errors import TacoError
+
+
+class WanGenerator:
+    """Video and tactile of K candidates in one batched pass per anchor, one noise draw per seed."""
+
+    name = "wan"
+
+    def __init__(self, arg: str | None, device: str | None = None, steps: int | None = None):
+        import torch
+
+        from tacodata.models.wan import load_checkpoint
+
+        if not arg:
+            raise TacoError("wan: a checkpoint is needed, e.g. 'wan:ckpt/wan' (train one with `tacodata wan train`)")
+        self.path = Path(arg)
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        if steps is not None and int(steps) < 1:
+            raise TacoError(f"wan: steps must be at least 1, got {steps}")
+        self.model, self.meta = load_checkpoint(self.path, self.device)
+        self.steps = steps
+        # a Ray runner gives each actor a GPU when sampling on one
+        self.resources = {"num_cpus": 1, "num_gpus": 1 if self.device.type == "cuda" else 0}
+
+    def sample(self, anchor: Anchor, seeds: list[int], horizon: int) -> list[Segment]:
+        import torch
+
+        from tacodata.backends.vtdit import _resize_to
+        from tacodata.models.wan_train import resize_frames
+
+        image = np.asarray(anchor.image)
+        f0 = np.asarray(anchor.tactile, dtype=np.float32)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise TacoError(f"wan: the anchor image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+        if f0.shape != (12,) or not np.isfinite(f0).all():
+            raise TacoError(f"wan: the anchor tactile reading must be 12 finite values, got shape {f0.shape}")
+        if int(horizon) < 1:
+            raise TacoError(f"wan: horizon must be at least 1, got {horizon}")
+        if not seeds:
+            return []
+        horizon = int(horizon)
+        cfg = self.model.cfg
+        if horizon > cfg.horizon:
+            import warnings
+
+            warnings.warn(f"wan: horizon {horizon} is longer than the {cfg.horizon} frames {self.path} was trained "
+                          f"on; samples degrade beyond it", stacklevel=2)
+        num = 1 + 4 * -(-horizon // 4)
+        small = resize_frames(image[None], cfg.height, cfg.width)[0]
+        img = torch.as_tensor(small).permute(2, 0, 1).float() / 255.0
+        frames, tactile = self.model.sample(img, torch.as_tensor(f0), anchor.task, [int(s) for s in seeds], num,
+                                            self.steps)
+        frames = (frames[:, : horizon + 1] * 255).round().to(torch.uint8).permute(0, 1, 3, 4, 2).cpu().numpy()
+        tactile = tactile[:, : horizon + 1].cpu().numpy().astype(np.float32)
+        h, w = image.shape[:2]
+        out = []
+        for fr, tac in zip(frames, tactile, strict=True):
+            fr = _resize_to(fr, h, w)
+            fr[0] = image
+            tac[0] = f0
+            out.append(Segment(frames=fr, tactile=tac))
+        return out

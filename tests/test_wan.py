@@ -1,0 +1,285 @@
+"""The wan generator: Wan2.2-TI2V-5B components (diffusers) with tactile tokens, LoRA and anchoring.
+
+The 5B weights cannot be downloaded here, so a tiny random-weight diffusers directory stands in
+for them: a 2-layer ``WanTransformer3DModel`` of width 24, a small Wan2.2 ``AutoencoderKLWan``
+(patch 2, 16× spatial, 4× temporal), a 1-layer ``UMT5EncoderModel`` and a word-level tokenizer,
+each saved with ``save_pretrained`` and loaded back with ``from_pretrained`` exactly as the real
+directory is. Training data: real simulated wipe_whiteboard demonstrations (MuJoCo, AV1 video).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("diffusers")
+pytest.importorskip("peft")
+
+from tacodata.backends import Anchor, Generator, resolve  # noqa: E402
+from tacodata.errors import TacoError  # noqa: E402
+from tacodata.models.wan import (  # noqa: E402
+    WanConfig,
+    build,
+    latent_frames,
+    load_checkpoint,
+    save_checkpoint,
+    save_tiny_base,
+    tactile_positions,
+    tactile_rotary,
+)
+from tacodata.models.wan_train import TrainOptions, resume_dir, train  # noqa: E402
+
+SIZE = 64
+
+
+def tiny_cfg(base, **kw) -> WanConfig:
+    return WanConfig(base=str(base), height=SIZE, width=SIZE, horizon=4, lora_rank=4, lora_alpha=4.0,
+                     tactile_hidden=16, max_text_len=16, sample_steps=3, flow_shift=1.0, **kw)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    return save_tiny_base(tmp_path_factory.mktemp("wanbase") / "Wan2.2-TI2V-tiny")
+
+
+@pytest.fixture(scope="module")
+def sim_demos(tmp_path_factory):
+    from tacodata.sim import generate
+
+    return generate("wipe_whiteboard", tmp_path_factory.mktemp("wansim") / "ds", demos=2, rollouts=0, seed=0,
+                    size=32, length=20, workers=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def ckpt(base, sim_demos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("wanck") / "ckpt"
+    path, record, model = train(sim_demos, out, tiny_cfg(base), TrainOptions(steps=4, batch_size=2, lr=5e-3,
+                                                                             save_every=0, val_fraction=0.5))
+    return path, record, model
+
+
+def _anchor(ds, ep=0, frame=3):
+    image = ds.frames(ep)[frame]
+    tac = ds.column("observation.tactile")[ds.episode_slice(ep)][frame].astype(np.float32)
+    return Anchor(episode=ep, frame=frame, task=ds.episode_task(ep), image=image, tactile=tac)
+
+
+# ---- shapes, positions, anchoring ---------------------------------------------------------------
+def test_latent_frames_and_tactile_positions():
+    assert [latent_frames(t) for t in (1, 5, 9, 49)] == [1, 2, 3, 13]
+    with pytest.raises(TacoError, match="1 \\+ 4k"):
+        latent_frames(8)
+    assert tactile_positions(49).tolist() == [int(np.ceil(i / 4)) for i in range(49)]
+    assert tactile_positions(9).tolist() == [0, 1, 1, 1, 1, 2, 2, 2, 2]
+
+
+def test_forward_shapes_and_tactile_rope(base):
+    model = build(tiny_cfg(base))
+    tr = model.net.transformer
+    frames = torch.rand(2, 9, 3, SIZE, SIZE)
+    z = model.encode(frames)
+    assert z.shape == (2, 8, 3, SIZE // 16, SIZE // 16)  # 4× in time (first frame alone), 16× in space
+    tac = torch.randn(2, 9, 12)
+    sv, sf = model._sigmas(torch.tensor([0.3, 0.8]), 3, 9)
+    assert sv.shape == (2, 3 * model.tokens_per_latent_frame()) and sf.shape == (2, 9)
+    assert (sv[:, :4] == 0).all() and (sf[:, 0] == 0).all() and (sf[:, 1:] > 0).all()
+    vz, vf = model.net(z, tac, sv, sf, model.text_embeddings(["wipe the whiteboard", "insert peg"]))
+    assert vz.shape == z.shape and vf.shape == (2, 9, 12)
+    # tactile token i rotates like video latent frame ρ(i) on the time channels, identity elsewhere
+    cos_v, sin_v = tr.rope(z)
+    cos_f, sin_f = tactile_rotary(tr.rope, 9)
+    t_dim, n0 = tr.rope.t_dim, model.tokens_per_latent_frame()
+    for i, rho in enumerate(tactile_positions(9)):
+        torch.testing.assert_close(cos_f[0, i, 0, :t_dim], cos_v[0, rho * n0, 0, :t_dim])
+        torch.testing.assert_close(sin_f[0, i, 0, :t_dim], sin_v[0, rho * n0, 0, :t_dim])
+    assert (cos_f[..., t_dim:] == 1).all() and (sin_f[..., t_dim:] == 0).all()
+    assert not torch.equal(cos_f[0, 1], cos_f[0, 5])  # ρ(1) = 1, ρ(5) = 2
+    # the tactile tokens take part in attention: another F changes the video velocity
+    tr_heads = model.net.heads
+    torch.nn.init.normal_(tr_heads.tactile_out.weight)
+    vz2, vf2 = model.net(z, tac + 1, sv, sf, model.text_embeddings(["wipe the whiteboard", "insert peg"]))
+    assert not torch.allclose(vz2, vz) and not torch.allclose(vf2, vf)
+
+
+def test_three_training_steps_lower_the_loss_on_a_fixed_batch(base):
+    torch.manual_seed(0)
+    model = build(tiny_cfg(base))
+    frames, tac = torch.rand(2, 9, 3, SIZE, SIZE), torch.randn(2, 9, 12)
+    z = model.encode(frames)
+    tasks = ["wipe the whiteboard", "insert peg"]
+    params = [p for p in model.net.parameters() if p.requires_grad]
+    names = {n for n, p in model.net.named_parameters() if p.requires_grad}
+    assert names and all(".lora_" in n or n.startswith("heads.") for n in names)  # LoRA + tactile heads only
+    opt = torch.optim.AdamW(params, lr=1e-2)
+
+    def loss():
+        return model.flow_loss(frames, tac, tasks, torch.Generator().manual_seed(7), latents=z)
+
+    first = loss()[0].item()
+    for _ in range(3):
+        value, _ = loss()
+        opt.zero_grad()
+        value.backward()
+        opt.step()
+    assert loss()[0].item() < first
+
+
+def test_samples_keep_the_anchor_frame_and_f0(ckpt, sim_demos):
+    _, _, model = ckpt
+    a = _anchor(sim_demos)
+    img = torch.as_tensor(a.image).permute(2, 0, 1).float() / 255
+    # the flow itself keeps F_0: the model's own tactile row 0 is F_0
+    _, tac = model.sample(torch.nn.functional.interpolate(img[None], size=(SIZE, SIZE))[0],
+                          torch.as_tensor(a.tactile), a.task, [1, 2], 9)
+    torch.testing.assert_close(tac[:, 0], torch.as_tensor(a.tactile)[None].expand(2, -1), atol=1e-4, rtol=0)
+    gen = resolve(f"wan:{ckpt[0]}", Generator)
+    with pytest.warns(UserWarning, match="longer than the 4 frames"):
+        segs = gen.sample(a, [3, 4, 5], 6)  # not a multiple of 4: sampled at 8, cut to 6
+    assert len(segs) == 3
+    for s in segs:
+        assert s.frames.shape == (7, 32, 32, 3) and s.frames.dtype == np.uint8 and s.tactile.shape == (7, 12)
+        np.testing.assert_array_equal(s.frames[0], a.image)
+        np.testing.assert_array_equal(s.tactile[0], a.tactile)
+    with pytest.warns(UserWarning):
+        again = gen.sample(a, [4], 6)[0]
+    np.testing.assert_allclose(again.tactile, segs[1].tactile, atol=1e-4)  # alone = in a batch
+    assert not np.array_equal(segs[0].tactile[1:], segs[1].tactile[1:])
+
+
+def test_checkpoint_round_trip(ckpt, sim_demos, tmp_path):
+    path, record, model = ckpt
+    files = sorted(p.name for p in path.iterdir())
+    assert files == ["config.json", "model.safetensors"]
+    doc = json.loads((path / "config.json").read_text())
+    assert doc["format"] == "tacodata-wan" and doc["config"]["base"].endswith("Wan2.2-TI2V-tiny")
+    loaded, _ = load_checkpoint(path)
+    a, b = model.net.trained_state(), loaded.net.trained_state()
+    assert a.keys() == b.keys() and any(".lora_B" in k for k in a)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=0, rtol=0)
+    assert any(a[k].abs().sum() > 0 for k in a if ".lora_B" in k)  # training moved the (zero-initialized) B
+    img = torch.rand(3, SIZE, SIZE)
+    f0 = torch.randn(12)
+    fa, ta = model.sample(img, f0, "wipe the whiteboard", [11], 5)
+    fb, tb = loaded.sample(img, f0, "wipe the whiteboard", [11], 5)
+    torch.testing.assert_close(ta, tb)
+    torch.testing.assert_close(fa, fb)
+    assert record["heldout"]["windows"] > 0 and np.isfinite(record["heldout"]["nrmse"])
+    # saving again into an existing directory is refused
+    with pytest.raises(TacoError, match="already exists"):
+        save_checkpoint(model, path)
+
+
+def test_training_resumes_to_the_uninterrupted_result(base, sim_demos, tmp_path):
+    opts = dict(steps=3, batch_size=1, lr=5e-3, save_every=1, val_fraction=0.0)
+    _, _, full = train(sim_demos, tmp_path / "full", tiny_cfg(base), TrainOptions(**opts))
+
+    def stop_after_two(step, total, parts):
+        if step == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(sim_demos, tmp_path / "cut", tiny_cfg(base), TrainOptions(**opts), on_step=stop_after_two)
+    assert not (tmp_path / "cut").exists() and (resume_dir(tmp_path / "cut") / "state.json").is_file()
+    with pytest.raises(TacoError, match="other settings"):
+        train(sim_demos, tmp_path / "cut", tiny_cfg(base), TrainOptions(**{**opts, "lr": 1e-3}))
+    _, record, resumed = train(sim_demos, tmp_path / "cut", tiny_cfg(base), TrainOptions(**opts))
+    assert record["resumed_from_step"] == 2 and not resume_dir(tmp_path / "cut").exists()
+    a, b = full.net.trained_state(), resumed.net.trained_state()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=1e-6, rtol=1e-5)
+
+
+def test_bad_inputs(base, ckpt, sim_demos, tmp_path):
+    with pytest.raises(TacoError, match="no such directory"):
+        build(tiny_cfg(tmp_path / "nope"))
+    (tmp_path / "half" / "vae").mkdir(parents=True)
+    with pytest.raises(TacoError, match="missing transformer/"):
+        build(tiny_cfg(tmp_path / "half"))
+    with pytest.raises(TacoError, match="multiples of 32"):
+        tiny_cfg(base, camera=None).__class__(base=str(base), height=40)
+    with pytest.raises(TacoError, match="multiple of 4"):
+        WanConfig(base=str(base), horizon=6)
+    with pytest.raises(TacoError, match="a checkpoint is needed"):
+        resolve("wan")
+    with pytest.raises(TacoError, match="no wan checkpoint"):
+        resolve(f"wan:{tmp_path / 'none'}")
+    with pytest.raises(TacoError, match="not a wan checkpoint"):
+        (tmp_path / "other").mkdir()
+        (tmp_path / "other" / "config.json").write_text(json.dumps({"format": "tacodata-vtdit"}))
+        resolve(f"wan:{tmp_path / 'other'}")
+    gen = resolve(f"wan:{ckpt[0]}")
+    a = _anchor(sim_demos)
+    with pytest.raises(TacoError, match="uint8"):
+        gen.sample(Anchor(0, 0, "x", a.image.astype(np.float32), a.tactile), [1], 4)
+    with pytest.raises(TacoError, match="12 finite"):
+        gen.sample(Anchor(0, 0, "x", a.image, np.full(12, np.nan, np.float32)), [1], 4)
+    with pytest.raises(TacoError, match="horizon"):
+        gen.sample(a, [1], 0)
+    with pytest.raises(TacoError, match="already exists"):
+        train(sim_demos, ckpt[0], tiny_cfg(base), TrainOptions(steps=1))
+    with pytest.raises(TacoError, match="no training window"):
+        train(sim_demos, tmp_path / "long", WanConfig(**{**tiny_cfg(base).__dict__, "horizon": 40}),
+              TrainOptions(steps=1, val_fraction=0.0))
+
+
+def test_cli_bad_base_is_one_error_line(sim_demos, tmp_path):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    res = subprocess.run([sys.executable, "-m", "tacodata.cli", "wan", "train", str(sim_demos.root), "-o",
+                          str(tmp_path / "ck"), "--base", str(tmp_path / "missing")], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "no such directory" in lines[0]
+    assert not (tmp_path / "ck").exists()
+
+
+def test_cli_train_writes_a_checkpoint(base, sim_demos, tmp_path):
+    from typer.testing import CliRunner
+
+    from tacodata.cli import app
+
+    res = CliRunner().invoke(app, ["wan", "train", str(sim_demos.root), "-o", str(tmp_path / "ck"), "--base",
+                                   str(base), "--horizon", "4", "--height", "32", "--width", "32", "--steps", "2",
+                                   "--lora-rank", "2", "--max-text-len", "8", "--sample-steps", "2",
+                                   "--val-fraction", "0"])
+    assert res.exit_code == 0, res.output
+    assert "wan train" in res.output and (tmp_path / "ck" / "model.safetensors").is_file()
+    doc = json.loads((tmp_path / "ck" / "config.json").read_text())
+    assert doc["config"]["lora_rank"] == 2 and doc["config"]["height"] == 32
+
+
+# ---- serving ------------------------------------------------------------------------------------
+def test_serve_and_remote_give_the_local_candidates(ckpt, sim_demos):
+    from tacodata.backends.remote import RemoteGenerator, make_server
+
+    served = resolve(f"wan:{ckpt[0]}", Generator)  # what `tacodata serve wan:CKPT` builds
+    srv = make_server(served, "127.0.0.1", 0)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    a = _anchor(sim_demos, ep=1, frame=5)
+    try:
+        remote = RemoteGenerator(f"http://127.0.0.1:{srv.server_address[1]}").sample(a, [5, 9], 4)
+    finally:
+        srv.shutdown()
+        srv.server_close()
+        srv.close_generator()
+    local = resolve(f"wan:{ckpt[0]}", Generator).sample(a, [5, 9], 4)
+    assert len(remote) == 2
+    for x, y in zip(local, remote, strict=True):
+        np.testing.assert_array_equal(x.frames, y.frames)
+        np.testing.assert_array_equal(x.tactile, y.tactile)
