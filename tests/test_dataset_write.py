@@ -109,7 +109,7 @@ def test_with_columns_refuses_bad_columns(lerobot_ds, tmp_path):
 
 
 def test_failure_midway_leaves_no_output(lerobot_ds, tmp_path, monkeypatch):
-    from tacodata.dataset import write
+    from tacodata.dataset import episode_meta
 
     before = tree_digest(lerobot_ds)
     calls = []
@@ -118,8 +118,8 @@ def test_failure_midway_leaves_no_output(lerobot_ds, tmp_path, monkeypatch):
         calls.append(1)
         raise RuntimeError("injected")
 
-    monkeypatch.setattr(write, "write_episodes_meta", boom)
-    monkeypatch.setattr(write.pq, "write_table", boom)
+    monkeypatch.setattr(episode_meta, "write_episodes_meta", boom)
+    monkeypatch.setattr(episode_meta.pq, "write_table", boom)
     src = td.open(lerobot_ds)
     with pytest.raises(RuntimeError, match="injected"):
         td.with_columns(src, {"p": np.zeros(100, np.float32)}, tmp_path / "out", stage="t")
@@ -284,3 +284,50 @@ def test_lineage_chain_and_log(lerobot_ds, tmp_path):
     assert b.lineage["id"] == content_id(b.root)
     assert a.lineage["parents"][0]["id"] == content_id(lerobot_ds)
     assert layout.read_json(b.root / "meta/tacodata/lineage.json")["parents"][0]["id"] == a.lineage["id"]
+
+
+def test_select_reencode_respects_video_file_size(lerobot_ds, tmp_path):
+    """Re-encoded episodes start a new mp4 once the current one holds video_files_size_in_mb."""
+    import shutil
+
+    shutil.copytree(lerobot_ds, tmp_path / "small")
+    info = layout.read_json(tmp_path / "small" / layout.INFO)
+    cam = "observation.images.front"
+    whole = td.select_episodes(td.open(lerobot_ds), [0, 2, 4], tmp_path / "whole", stage="t")
+    assert len({whole.video_file(cam, i)[0] for i in range(3)}) == 1  # the declared size fits all three
+    info["video_files_size_in_mb"] = 1e-6  # a byte: a new file as soon as the encoder has written any
+    layout.write_json(tmp_path / "small" / layout.INFO, info)
+    sub = td.select_episodes(td.open(tmp_path / "small"), [0, 2, 4], tmp_path / "sub", stage="t")
+    files = [sub.video_file(cam, i)[0] for i in range(3)]
+    assert len(set(files)) >= 2 and all(f.is_file() for f in files)
+    for i, ep in enumerate((0, 2, 4)):
+        start, stop = sub.video_file(cam, i)[1:]
+        assert stop - start == pytest.approx(2.0)
+        assert np.abs(sub.frames(i).astype(float) - td.open(lerobot_ds).frames(ep)).mean() < 8
+
+
+def test_staged_file_and_atomic_write(tmp_path):
+    from tacodata.dataset.staging import STAGING_MARK
+    from tacodata.errors import OutputExists
+
+    target = tmp_path / "bounds.json"
+    td.atomic_write_json(target, {"a": 1})
+    assert layout.read_json(target) == {"a": 1}
+    td.atomic_write_text(target, "replaced\n")
+    assert target.read_text() == "replaced\n"
+    with pytest.raises(OutputExists):
+        td.atomic_write_text(target, "x", overwrite=False)
+    with pytest.raises(RuntimeError), td.staged_file(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("interrupted")
+    assert target.read_text() == "replaced\n"  # the old file, whole
+    with pytest.raises(RuntimeError), td.staged_dir(tmp_path / "ckpt") as tmp:
+        (tmp / "weights").write_text("half")
+        raise RuntimeError("interrupted")
+    assert not (tmp_path / "ckpt").exists()
+    with td.staged_dir(tmp_path / "ckpt") as tmp:
+        (tmp / "weights").write_text("whole")
+    assert (tmp_path / "ckpt" / "weights").read_text() == "whole"
+    with pytest.raises(OutputExists), td.staged_dir(tmp_path / "ckpt"):
+        pass
+    assert not [p for p in tmp_path.iterdir() if STAGING_MARK in p.name]

@@ -273,14 +273,13 @@ class Dataset:
         return read_parquet(path) if path.is_file() else None
 
     def sidecar_problem(self) -> str | None:
-        """What is wrong with the episodes sidecar, in one line, or None when it is sound.
+        """What is wrong with the episodes sidecar's rows, in one line, or None when there is
+        one row per episode (bad values in those rows are errors of :attr:`episodes_sidecar`).
 
         The sidecar is missing when another tool rewrote the dataset (lerobot-edit-dataset, for
         one, drops ``meta/tacodata/``) or when lerobot recorded it; its rows stop matching the
         episodes when episodes were removed or added without it.
         """
-        from tacodata.dataset.sidecar import validate_episodes
-
         path = self.sidecar_path("episodes")
         if not path.is_file():
             how = ("another tool rewrote the dataset without meta/tacodata/ (lerobot-edit-dataset drops it)"
@@ -288,10 +287,13 @@ class Dataset:
                    "not written by tacodata, or meta/tacodata/ was dropped (lerobot-edit-dataset does)")
             return (f"{path}: missing ({how}); every episode reads as source 'rollout', outcome 'unknown'; "
                     f"re-run the stage that wrote it on the original dataset, or ingest/annotate this one")
-        try:
-            validate_episodes(read_parquet(path), self.num_episodes, path)
-        except BadInput as exc:
-            return (f"{exc} (the episodes changed without the sidecar, e.g. through lerobot-edit-dataset); "
+        table = read_parquet(path, columns=None)
+        if "episode_index" not in table.column_names:
+            return None  # a malformed sidecar: episodes_sidecar says what is missing
+        idx = np.sort(table["episode_index"].to_numpy(zero_copy_only=False))
+        if not np.array_equal(idx, np.arange(self.num_episodes)):
+            return (f"{path}: needs one row per episode 0..{self.num_episodes - 1}, has {table.num_rows} rows "
+                    f"(the episodes changed without the sidecar, e.g. through lerobot-edit-dataset); "
                     f"re-run the stage that wrote it on the original dataset")
         return None
 

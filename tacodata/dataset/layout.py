@@ -99,6 +99,35 @@ def is_dataset(path: Path | str) -> bool:
     return (Path(path) / INFO).is_file()
 
 
+def chunks_size(info: dict) -> int:
+    """Files per chunk directory, as info.json declares (lerobot's default otherwise)."""
+    return int(info.get("chunks_size") or DEFAULT_CHUNK_SIZE)
+
+
+def file_limit_bytes(info: dict, kind: str) -> float:
+    """The declared size at which a new ``kind`` ("data" or "video") file is started."""
+    default = DEFAULT_DATA_FILE_SIZE_MB if kind == "data" else DEFAULT_VIDEO_FILE_SIZE_MB
+    return float(info.get(f"{kind}_files_size_in_mb") or default) * 1024 * 1024
+
+
+def copy_info(info: dict) -> dict:
+    """A deep copy of info.json to edit for a new version (the source's stays untouched)."""
+    return json.loads(json.dumps(info))
+
+
+def sidecar_rel(name: str) -> str:
+    """Sidecar ``name``'s path relative to the dataset root (see :func:`sidecar_path`)."""
+    return sidecar_path("", name).as_posix()
+
+
+def sidecar_files(root: Path) -> list[Path]:
+    """The sidecar files of a version (lineage.json, which belongs to the version itself, excluded)."""
+    folder = root / SIDECAR_DIR
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.name != "lineage.json")
+
+
 def sidecar_path(root: Path | str, name: str) -> Path:
     """Where sidecar ``name`` lives under ``root``: ``meta/tacodata/<name>``, with ``.parquet``
     added when ``name`` has no suffix (``"episodes"`` -> ``episodes.parquet``, ``"robot.json"``

@@ -74,3 +74,31 @@ def validate_episodes(table: pa.Table, num_episodes: int, where: Path | str) -> 
             i, v = bad[0]
             raise BadInput(f"{where}: episode {i}: {col} {v!r} is not one of {', '.join(allowed)}")
     return table
+
+
+# ---- writing sidecars into a staged version ---------------------------------------------------------
+def write_sidecars(tmp: Path, sidecars: dict[str, pa.Table | dict] | None) -> None:
+    """Parquet tables and JSON documents under ``meta/tacodata`` of the staged version ``tmp``."""
+    import pyarrow.parquet as pq
+
+    from tacodata.dataset.layout import sidecar_path, write_json
+
+    for name, value in (sidecars or {}).items():
+        path = sidecar_path(tmp, name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.exists():
+            path.unlink()  # a hard link to the parent's file: replace, never write through
+        if isinstance(value, pa.Table):
+            pq.write_table(value, path)
+        else:
+            write_json(path, value)
+
+
+def renumber(table: pa.Table, remap: np.ndarray) -> pa.Table:
+    """Rows of a sidecar table whose ``episode_index`` ``remap`` keeps (>= 0), renumbered by it."""
+    idx = table["episode_index"].to_numpy()
+    ok = (idx >= 0) & (idx < len(remap))
+    ok[ok] &= remap[idx[ok]] >= 0
+    table = table.filter(pa.array(ok))
+    col = table.column_names.index("episode_index")
+    return table.set_column(col, "episode_index", pa.array(remap[idx[ok]]))
