@@ -331,3 +331,25 @@ def test_staged_file_and_atomic_write(tmp_path):
     with pytest.raises(OutputExists), td.staged_dir(tmp_path / "ckpt"):
         pass
     assert not [p for p in tmp_path.iterdir() if STAGING_MARK in p.name]
+
+
+def test_select_with_columns_is_one_version(lerobot_ds, tmp_path):
+    src = td.open(lerobot_ds)
+    kept = [1, 3]
+    n = int(src.lengths[kept].sum())
+    state = np.arange(n * 2, dtype=np.float32).reshape(n, 2)
+    tactile = -src.column("observation.tactile")[np.concatenate([np.arange(20, 40), np.arange(60, 80)])]
+    sub = td.select_episodes(src, kept, tmp_path / "sub", stage="filter",
+                             columns={"observation.derived": state, "observation.tactile": tactile},
+                             names={"observation.derived": ["a", "b"]})
+    assert sub.lineage["parents"][0]["path"] == str(lerobot_ds.resolve())  # the source itself, no intermediate
+    np.testing.assert_array_equal(sub.column("observation.derived"), state)
+    np.testing.assert_array_equal(sub.column("observation.tactile"), tactile)
+    assert sub.features["observation.derived"]["names"] == ["a", "b"]
+    st = _stats(sub.root)["observation.derived"]
+    assert st["max"] == [float(state[:, 0].max()), float(state[:, 1].max())] and st["count"] == [n]
+    lr = load_lerobot(sub.root)
+    np.testing.assert_array_equal(lr[n - 1]["observation.derived"].numpy(), state[-1])
+    with pytest.raises(TacoError, match="in the kept episodes"):
+        td.select_episodes(src, kept, tmp_path / "bad", stage="t", columns={"x": np.zeros(100, np.float32)})
+    assert not (tmp_path / "bad").exists()

@@ -50,6 +50,23 @@ __all__ = ["Episode", "append_episodes", "check_target", "concatenate", "new_inf
 
 
 # ---- new version with added or replaced columns ---------------------------------------------------
+def _column_features(src: Dataset, columns: dict[str, np.ndarray], frames: int,
+                     names: dict[str, list[str]] | None) -> dict[str, dict]:
+    """info.json features of per-frame ``columns`` added to (or replacing some of) ``src``'s,
+    after checking that they may be written and have ``frames`` values each."""
+    feats = {}
+    for name, values in columns.items():
+        if name in RESERVED or src.features.get(name, {}).get("dtype") in ("video", "image"):
+            raise BadInput(f"column {name!r} cannot be replaced")
+        if "/" in name:
+            raise BadInput(f"column name {name!r} must not contain '/'")
+        if len(values) != frames:
+            raise BadInput(f"column {name!r} has {len(values)} values; {src.root} has {frames} frames"
+                           + (" in the kept episodes" if frames != src.num_frames else ""))
+        feats[name] = feature_for(values, (names or {}).get(name))
+    return feats
+
+
 def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, *, stage: str,
                  params: dict | None = None, names: dict[str, list[str]] | None = None,
                  sidecars: dict[str, pa.Table | dict] | None = None) -> Dataset:
@@ -59,15 +76,7 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
     columns; everything else (videos included) is hard-linked.
     """
     out = check_target(out)
-    feats = {}
-    for name, values in columns.items():
-        if name in RESERVED or src.features.get(name, {}).get("dtype") in ("video", "image"):
-            raise BadInput(f"column {name!r} cannot be replaced")
-        if "/" in name:
-            raise BadInput(f"column name {name!r} must not contain '/'")
-        if len(values) != src.num_frames:
-            raise BadInput(f"column {name!r} has {len(values)} values; {src.root} has {src.num_frames} frames")
-        feats[name] = feature_for(values, (names or {}).get(name))
+    feats = _column_features(src, columns, src.num_frames, names)
     replaced = [LINEAGE, *map(sidecar_rel, sidecars or {})]
     if not columns:  # only sidecars change: every other file is linked
         with staged_dir(out) as tmp:
@@ -91,9 +100,13 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
 
 # ---- new version holding a subset of episodes ---------------------------------------------------
 def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage: str,
-                    params: dict | None = None,
-                    sidecars: dict[str, pa.Table | dict] | None = None) -> Dataset:
+                    params: dict | None = None, sidecars: dict[str, pa.Table | dict] | None = None,
+                    columns: dict[str, np.ndarray] | None = None,
+                    names: dict[str, list[str]] | None = None) -> Dataset:
     """A new version with only the episodes in ``keep`` (renumbered 0..K-1 in their order).
+
+    ``columns`` adds or replaces per-frame features of the kept frames (in the new order, as
+    :func:`with_columns` does), so a selection with derived values is one version.
 
     Video files whose episodes are all kept are hard-linked; a file that also holds dropped
     episodes has its kept episodes re-encoded (with the dataset's codec settings and file size)
@@ -121,6 +134,8 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
     tasks = [src.tasks[i] for i in used]
     renumbered = {"episode_index": remap[frame_ep[mask]], "index": np.arange(n, dtype=np.int64),
                   "task_index": task_map[src.column("task_index")[mask]]}
+    extra = dict(columns or {})
+    info["features"].update(_column_features(src, extra, n, names))
 
     with staged_dir(out) as tmp:
         link_tree(src.root, tmp, skip=["data", "videos", layout.INFO, layout.STATS, layout.TASKS,
@@ -134,16 +149,17 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
 
         data = kept_rows(src, mask)
         data = set_columns(data, {k: pa.array(v) for k, v in renumbered.items()})
+        data = set_columns(data, {k: column_array(v, info["features"][k]) for k, v in extra.items()})
         cols = {"episode_index": pa.array(np.arange(len(keep), dtype=np.int64)),
                 **location_columns(*write_data_files(tmp, data, lengths, info, (0, 0))), **frame_ranges(lengths)}
         for cam in layout.video_keys(info):
             cols.update(select_videos(src, tmp, info, cam, keep))
         # Numeric stats exact from the kept frames; video stats copied per episode.
-        columns = {name: src.column(name)[mask] for name in numeric_features(info["features"])
-                   if name not in renumbered}
-        columns.update(renumbered)
+        stat_cols = {name: extra[name] if name in extra else src.column(name)[mask]
+                     for name in numeric_features(info["features"]) if name not in renumbered}
+        stat_cols.update(renumbered)
         et = set_columns(src.episode_table.take(pa.array(keep)), cols)
-        all_stats = write_rewritten_episodes(tmp, info, et, columns, lengths, tasks)
+        all_stats = write_rewritten_episodes(tmp, info, et, stat_cols, lengths, tasks)
         write_sidecars(tmp, sidecars)
         finish(tmp, info, all_stats, stage, params or {}, [src])
     return Dataset(out)
