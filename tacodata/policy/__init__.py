@@ -4,19 +4,22 @@
     out = train_policy("runs/wipe/iter-1/train", "runs/wipe/pi1", steps=2000, guidance=1.5)
     policy = load_sim_policy(out)          # .reset(), .act(obs) -> (7,) float32 for tacodata.sim.deploy
 
-Importing this package registers the config type ``taco`` with lerobot, so
-``lerobot-train --policy.type=taco --policy.discover_packages_path=tacodata.policy`` finds it.
+``lerobot-train --policy.type=taco --policy.discover_packages_path=tacodata.policy`` finds it:
+lerobot imports every submodule, and ``configuration_taco`` registers the type name. This package
+itself imports nothing heavy until a name is asked for (the CLI checks its inputs first).
 """
 
-from tacodata.policy.configuration_taco import TacoConfig
 
+def __getattr__(name):
+    if name == "TacoConfig":
+        from tacodata.policy.configuration_taco import TacoConfig
 
-def __getattr__(name):  # the model and the training loop import torch-heavy code only when asked
+        return TacoConfig
     if name == "TacoPolicy":
         from tacodata.policy.modeling_taco import TacoPolicy
 
         return TacoPolicy
-    if name in ("train_policy", "TrainResult"):
+    if name == "train_policy":
         from tacodata.policy import training
 
         return getattr(training, name)

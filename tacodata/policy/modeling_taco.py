@@ -134,7 +134,6 @@ class TacoModel(nn.Module):
         self.tactile_encoder = nn.Sequential(nn.Linear(hist, 128), nn.SiLU(), nn.Linear(128, cfg.cond_dim))
         self.sigma_embed = nn.Sequential(nn.Linear(64, cfg.cond_dim), nn.SiLU(), nn.Linear(cfg.cond_dim, cfg.cond_dim))
         self.label_embed = nn.Embedding(3, cfg.cond_dim)
-        nn.init.normal_(self.label_embed.weight, std=0.1)
         self.expert = ActionExpert(cfg, action_dim)
 
     def condition(self, sigma: Tensor, tactile: Tensor | None, label: Tensor | None) -> Tensor:

@@ -19,5 +19,6 @@ from tacodata.policy.configuration_taco import TacoConfig
 
 def make_taco_pre_post_processors(
     config: TacoConfig, dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
-) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+           PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
     return make_default_pre_post_processors(config, dataset_stats)

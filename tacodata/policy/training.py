@@ -17,7 +17,6 @@ import json
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,14 +24,6 @@ import numpy as np
 from tacodata.errors import TacoError
 
 REQUIRED = ("observation.state", "action")
-
-
-@dataclass
-class TrainResult:
-    path: Path
-    steps: int
-    seconds: float
-    final_loss: float
 
 
 def _check_inputs(dataset, out: Path, *, steps: int, guidance: float, use_advantage: bool, use_tactile: bool,
@@ -135,20 +126,21 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
     so only the tactile encoder, the adaptation layers and the action expert are updated.
     ``progress``: an optional callback ``progress(step, steps, loss)``.
     """
+    import tacodata.dataset as td
+
+    ds = dataset if isinstance(dataset, td.Dataset) else _open(dataset)
+    out = Path(out)
+    _check_inputs(ds, out, steps=steps, guidance=guidance, use_advantage=use_advantage,
+                  use_tactile=use_tactile, init=init)
+
     import torch
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.utils.feature_utils import dataset_to_policy_features
     from safetensors.torch import load_model
 
-    import tacodata.dataset as td
     from tacodata.policy.configuration_taco import TacoConfig
     from tacodata.policy.modeling_taco import TacoPolicy
-
-    ds = dataset if isinstance(dataset, td.Dataset) else _open(dataset)
-    out = Path(out)
-    _check_inputs(ds, out, steps=steps, guidance=guidance, use_advantage=use_advantage,
-                  use_tactile=use_tactile, init=init)
     if threads:
         torch.set_num_threads(threads)
     torch.manual_seed(seed)

@@ -1,0 +1,212 @@
+"""The ``taco`` CFG-RL policy: the label decides the guided action, lerobot's own data path and
+``lerobot-train`` carry the label, knowledge insulation freezes exactly the image trunk, and the
+CLI refuses bad inputs. Real lerobot, real MuJoCo datasets; nothing is mocked."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import tree_digest
+
+pytest.importorskip("lerobot")
+torch = pytest.importorskip("torch")
+
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "OMP_NUM_THREADS": "1",
+       "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+
+def cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "tacodata.cli", *map(str, args)], capture_output=True, text=True,
+                          env=ENV, timeout=timeout)
+
+
+def write_label_dataset(root: Path, *, episodes: int = 8, length: int = 20, size: int = 32, seed: int = 0):
+    """Observations drawn independently of y; the action's x is +0.4 where y = 1 and -0.4 where
+    y = 0, so only the label can tell the policy which way to move."""
+    import tacodata.dataset as td
+    from tacodata import synthetic
+
+    rng = np.random.default_rng(seed)
+    feats = {**synthetic.features(size), "advantage": {"dtype": "int64", "shape": [1], "names": None}}
+    eps = []
+    for i, (cols, task, side) in enumerate(synthetic.episodes(episodes // 2, episodes - episodes // 2,
+                                                              length=length, size=size, seed=seed)):
+        y = i % 2
+        act = rng.normal(0, 0.02, (length, 7)).astype(np.float32)
+        act[:, 0] += 0.4 if y else -0.4
+        cols = {**cols, "action": act, "advantage": np.full((length, 1), y, dtype=np.int64)}
+        eps.append(td.Episode(cols, task, {**side, "source": "demo", "outcome": "success",
+                                           "failure_onset": -1}))
+    return td.append_episodes(None, eps, root, stage="synthetic", fps=10, features=feats, robot_type="fr3",
+                              sidecars={"robot.json": synthetic.ROBOT_JSON})
+
+
+@pytest.fixture(scope="module")
+def label_ds(tmp_path_factory):
+    return write_label_dataset(tmp_path_factory.mktemp("policy") / "ydecides")
+
+
+@pytest.fixture(scope="module")
+def sim_train(tmp_path_factory):
+    """A small labelled simulator dataset: tacodata sim + label (y = 0 from each failure onset)."""
+    from tacodata.sim import generate
+    from tacodata.stages.label import label
+
+    base = tmp_path_factory.mktemp("policy_sim")
+    ds = generate("wipe_whiteboard", base / "sim", demos=2, rollouts=2, seed=3, size=32, length=20, workers=1,
+                  progress=False)
+    return label(ds, out=base / "train")
+
+
+def _load(path):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from tacodata.policy.modeling_taco import TacoPolicy
+
+    policy = TacoPolicy.from_pretrained(path)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    return policy, pre, post
+
+
+def test_label_decides_guided_action(label_ds, tmp_path):
+    from tacodata.policy import train_policy
+    from tacodata.policy.training import FrameBank
+
+    out = train_policy(label_ds, tmp_path / "pi", steps=300, batch_size=32, guidance=2.0, threads=1, seed=0)
+    policy, pre, post = _load(out)
+    assert policy.config.guidance == 2.0 and policy.config.use_advantage
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, extra = bank.batch(torch.arange(0, label_ds.num_frames, 3))
+    batch = pre(obs)
+    batch["frame_fraction"] = extra["frame_fraction"]
+    noise = torch.randn(len(extra["frame_fraction"]), policy.config.chunk_size, 7,
+                        generator=torch.Generator().manual_seed(0))
+
+    def x_of(**kw):
+        return post(policy.predict_action_chunk(batch, noise=noise, **kw))[..., 0].mean().item()
+
+    pos, neg = x_of(label=1), x_of(label=0, guidance=1.0)
+    cond = x_of(label=1, guidance=1.0)
+    # the same observations and noise: only y moves the action, to the side its label had in the data
+    assert pos > 0.25, (pos, neg)
+    assert neg < -0.25, (pos, neg)
+    assert pos >= cond - 0.02   # guidance w = 2 pushes at least as far towards y = 1 as conditioning alone
+
+
+def test_lerobot_data_path_carries_the_label(label_ds):
+    """lerobot's dataset (with the policy's delta windows), make_policy and the preprocessor from
+    make_pre_post_processors, as lerobot-train uses them: the preprocessor drops ``advantage``,
+    and the policy recovers each sample's label from ``index``."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from tacodata._quiet import video_backend
+    from tacodata.policy import TacoConfig
+
+    meta = LeRobotDatasetMetadata("local/y", root=label_ds.root)
+    cfg = TacoConfig(device="cpu", push_to_hub=False)
+    policy = make_policy(cfg, ds_meta=meta)
+    assert set(cfg.input_features) == {"observation.images.front", "observation.state", "observation.tactile"}
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    ds = LeRobotDataset("local/y", root=label_ds.root, delta_timestamps=resolve_delta_timestamps(cfg, meta),
+                        video_backend=video_backend())
+    loader = torch.utils.data.DataLoader(ds, batch_size=12, shuffle=True, generator=torch.Generator().manual_seed(1))
+    raw = next(iter(loader))
+    assert raw["observation.tactile"].shape[1:] == (8, 12) and raw["action"].shape[1:] == (8, 7)
+    batch = pre(raw)
+    assert "advantage" not in batch        # lerobot 0.6.1's batch_to_transition drops it
+    want = label_ds.column("advantage").reshape(-1)[raw["index"].numpy()]
+    assert np.array_equal(policy._labels(batch).numpy(), want)
+    assert np.array_equal(want, raw["advantage"].reshape(-1).numpy())
+    loss, _ = policy.forward(batch)
+    assert torch.isfinite(loss)
+
+
+def test_lerobot_train_then_from_pretrained(sim_train, tmp_path):
+    """``lerobot-train --policy.type=taco`` with plugin discovery, on a tacodata output; the
+    checkpoint reloads with from_pretrained and drives the simulator's interface."""
+    from tacodata.policy import load_sim_policy
+
+    exe = Path(sys.executable).with_name("lerobot-train")
+    res = subprocess.run([str(exe), "--policy.discover_packages_path=tacodata.policy", "--policy.type=taco",
+                          f"--dataset.root={sim_train.root}", "--dataset.repo_id=local/train",
+                          "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+                          "--steps=2", "--batch_size=2", "--save_freq=2", "--log_freq=1", "--num_workers=0",
+                          f"--output_dir={tmp_path / 'run'}"], capture_output=True, text=True, env=ENV, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "flow_mse" in res.stderr + res.stdout
+    ckpt = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
+    cfg = json.loads((ckpt / "config.json").read_text())
+    assert cfg["type"] == "taco" and cfg["use_advantage"] is True
+    policy, _, _ = _load(ckpt)
+    assert set(policy.config.input_features) == {"observation.images.front", "observation.state",
+                                                 "observation.tactile"}
+    sim = load_sim_policy(ckpt)
+    frames = sim_train.frames(0)
+    cols = sim_train.episode_columns(0, ["observation.state", "observation.tactile"])
+    sim.reset()
+    acts = [sim.act({"observation.images.front": frames[t], "observation.state": cols["observation.state"][t],
+                     "observation.tactile": cols["observation.tactile"][t], "task": "wipe", "frame_index": t,
+                     "episode_length": 20}) for t in range(6)]
+    assert all(a.shape == (7,) and a.dtype == np.float32 and np.isfinite(a).all() for a in acts)
+    sim.reset()
+    again = sim.act({"observation.images.front": frames[0], "observation.state": cols["observation.state"][0],
+                     "observation.tactile": cols["observation.tactile"][0], "task": "wipe", "frame_index": 0,
+                     "episode_length": 20})
+    assert np.array_equal(again, acts[0])   # reset clears the queue and restarts the noise
+
+
+def test_knowledge_insulation_freezes_exactly_the_trunk(sim_train, tmp_path):
+    from safetensors.torch import load_file
+
+    from tacodata.policy import train_policy
+
+    base = train_policy(sim_train, tmp_path / "pi0", steps=3, batch_size=8, threads=1, use_advantage=False)
+    post = train_policy(sim_train, tmp_path / "pi1", steps=3, batch_size=8, threads=1, init=base, seed=1)
+    rec = json.loads((post / "training.json").read_text())
+    assert rec["frozen"] == ["model.trunk"] and rec["init"] == str(base.resolve())
+    w0, w1 = load_file(base / "model.safetensors"), load_file(post / "model.safetensors")
+    assert w0.keys() == w1.keys()
+    trunk = {k for k in w0 if k.startswith("model.trunk.")}
+    assert trunk and all(torch.equal(w0[k], w1[k]) for k in trunk)
+    for part in ("model.tactile_encoder.", "model.expert.", "model.sigma_embed.", "model.label_embed."):
+        keys = [k for k in w0 if k.startswith(part)]
+        assert keys and any(not torch.equal(w0[k], w1[k]) for k in keys), part
+    assert any(not torch.equal(w0[k], w1[k]) for k in w0 if ".ada." in k)   # the adaptation layers
+    policy, _, _ = _load(post)
+    frozen = {n for n, p in policy.named_parameters() if not p.requires_grad}
+    assert policy.config.freeze_trunk and frozen == {n for n, _ in policy.named_parameters()
+                                                     if n.startswith("model.trunk.")}
+    assert len(policy.get_optim_params()) == sum(1 for n, _ in policy.named_parameters() if n not in frozen)
+
+
+def test_train_bad_inputs(sim_train, tmp_path):
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+
+    res = cli("policy", "train", tmp_path / "missing", "-o", tmp_path / "out", "--steps", "2")
+    assert res.returncode == 2 and res.stderr.strip().startswith("error:") and len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+    unlabelled = Path(sim_train.root).parent / "sim"
+    before = tree_digest(unlabelled)
+    res = cli("policy", "train", unlabelled, "-o", tmp_path / "out", "--steps", "2")
+    assert res.returncode == 2 and "error:" in res.stderr and "advantage" in res.stderr
+    assert not (tmp_path / "out").exists() and tree_digest(unlabelled) == before
+    assert not list(tmp_path.glob(".out*"))
+    (tmp_path / "exists").mkdir()
+    with pytest.raises(TacoError, match="already exists"):
+        train_policy(sim_train, tmp_path / "exists", steps=1)
+    with pytest.raises(TacoError, match="guidance"):
+        train_policy(sim_train, tmp_path / "o2", steps=1, guidance=0.5)
+    with pytest.raises(TacoError, match="not a trained policy"):
+        train_policy(sim_train, tmp_path / "o3", steps=1, init=tmp_path / "exists")
+    assert not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
