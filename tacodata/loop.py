@@ -268,7 +268,7 @@ class Loop:
         kf = load_keyframes(Path(r["data"]["keyframes"])) if r["data"].get("keyframes") else None
         ann = self._step("annotate", base / "annotated",
                          lambda p: annotate(src, kf, out=p, subtasks=len(r["subtasks"])))
-        labelled = self._step("label", base / "labelled", lambda p: label(ann, out=p))
+        labelled = self._step("label", base / "labelled", lambda p: label(ann, out=p, onsets="annotated"))
         c = r["calibrate"]
         bounds_path = base / "bounds.json"
 

@@ -30,8 +30,12 @@ def annotate(
                                                   "Default: the keyframes in the episodes sidecar.")] = None,
     subtasks: Annotated[int | None, typer.Option(help="Subtask count when using sidecar keyframes "
                                                  "(default: inferred from successful episodes).")] = None,
+    outcomes: Annotated[Path | None, typer.Option(help="Outcomes JSON (schemas/outcomes.schema.json): mark "
+                                                  "policy rollouts with success/failure only, no progress "
+                                                  "target.")] = None,
 ) -> None:
-    """Keyframes → the signed progress target column [bold]progress[/bold].
+    """Keyframes → the signed progress target column [bold]progress[/bold]; or, with --outcomes,
+    outcome-only rollouts (what each iteration of `tacodata run` reads).
 
     Example: [bold]tacodata annotate demo/sim -o demo/annotated --keyframes keyframes.json[/bold]
     """
@@ -42,6 +46,16 @@ def annotate(
     from tacodata.stages.annotate import load_keyframes
 
     ds = td.open(src)
+    if outcomes is not None:
+        from tacodata.errors import BadInput
+        from tacodata.stages.annotate import load_outcomes
+        from tacodata.stages.annotate import outcomes as mark
+
+        if keyframes is not None:
+            raise BadInput("give --keyframes (an annotated set) or --outcomes (rollouts), not both")
+        res = mark(ds, load_outcomes(outcomes), out=out, where=str(outcomes))
+        print_table("annotate --outcomes", _episode_summary(res))
+        return
     kf = load_keyframes(keyframes) if keyframes else None
     res = run(ds, kf, out=out, subtasks=subtasks, where=str(keyframes) if keyframes else "keyframes",
               progress=bar("annotate"))
@@ -117,6 +131,9 @@ def label(
                                                     "write the aggregated training set.")] = None,
     ratio: Annotated[str | None, typer.Option(help="1:N caps imagined frames at N × the real frames.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the subsampling under --ratio.")] = 0,
+    onsets: Annotated[str, typer.Option(help="t* of failed rollouts: 'anchor' (the anchor stage's estimate) or "
+                                             "'annotated' (the annotated failure_onset of an annotated set).")
+                      ] = "anchor",
 ) -> None:
     """Binary advantage labels ([bold]advantage[/bold]) for CFG-RL; with --corrections, the training set.
 
@@ -130,7 +147,7 @@ def label(
 
     ds = td.open(src)
     corr = td.open(corrections) if corrections else None
-    res = run(ds, out=out, corrections=corr, ratio=parse_ratio(ratio), seed=seed)
+    res = run(ds, out=out, corrections=corr, ratio=parse_ratio(ratio), seed=seed, onsets=onsets)
     y = res.column("advantage")
     src_of_frame = np.repeat(np.array(res.episodes_sidecar["source"].to_pylist()), res.lengths)
     rows = [("label balance", f"y=1 {int(y.sum())} ({y.mean():.0%}), y=0 {int(len(y) - y.sum())}")]

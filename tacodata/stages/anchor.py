@@ -71,7 +71,7 @@ def anchor(src, *, out: Path, column: str = "progress_pred", window: int, eps: f
     p_all = src.column(column)
     if p_all.ndim != 1:
         raise TacoError(f"{src.root}: column {column!r} must hold one value per frame")
-    side = src.episodes_sidecar.to_pylist()
+    side = src.require_sidecar("anchor").to_pylist()
     rows: dict[str, list] = {"episode_index": [], "frame_index": [], "progress_pred": [], "is_onset": []}
     episodes = [r["episode_index"] for r in side if r["source"] == "rollout" and r["outcome"] == "failure"]
     for r in side:

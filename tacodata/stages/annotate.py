@@ -128,11 +128,12 @@ def from_sidecar(ds, subtasks: int | None = None) -> Keyframes:
     Without explicit values and without ``subtasks``, the subtask count is inferred as the number
     of keyframes of the successful episodes (a success reaches 1, so it has one per subtask).
     """
-    side = ds.episodes_sidecar
-    rows = side.to_pylist()
-    where = f"{ds.root}/meta/tacodata/episodes.parquet"
+    from tacodata.errors import MissingSidecar
+
+    where = str(ds.sidecar_path("episodes"))
     if ds.sidecar("episodes") is None:
-        raise TacoError(f"{ds.root}: no episodes sidecar with keyframes; pass --keyframes FILE")
+        raise MissingSidecar(f"{ds.root}: no episodes sidecar with keyframes; pass --keyframes FILE")
+    rows = ds.require_sidecar("annotate").to_pylist()
     if subtasks is None:
         counts = {len(r["keyframes"] or []) for r in rows if r["outcome"] == "success" and r["source"] != "imagined"}
         if len(counts) > 1:
@@ -164,7 +165,9 @@ def annotate(src, keyframes: Keyframes | None = None, *, out: Path, subtasks: in
 
     if keyframes is None:
         keyframes = from_sidecar(src, subtasks)
-        where = f"{src.root}/meta/tacodata/episodes.parquet"
+        where = str(src.sidecar_path("episodes"))
+    elif src.sidecar("episodes") is not None:
+        src.require_sidecar("annotate")  # a stale sidecar would mislabel sources
     side = src.episodes_sidecar.to_pylist()
     imagined = [r["episode_index"] for r in side if r["source"] == "imagined"]
     if imagined:
@@ -224,6 +227,8 @@ def outcomes(src, doc: dict[int, str], *, out: Path, where: str = "outcomes"):
     missing = [e for e in range(src.num_episodes) if e not in doc]
     if missing:
         raise TacoError(f"{where}: episode {missing[0]} has no outcome (every episode needs one)")
+    if src.sidecar("episodes") is not None:
+        src.require_sidecar("outcomes")
     side = src.episodes_sidecar.to_pylist()
     imagined = [r["episode_index"] for r in side if r["source"] == "imagined"]
     if imagined:

@@ -2,8 +2,8 @@
 
 - demos and successful rollouts: y = 1 on every frame;
 - failed rollouts: y = 1 for t < t*, y = 0 for t ≥ t*, with t* = min A from ``anchor``;
-  y = 0 on every frame when A is empty; in an annotated set that no anchor stage has seen,
-  t* is the annotated failure onset;
+  y = 0 on every frame when A is empty; with ``onsets="annotated"`` (an annotated set), t* is
+  the annotated failure onset;
 - retained imagined corrections: y = 1 on every frame.
 
 With ``corrections`` the output is the aggregated training set: the labelled input followed by
@@ -69,18 +69,27 @@ def parse_ratio(text: str | None) -> float | None:
 
 
 # ---- stage ------------------------------------------------------------------------------------------------
-def labels_for(ds) -> np.ndarray:
-    """The advantage column of a dataset written by anchor (or with no failed rollouts)."""
+ONSETS = ("anchor", "annotated")
+
+
+def labels_for(ds, onset_from: str = "anchor") -> np.ndarray:
+    """The advantage column. t* of a failed rollout is the anchor stage's estimate (``anchor``),
+    or the annotated ``failure_onset`` (``annotated``: an annotated set, Algorithm 1's
+    teleoperated successes and failures, which no value model needs to localise)."""
     from tacodata.stages.anchor import onsets
 
+    if onset_from not in ONSETS:
+        raise TacoError(f"--onsets must be one of {', '.join(ONSETS)}, got {onset_from!r}")
     side = ds.require_sidecar("label").to_pylist()
-    needs_onset = any(r["source"] == "rollout" and r["outcome"] == "failure" for r in side)
-    if not needs_onset:
+    failed = [r for r in side if r["source"] == "rollout" and r["outcome"] == "failure"]
+    if not failed:
         t_star = {}
-    elif ds.sidecar("anchors") is None and all(r["failure_onset"] >= 0 for r in side
-                                               if r["source"] == "rollout" and r["outcome"] == "failure"):
-        # an annotated set (no anchor stage): its failures carry their annotated onset
-        t_star = {r["episode_index"]: int(r["failure_onset"]) for r in side}
+    elif onset_from == "annotated":
+        missing = [r["episode_index"] for r in failed if r["failure_onset"] < 0]
+        if missing:
+            raise TacoError(f"{ds.root}: failed episode {missing[0]} has no annotated failure_onset "
+                            f"(annotate it, or label with the anchor stage's t*)")
+        t_star = {r["episode_index"]: int(r["failure_onset"]) for r in failed}
     else:
         t_star = onsets(ds)
     y = np.empty(ds.num_frames, dtype=np.int64)
@@ -92,15 +101,16 @@ def labels_for(ds) -> np.ndarray:
     return y
 
 
-def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed: int = 0):
+def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed: int = 0,
+          onsets: str = "anchor"):
     """A new version with the ``advantage`` column; with ``corrections``, the aggregated set."""
     import tacodata.dataset as td
 
-    y = labels_for(src)
+    y = labels_for(src, onsets)
     if corrections is None:
         if ratio is not None:
             raise TacoError("--ratio applies only with --corrections")
-        return td.with_columns(src, {"advantage": y}, out, stage="label", params={})
+        return td.with_columns(src, {"advantage": y}, out, stage="label", params={"onsets": onsets})
 
     sources = set(corrections.episodes_sidecar["source"].to_pylist())
     if sources - {"imagined"}:
