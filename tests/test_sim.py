@@ -98,7 +98,7 @@ def test_progress_truth_rises_while_the_task_progresses(physics):
     from tacodata.sim.episodes import progress_truth
 
     for task in TASKS:
-        for cols, side, mets in physics[task]["demo"] + physics[task]["rollout"]:
+        for _, side, mets in physics[task]["demo"] + physics[task]["rollout"]:
             p = progress_truth(task, mets)
             assert (np.diff(p) >= 0).all() and p[0] == 0
             if side["outcome"] == "success":
@@ -209,9 +209,9 @@ def test_generate_writes_the_contract(sim_ds):
     assert f["observation.sim_state"]["dtype"] == "float64"
     assert ds.robot["action_space"] == "delta_ee" and ds.robot["rotation"] == "euler_xyz"
     assert ds.robot["workspace"]["min"][2] == 0.0 and ds.robot["workspace"]["max"][0] == 0.8
-    from tacodata.dataset.sidecar import BASE_SCHEMA
-
     import pyarrow as pa
+
+    from tacodata.dataset.sidecar import BASE_SCHEMA
 
     raw = ds.sidecar("episodes")                      # the parquet file itself, CONTRACT §2 types
     assert raw.schema.equals(BASE_SCHEMA.append(pa.field("keyframe_values", pa.list_(pa.float64())))), raw.schema

@@ -1,5 +1,5 @@
-"""The simulated FR3 environment: task scenes, delta end-effector control, the scripted expert
-and the perturbed base policy.
+"""The simulated FR3 environment: delta end-effector control and the scripted expert, for any
+task of :mod:`tacodata.sim.tasks` (which holds everything task-specific).
 
 Everything the next frame depends on lives in MuJoCo's integration state
 (``mjSTATE_INTEGRATION``: time, qpos, qvel, actuator state, controls, warm start and
@@ -19,10 +19,6 @@ from tacodata.errors import TacoError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-TASKS = {
-    "wipe_whiteboard": "pick up the eraser and wipe the blue mark off the whiteboard",
-    "insert": "pick up the green peg and insert it into the square hole",
-}
 FPS = 10
 SUBSTEPS = 50                    # 2 ms physics steps per 100 ms frame
 DEFAULT_LENGTH = 45
@@ -30,11 +26,12 @@ MAX_STEP = 0.06                  # m per frame the expert commands at most (0.6 
 WORKSPACE = (np.array([0.2, -0.45, 0.0]), np.array([0.8, 0.45, 0.5]))   # box for the commanded TCP
 R_DOWN = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])   # TCP z down, fingers closing along world x
 START_POS = np.array([0.42, -0.02, 0.25])
-WIPE_THRESHOLD = 8.0             # N of eraser-board normal force below which the mark does not fade
-WIPE_DEPTH = 0.005               # m the expert commands below first contact
 
 # userdata layout
 U_T, U_POS, U_QUAT, U_GRIP, U_PARAMS, U_MEM = 0, slice(1, 4), slice(4, 8), 8, slice(10, 30), slice(30, 50)
+
+from tacodata.sim.tasks import TASKS, get  # noqa: E402, F401  (TASKS: older imports)
+from tacodata.sim.tasks.wipe_whiteboard import WIPE_DEPTH, WIPE_THRESHOLD  # noqa: E402, F401
 
 
 def euler_to_mat(e: np.ndarray) -> np.ndarray:
@@ -69,44 +66,21 @@ def _mat_to_quat(r):
 
 
 def plan(task: str, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The expert's waypoints (frames, TCP positions, gripper commands) from the plan parameters."""
+    """The expert's waypoints (frames, TCP positions, gripper commands) from the plan parameters:
+    the task's 45-frame schedule stretched to the episode length ``params[0]``."""
     length = int(params[0])
-    if task == "wipe_whiteboard":
-        from tacodata.sim.scene import BOARD_HALF, ERASER_HALF
-
-        ex, ey, mx = params[1], params[2], params[3]
-        grasp = 2 * ERASER_HALF[2] - 0.014
-        contact = 2 * BOARD_HALF[2] + 2 * ERASER_HALF[2] - 0.014
-        press = contact - WIPE_DEPTH
-        pts = [(0, *START_POS, 0), (8, ex, ey, grasp + 0.08, 0), (13, ex, ey, grasp, 0), (16, ex, ey, grasp, 1),
-               (20, ex, ey, grasp + 0.07, 1), (27, mx, -0.16, contact + 0.03, 1), (31, mx, -0.16, press, 1),
-               (41, mx, 0.16, press, 1), (44, mx, 0.16, contact + 0.06, 1)]
-    elif task == "insert":
-        from tacodata.sim.scene import HOLE_TOP, PEG_HALF
-
-        px, py, hx, hy = params[1:5]
-        grasp = 2 * PEG_HALF[2] - 0.014
-        below = 2 * PEG_HALF[2] - 0.014           # TCP height above the peg's bottom
-        pts = [(0, *START_POS, 0), (8, px, py, grasp + 0.08, 0), (13, px, py, grasp, 0), (16, px, py, grasp, 1),
-               (21, px, py, 0.2, 1), (29, hx, hy, HOLE_TOP + below + 0.02, 1),
-               (32, hx, hy, HOLE_TOP + below + 0.005, 1), (42, hx, hy, below + 0.015, 1),
-               (44, hx, hy, below + 0.015, 1)]
-    else:
-        raise TacoError(f"sim: unknown task {task!r} (known: {', '.join(TASKS)})")
-    pts = np.array(pts, dtype=float)
+    pts = np.array(get(task).waypoints(params), dtype=float)
     frames = np.round(pts[:, 0] * (length - 1) / 44.0)
     frames = np.maximum.accumulate(frames + np.arange(len(frames)) * 1e-3)   # keep them increasing
     return frames, pts[:, 1:4], pts[:, 4]
 
 
 def phase_frames(task: str, length: int) -> dict:
-    """Frame numbers of the schedule's landmarks (for failure onsets): where pressing or
+    """Frame numbers of the schedule's landmarks (for failure onsets), e.g. where pressing or
     inserting starts and ends."""
     frames, _, _ = plan(task, np.array([length, 0, 0, 0, 0, 0]))
     f = np.round(frames).astype(int)
-    if task == "wipe_whiteboard":
-        return {"grasp_closed": int(f[3]), "press": int(f[6]), "wipe_end": int(f[7])}
-    return {"grasp_closed": int(f[3]), "insert": int(f[6]), "insert_end": int(f[7])}
+    return {name: int(f[i]) for name, i in get(task).phases.items()}
 
 
 class SimEnv:
@@ -123,8 +97,7 @@ class SimEnv:
 
         from tacodata.sim.scene import scene_xml
 
-        if task not in TASKS:
-            raise TacoError(f"sim: unknown task {task!r} (known: {', '.join(TASKS)})")
+        self.spec = get(task)
         self.task, self.size = task, int(size)
         self.model = mujoco.MjModel.from_xml_string(scene_xml(task, self.size))
         self.data = mujoco.MjData(self.model)
@@ -140,26 +113,16 @@ class SimEnv:
         self._sens = {n: m.sensor(n).adr[0] for n in ("left_f", "left_t", "right_f", "right_t")}
         self._arm_q = np.array([m.joint(f"fr3_joint{i}").qposadr[0] for i in range(1, 8)])
         self._fingers = np.array([m.joint(f"{s}_finger").qposadr[0] for s in ("left", "right")])
-        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
-        self._pads = {gid("left_pad"), gid("right_pad")}
+        self._pads = {self.geom_id("left_pad"), self.geom_id("right_pad")}
         self._tcp = m.site("tcp").id
-        if task == "wipe_whiteboard":
-            from tacodata.sim.scene import MARK_CELLS
-
-            self._board = gid("board")
-            self._eraser = {gid("eraser"), gid("eraser_felt")}
-            self._felt = gid("eraser_felt")
-            self._marks = [gid(f"mark{i}") for i in range(MARK_CELLS)]
-            self._mark_rgba = m.geom_rgba[self._marks[0]].copy()
-            self._board_rgba = m.geom_rgba[self._board].copy()
-            self._obj = m.joint("eraser").qposadr[0]
-        else:
-            self._peg = gid("peg")
-            blk = m.body("block").id
-            self._block = {g for g in range(m.ngeom) if m.geom_bodyid[g] == blk}
-            self._obj = m.joint("peg").qposadr[0]
-            self._hole_body = blk
+        self.obj = m.joint(self.spec.object_joint).qposadr[0]     # qpos address of the object's free joint
+        self.handles = self.spec.bind(self)
         self._params: np.ndarray | None = None
+
+    def geom_id(self, name: str) -> int:
+        import mujoco
+
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
 
     def close(self) -> None:
         """Free the offscreen GL context now rather than at garbage collection."""
@@ -230,17 +193,7 @@ class SimEnv:
         mujoco.mj_resetData(m, d)
         params = np.zeros(20)
         params[0] = length
-        if self.task == "wipe_whiteboard":
-            ex, ey, mx = 0.40 + rng.uniform(-0.02, 0.02), -0.27 + rng.uniform(-0.02, 0.02), 0.55
-            d.qpos[self._obj:self._obj + 3] = (ex, ey, d.qpos[self._obj + 2])
-            params[1:4] = ex, ey, mx
-            self.ud[U_MEM][:len(self._marks)] = 1.0
-        else:
-            px, py = 0.45 + rng.uniform(-0.02, 0.02), -0.15 + rng.uniform(-0.02, 0.02)
-            hx, hy = 0.56 + rng.uniform(-0.02, 0.02), 0.12 + rng.uniform(-0.02, 0.02)
-            d.qpos[self._obj:self._obj + 3] = (px, py, d.qpos[self._obj + 2])
-            m.body_pos[self._hole_body][:2] = hx, hy
-            params[1:5] = px, py, hx, hy
+        self.spec.place(self, rng, params)
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = R_DOWN, START_POS
         q, ok = ik(pose)
@@ -259,13 +212,8 @@ class SimEnv:
         self.set_state(self.get_state())
 
     def _sync_model(self) -> None:
-        """Model fields that follow the state: the hole's position, the mark's colour."""
-        if self.task == "insert":
-            self.model.body_pos[self._hole_body][:2] = self.ud[U_PARAMS][3:5]
-        else:
-            for i, g in enumerate(self._marks):
-                a = float(np.clip(self.ud[U_MEM][i], 0, 1))
-                self.model.geom_rgba[g] = a * self._mark_rgba + (1 - a) * self._board_rgba
+        """Model fields that follow the state (the task's: a hole's position, a mark's colour)."""
+        self.spec.sync_model(self)
 
     # --- observation --------------------------------------------------------------------------
     def tactile(self) -> np.ndarray:
@@ -289,44 +237,16 @@ class SimEnv:
         return self._renderer.render().copy()
 
     def metrics(self) -> dict:
-        """Ground truth from the simulator state for outcomes, keyframes and failure onsets."""
-        import mujoco
-
-        m, d = self.model, self.data
-        obj = d.qpos[self._obj:self._obj + 3].copy()
+        """Ground truth from the simulator state for outcomes, keyframes and failure onsets: the
+        object's position, whether both pads touch it, the TCP, and the task's quantities."""
+        d = self.data
         pads_touching = set()
-        out = {"object": obj}
-        normal, lateral, contact = 0.0, np.zeros(2), False
-        f6 = np.zeros(6)
         for i in range(d.ncon):
             c = d.contact[i]
-            g = {int(c.geom1), int(c.geom2)}
-            if g & self._pads:
-                pads_touching |= g & self._pads
-            if self.task == "wipe_whiteboard" and self._board in g and g & self._eraser:
-                mujoco.mj_contactForce(m, d, i, f6)
-                normal += abs(f6[0])
-                contact = True
-            if self.task == "insert" and self._peg in g and g & self._block:
-                mujoco.mj_contactForce(m, d, i, f6)
-                frame = c.frame.reshape(3, 3)
-                world = frame.T @ f6[:3]
-                lateral += world[:2]
-                contact = True
-        out["grasped"] = len(pads_touching) == 2
-        out["contact"] = contact
-        out["tcp"] = d.site_xpos[self._tcp].copy()
-        if self.task == "wipe_whiteboard":
-            out["mark_x"] = float(self.ud[U_PARAMS][3])
-            out["normal_force"] = normal
-            out["erased"] = float(1 - np.mean(np.clip(self.ud[U_MEM][:len(self._marks)], 0, 1)))
-        else:
-            from tacodata.sim.scene import PEG_HALF
-
-            out["peg_bottom"] = float(obj[2] - PEG_HALF[2])
-            out["hole_error"] = float(np.linalg.norm(obj[:2] - self.ud[U_PARAMS][3:5]))
-            out["lateral_force"] = float(np.linalg.norm(lateral))
-            out["hole"] = self.ud[U_PARAMS][3:5].copy()
+            pads_touching |= {int(c.geom1), int(c.geom2)} & self._pads
+        out = {"object": d.qpos[self.obj:self.obj + 3].copy(), "grasped": len(pads_touching) == 2,
+               "tcp": d.site_xpos[self._tcp].copy()}
+        self.spec.contact_metrics(self, out)
         return out
 
     # --- control ------------------------------------------------------------------------------
@@ -352,26 +272,8 @@ class SimEnv:
         for _ in range(SUBSTEPS):
             mujoco.mj_step(m, d)
         mujoco.mj_forward(m, d)
-        if self.task == "wipe_whiteboard":
-            self._erase()
+        self.spec.after_step(self)
         ud[U_T] += 1
-
-    def _erase(self) -> None:
-        """Cells under the eraser's felt fade when the normal force exceeds the threshold."""
-        from tacodata.sim.scene import ERASER_HALF, MARK_CELLS, MARK_HALF_LEN
-
-        met = self.metrics()
-        if met["normal_force"] < WIPE_THRESHOLD:
-            return
-        fade = min(1.0, (met["normal_force"] - WIPE_THRESHOLD) / WIPE_THRESHOLD)
-        d = self.data
-        pos, rot = d.geom_xpos[self._felt], d.geom_xmat[self._felt].reshape(3, 3)
-        step = 2 * MARK_HALF_LEN / MARK_CELLS
-        bx = self.ud[U_PARAMS][3]
-        for i in range(MARK_CELLS):
-            local = rot.T @ (np.array([bx, -MARK_HALF_LEN + step * (i + 0.5), pos[2]]) - pos)
-            if abs(local[0]) < ERASER_HALF[0] + 0.01 and abs(local[1]) < ERASER_HALF[1]:
-                self.ud[U_MEM][i] *= 1.0 - 0.75 * fade
 
     def expert_action(self, offset: np.ndarray | None = None) -> np.ndarray:
         """The scripted expert's action now: towards the next waypoint (plus ``offset`` m, which
@@ -396,9 +298,9 @@ def restore_frame(ds, index: int, *, size: int | None = None, render: bool = Tru
     dataset unless ``size`` is given."""
     from tacodata.dataset.layout import read_json
 
-    path = ds.root / "meta" / "tacodata" / "sim.json"
+    path = ds.sidecar_path("sim.json")
     if not path.is_file() or "observation.sim_state" not in ds.features:
-        raise TacoError(f"{ds.root}: not a simulator dataset (no meta/tacodata/sim.json or observation.sim_state)")
+        raise TacoError(f"{ds.root}: not a simulator dataset (no {path.relative_to(ds.root)} or observation.sim_state)")
     if not 0 <= index < ds.num_frames:
         raise TacoError(f"{ds.root}: frame {index} is outside 0..{ds.num_frames - 1}")
     meta = read_json(path)

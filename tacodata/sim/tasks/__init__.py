@@ -1,0 +1,38 @@
+"""The simulated tasks, one module each, registered by name.
+
+A new task is a :class:`~tacodata.sim.tasks.base.SimTask` subclass in its own module and one
+:func:`register` call here; ``tacodata sim NEW_TASK``, :class:`tacodata.sim.SimEnv`, the base
+policy, the ground truth and :mod:`tacodata.sim.deploy` then work for it unchanged.
+"""
+
+from __future__ import annotations
+
+from tacodata.errors import TacoError
+from tacodata.sim.tasks.base import SimTask
+from tacodata.sim.tasks.insert import Insert
+from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
+
+REGISTRY: dict[str, SimTask] = {}
+TASKS: dict[str, str] = {}       # name -> instruction (the dataset's task string)
+
+
+def register(task: SimTask) -> SimTask:
+    if not task.name or task.name in REGISTRY:
+        raise ValueError(f"sim task name {task.name!r} is empty or taken")
+    REGISTRY[task.name] = task
+    TASKS[task.name] = task.instruction
+    return task
+
+
+def get(name: str) -> SimTask:
+    """The registered task ``name``; an unknown name is a TacoError listing the known ones."""
+    try:
+        return REGISTRY[name]
+    except (KeyError, TypeError):
+        raise TacoError(f"sim: unknown task {name!r} (known: {', '.join(REGISTRY)})") from None
+
+
+register(WipeWhiteboard())
+register(Insert())
+
+__all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]

@@ -1,0 +1,82 @@
+"""What one simulated task is: its objects, the expert's plan, the scene's bookkeeping, the
+metrics, the base policy's failure mode and the ground truth (outcome, keyframes, onset,
+progress, task score). :class:`tacodata.sim.env.SimEnv` and the episode recorder are generic and
+ask the task for everything task-specific, so a new task is one new module registered in
+:mod:`tacodata.sim.tasks`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SUBTASK_VALUES = (0.5, 1.0)     # progress at the grasp and at the second subtask's completion
+
+
+class SimTask:
+    """Base class; subclasses set the class attributes and implement the methods marked so."""
+
+    name: str = ""
+    instruction: str = ""
+    subtasks: tuple[str, ...] = ()
+    object_joint: str = ""      # the free joint of the object the gripper picks up
+    # landmark name -> waypoint index, for failure onsets and the base policy's schedule
+    phases: dict[str, int] = {}
+
+    # --- scene ---------------------------------------------------------------------------------
+    def objects_xml(self) -> str:
+        """MJCF of the task's objects, inserted into the world body (subclass)."""
+        raise NotImplementedError
+
+    def bind(self, env) -> dict:
+        """Model ids the task needs at run time, looked up once per environment (subclass)."""
+        return {}
+
+    def place(self, env, rng: np.random.Generator, params: np.ndarray) -> None:
+        """Place the objects at seeded random positions and write the plan parameters
+        ``params[1:]`` (``params[0]`` is the episode length) (subclass)."""
+        raise NotImplementedError
+
+    def sync_model(self, env) -> None:
+        """Model fields that follow the state (a moved hole, a faded mark)."""
+
+    def after_step(self, env) -> None:
+        """Task physics outside MuJoCo, after each frame's physics (e.g. the mark fading)."""
+
+    # --- plan ----------------------------------------------------------------------------------
+    def waypoints(self, params: np.ndarray) -> list[tuple]:
+        """The expert's waypoints on the 45-frame schedule: (frame, x, y, z, gripper) (subclass)."""
+        raise NotImplementedError
+
+    # --- metrics -------------------------------------------------------------------------------
+    def contact_metrics(self, env, out: dict) -> None:
+        """Add the task's contact quantities and state to the per-frame metrics (subclass)."""
+
+    def done(self, met: dict) -> bool:
+        """The second subtask is complete in this frame (subclass)."""
+        raise NotImplementedError
+
+    def succeeded(self, mets: list[dict]) -> bool:
+        """Success at the end of the episode."""
+        return bool(self.done(mets[-1]))
+
+    def failure_onset(self, mets: list[dict], k1: int, phases: dict, length: int) -> int:
+        """The frame the failure starts, for an episode that grasped at ``k1`` (subclass)."""
+        raise NotImplementedError
+
+    def work_start(self, met0: dict) -> np.ndarray:
+        """Where the held object's centre is when the second subtask's work begins (subclass)."""
+        raise NotImplementedError
+
+    def work_done(self, met: dict) -> float:
+        """Fraction of the second subtask's work done in this frame, in [0, 1] (subclass)."""
+        raise NotImplementedError
+
+    def task_score(self, met: dict) -> float:
+        """Partial credit at the end of an episode, in [0, 1] (subclass)."""
+        raise NotImplementedError
+
+    # --- the base policy -----------------------------------------------------------------------
+    def failure_mode(self, rng: np.random.Generator, length: int, phases: dict) -> tuple[int, np.ndarray]:
+        """(first frame, offset in m) of the base policy's error on the commanded position: the
+        task's failure mode, drawn per rollout (subclass)."""
+        raise NotImplementedError
