@@ -85,7 +85,12 @@ def load_recipe(path: Path) -> dict:
         rollouts.append(item)
     data["rollouts"] = rollouts
     if "sim" in data:
+        from tacodata.sim import TASKS
+
         data["sim"] = {**SIM_DEFAULTS, **data["sim"]}
+        if data["sim"]["task"] not in TASKS:
+            raise TacoError(f"{path}: data.sim.task: unknown task {data['sim']['task']!r}; "
+                            f"available: {', '.join(sorted(TASKS))}")
     for b in ("value", "generator"):
         spec = recipe["backends"][b]
         if spec.get("checkpoint"):

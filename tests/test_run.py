@@ -17,7 +17,7 @@ name: tiny
 subtasks: [grasp the eraser, wipe off the mark]
 iterations: 2
 data:
-  sim: {task: wipe_whiteboard, demos: 2, rollouts: 3, size: 32, length: 30, seed: 3}
+  sim: {task: wipe_whiteboard, demos: 2, annotated: 3, rollouts: 3, size: 32, length: 30, seed: 3}
 anchor: {window: 2, eps: 0.05, max_anchors: 2}
 imagine: {k1: 3, horizon: 5}
 calibrate: {margin: 0.5}
@@ -41,28 +41,51 @@ def two_iterations(tmp_path_factory):
 def test_two_iterations_write_every_version(two_iterations):
     base, res = two_iterations
     out = base / "out"
+    for name in ("source", "annotated", "labelled"):
+        assert td.is_dataset(out / "base" / name)
+    assert (out / "base/idvm").is_dir() and (out / "base/bounds.json").is_file()
     for k in (1, 2):
-        for name in ("source", "annotated", "progress", "anchored", "labelled"):
-            assert (out / f"iter-{k}" / name / "meta" / "tacodata" / "lineage.json").is_file()
-        assert (out / f"iter-{k}" / "idvm").is_dir()
+        for name in ("source", "progress", "anchored", "labelled", "train"):
+            assert td.open(out / f"iter-{k}" / name).lineage, (k, name)
     summary = json.loads((out / "summary.json").read_text())
-    assert [s["iteration"] for s in summary] == [1, 2]
-    it1 = td.open(out / "iter-1/labelled")
-    it2 = td.open(out / "iter-2/labelled")
+    its = summary["iterations"]
+    assert [s["iteration"] for s in its] == [1, 2] and summary["pending"] is None
+    ann = td.open(out / "base/labelled")
+    lab1, lab2 = td.open(out / "iter-1/labelled"), td.open(out / "iter-2/labelled")
     train = td.open(out / "iter-2/train")
-    # D_train aggregates: iteration 1's labelled set, then iteration 2's
-    assert train.num_episodes == it1.num_episodes + it2.num_episodes == summary[1]["train_episodes"]
-    np.testing.assert_array_equal(train.column("advantage"),
-                                  np.concatenate([it1.column("advantage"), it2.column("advantage")]))
+    # D_train(2) = D_train(0) + labelled(1) + labelled(2): the annotated set enters once
+    assert train.num_episodes == ann.num_episodes + lab1.num_episodes + lab2.num_episodes == its[1]["train_episodes"]
+    np.testing.assert_array_equal(train.column("advantage"), np.concatenate(
+        [ann.column("advantage"), lab1.column("advantage"), lab2.column("advantage")]))
     sources = train.episodes_sidecar["source"].to_pylist()
     assert sources.count("demo") == 2  # demonstrations only once
-    assert td.open(out / "iter-2/source").episodes_sidecar["source"].to_pylist() == ["rollout"] * 3
-    if summary[0]["kept"]:
-        assert "imagined" in sources
-        kept = td.open(out / "iter-1/kept")
-        assert kept.sidecar("verdicts").num_rows == summary[0]["candidates"]
-    # the value model of iteration 2 is refitted on the real data of both iterations
-    assert (out / "iter-2/real").is_dir() and td.open(out / "iter-2/real").num_episodes == 5 + 3
+    assert sources.count("rollout") == 3 + 3 + 3  # annotated + two iterations' rollouts
+    # each iteration's rollouts carry only their outcome; t* comes from p̂
+    for k in (1, 2):
+        side = td.open(out / f"iter-{k}/source").episodes_sidecar.to_pylist()
+        assert [r["source"] for r in side] == ["rollout"] * 3
+        assert all(r["keyframes"] == [] and r["failure_onset"] == -1 for r in side)
+        assert "progress" not in td.open(out / f"iter-{k}/progress").features
+    # t* of the annotated set is its annotated onset
+    side = ann.episodes_sidecar.to_pylist()
+    y = ann.column("advantage")
+    for r in side:
+        if r["outcome"] == "failure":
+            seg = y[ann.episode_slice(r["episode_index"])]
+            assert seg[:r["failure_onset"]].all() and not seg[r["failure_onset"]:].any()
+    assert sum(s["kept"] for s in its) >= 1, its  # the checks below must not be vacuous
+    imagined = [i for i, s in enumerate(sources) if s == "imagined"]
+    assert len(imagined) == its[1]["train_imagined"] >= 1
+    adv = train.column("advantage")
+    assert all((adv[train.episode_slice(i)] == 1).all() for i in imagined)
+    for k in (1, 2):
+        if its[k - 1]["kept"]:
+            kept = td.open(out / f"iter-{k}/kept")
+            assert kept.sidecar("verdicts").num_rows == its[k - 1]["candidates"]
+    # the value model of iteration 2 is refitted on the annotated set + iteration 1's rollouts
+    assert its[1]["value_model"] == f"idvm:{out / 'iter-1/refit/idvm'}"
+    refit = td.open(out / "iter-1/refit/value-data")
+    assert refit.num_episodes <= 5 + 3 and "progress" in refit.features
     lr = load_lerobot(train.root, delta_timestamps={"observation.tactile": [-i / 10 for i in range(7, -1, -1)],
                                                     "action": [i / 10 for i in range(30)]})
     item = lr[len(lr) - 1]
@@ -72,11 +95,10 @@ def test_two_iterations_write_every_version(two_iterations):
 
 def test_rerun_resumes_without_redoing(two_iterations):
     base, _ = two_iterations
-    before = {p: td.open(p).lineage["id"] for p in sorted((base / "out").glob("iter-*/*"))
-              if (p / "meta" / "info.json").is_file()}
+    before = {p: td.open(p).lineage["id"] for p in sorted((base / "out").glob("*/*")) if td.is_dataset(p)}
     res = run("run", base / "tiny.yaml", "-o", base / "out")
     assert res.returncode == 0, res.stderr
-    assert res.stderr.count("reusing") >= 2 * 8
+    assert res.stderr.count("reusing") >= 4 + 2 * 8
     after = {p: td.open(p).lineage["id"] for p in before}
     assert after == before
 
@@ -92,6 +114,19 @@ def test_recipe_errors(tmp_path):
     bad.write_text("name: [\n")
     assert_user_error(run("run", bad, "-o", tmp_path / "o"), "not valid YAML")
     assert_user_error(run("run", tmp_path / "none.yaml", "-o", tmp_path / "o"), "file not found")
+    bad.write_text("name: x\nsubtasks: [a]\ndata: {sim: {task: insert}, rollouts: [r1]}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "data")
+    sim = "name: x\nsubtasks: [a]\ndata: {sim: {task: insert}}\n"
+    bad.write_text(sim + "backends: {generator: {type: warp}}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "backends.generator.type: unknown backend 'warp'")
+    bad.write_text(sim + "backends: {generator: {type: remote, url: 'http://h:1', token: s3cret}}\n")
+    res = run("run", bad, "-o", tmp_path / "o")
+    assert_user_error(res, "token never goes in a recipe")
+    assert "s3cret" not in res.stderr
+    bad.write_text(sim + "backends: {generator: {type: remote, url: 'http://h:1', token_env: TACO_NO_SUCH_VAR}}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "TACO_NO_SUCH_VAR is not set")
+    bad.write_text(sim + "backends: {generator: {type: remote}}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o"), "needs url")
     assert not (tmp_path / "o").exists()
 
 
@@ -109,6 +144,10 @@ def test_shipped_recipes_validate():
         assert r["subtasks"] and r["imagine"]["k1"] >= 1
     paper = load_recipe(Path(__file__).parents[1] / "recipes/play_xylophone.yaml")
     assert len(paper["subtasks"]) == 4 and paper["imagine"] == {"k1": 32, "horizon": 48, "seed": 0}
+    for p in paths:
+        r = load_recipe(p)
+        if "path" in r["data"]:  # the paper's tasks: two iterations, one rollouts dataset each
+            assert r["iterations"] == 2 and len(r["data"]["rollouts"]) == 2, p
 
 
 def test_ray_runner_gives_identical_outputs(two_iterations):
