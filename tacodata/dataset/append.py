@@ -29,7 +29,6 @@ from tacodata.dataset.episode_meta import (
     write_episodes_meta,
 )
 from tacodata.dataset.layout import RESERVED, sidecar_rel
-from tacodata.dataset.lineage import LINEAGE
 from tacodata.dataset.sidecar import rows_to_table, validate_episodes, write_sidecars
 from tacodata.dataset.staging import check_target, link_tree, staged_dir
 from tacodata.dataset.video_files import encode_episodes
@@ -172,7 +171,7 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
 
     with staged_dir(out) as tmp:
         if src is not None:
-            link_tree(src.root, tmp, skip=[layout.INFO, layout.STATS, layout.TASKS, LINEAGE, sidecar_rel("episodes"),
+            link_tree(src.root, tmp, skip=[layout.INFO, layout.STATS, layout.TASKS, sidecar_rel("episodes"),
                                            *map(sidecar_rel, sidecars or {})])
         cols = {"episode_index": pa.array(range(base_ep, base_ep + len(episodes)), pa.int64()),
                 "tasks": pa.array([[ep.task] for ep in episodes], pa.list_(pa.string())),

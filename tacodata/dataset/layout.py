@@ -21,6 +21,11 @@ STATS = "meta/stats.json"
 TASKS = "meta/tasks.parquet"
 EPISODES_DIR = "meta/episodes"
 SIDECAR_DIR = "meta/tacodata"
+LINEAGE = f"{SIDECAR_DIR}/lineage.json"
+MANIFEST = f"{SIDECAR_DIR}/manifest.json"
+# Files that describe a version rather than hold its data: never linked into a new version,
+# outside the content id.
+VERSION_OWN = (LINEAGE, MANIFEST)
 DEFAULT_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 DEFAULT_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -121,11 +126,13 @@ def sidecar_rel(name: str) -> str:
 
 
 def sidecar_files(root: Path) -> list[Path]:
-    """The sidecar files of a version (lineage.json, which belongs to the version itself, excluded)."""
+    """The sidecar files of a version (lineage.json and manifest.json, which describe the version
+    itself, excluded)."""
     folder = root / SIDECAR_DIR
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.name != "lineage.json")
+    own = {Path(p).name for p in VERSION_OWN}
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.name not in own)
 
 
 def sidecar_path(root: Path | str, name: str) -> Path:

@@ -1,47 +1,106 @@
-"""Lineage of a dataset version: ``meta/tacodata/lineage.json`` (CONTRACT §2).
+"""Lineage of a dataset version: ``meta/tacodata/lineage.json`` (CONTRACT §2), and its manifest.
 
-The id is a content hash over every file of the version except lineage.json itself: paths and
-bytes, so two versions with the same id hold the same data. Hard-linked files are hashed once
-per inode and run.
+The id is a content hash over every file of the version except lineage.json and manifest.json:
+relative paths and bytes, so two versions with the same id hold the same data.
+
+Hashing every byte in each new process would make a column stage cost O(dataset bytes), most
+of them videos hard-linked from the parent. So each version also keeps
+``meta/tacodata/manifest.json``: for every file its blake2b digest and the (device, inode, size,
+mtime) it had when hashed. A file of a new version whose stat matches an entry of a parent's
+(or its own) manifest is the same inode, unchanged since (a hard link), and its digest is
+reused without reading it; every other file is read. The manifest is bookkeeping, not content:
+it is outside the id, and a copied dataset (new inodes) is simply hashed again.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Iterable
 from datetime import UTC, datetime
 from pathlib import Path
 
 from tacodata import __version__
-from tacodata.dataset.layout import SIDECAR_DIR, is_dataset, read_json, write_json
+from tacodata.dataset.layout import LINEAGE, MANIFEST, VERSION_OWN, is_dataset, read_json, write_json
 
-LINEAGE = f"{SIDECAR_DIR}/lineage.json"
-_inode_digests: dict[tuple[int, int, int, int], str] = {}
-
-
-def _file_digest(path: Path) -> str:
-    st = path.stat()
-    key = (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
-    digest = _inode_digests.get(key)
-    if digest is None:
-        with open(path, "rb") as fh:
-            digest = hashlib.file_digest(fh, "blake2b").hexdigest()
-        _inode_digests[key] = digest
-    return digest
+MANIFEST_FORMAT = "tacodata-manifest/1"
+_inode_digests: dict[tuple[int, int, int, int], str] = {}  # this process's, for versions without a manifest
 
 
-def content_id(root: Path) -> str:
-    """blake2b over (relative path, file digest) of every file but lineage.json, 16 hex chars."""
-    h = hashlib.blake2b(digest_size=8)
+def _stat_key(st: os.stat_result) -> tuple[int, int, int, int]:
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def read_manifest(root: Path) -> dict[str, dict]:
+    """The manifest's file entries (relative path -> entry), {} when absent or unreadable."""
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        return {}
+    try:
+        doc = read_json(path)
+    except Exception:  # noqa: BLE001 - a damaged manifest only costs a re-hash
+        return {}
+    if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT or not isinstance(doc.get("files"), dict):
+        return {}
+    return doc["files"]
+
+
+def _known(roots: Iterable[Path]) -> dict[tuple[int, int, int, int], str]:
+    """Digests by stat key from the manifests of ``roots``."""
+    known = {}
+    for root in roots:
+        for entry in read_manifest(root).values():
+            try:
+                known[(entry["device"], entry["inode"], entry["size"], entry["mtime_ns"])] = entry["blake2b"]
+            except (KeyError, TypeError):
+                continue
+    return known
+
+
+def digests(root: Path, reuse_from: Iterable[Path] = ()) -> dict[str, dict]:
+    """Manifest entries of every content file of ``root`` (sorted by path): digests reused from
+    the manifests of ``root`` and ``reuse_from`` where the stat matches, else read and hashed."""
+    root = Path(root)
+    known = _known([root, *reuse_from])
+    out = {}
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames.sort()
         for name in sorted(filenames):
             path = Path(dirpath) / name
             rel = path.relative_to(root).as_posix()
-            if rel == LINEAGE:
+            if rel in VERSION_OWN:
                 continue
-            h.update(rel.encode() + b"\0" + _file_digest(path).encode() + b"\n")
+            st = path.stat()
+            key = _stat_key(st)
+            digest = known.get(key) or _inode_digests.get(key)
+            if digest is None:
+                with open(path, "rb") as fh:
+                    digest = hashlib.file_digest(fh, "blake2b").hexdigest()
+            _inode_digests[key] = digest
+            out[rel] = {"blake2b": digest, "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                        "inode": st.st_ino, "device": st.st_dev}
+    return dict(sorted(out.items()))
+
+
+def id_of(entries: dict[str, dict]) -> str:
+    """blake2b over (relative path, file digest) of the entries in path order, 16 hex chars."""
+    h = hashlib.blake2b(digest_size=8)
+    for rel in sorted(entries):
+        h.update(rel.encode() + b"\0" + entries[rel]["blake2b"].encode() + b"\n")
     return h.hexdigest()
+
+
+def content_id(root: Path, reuse_from: Iterable[Path] = ()) -> str:
+    """The content id of the version at ``root`` (see the module doc)."""
+    return id_of(digests(root, reuse_from))
+
+
+def write_manifest(root: Path, entries: dict[str, dict]) -> None:
+    """manifest.json as a new file (never written through a hard link to a parent's)."""
+    path = Path(root) / MANIFEST
+    if path.exists():
+        path.unlink()
+    write_json(path, {"format": MANIFEST_FORMAT, "files": entries})
 
 
 def write_lineage(root: Path, stage: str, params: dict, parents: list[tuple[str, Path]]) -> dict:
@@ -50,15 +109,20 @@ def write_lineage(root: Path, stage: str, params: dict, parents: list[tuple[str,
     ``parents`` are (id, final path) pairs; the path is stored as given so a chain of versions
     under one directory stays readable after the whole directory moves.
     """
+    entries = digests(root, [Path(p) for _, p in parents])
     record = {
-        "id": content_id(root),
+        "id": id_of(entries),
         "stage": stage,
         "params": params,
         "parents": [{"id": pid, "path": str(ppath)} for pid, ppath in parents],
         "tacodata_version": __version__,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    write_json(root / LINEAGE, record)
+    write_manifest(root, entries)
+    path = root / LINEAGE
+    if path.exists():
+        path.unlink()
+    write_json(path, record)
     return record
 
 

@@ -98,8 +98,11 @@ def link_file(src: Path, dst: Path) -> None:
 
 def link_tree(src_root: Path, dst_root: Path, skip: Iterable[str] = ()) -> None:
     """Hard-link every file of ``src_root`` into ``dst_root`` except the relative paths and
-    directory prefixes in ``skip``."""
-    skips = tuple(skip)
+    directory prefixes in ``skip`` and the files that describe a version itself (lineage.json,
+    manifest.json: the new version writes its own)."""
+    from tacodata.dataset.layout import VERSION_OWN
+
+    skips = (*skip, *VERSION_OWN)
     for dirpath, _, filenames in os.walk(src_root):
         for name in filenames:
             path = Path(dirpath) / name

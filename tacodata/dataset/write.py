@@ -39,7 +39,6 @@ from tacodata.dataset.episode_meta import (
     write_rewritten_episodes,
 )
 from tacodata.dataset.layout import RESERVED, sidecar_rel
-from tacodata.dataset.lineage import LINEAGE
 from tacodata.dataset.sidecar import renumber, rows_to_table, validate_episodes, write_sidecars
 from tacodata.dataset.staging import check_target, link_file, link_tree, staged_dir
 from tacodata.dataset.video_files import relink_videos, select_videos
@@ -77,7 +76,7 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
     """
     out = check_target(out)
     feats = _column_features(src, columns, src.num_frames, names)
-    replaced = [LINEAGE, *map(sidecar_rel, sidecars or {})]
+    replaced = list(map(sidecar_rel, sidecars or {}))
     if not columns:  # only sidecars change: every other file is linked
         with staged_dir(out) as tmp:
             link_tree(src.root, tmp, skip=replaced)
@@ -263,10 +262,10 @@ def with_files(src: Dataset, files: dict[str, pa.Table], out: Path | str, *, sta
     out = check_target(out)
     for rel in files:
         p = Path(rel)
-        if p.is_absolute() or ".." in p.parts or rel in (layout.INFO, layout.STATS, LINEAGE):
+        if p.is_absolute() or ".." in p.parts or rel in (layout.INFO, layout.STATS, *layout.VERSION_OWN):
             raise BadInput(f"{rel}: not a path a sidecar may take inside a dataset")
     with staged_dir(out) as tmp:
-        link_tree(src.root, tmp, skip=[LINEAGE, *files])
+        link_tree(src.root, tmp, skip=list(files))
         for rel, table in files.items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(table, tmp / rel)
