@@ -17,8 +17,8 @@ def demo_recipe(quick: bool, seed: int) -> dict:
     from tacodata.loop import DEFAULTS, merge_recipe
 
     if quick:
-        over = {"data": {"sim": {"task": "wipe_whiteboard", "demos": 2, "rollouts": 4, "size": 64, "length": 30,
-                                 "seed": seed}},
+        over = {"data": {"sim": {"task": "wipe_whiteboard", "demos": 2, "annotated": 4, "rollouts": 4, "size": 64,
+                                 "length": 30, "seed": seed}},
                 "anchor": {"window": 3, "eps": 0.01, "max_anchors": 2},
                 "imagine": {"k1": 4, "horizon": 8, "seed": seed},
                 "calibrate": {"sources": ["demo"], "quantile": 0.0, "margin": 0.5, "floor": 0.05},
@@ -27,7 +27,8 @@ def demo_recipe(quick: bool, seed: int) -> dict:
                                                                  "val_fraction": 0.0, "seed": seed}},
                              "generator": {"type": "sim"}}}
     else:
-        over = {"data": {"sim": {"task": "wipe_whiteboard", "demos": 8, "rollouts": 16, "size": 96, "seed": seed}},
+        over = {"data": {"sim": {"task": "wipe_whiteboard", "demos": 8, "annotated": 16, "rollouts": 16, "size": 96,
+                                 "seed": seed}},
                 "anchor": {"window": 3, "eps": 0.01, "max_anchors": 3},
                 "imagine": {"k1": 8, "horizon": 16, "seed": seed},
                 "calibrate": {"sources": ["demo"], "quantile": 0.001, "margin": 0.5, "floor": 0.05},
@@ -57,10 +58,11 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
                 progress=bar("imagine"))
     summary = loop.run()[0]
     d = out / "iter-1"
-    src = td.open(d / "source")
-    side = src.episodes_sidecar.to_pylist()
-    rollouts = [r for r in side if r["source"] == "rollout"]
+    base = td.open(out / "base" / "source")
+    side = base.episodes_sidecar.to_pylist()
     demos = sum(1 for r in side if r["source"] == "demo")
+    src = td.open(d / "source")
+    rollouts = src.episodes_sidecar.to_pylist()
     success = sum(1 for r in rollouts if r["outcome"] == "success") / max(1, len(rollouts))
     kept_path = d / "kept"
     rrd = out / "tacodata-demo.rrd"
@@ -74,21 +76,22 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
     table.add_column(style="bold")
     table.add_column()
     rows = [
-        ("episodes", f"{src.num_episodes} simulated ({demos} demos, {len(rollouts)} rollouts), "
-                     f"{src.num_frames} frames"),
-        ("rollout success", f"{success:.0%} ({summary['failed_rollouts']} failed)"),
+        ("annotated set", f"{base.num_episodes} simulated episodes ({demos} demos, {base.num_episodes - demos} "
+                          f"annotated scripted), {base.num_frames} frames: trains the IDVM"),
+        ("rollouts", f"{src.num_episodes} outcome-only, {success:.0%} success ({summary['failed_rollouts']} failed)"),
         ("anchors", f"{summary['anchors']} failure-adjacent states (value model: IDVM)"),
         ("candidates", f"{summary['candidates']} imagined by the sim generator"),
         ("kept", f"{summary['kept']} after FR3 kinematic + tactile filtering and gain ranking"),
         ("training set", f"{summary['train_episodes']} episodes, {summary['train_frames']} frames, "
                          f"y=1 on {summary['label_positive_share']:.0%}"),
         ("recording", f"{rrd}  (rerun {rrd})"),
-        ("versions", f"{d}/{{source,annotated,progress,anchored,candidates,kept,labelled}}"),
+        ("versions", f"{out / 'base'}/{{source,annotated,labelled}}, {d}/{{source,progress,anchored,candidates,"
+                     f"kept,labelled,train}}"),
     ]
     for k, v in rows:
         table.add_row(k, v)
     Console().print(table)
     seconds = round(time.perf_counter() - t0, 1)
-    con.print(f"done in {seconds} s. Next: tacodata info {d / 'labelled'}  ·  tacodata log {d / 'labelled'}  ·  "
+    con.print(f"done in {seconds} s. Next: tacodata info {d / 'train'}  ·  tacodata log {d / 'train'}  ·  "
               f"tacodata view {kept_path if kept_path.exists() else d / 'labelled'}")
     return {**summary, "rollout_success_rate": success, "seconds": seconds, "recording": str(rrd)}
