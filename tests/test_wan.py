@@ -283,3 +283,76 @@ def test_serve_and_remote_give_the_local_candidates(ckpt, sim_demos):
     for x, y in zip(local, remote, strict=True):
         np.testing.assert_array_equal(x.frames, y.frames)
         np.testing.assert_array_equal(x.tactile, y.tactile)
+
+
+# ---- the loop's stages with the wan generator and a dinov2 IDVM ------------------------------------
+@pytest.fixture(scope="module")
+def anchored(tmp_path_factory):
+    """Simulated wipes, annotated, labelled by an IDVM on the tiny DINOv2, anchored (1 anchor per failure)."""
+    from tacodata.models.train import TrainOptions as IDVMOptions
+    from tacodata.models.train import train as train_idvm
+    from tacodata.sim import generate
+    from tacodata.stages.anchor import anchor
+    from tacodata.stages.annotate import annotate
+    from tacodata.stages.progress import progress
+
+    from .test_dinov2 import SIZE as DINO_SIZE
+    from .test_dinov2 import save_tiny_dinov2
+
+    root = tmp_path_factory.mktemp("wanpipe")
+    src = generate("wipe_whiteboard", root / "sim", demos=1, rollouts=3, seed=3, size=32, length=30,
+                   progress=False, workers=1)
+    ann = annotate(src, out=root / "annotated", subtasks=2)
+    dino = save_tiny_dinov2(root / "dinov2")
+    train_idvm(ann, root / "idvm", IDVMOptions(steps=6, batch_size=16, image_size=DINO_SIZE,
+                                               backbone=f"dinov2:{dino}", val_fraction=0.0))
+    spec = f"idvm:{root / 'idvm'}"
+    prog = progress(ann, resolve(spec), out=root / "progress", spec=spec)
+    anc = anchor(prog, out=root / "anchored", window=2, eps=10.0, max_anchors=1)
+    assert anc.sidecar("anchors").num_rows > 0
+    return {"annotated": ann, "anchored": anc, "model": spec}
+
+
+def test_imagine_filter_label_with_wan_and_dinov2_local_and_remote(anchored, ckpt, tmp_path):
+    import tacodata.dataset as td
+    from tacodata.backends import ProgressModel
+    from tacodata.backends.remote import make_server
+    from tacodata.stages.calibrate import calibrate
+    from tacodata.stages.filter import filter_candidates
+    from tacodata.stages.imagine import imagine
+    from tacodata.stages.label import label
+
+    anc, spec = anchored["anchored"], anchored["model"]
+    labeler = resolve(spec, ProgressModel)
+    gspec = f"wan:{ckpt[0]}"
+    local = imagine(anc, resolve(gspec, Generator), labeler, out=tmp_path / "local", k1=2, horizon=4, seed=1,
+                    generator_spec=gspec, model_spec=spec)
+    srv = make_server(resolve(gspec, Generator), "127.0.0.1", 0)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        url = f"remote:http://127.0.0.1:{srv.server_address[1]}"
+        remote = imagine(anc, resolve(url, Generator), labeler, out=tmp_path / "remote", k1=2, horizon=4, seed=1,
+                         generator_spec=url, model_spec=spec)
+    finally:
+        srv.shutdown()
+        srv.server_close()
+        srv.close_generator()
+    n = 2 * anc.sidecar("anchors").num_rows
+    assert local.num_episodes == remote.num_episodes == n and set(local.lengths) == {5}
+    for col in ("observation.tactile", "action", "progress_pred"):
+        np.testing.assert_array_equal(local.column(col), remote.column(col))
+    np.testing.assert_array_equal(local.frames(1), remote.frames(1))
+    # frame 0 of each candidate is its anchor's tactile reading; the rest is the generator's
+    a0 = anc.sidecar("anchors").to_pylist()[0]
+    row = anc.episode_slice(a0["episode_index"]).start + a0["frame_index"]
+    np.testing.assert_array_equal(local.column("observation.tactile")[0], anc.column("observation.tactile")[row])
+    assert not np.array_equal(local.column("observation.tactile")[1], local.column("observation.tactile")[0])
+
+    bounds = calibrate(anchored["annotated"], margin=100.0, floor=100.0)  # wide: the tiny model's forces are noise
+    kept, _ = filter_candidates(local, out=tmp_path / "kept", bounds=bounds, k2=1, tau_p=-1e9)
+    assert 1 <= kept.num_episodes <= n // 2  # at most K2 = 1 per anchor
+    labelled = label(anc, out=tmp_path / "labelled", corrections=kept)
+    assert labelled.num_episodes == anc.num_episodes + kept.num_episodes
+    adv = labelled.column("advantage")
+    assert np.isfinite(adv).all() and (adv[-kept.num_frames:] == 1).all()  # kept corrections are positive
+    assert td.open(tmp_path / "labelled").lineage["stage"] == "label"

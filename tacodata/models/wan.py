@@ -193,7 +193,8 @@ def load_base(path, dtype: torch.dtype = torch.float32) -> Base:
     return Base(p, transformer, vae, text_encoder, tokenizer)
 
 
-def save_tiny_base(path, *, width: int = 24, heads: int = 2, layers: int = 2, z_dim: int = 8, vae_dim: int = 8,
+def save_tiny_base(path, *, width: int = 24, heads: int = 2, layers: int = 2, ffn: int | None = None, z_dim: int = 8,
+                   vae_dim: int = 8, vae_mult: tuple[int, ...] = (1, 1, 1, 1), vae_res_blocks: int = 1,
                    text_dim: int = 16, text_layers: int = 1, words: list[str] | None = None) -> Path:
     """A diffusers directory of random-weight Wan2.2 components built from small configs.
 
@@ -212,15 +213,16 @@ def save_tiny_base(path, *, width: int = 24, heads: int = 2, layers: int = 2, z_
     if width % heads or (width // heads) % 2:
         raise TacoError(f"wan tiny base: width {width} must split into {heads} heads of an even size")
     p.mkdir(parents=True)
-    vae = AutoencoderKLWan(base_dim=vae_dim, decoder_base_dim=vae_dim, z_dim=z_dim, dim_mult=[1, 1, 1, 1],
-                           num_res_blocks=1, temperal_downsample=[False, True, True], latents_mean=[0.0] * z_dim,
-                           latents_std=[1.0] * z_dim, is_residual=True, in_channels=12, out_channels=12,
-                           patch_size=2, scale_factor_spatial=16, scale_factor_temporal=4)
+    vae = AutoencoderKLWan(base_dim=vae_dim, decoder_base_dim=vae_dim, z_dim=z_dim, dim_mult=list(vae_mult),
+                           num_res_blocks=vae_res_blocks, temperal_downsample=[False, True, True],
+                           latents_mean=[0.0] * z_dim, latents_std=[1.0] * z_dim, is_residual=True,
+                           in_channels=12, out_channels=12, patch_size=2, scale_factor_spatial=16,
+                           scale_factor_temporal=4)
     vae.save_pretrained(p / "vae")
     WanTransformer3DModel(patch_size=(1, 2, 2), num_attention_heads=heads, attention_head_dim=width // heads,
-                          in_channels=z_dim, out_channels=z_dim, text_dim=text_dim, freq_dim=32, ffn_dim=2 * width,
-                          num_layers=layers, cross_attn_norm=True, rope_max_seq_len=64).save_pretrained(
-                              p / "transformer")
+                          in_channels=z_dim, out_channels=z_dim, text_dim=text_dim, freq_dim=32,
+                          ffn_dim=ffn or 2 * width, num_layers=layers, cross_attn_norm=True,
+                          rope_max_seq_len=64).save_pretrained(p / "transformer")
     vocab = {"<pad>": 0, "</s>": 1, "<unk>": 2}
     for w in words or "wipe the whiteboard pick up eraser and off star insert peg into hole a second task".split():
         vocab.setdefault(w.lower(), len(vocab))
