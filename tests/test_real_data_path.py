@@ -167,3 +167,51 @@ def test_check_catches_bad_recipes(team, edit, needle):
     recipe.write_text(edit(RECIPE.format(rollouts=ROLLOUTS_1 + "\n" + ROLLOUTS_2)))
     assert_user_error(run("run", recipe, "-o", base / "bad-out", "--check"), needle)
     assert not (base / "bad-out").exists()
+
+
+def test_remote_generator_served_by_tacodata_serve(team, tmp_path):
+    """The GPU-host path: G₀ served by `tacodata serve` on 127.0.0.1 (with a token taken from an
+    environment variable), named by the recipe as `remote`; the run curates through it."""
+    import os
+    import re
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    base, truth = team
+    ckpt = base / "out/base/vtdit"
+    if not ckpt.is_dir():  # the first test trains it; alone, train it here through the same recipe
+        (base / "only1.yaml").write_text(RECIPE.format(rollouts=ROLLOUTS_1).replace("iterations: 2", "iterations: 1"))
+        assert run("run", base / "only1.yaml", "-o", base / "out").returncode == 0
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "TACODATA_TOKEN": "t0ken", "TEAM_GPU_TOKEN": "t0ken"}
+    server = subprocess.Popen([sys.executable, "-m", "tacodata.cli", "serve", f"vtdit:{ckpt}", "--port", str(port)],
+                              stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = server.stderr.readline()
+        assert re.search(rf"serving vtdit:.* on http://127\.0\.0\.1:{port}", line), line
+        remote = (RECIPE.format(rollouts=ROLLOUTS_1 + "\n" + ROLLOUTS_2)
+                  .replace("generator: {{type: vtdit,".replace("{{", "{"),
+                           f"generator: {{type: remote, url: 'http://127.0.0.1:{port}', token_env: TEAM_GPU_TOKEN, "))
+        recipe = base / "remote.yaml"
+        recipe.write_text(remote)
+        res = subprocess.run([sys.executable, "-m", "tacodata.cli", "run", str(recipe), "-o", str(tmp_path / "r")],
+                             capture_output=True, text=True, env=env, timeout=900)
+        assert res.returncode == 0, res.stderr[-3000:]
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    summary = json.loads((tmp_path / "r/summary.json").read_text())
+    assert [s["generator"] for s in summary["iterations"]] == [f"remote:http://127.0.0.1:{port}"] * 2
+    assert "t0ken" not in (tmp_path / "r/recipe.json").read_text()
+    train = td.open(tmp_path / "r/iter-2/train")
+    side = train.episodes_sidecar.to_pylist()
+    assert sum(r["source"] != "imagined" for r in side) == 5 + 4 + 4
+    assert sum(r["source"] == "imagined" for r in side) == sum(s["kept"] for s in summary["iterations"])
+    # the same G₀, remote or local: iteration 1's candidates are the local run's
+    local = td.open(base / "out/iter-1/candidates")
+    served = td.open(tmp_path / "r/iter-1/candidates")
+    np.testing.assert_array_equal(local.column("observation.tactile"), served.column("observation.tactile"))
