@@ -195,7 +195,9 @@ def test_remote_generator_served_by_tacodata_serve(team, tmp_path):
         assert re.search(rf"serving vtdit:.* on http://127\.0\.0\.1:{port}", line), line
         remote = (RECIPE.format(rollouts=ROLLOUTS_1 + "\n" + ROLLOUTS_2)
                   .replace("generator: {{type: vtdit,".replace("{{", "{"),
-                           f"generator: {{type: remote, url: 'http://127.0.0.1:{port}', token_env: TEAM_GPU_TOKEN, "))
+                           f"generator: {{type: remote, url: 'http://127.0.0.1:{port}', token_env: TEAM_GPU_TOKEN, ")
+                  # the local run's U₀, so both runs anchor the same states
+                  .replace("value: {type: idvm, train:", "value: {type: idvm, checkpoint: out/base/idvm, train:"))
         recipe = base / "remote.yaml"
         recipe.write_text(remote)
         res = subprocess.run([sys.executable, "-m", "tacodata.cli", "run", str(recipe), "-o", str(tmp_path / "r")],
