@@ -146,18 +146,11 @@ class Loop:
             sim = data["sim"]
 
             def make(path):
-                import inspect
-
                 from tacodata.sim import generate
 
                 # the policy is not trained inside tacodata yet: the base policy collects every iteration
-                kw = dict(demos=0, rollouts=sim["rollouts"], seed=sim["seed"] + 1000 * k, size=sim["size"],
-                          length=sim["length"], progress=False)
-                if "outcome_only" in inspect.signature(generate).parameters:
-                    return generate(sim["task"], path, outcome_only=True, **kw)
-                full = generate(sim["task"], d / "simulated", **kw)
-                side = full.episodes_sidecar.to_pylist()
-                return outcomes(full, {r["episode_index"]: r["outcome"] for r in side}, out=path, where="sim")
+                return generate(sim["task"], path, demos=0, rollouts=sim["rollouts"], seed=sim["seed"] + 1000 * k,
+                                size=sim["size"], length=sim["length"], progress=False, outcome_only=True)
 
             return self._step("rollouts", d / "source", make)
         item = data["rollouts"][k - 1]
