@@ -35,12 +35,13 @@ class BasePolicy:
 
 def run_episode(task: str, seed: int, *, source: str, size: int = 96, length: int | None = None,
                 policy_seed: int | None = None, render: bool = True,
-                keyframes: str = "progress") -> tuple[dict, dict]:
+                keyframes: str = "progress", outcome_only: bool = False) -> tuple[dict, dict]:
     """(columns, sidecar) of one episode; ``source`` is ``demo`` (expert) or ``rollout``
-    (the perturbed base policy seeded with ``policy_seed``)."""
-    columns, side, _ = simulate(task, seed, source=source, size=size, length=length,
-                                policy_seed=policy_seed, render=render, keyframes=keyframes)
-    return columns, side
+    (the perturbed base policy seeded with ``policy_seed``). ``outcome_only``: the sidecar row
+    of a policy's rollout (:func:`outcome_only_row`)."""
+    columns, side, mets = simulate(task, seed, source=source, size=size, length=length,
+                                   policy_seed=policy_seed, render=render, keyframes=keyframes)
+    return columns, (outcome_only_row(task, side, mets) if outcome_only else side)
 
 
 def simulate(task: str, seed: int, *, source: str, size: int = 96, length: int | None = None,
@@ -50,27 +51,43 @@ def simulate(task: str, seed: int, *, source: str, size: int = 96, length: int |
     if source not in ("demo", "rollout"):
         raise TacoError(f"sim: source must be demo or rollout, got {source!r}")
     with SimEnv(task, size=size, render=render) as env:
-        return _record(env, task, seed, source, size, length, policy_seed, render, keyframes)
+        env.reset(seed, length)
+        if source == "demo":
+            policy = env.expert_action
+        else:
+            policy = BasePolicy(env, seed if policy_seed is None else policy_seed)
+        return record_episode(env, lambda obs: policy(), source=source, render=render, keyframes=keyframes)
 
 
-def _record(env: SimEnv, task: str, seed: int, source: str, size: int, length: int | None,
-            policy_seed: int | None, render: bool, keyframes: str = "progress") -> tuple[dict, dict, list[dict]]:
+def observation(env: SimEnv, image: np.ndarray | None, tactile: np.ndarray, state: np.ndarray) -> dict:
+    """What a deployed policy sees at this frame (``tacodata.sim.deploy.SimPolicy.act``)."""
     from tacodata.synthetic import CAMERA
 
-    env.reset(seed, length)
-    policy = env.expert_action if source == "demo" else BasePolicy(env, seed if policy_seed is None else policy_seed)
-    n = env.length
+    return {CAMERA: image, "observation.state": np.asarray(state, np.float32),
+            "observation.tactile": np.asarray(tactile, np.float32), "task": env.spec.instruction,
+            "frame_index": env.t, "episode_length": env.length}
+
+
+def record_episode(env: SimEnv, act, *, source: str, render: bool = True,
+                   keyframes: str = "progress") -> tuple[dict, dict, list[dict]]:
+    """Run a reset environment to the end of its episode with ``act(obs) -> action`` and record
+    (columns, sidecar, per-frame metrics)."""
+    from tacodata.synthetic import CAMERA
+
+    n, size = env.length, env.size
     images = np.zeros((n, size, size, 3), np.uint8)
     tactile, state, action, sim = [], [], [], []
     mets = []
     for _ in range(n):
+        t = env.t
         if render:
-            images[env.t] = env.render()
+            images[t] = env.render()
         tactile.append(env.tactile())
         state.append(env.state())
         sim.append(env.get_state())
         mets.append(env.metrics())
-        a = np.asarray(policy(), np.float32).astype(np.float64)   # what is stored is what was applied
+        obs = observation(env, images[t] if render else None, tactile[-1], state[-1])
+        a = np.asarray(act(obs), np.float32).astype(np.float64)   # what is stored is what was applied
         action.append(a)
         env.step(a)
     columns = {
@@ -80,9 +97,22 @@ def _record(env: SimEnv, task: str, seed: int, source: str, size: int, length: i
         "action": np.array(action, np.float32),
         "observation.sim_state": np.array(sim, np.float64),
     }
-    side = judge(task, mets, n, keyframes)
+    side = judge(env.task, mets, n, keyframes)
     side["source"] = source
     return columns, side, mets
+
+
+EVAL_FIELDS = ("eval_keyframes", "eval_keyframe_values", "eval_failure_onset", "eval_task_score")
+
+
+def outcome_only_row(task: str, side: dict, mets: list[dict]) -> dict:
+    """The sidecar row of a policy's rollout: source rollout, the outcome and nothing else a
+    stage reads (no keyframes, no onset), as a real team's rollouts carry. The simulator's
+    ground truth goes to the evaluation-only ``eval_*`` fields, which no stage reads."""
+    return {"source": "rollout", "outcome": side["outcome"], "failure_onset": -1, "keyframes": [],
+            "eval_keyframes": list(side["keyframes"]),
+            "eval_keyframe_values": list(side.get("keyframe_values") or []),
+            "eval_failure_onset": int(side["failure_onset"]), "eval_task_score": task_score(task, mets)}
 
 
 def judge(task: str, mets: list[dict], length: int, keyframes: str = "progress") -> dict:
