@@ -191,3 +191,28 @@ def test_cli_policy_and_outcome_only_errors_are_one_line(tmp_path):
         lines = res.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
     assert not (tmp_path / "a").exists()
+
+
+@pytest.mark.slow
+def test_cli_deploys_a_trained_policy(tmp_path):
+    """tacodata sim --policy DIR with a real (tiny, 3-step) policy from tacodata.policy."""
+    pytest.importorskip("torch")
+    from tacodata.policy import train_policy
+    from tacodata.sim import generate
+    from tacodata.stages.label import label
+
+    ds = generate("wipe_whiteboard", tmp_path / "sim", demos=1, rollouts=1, seed=3, size=32, length=20,
+                  workers=1, progress=False)
+    pi = train_policy(label(ds, out=tmp_path / "train", onsets="annotated"), tmp_path / "pi", steps=3, batch_size=8,
+                      threads=1)
+    out = tmp_path / "rollouts"
+    res = subprocess.run([sys.executable, "-m", "tacodata.cli", "sim", "wipe_whiteboard", "--policy", str(pi),
+                          "--rollouts", "2", "--size", "32", "--length", "20", "-o", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    import tacodata.dataset as td
+
+    got = td.open(out)
+    rows = got.episodes_sidecar.to_pylist()
+    assert got.num_episodes == 2 and all(r["source"] == "rollout" and r["keyframes"] == [] for r in rows)
+    assert got.lineage["params"]["outcome_only"] and "eval_task_score" in rows[0]
