@@ -356,3 +356,46 @@ def test_imagine_filter_label_with_wan_and_dinov2_local_and_remote(anchored, ckp
     adv = labelled.column("advantage")
     assert np.isfinite(adv).all() and (adv[-kept.num_frames:] == 1).all()  # kept corrections are positive
     assert td.open(tmp_path / "labelled").lineage["stage"] == "label"
+
+
+# ---- a paper recipe on the paper's backends --------------------------------------------------------
+RECIPE = """
+name: wan_dinov2_tiny
+subtasks: [grasp the eraser, wipe off the mark]
+iterations: 1
+data:
+  sim: {task: wipe_whiteboard, demos: 1, rollouts: 3, size: 32, length: 30, seed: 3}
+anchor: {window: 2, eps: 10.0, max_anchors: 1}
+imagine: {k1: 2, horizon: 4}
+calibrate: {margin: 100.0, floor: 100.0}
+filter: {k2: 1, tau_p: -1000000000}
+backends:
+  value: {type: idvm, train: {steps: 6, batch_size: 16, image_size: 28, val_fraction: 0.0, backbone: "dinov2:DINO"}}
+  generator: {type: wan, checkpoint: ckpt/wan}
+"""
+
+
+def test_recipe_with_the_wan_generator_and_a_dinov2_value_model_runs(ckpt, tmp_path):
+    """`tacodata run` on a recipe naming generator {type: wan, checkpoint} and value backbone dinov2:PATH."""
+    import shutil
+
+    import tacodata.dataset as td
+
+    from .test_dinov2 import save_tiny_dinov2
+
+    shutil.copytree(ckpt[0], tmp_path / "ckpt" / "wan")
+    dino = save_tiny_dinov2(tmp_path / "dinov2")
+    (tmp_path / "r.yaml").write_text(RECIPE.replace("DINO", str(dino)))
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    res = subprocess.run([sys.executable, "-m", "tacodata.cli", "run", str(tmp_path / "r.yaml"), "-o",
+                          str(tmp_path / "out")], capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "out"
+    idvm = json.loads((out / "base" / "idvm" / "config.json").read_text())
+    assert idvm["config"]["backbone"] == f"dinov2:{dino}"
+    it = json.loads((out / "summary.json").read_text())["iterations"][0]
+    assert it["generator"] == f"wan:{tmp_path / 'ckpt' / 'wan'}"
+    cands = td.open(out / "iter-1" / "candidates")
+    assert cands.num_episodes == it["candidates"] == 2 * it["anchors"] > 0 and set(cands.lengths) == {5}
+    assert it["kept"] >= 1 and it["train_imagined"] == it["kept"]  # wan corrections reached D_train
+    assert td.open(out / "iter-1" / "kept").num_episodes == it["kept"]
