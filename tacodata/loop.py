@@ -29,6 +29,7 @@ import json
 import time
 from pathlib import Path
 
+from tacodata.errors import TacoError
 from tacodata.recipe import (  # noqa: F401 - the loop's public names
     DEFAULTS,
     DERIVED,
@@ -77,6 +78,7 @@ class Loop:
         self.progress = progress
         self.summaries: list[dict] = []
         self.pending: dict | None = None
+        self.base_policy: dict | None = None
 
     # ---- helpers ---------------------------------------------------------------------------------
     def _step(self, name: str, path: Path, make):
@@ -136,8 +138,10 @@ class Loop:
         data = self.r["data"]
         return len(data["rollouts"]) if "path" in data else 10**9
 
-    def _rollouts(self, k: int, d: Path):
-        """Iteration k's policy rollouts, outcome-only (source = rollout, success/failure)."""
+    def _rollouts(self, k: int, d: Path, policy: Path | None = None):
+        """Iteration k's policy rollouts, outcome-only (source = rollout, success/failure): in
+        simulation, π_{k−1} deployed on training scenes (the scripted base policy without a
+        ``policy`` section)."""
         import tacodata.dataset as td
         from tacodata.stages.annotate import load_outcomes, outcomes
 
@@ -146,10 +150,16 @@ class Loop:
             sim = data["sim"]
 
             def make(path):
+                seed = sim["seed"] + 1000 * k
+                if policy is not None:
+                    from tacodata.policy import load_sim_policy
+                    from tacodata.sim.deploy import record
+
+                    return record(sim["task"], load_sim_policy(policy, seed=seed), path, rollouts=sim["rollouts"],
+                                  seed=seed, size=sim["size"], length=sim["length"])
                 from tacodata.sim import generate
 
-                # the policy is not trained inside tacodata yet: the base policy collects every iteration
-                return generate(sim["task"], path, demos=0, rollouts=sim["rollouts"], seed=sim["seed"] + 1000 * k,
+                return generate(sim["task"], path, demos=0, rollouts=sim["rollouts"], seed=seed,
                                 size=sim["size"], length=sim["length"], progress=False, outcome_only=True)
 
             return self._step("rollouts", d / "source", make)
@@ -351,15 +361,23 @@ class Loop:
             self.log(line)
         ann, train, bounds = self.prepare()
         value = self._value_model(self.out / "base", ann)
+        policy = self._warm_start(train) if self.r.get("policy") else None
+        if policy is not None:
+            self.base_policy = self._evaluate(policy, self.out / "base" / "eval.json")
         generator = None
         anchored = []
         n = min(total, self.available_iterations())
         try:
             for k in range(1, n + 1):
-                src = self._rollouts(k, self.out / f"iter-{k}")
+                d = self.out / f"iter-{k}"
+                src = self._rollouts(k, d, policy)
                 if generator is None:
                     generator = self._generator(self.out / "base", ann)
                 anc, train, summary = self.iteration(k, src, value, generator, bounds, train)
+                if policy is not None:  # π_k by CFG-RL on D_train(k), from π_{k−1}
+                    summary["rollout_policy"] = str(policy)
+                    policy = self._policy("policy train", d / "policy", train, policy)
+                    summary.update(self._evaluate(policy, d / "eval.json") or {"policy": str(policy)})
                 anchored.append(anc)
                 self.summaries.append(summary)
                 if k < total:
@@ -371,12 +389,60 @@ class Loop:
             if generator is not None:
                 self._close(generator)
         if n < total:
+            who = f"the policy {policy}" if policy is not None else f"a policy trained on {train.root}"
             self.pending = {"iteration": n + 1, "needs": f"data.rollouts[{n}]",
-                            "message": f"iteration {n + 1} of {total} needs its rollouts: collect them with a policy "
-                                       f"trained on {train.root}, add them as data.rollouts[{n}] and rerun"}
-        doc = {"iterations": self.summaries, "train": str(train.root), "pending": self.pending}
+                            "message": f"iteration {n + 1} of {total} needs its rollouts: collect them with {who}, "
+                                       f"add them as data.rollouts[{n}] and rerun"}
+        doc = {"iterations": self.summaries, "train": str(train.root), "pending": self.pending,
+               "base_policy": self.base_policy}
         atomic_write_text(self.out / "summary.json", json.dumps(doc, indent=2))
         return self.summaries
+
+    # ---- the policy (CFG-RL) ----------------------------------------------------------------------
+    def _policy(self, name: str, path: Path, data, init: Path | None, steps: int | None = None) -> Path:
+        """π trained on ``data`` into ``path`` (warm-started from ``init``: knowledge insulation
+        freezes its image trunk), then evaluated on held-out scenes in simulation."""
+        from tacodata.policy import train_policy
+
+        p = self.r["policy"]
+        opts = {**p["train"], **({"steps": steps} if steps else {})}
+        self._step(name, path, lambda out: train_policy(data() if callable(data) else data, out, init=init,
+                                                        **opts))
+        return path
+
+    def _evaluate(self, policy: Path, path: Path) -> dict | None:
+        """Success rate, Wilson 95 % interval and task score of ``policy`` on held-out seeds."""
+        if "sim" not in self.r["data"]:
+            return None
+        from tacodata.dataset import atomic_write_text
+
+        if not path.exists():
+            from tacodata.policy import load_sim_policy
+            from tacodata.sim.deploy import evaluate
+
+            sim, ev = self.r["data"]["sim"], self.r["policy"]["eval"]
+            t0 = time.perf_counter()
+            res = evaluate(sim["task"], load_sim_policy(policy, seed=ev["seed"]), episodes=ev["episodes"],
+                           seed=ev["seed"], size=sim["size"], length=sim["length"])
+            atomic_write_text(path, json.dumps(res, indent=2))
+            self.log(f"policy eval: {time.perf_counter() - t0:.1f} s → {path} (success {res['success_rate']:.0%})")
+        else:
+            self.log(f"policy eval: reusing {path}")
+        res = json.loads(path.read_text())
+        return {"policy": str(policy), "policy_success": res["success_rate"], "policy_wilson95": res["wilson95"],
+                "policy_task_score": res["task_score"], "policy_eval_episodes": res["episodes"]}
+
+    def _warm_start(self, labelled) -> Path:
+        """π₀ on the demonstrations (y = 1), Algorithm 1's warm start."""
+        import tacodata.dataset as td
+
+        demos = [r["episode_index"] for r in labelled.episodes_sidecar.to_pylist() if r["source"] == "demo"]
+        if not demos:
+            raise TacoError("policy: the annotated set has no demonstrations to warm-start π₀ on")
+        base = self.out / "base"
+        data = self._step("demos", base / "demos", lambda p: td.select_episodes(labelled, demos, p, stage="demos"))
+        p = self.r["policy"]
+        return self._policy("policy warm start", base / "policy", data, None, p.get("warm_start_steps"))
 
     @staticmethod
     def _close(generator) -> None:

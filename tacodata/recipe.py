@@ -91,6 +91,17 @@ def load_recipe(path: Path) -> dict:
         if data["sim"]["task"] not in TASKS:
             raise TacoError(f"{path}: data.sim.task: unknown task {data['sim']['task']!r}; "
                             f"available: {', '.join(sorted(TASKS))}")
+    if recipe.get("policy") is not None:
+        recipe["policy"] = {"train": {}, **recipe["policy"]}
+        recipe["policy"]["eval"] = {"episodes": 50, "seed": 0, **(recipe["policy"].get("eval") or {})}
+        from inspect import signature
+
+        from tacodata.policy.training import train_policy
+
+        known = set(signature(train_policy).parameters) - {"dataset", "out", "init", "progress"}
+        unknown = sorted(set(recipe["policy"]["train"]) - known)
+        if unknown:
+            raise TacoError(f"{path}: policy.train: unknown option {unknown[0]!r}; known: {', '.join(sorted(known))}")
     for b in ("value", "generator"):
         spec = recipe["backends"][b]
         if spec.get("checkpoint"):
@@ -208,7 +219,14 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
     given_g = g["type"] not in TRAINABLE or g.get("checkpoint")
     lines.append(f"generator: {backend_spec(g) if given_g else g['type'] + ' trained on the annotated set'}; "
                  f"refit: {'nothing to fit' if given_g else g.get('refit', 'none')}")
-    lines.append("stages per iteration: progress → anchor → imagine → filter → label → aggregate (D_train)")
+    stages = "progress → anchor → imagine → filter → label → aggregate (D_train)"
+    pol = r.get("policy")
+    if pol:
+        stages += " → policy train (CFG-RL, from π_{k−1})"
+        where = (f"deployed in simulation; each π_k evaluated on {pol['eval']['episodes']} held-out scenes"
+                 if "sim" in data else "deploy π_k on your robot to collect the next rollouts")
+        lines.append(f"policy: π₀ warm-started on the demos; {where}")
+    lines.append(f"stages per iteration: {stages}")
     return lines
 
 

@@ -223,3 +223,31 @@ def test_run_killed_mid_imagine_resumes_to_the_same_result(tmp_path):
         for col in ("observation.tactile", "action", "progress_pred"):
             np.testing.assert_array_equal(a.column(col), b.column(col))
         assert a.episodes_sidecar.to_pylist() == b.episodes_sidecar.to_pylist()
+
+
+def test_policy_loop_closes(tmp_path):
+    """Algorithm 1 with the policy: π₀ warm-started on the demos, π_{k−1} deployed for iteration
+    k's rollouts, π_k trained by CFG-RL on D_train(k) from π_{k−1}, every π evaluated on held-out
+    scenes; the summary holds the success per iteration."""
+    recipe = tmp_path / "p.yaml"
+    policy = "policy: {train: {steps: 3, batch_size: 8}, eval: {episodes: 2}}\n"
+    recipe.write_text(RECIPE.replace("backends:", policy + "backends:")
+                      .replace("type: idvm, train:", "type: idvm, refit: none, train:"))
+    res = run("run", recipe, "-o", tmp_path / "out")
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "out"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["base_policy"]["policy"] == str(out / "base/policy")
+    assert summary["base_policy"]["policy_eval_episodes"] == 2
+    its = summary["iterations"]
+    for k, s in enumerate(its, start=1):
+        assert s["policy"] == str(out / f"iter-{k}/policy") and 0.0 <= s["policy_success"] <= 1.0
+        assert s["rollout_policy"] == str(out / ("base/policy" if k == 1 else f"iter-{k - 1}/policy"))
+        assert len(json.loads((out / f"iter-{k}/eval.json").read_text())["per_episode"]) == 2
+    # iteration 2's rollouts were collected by π_1
+    lineage = td.open(out / "iter-2/source").lineage
+    assert lineage["params"]["policy"].endswith("iter-1/policy"), lineage["params"]
+    # π₀ was trained on the demos alone, with y = 1
+    demos = td.open(out / "base/demos")
+    assert set(demos.episodes_sidecar["source"].to_pylist()) == {"demo"} and demos.column("advantage").all()
+    assert "π₀ (warm start on the demos)" in res.stdout and "π_k success" in res.stdout

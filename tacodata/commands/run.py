@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -47,15 +48,26 @@ def run(
     loop = Loop(r, out, runner=runner, log=lambda m: con.print(f"  {m}", highlight=False), progress=bar("anchors"))
     summaries = loop.run(iterations)
     table = Table(title=f"tacodata run {r['name']} → {out}", title_justify="left")
-    cols = {"iteration": "iter", "rollouts": "rollouts", "rollout_success": "success", "anchors": "anchors",
-            "candidates": "candidates", "kept": "kept", "replay_pass": "replay", "train_episodes": "train eps",
+    cols = {"iteration": "k", "rollouts": "rollouts", "rollout_success": "success", "anchors": "anchors",
+            "candidates": "cands", "kept": "kept", "replay_pass": "replay", "train_episodes": "D_train",
             "label_positive_share": "y=1"}
+    if any("policy_success" in s for s in summaries):
+        cols.update(policy_success="π_k success", policy_task_score="π_k TS")
+    shares = ("label_positive_share", "rollout_success", "replay_pass", "policy_success")
     for head in cols.values():
         table.add_column(head, justify="right")
     for s in summaries:
-        table.add_row(*(f"{s[c]:.0%}" if c in ("label_positive_share", "rollout_success", "replay_pass")
-                        and s.get(c) is not None else str(s.get(c, "")) for c in cols))
-    Console().print(table)
+        table.add_row(*(f"{s[c]:.0%}" if c in shares and s.get(c) is not None else
+                        f"{s[c]:.3f}" if c == "policy_task_score" and s.get(c) is not None else
+                        str(s.get(c, "")) for c in cols))
+    wide = Console(width=None if sys.stdout.isatty() else 160)  # a file or a pipe gets every column
+    wide.print(table)
+    if loop.base_policy:
+        b = loop.base_policy
+        lo, hi = b["policy_wilson95"]
+        wide.print(f"π₀ (warm start on the demos): success {b['policy_success']:.0%} [{lo:.0%}, {hi:.0%}], "
+                        f"TS {b['policy_task_score']:.3f} on {b['policy_eval_episodes']} held-out scenes",
+                        highlight=False)
     for s in summaries:
         if s.get("rejections"):
             shares = ", ".join(f"{k} {v}" for k, v in sorted(s["rejections"].items(), key=lambda kv: -kv[1]))
