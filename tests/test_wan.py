@@ -23,6 +23,7 @@ pytest.importorskip("diffusers")
 pytest.importorskip("peft")
 
 from tacodata.backends import Anchor, Generator, resolve  # noqa: E402
+from tacodata.backends.wan import WanGenerator  # noqa: E402
 from tacodata.errors import TacoError  # noqa: E402
 from tacodata.models.wan import (  # noqa: E402
     WanConfig,
@@ -158,6 +159,18 @@ def test_samples_keep_the_anchor_frame_and_f0(ckpt, sim_demos):
     with pytest.warns(UserWarning):
         again = gen.sample(a, [4], 6)[0]
     np.testing.assert_allclose(again.tactile, segs[1].tactile, atol=1e-4)  # alone = in a batch
+    gen.batch = 2  # seeds integrated two at a time: the same candidates
+    with pytest.warns(UserWarning):
+        chunked = gen.sample(a, [3, 4, 5], 6)
+    for x, y in zip(chunked, segs, strict=True):
+        np.testing.assert_allclose(x.tactile, y.tactile, atol=1e-4)
+        assert np.abs(x.frames.astype(int) - y.frames.astype(int)).max() <= 1
+    # classifier-free guidance against the empty instruction changes the candidates, not the anchor
+    guided = WanGenerator(str(ckpt[0]), guidance=3.0)
+    with pytest.warns(UserWarning):
+        g = guided.sample(a, [3], 6)[0]
+    np.testing.assert_array_equal(g.tactile[0], a.tactile)
+    assert not np.allclose(g.tactile[1:], segs[0].tactile[1:], atol=1e-4)
     assert not np.array_equal(segs[0].tactile[1:], segs[1].tactile[1:])
 
 

@@ -22,7 +22,10 @@ class WanGenerator:
 
     name = "wan"
 
-    def __init__(self, arg: str | None, device: str | None = None, steps: int | None = None):
+    def __init__(self, arg: str | None, device: str | None = None, steps: int | None = None, batch: int = 8,
+                 guidance: float | None = None):
+        """``steps``: Euler steps (default: the checkpoint's); ``batch``: seeds integrated together;
+        ``guidance``: classifier-free guidance scale (default: the checkpoint's, 1 = off)."""
         import torch
 
         from tacodata.models.wan import load_checkpoint
@@ -33,8 +36,12 @@ class WanGenerator:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         if steps is not None and int(steps) < 1:
             raise TacoError(f"wan: steps must be at least 1, got {steps}")
+        if int(batch) < 1:
+            raise TacoError(f"wan: batch must be at least 1, got {batch}")
         self.model, self.meta = load_checkpoint(self.path, self.device)
-        self.steps = steps
+        if guidance is not None:
+            self.model.cfg.guidance = float(guidance)
+        self.steps, self.batch = steps, int(batch)
         # a Ray runner gives each actor a GPU when sampling on one
         self.resources = {"num_cpus": 1, "num_gpus": 1 if self.device.type == "cuda" else 0}
 
@@ -65,7 +72,7 @@ class WanGenerator:
         small = resize_frames(image[None], cfg.height, cfg.width)[0]
         img = torch.as_tensor(small).permute(2, 0, 1).float() / 255.0
         frames, tactile = self.model.sample(img, torch.as_tensor(f0), anchor.task, [int(s) for s in seeds], num,
-                                            self.steps)
+                                            self.steps, self.batch)
         frames = (frames[:, : horizon + 1] * 255).round().to(torch.uint8).permute(0, 1, 3, 4, 2).cpu().numpy()
         tactile = tactile[:, : horizon + 1].cpu().numpy().astype(np.float32)
         h, w = image.shape[:2]

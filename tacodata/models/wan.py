@@ -61,6 +61,7 @@ class WanConfig:
     lambda_f: float = 1.0
     flow_shift: float = 5.0  # σ' = s·σ / (1 + (s − 1)·σ), Wan's timestep shift (1: none)
     sample_steps: int = 30  # Euler steps when sampling
+    guidance: float = 1.0  # classifier-free guidance scale against the empty instruction (1: off)
     max_text_len: int = 512  # UMT5 tokens (Wan uses 512)
     camera: str | None = None
 
@@ -423,41 +424,51 @@ class WanGeneratorModel:
     # -- sampling
     @torch.no_grad()
     def sample(self, image: torch.Tensor, tactile0: torch.Tensor, task: str, seeds: list[int], num_frames: int,
-               steps: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               steps: int | None = None, batch: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
         """K candidates: image (3, H, W) in [0, 1] and F_0 (12,) → frames (K, T, 3, H, W), F (K, T, 12).
 
         Each seed draws its noise from its own CPU generator, so a candidate depends only on
-        (anchor, seed, checkpoint); the seeds of one anchor are integrated together (Euler on the
-        shifted σ schedule, 1 → 0).
+        (anchor, seed, checkpoint); up to ``batch`` seeds are integrated together (Euler on the
+        shifted σ schedule, 1 → 0), and candidates are decoded one at a time (the VAE's
+        activations at 49 frames are large). With ``guidance`` ≠ 1 in the config, classifier-free
+        guidance against the empty instruction, as the Wan pipelines do.
         """
         steps = steps or self.cfg.sample_steps
         f = latent_frames(num_frames)
         h, w = self.latent_side
         c = self.vae.config.z_dim
-        k = len(seeds)
-        zs, fs = [], []
+        noise = []
         for seed in seeds:
             g = torch.Generator(device="cpu").manual_seed(int(seed))
-            zs.append(torch.randn((c, f, h, w), generator=g))
-            fs.append(torch.randn((num_frames, TACTILE_DIM), generator=g))
-        z = torch.stack(zs).to(self.device)
-        ft = torch.stack(fs).to(self.device)
+            noise.append((torch.randn((c, f, h, w), generator=g), torch.randn((num_frames, TACTILE_DIM), generator=g)))
         anchor = self.encode(image[None, None].to(self.device))[:, :, 0]
         f_anchor = self.norm_tactile(tactile0.to(self.device).float())
-        text = self.text_embeddings([task]).expand(k, -1, -1)
+        text = self.text_embeddings([task])
+        uncond = self.text_embeddings([""]) if self.cfg.guidance != 1 else None
         sig = shifted_sigmas(torch.linspace(1.0, 0.0, steps + 1), self.cfg.flow_shift).tolist()
         self.net.eval()
-        for s_now, s_next in zip(sig[:-1], sig[1:], strict=True):
+        frames, tactile = [], []
+        for start in range(0, len(noise), max(1, int(batch))):
+            chunk = noise[start:start + max(1, int(batch))]
+            k = len(chunk)
+            z = torch.stack([n[0] for n in chunk]).to(self.device)
+            ft = torch.stack([n[1] for n in chunk]).to(self.device)
+            for s_now, s_next in zip(sig[:-1], sig[1:], strict=True):
+                z[:, :, 0] = anchor
+                ft[:, 0] = f_anchor
+                sv, sf = self._sigmas(torch.full((k,), s_now, device=self.device), f, num_frames)
+                with self.autocast():
+                    vz, vf = self.net(z, ft, sv, sf, text.expand(k, -1, -1))
+                    if uncond is not None:
+                        uz, uf = self.net(z, ft, sv, sf, uncond.expand(k, -1, -1))
+                        vz, vf = uz + self.cfg.guidance * (vz - uz), uf + self.cfg.guidance * (vf - uf)
+                z = z + (s_next - s_now) * vz.float()
+                ft = ft + (s_next - s_now) * vf.float()
             z[:, :, 0] = anchor
             ft[:, 0] = f_anchor
-            sv, sf = self._sigmas(torch.full((k,), s_now, device=self.device), f, num_frames)
-            with self.autocast():
-                vz, vf = self.net(z, ft, sv, sf, text)
-            z = z + (s_next - s_now) * vz.float()
-            ft = ft + (s_next - s_now) * vf.float()
-        z[:, :, 0] = anchor
-        ft[:, 0] = f_anchor
-        return self.decode(z), self.denorm_tactile(ft)
+            frames += [self.decode(z[j:j + 1]) for j in range(k)]
+            tactile.append(self.denorm_tactile(ft))
+        return torch.cat(frames), torch.cat(tactile)
 
     def autocast(self):
         """bf16 autocast on CUDA (the base is stored in bf16 there), nothing on CPU."""
