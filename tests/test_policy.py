@@ -62,7 +62,7 @@ def sim_train(tmp_path_factory):
     base = tmp_path_factory.mktemp("policy_sim")
     ds = generate("wipe_whiteboard", base / "sim", demos=2, rollouts=2, seed=3, size=32, length=20, workers=1,
                   progress=False)
-    return label(ds, out=base / "train")
+    return label(ds, out=base / "train", onsets="annotated")
 
 
 def _load(path):
@@ -210,3 +210,30 @@ def test_train_bad_inputs(sim_train, tmp_path):
     with pytest.raises(TacoError, match="not a trained policy"):
         train_policy(sim_train, tmp_path / "o3", steps=1, init=tmp_path / "exists")
     assert not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
+
+
+def test_policy_eval_is_reproducible(sim_train, tmp_path):
+    """The CLI in a fresh process and the Python API give the same result for the same seed, on
+    held-out scenes (scene seeds >= 2**32, never a training scene)."""
+    from tacodata.policy import load_sim_policy, train_policy
+    from tacodata.sim.deploy import evaluate
+
+    pi = train_policy(sim_train, tmp_path / "pi", steps=20, batch_size=8, threads=1)
+    res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "2", "--seed", "7", "--size", "32",
+              "--length", "20", "-o", tmp_path / "r.json")
+    assert res.returncode == 0, res.stderr[-2000:]
+    printed = json.loads(res.stdout)
+    written = json.loads((tmp_path / "r.json").read_text())
+    assert printed == written
+    for key in ("success_rate", "wilson95", "task_score", "completion_steps", "per_episode", "seeds"):
+        assert key in written
+    assert len(written["per_episode"]) == 2 and all(s >= 2**32 for s in written["seeds"])
+    again = evaluate("wipe_whiteboard", load_sim_policy(pi, seed=7), episodes=2, seed=7, size=32, length=20)
+    assert again["per_episode"] == written["per_episode"] and again["task_score"] == written["task_score"]
+    other = evaluate("wipe_whiteboard", load_sim_policy(pi, seed=8), episodes=2, seed=8, size=32, length=20)
+    assert other["seeds"] != written["seeds"]
+    # bad inputs: an existing result file, a directory that is not a policy
+    res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "1", "-o", tmp_path / "r.json")
+    assert res.returncode == 2 and res.stderr.startswith("error:") and "already exists" in res.stderr
+    res = cli("policy", "eval", tmp_path, "--task", "wipe_whiteboard", "--episodes", "1")
+    assert res.returncode == 2 and res.stderr.startswith("error:") and "not a trained policy" in res.stderr

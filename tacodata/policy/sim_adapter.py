@@ -11,6 +11,8 @@ policy and are cleared by ``reset()``; the frame fraction comes from the observa
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 from pathlib import Path
 
@@ -21,12 +23,6 @@ from tacodata.errors import TacoError
 
 def load_policy(path, *, device: str = "cpu"):
     """(policy, preprocessor, postprocessor) of a trained ``taco`` directory, in eval mode."""
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import make_pre_post_processors
-
-    import tacodata.policy.configuration_taco  # noqa: F401  (registers the type name)
-    from tacodata.policy.modeling_taco import TacoPolicy
-
     path = Path(path)
     cfg_file = path / "config.json"
     if not cfg_file.is_file() or not (path / "model.safetensors").is_file():
@@ -37,9 +33,16 @@ def load_policy(path, *, device: str = "cpu"):
         raise TacoError(f"{cfg_file}: not JSON ({exc})") from None
     if kind != "taco":
         raise TacoError(f"{path}: a {kind!r} policy; tacodata deploys 'taco' policies")
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import tacodata.policy.configuration_taco  # noqa: F401  (registers the type name)
+    from tacodata.policy.modeling_taco import TacoPolicy
+
     cfg = PreTrainedConfig.from_pretrained(path)
     cfg.device = device
-    policy = TacoPolicy.from_pretrained(path, config=cfg)
+    with contextlib.redirect_stdout(io.StringIO()):   # lerobot prints "Loading weights ..." to stdout
+        policy = TacoPolicy.from_pretrained(path, config=cfg)
     pre, post = make_pre_post_processors(cfg, pretrained_path=str(path),
                                          preprocessor_overrides={"device_processor": {"device": device}})
     return policy, pre, post
@@ -48,10 +51,12 @@ def load_policy(path, *, device: str = "cpu"):
 class SimPolicyAdapter:
     """``reset()`` / ``act(obs) -> (A,) float32`` for ``tacodata.sim.deploy``."""
 
-    def __init__(self, policy, pre, post, *, seed: int = 0, guidance: float | None = None):
+    def __init__(self, policy, pre, post, *, seed: int = 0, guidance: float | None = None, path=None):
         import torch
 
         self.policy, self.pre, self.post = policy, pre, post
+        self.path = None if path is None else str(path)       # deploy records it as the policy's name
+        self.name = f"taco:{self.path}" if self.path else "taco"
         self.seed = int(seed)
         self.guidance = guidance
         self._torch = torch
@@ -97,4 +102,4 @@ def load_sim_policy(path, *, seed: int = 0, guidance: float | None = None, devic
     if guidance is not None and (not np.isfinite(guidance) or guidance < 1.0):
         raise TacoError(f"policy: guidance must be >= 1, got {guidance}")
     policy, pre, post = load_policy(path, device=device)
-    return SimPolicyAdapter(policy, pre, post, seed=seed, guidance=guidance)
+    return SimPolicyAdapter(policy, pre, post, seed=seed, guidance=guidance, path=path)
