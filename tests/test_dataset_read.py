@@ -78,6 +78,9 @@ def test_is_dataset_sidecar_paths_and_video_file(lerobot_ds, tmp_path):
     assert ds.sidecar_path("anchors").name == "anchors.parquet" and not ds.sidecar_path("anchors").exists()
     with pytest.raises(TacoError, match="not a sidecar name"):
         ds.sidecar_path("../info.json")
+    assert (lerobot_ds / td.meta_rel("info.json")).is_file()  # meta_rel names files beside info.json
+    with pytest.raises(TacoError, match="not a file name"):
+        td.meta_rel("x/y.parquet")
     path, start, stop = ds.video_file("observation.images.front", 3)
     assert path.is_file() and path.suffix == ".mp4"
     assert stop - start == pytest.approx(20 / ds.fps)  # the episode's 20 frames at 10 fps

@@ -12,7 +12,7 @@ Everything else asks this package where things are: :func:`is_dataset`,
 """
 
 from tacodata.dataset.core import Dataset, open
-from tacodata.dataset.layout import is_dataset, sidecar_path
+from tacodata.dataset.layout import is_dataset, meta_rel, sidecar_path
 from tacodata.dataset.lineage import lineage_parent
 from tacodata.dataset.staging import (
     atomic_write_json,
@@ -31,5 +31,5 @@ from tacodata.dataset.write import (
 )
 
 __all__ = ["Dataset", "Episode", "append_episodes", "atomic_write_json", "atomic_write_text", "check_target",
-           "concatenate", "is_dataset", "lineage_parent", "open", "select_episodes", "sidecar_path",
+           "concatenate", "is_dataset", "lineage_parent", "meta_rel", "open", "select_episodes", "sidecar_path",
            "staged_dir", "staged_file", "with_columns", "with_files"]

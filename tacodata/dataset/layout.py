@@ -135,6 +135,14 @@ def sidecar_files(root: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and p.name not in own)
 
 
+def meta_rel(name: str) -> str:
+    """The relative path of file ``name`` directly under ``meta/``, where other tools' trainers
+    look for their sidecars (e.g. ``meta_rel("advantages_rlinf.parquet")`` for :func:`with_files`)."""
+    if not name or "/" in name or name in (".", ".."):
+        raise BadInput(f"{name!r}: not a file name")
+    return f"{Path(INFO).parent.as_posix()}/{name}"
+
+
 def sidecar_path(root: Path | str, name: str) -> Path:
     """Where sidecar ``name`` lives under ``root``: ``meta/tacodata/<name>``, with ``.parquet``
     added when ``name`` has no suffix (``"episodes"`` -> ``episodes.parquet``, ``"robot.json"``
