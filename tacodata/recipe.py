@@ -9,17 +9,17 @@ from pathlib import Path
 
 from tacodata.errors import TacoError
 
-DEFAULTS = {
-    "iterations": 1,
-    "anchor": {"window": 5, "eps": 0.01, "max_anchors": 10},
-    "imagine": {"k1": 32, "horizon": 48, "seed": 0},
-    "calibrate": {"sources": ["demo"], "quantile": 0.001, "margin": 0.25, "floor": 0.05},
-    "filter": {"k2": 8, "tau_p": 0.0, "workspace": None},
-    "label": {"ratio": None, "seed": 0},
-    "backends": {"value": {"type": "idvm", "train": {}, "refit": "rollouts"},
-                 "generator": {"type": "sim", "train": {}, "refit": "real"}},
-    "runner": "local",
-}
+def _defaults() -> dict:
+    """Stage tunables from the stages' own signatures (tacodata.stages.STAGES), plus the loop's."""
+    from tacodata.stages import defaults
+
+    return {"iterations": 1, **defaults(),
+            "backends": {"value": {"type": "idvm", "train": {}, "refit": "rollouts"},
+                         "generator": {"type": "sim", "train": {}, "refit": "real"}},
+            "runner": "local"}
+
+
+DEFAULTS = _defaults()
 SIM_DEFAULTS = {"demos": 4, "annotated": 8, "rollouts": 8, "size": 96, "length": None, "seed": 0}
 IDVM_TRAIN_DEFAULTS = {"steps": 300, "batch_size": 32, "image_size": 64}
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -242,9 +242,11 @@ def _open(path: str, where: str):
 
 
 def _require(ds, where: str, like=None) -> None:
+    """The inputs the stages declare (tacodata.stages.STAGES), and what the IDVM trains on."""
+    from tacodata.stages import STAGES
+
+    STAGES["progress"].check_input(ds, f"{where}: {ds.root}")
     missing = [k for k in NEEDED if k not in ds.features]
-    if not ds.camera_keys:
-        missing.append("a camera (observation.images.*)")
     if missing:
         raise TacoError(f"{where}: {ds.root} lacks {', '.join(missing)}")
     if like is not None:

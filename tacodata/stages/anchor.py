@@ -50,8 +50,8 @@ def select_anchors(candidates: np.ndarray, max_anchors: int) -> np.ndarray:
 
 
 # ---- stage -------------------------------------------------------------------------------------------
-def anchor(src, *, out: Path, column: str = "progress_pred", window: int, eps: float, max_anchors: int = 10,
-           progress=None):
+def anchor(src, *, out: Path, column: str = "progress_pred", window: int = 5, eps: float = 0.01,
+           max_anchors: int = 10, progress=None):
     """A new version with ``meta/tacodata/anchors.parquet`` and, in the episodes sidecar, each
     episode's ``estimated_onset`` (t*, or −1). Only failed rollouts get anchors."""
     import pyarrow as pa
