@@ -9,6 +9,7 @@ from pathlib import Path
 
 from tacodata.errors import TacoError
 
+
 def _defaults() -> dict:
     """Stage tunables from the stages' own signatures (tacodata.stages.STAGES), plus the loop's."""
     from tacodata.stages import defaults
