@@ -360,8 +360,9 @@ class WanGeneratorModel:
                 tok = self.tokenizer([task], padding="max_length", max_length=self.cfg.max_text_len,
                                      truncation=True, add_special_tokens=True, return_attention_mask=True,
                                      return_tensors="pt")
-                ids, mask = tok.input_ids.to(self.device), tok.attention_mask.to(self.device)
-                emb = self.text_encoder(ids, mask).last_hidden_state[0].float()
+                dev = next(self.text_encoder.parameters()).device  # the GPU, or the CPU once offloaded
+                ids, mask = tok.input_ids.to(dev), tok.attention_mask.to(dev)
+                emb = self.text_encoder(ids, mask).last_hidden_state[0].float().to(self.device)
                 emb[int(mask.sum()):] = 0
                 self._text[task] = emb
         return torch.stack([self._text[t] for t in tasks])
@@ -369,10 +370,15 @@ class WanGeneratorModel:
     # -- the VAE, standardized
     @torch.no_grad()
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
-        """Frames (B, T, 3, H, W) in [0, 1] → standardized latents (B, C, f, h, w)."""
+        """Frames (B, T, 3, H, W) in [0, 1] → standardized latents (B, C, f, h, w), one window at a time
+        (the VAE's activations at 49 frames are large)."""
         x = (frames.permute(0, 2, 1, 3, 4) * 2 - 1).to(self.device, self.vae.dtype)
-        z = self.vae.encode(x).latent_dist.mode().float()
+        z = torch.cat([self.vae.encode(x[i:i + 1]).latent_dist.mode().float() for i in range(len(x))])
         return (z - self.latent_mean.to(z.device)) / self.latent_std.to(z.device)
+
+    def offload_text_encoder(self) -> None:
+        """Move UMT5 (5.7 B parameters) to the CPU once the tasks it is needed for are cached."""
+        self.text_encoder.to("cpu")
 
     @torch.no_grad()
     def decode(self, z: torch.Tensor) -> torch.Tensor:

@@ -187,8 +187,9 @@ def _train(ds, out: Path, cfg: WanConfig, opts: TrainOptions, on_step):
         start, hist = _load_state(state_dir, model, opt, meta)
 
     model.net.train()
-    tasks_all = sorted({e["task"] for e in train_data})
+    tasks_all = sorted({e["task"] for e in train_data + val_data})
     model.text_embeddings(tasks_all)  # one UMT5 pass per task, cached
+    model.offload_text_encoder()  # 11 GB of bf16 weights off the GPU for the rest of training
     for step in range(start, opts.steps):
         for g in opt_acc.param_groups:
             g["lr"] = _lr(step, opts.steps, opts.lr, opts.warmup)
