@@ -168,45 +168,9 @@ class Dataset:
         """Verify, without reading any data pages, that every data file is readable parquet
         holding each declared feature with its declared type and shape, that the row counts
         match the episodes, and that every referenced video file exists."""
-        import pyarrow.parquet as pq
+        from tacodata.dataset.check import check
 
-        from tacodata.dataset.layout import arrow_type
-
-        rows = 0
-        for path in self.data_files:
-            try:
-                meta = pq.read_metadata(path)
-                schema = meta.schema.to_arrow_schema()
-            except FileNotFoundError:
-                raise BadInput(f"{path}: data file missing") from None
-            except (pa.ArrowException, OSError) as exc:
-                raise BadInput(f"{path}: unreadable parquet ({str(exc).splitlines()[0]})") from None
-            rows += meta.num_rows
-            for name, feat in self.features.items():
-                if feat["dtype"] in ("video", "image"):
-                    continue
-                if name not in schema.names:
-                    raise MissingColumn(f"{path}: missing column {name!r} declared in info.json")
-                if len(feat["shape"]) > 1 or feat["dtype"] == "string":
-                    continue
-                got, want = schema.field(name).type, arrow_type(feat)
-                same = got == want or (pa.types.is_list(got) and pa.types.is_fixed_size_list(want)
-                                       and got.value_type == want.value_type)
-                if not same:
-                    raise BadInput(f"{path}: column {name!r} is {got}, info.json declares "
-                                    f"{feat['dtype']} with shape {list(feat['shape'])}")
-        if rows != self.num_frames:
-            raise BadInput(f"{self.root / 'data'}: {rows} rows, the episodes hold {self.num_frames}")
-        for camera in self.camera_keys:
-            for col in ("chunk_index", "file_index", "from_timestamp", "to_timestamp"):
-                if f"videos/{camera}/{col}" not in self._episode_table.column_names:
-                    raise BadInput(f"{self.root / layout.EPISODES_DIR}: missing column videos/{camera}/{col}")
-            pairs = set(zip(self._episode_table[f"videos/{camera}/chunk_index"].to_pylist(),
-                            self._episode_table[f"videos/{camera}/file_index"].to_pylist(), strict=True))
-            for chunk, file in sorted(pairs):
-                path = self.root / layout.video_file(self.info, camera, chunk, file)
-                if not path.is_file():
-                    raise BadInput(f"{path}: video file missing")
+        check(self)
         return self
 
     def require(self, *names: str) -> None:

@@ -6,7 +6,9 @@ live inside a dataset directory.
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,13 +40,27 @@ QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 RESERVED = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
-def read_json(path: Path) -> Any:
+@contextlib.contextmanager
+def read_errors(path: Path, unreadable: str, errors: tuple[type[BaseException], ...],
+                missing: str = "file not found") -> Iterator[None]:
+    """A missing or unreadable input file as a one-line BadInput naming it."""
     try:
-        return json.loads(path.read_text())
+        yield
     except FileNotFoundError:
-        raise BadInput(f"{path}: file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BadInput(f"{path}: not valid JSON ({exc})") from None
+        raise BadInput(f"{path}: {missing}") from None
+    except errors as exc:
+        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise BadInput(f"{path}: {unreadable} ({detail})") from None
+
+
+def parquet_errors(path: Path, missing: str = "file not found"):
+    """:func:`read_errors` for a truncated or foreign parquet file."""
+    return read_errors(path, "unreadable parquet", (pa.ArrowException, OSError), missing)
+
+
+def read_json(path: Path) -> Any:
+    with read_errors(path, "not valid JSON", (json.JSONDecodeError, UnicodeDecodeError)):
+        return json.loads(path.read_text())
 
 
 def write_json(path: Path, obj: Any) -> None:
@@ -53,13 +69,9 @@ def write_json(path: Path, obj: Any) -> None:
 
 
 def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
-    """Read one parquet file; a truncated or foreign file is a BadInput naming it."""
-    try:
+    """Read one parquet file (see :func:`parquet_errors`)."""
+    with parquet_errors(path):
         return pq.ParquetFile(path).read(columns=columns)
-    except FileNotFoundError:
-        raise BadInput(f"{path}: file not found") from None
-    except (pa.ArrowException, OSError) as exc:
-        raise BadInput(f"{path}: unreadable parquet ({str(exc).splitlines()[0]})") from None
 
 
 def load_info(root: Path) -> dict:
