@@ -27,7 +27,7 @@ def _labels(fmt: str):
         from tacodata.stages.export_labels import export_labels
 
         res = export_labels(td.open(path), fmt, out, tag=tag)
-        what = f"meta/advantages_{tag}.parquet" if fmt == "rlinf" else "sarm_progress.parquet"
+        what = td.meta_rel(f"advantages_{tag}.parquet") if fmt == "rlinf" else "sarm_progress.parquet"
         return f"{res.root}: the dataset (hard-linked) with {what}"
 
     return run
@@ -42,7 +42,7 @@ def export(
     fmt: Annotated[str, typer.Option("--format", "-f", help=f"Output format: {', '.join(FORMATS)}.")] = "mcap",
     out: Annotated[Path, typer.Option("-o", "--out", help="The output file (must not exist).")] = ...,
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality of camera frames (mcap).")] = 90,
-    tag: Annotated[str, typer.Option(help="rlinf: the {tag} of meta/advantages_{tag}.parquet.")] = "tacodata",
+    tag: Annotated[str, typer.Option(help="rlinf: the {tag} of RLinf's advantages_{tag}.parquet.")] = "tacodata",
 ) -> None:
     """Write a dataset to another format; the input is only read.
 

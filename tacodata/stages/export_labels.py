@@ -48,7 +48,7 @@ def export_labels(ds, fmt: str, out: Path, *, tag: str = "tacodata"):
     if fmt == "rlinf":
         if not tag or any(c in tag for c in "/\\. "):
             raise TacoError(f"--tag must be a plain name, got {tag!r}")
-        files = {f"meta/advantages_{tag}.parquet": rlinf_table(ds, Path(ds.root).name)}
+        files = {td.meta_rel(f"advantages_{tag}.parquet"): rlinf_table(ds, Path(ds.root).name)}
     elif fmt == "sarm":
         files = {"sarm_progress.parquet": sarm_table(ds)}
     else:
