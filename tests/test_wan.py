@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -236,6 +237,8 @@ def test_bad_inputs(base, ckpt, sim_demos, tmp_path):
         (tmp_path / "other").mkdir()
         (tmp_path / "other" / "config.json").write_text(json.dumps({"format": "tacodata-vtdit"}))
         resolve(f"wan:{tmp_path / 'other'}")
+    with pytest.raises(TacoError, match="diffusers base directory, not a wan checkpoint"):
+        resolve(f"wan:{base}")
     gen = resolve(f"wan:{ckpt[0]}")
     a = _anchor(sim_demos)
     with pytest.raises(TacoError, match="uint8"):
@@ -275,6 +278,27 @@ def test_cli_train_writes_a_checkpoint(base, sim_demos, tmp_path):
     assert "wan train" in res.output and (tmp_path / "ck" / "model.safetensors").is_file()
     doc = json.loads((tmp_path / "ck" / "config.json").read_text())
     assert doc["config"]["lora_rank"] == 2 and doc["config"]["height"] == 32
+
+
+def test_gpu_check_refuses_without_cuda(capsys):
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    import gpu_check
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is here: run benchmarks/gpu_check.py itself")
+    assert gpu_check.main([]) == 2 and "no CUDA device" in capsys.readouterr().err
+    assert gpu_check.main(["--device", "cpu", "--sizes", "huge"]) == 2
+
+
+@pytest.mark.slow
+def test_gpu_check_dry_run_on_cpu(tmp_path):
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    import gpu_check
+
+    assert gpu_check.main(["--device", "cpu", "--sizes", "tiny", "--k", "2", "--steps", "2", "--json",
+                           str(tmp_path / "r.json")]) == 0
+    r = json.loads((tmp_path / "r.json").read_text())["results"][0]
+    assert r["size"] == "tiny" and r["tokens"] == 3 * 4 + 9 and r["train_step_s"] > 0 and r["sample_s"] > 0
 
 
 # ---- serving ------------------------------------------------------------------------------------

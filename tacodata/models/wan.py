@@ -539,6 +539,9 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu",
     from tacodata.models import checkpoint
 
     path = Path(path)
+    if (path / "model_index.json").is_file() and not (path / checkpoint.CONFIG).is_file():
+        raise TacoError(f"wan: {path} is a diffusers base directory, not a wan checkpoint; train one on it with "
+                        f"`tacodata wan train DATASET -o CKPT --base {path}`")
     doc = read_config(path)
     cfg = WanConfig.from_dict(doc["config"], str(path / checkpoint.CONFIG))
     base = Path(cfg.base).expanduser()

@@ -131,7 +131,10 @@ def train(ds, out: Path, cfg: WanConfig, opts: TrainOptions,
 
 
 def _train(ds, out: Path, cfg: WanConfig, opts: TrainOptions, on_step):
-    from accelerate import Accelerator
+    try:
+        from accelerate import Accelerator
+    except ImportError:
+        raise TacoError("wan train: needs accelerate (install the extra: pip install 'tacodata[wan]')") from None
 
     from tacodata.models.vtdit_train import demo_episodes, windows
 
