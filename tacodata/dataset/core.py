@@ -245,20 +245,21 @@ class Dataset:
         episodes when episodes were removed or added without it.
         """
         path = self.sidecar_path("episodes")
+        fix = ("make such edits with tacodata, which carries meta/tacodata/ along, or rebuild the sidecar "
+               "with `tacodata annotate --keyframes FILE`")
         if not path.is_file():
-            how = ("another tool rewrote the dataset without meta/tacodata/ (lerobot-edit-dataset drops it)"
-                   if self.sidecar_path("lineage.json").is_file() else
-                   "not written by tacodata, or meta/tacodata/ was dropped (lerobot-edit-dataset does)")
-            return (f"{path}: missing ({how}); every episode reads as source 'rollout', outcome 'unknown'; "
-                    f"re-run the stage that wrote it on the original dataset, or ingest/annotate this one")
+            ours = self.sidecar_path("lineage.json").is_file()
+            how = ("another tool rewrote this tacodata version without it" if ours
+                   else "not written by tacodata, or meta/tacodata/ was dropped")
+            return (f"{path} is missing ({how}; lerobot-edit-dataset drops it), so every episode reads as "
+                    f"source 'rollout', outcome 'unknown'; {fix}")
         table = read_parquet(path, columns=None)
         if "episode_index" not in table.column_names:
             return None  # a malformed sidecar: episodes_sidecar says what is missing
         idx = np.sort(table["episode_index"].to_numpy(zero_copy_only=False))
         if not np.array_equal(idx, np.arange(self.num_episodes)):
             return (f"{path}: needs one row per episode 0..{self.num_episodes - 1}, has {table.num_rows} rows "
-                    f"(the episodes changed without the sidecar, e.g. through lerobot-edit-dataset); "
-                    f"re-run the stage that wrote it on the original dataset")
+                    f"(the episodes changed without the sidecar, e.g. through lerobot-edit-dataset); {fix}")
         return None
 
     def require_sidecar(self, stage: str, name: str = "episodes") -> pa.Table:
