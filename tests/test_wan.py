@@ -226,7 +226,7 @@ def test_bad_inputs(base, ckpt, sim_demos, tmp_path):
     with pytest.raises(TacoError, match="missing transformer/"):
         build(tiny_cfg(tmp_path / "half"))
     with pytest.raises(TacoError, match="multiples of 32"):
-        tiny_cfg(base, camera=None).__class__(base=str(base), height=40)
+        WanConfig(base=str(base), height=40)
     with pytest.raises(TacoError, match="multiple of 4"):
         WanConfig(base=str(base), horizon=6)
     with pytest.raises(TacoError, match="a checkpoint is needed"):

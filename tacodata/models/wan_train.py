@@ -198,12 +198,15 @@ def _train(ds, out: Path, cfg: WanConfig, opts: TrainOptions, on_step):
             g["lr"] = _lr(step, opts.steps, opts.lr, opts.warmup)
         parts_acc = []
         for micro in range(opts.grad_accum):
-            pick = np.random.default_rng([opts.seed, step, micro]).integers(len(train_wins), size=opts.batch_size)
+            rank = accel.process_index  # each GPU of a data-parallel run draws its own windows
+            pick = np.random.default_rng([opts.seed, step, micro, rank]).integers(len(train_wins),
+                                                                                  size=opts.batch_size)
             wins = [train_wins[j] for j in pick]
             frames = np.stack([train_data[i]["frames"][s:s + length] for i, s in wins])
             tac = np.stack([train_data[i]["tactile"][s:s + length] for i, s in wins])
             fr = torch.as_tensor(frames, device=device).permute(0, 1, 4, 2, 3).float() / 255.0
-            gen = torch.Generator(device=device).manual_seed(int(opts.seed * 1_000_003 + step * 101 + micro))
+            gen = torch.Generator(device=device).manual_seed(int(opts.seed * 1_000_003 + step * 101 + micro
+                                                                 + rank * 7919))
             with accel.accumulate(net), accel.autocast():
                 loss, parts = model.flow_loss(fr, torch.as_tensor(tac, device=device),
                                               [train_data[i]["task"] for i, _ in wins], gen, net=net)
@@ -222,7 +225,8 @@ def _train(ds, out: Path, cfg: WanConfig, opts: TrainOptions, on_step):
     model.net.eval()
     seconds = time.perf_counter() - t0
     val_wins = windows(val_data, length, max(1, cfg.horizon))
-    evaluation = tactile_nrmse(model, val_data, val_wins[:16], length, t_std, opts.seed) if val_wins else None
+    evaluation = (tactile_nrmse(model, val_data, val_wins[:16], length, t_std, opts.seed)
+                  if val_wins and accel.is_main_process else None)
 
     def smooth(xs):
         k = max(1, len(xs) // 10)
