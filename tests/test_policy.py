@@ -237,3 +237,52 @@ def test_policy_eval_is_reproducible(sim_train, tmp_path):
     assert res.returncode == 2 and res.stderr.startswith("error:") and "already exists" in res.stderr
     res = cli("policy", "eval", tmp_path, "--task", "wipe_whiteboard", "--episodes", "1")
     assert res.returncode == 2 and res.stderr.startswith("error:") and "not a trained policy" in res.stderr
+
+
+def _lerobot_train(root, out, *args, timeout=900):
+    exe = Path(sys.executable).with_name("lerobot-train")
+    return subprocess.run([str(exe), f"--dataset.root={root}", "--dataset.repo_id=local/x", "--policy.device=cpu",
+                           "--policy.push_to_hub=false", "--wandb.enable=false", "--num_workers=0",
+                           f"--output_dir={out}", *args], capture_output=True, text=True, env=ENV, timeout=timeout)
+
+
+@pytest.mark.slow
+def test_lerobot_train_learns_the_label(label_ds, tmp_path):
+    """End to end through lerobot-train's own loop: the label it never passes to a policy still
+    decides the trained policy's action."""
+    res = _lerobot_train(label_ds.root, tmp_path / "run", "--policy.discover_packages_path=tacodata.policy",
+                         "--policy.type=taco", "--policy.guidance=2.0", "--steps=400", "--batch_size=32",
+                         "--save_freq=400", "--log_freq=100")
+    assert res.returncode == 0, res.stderr[-3000:]
+    from tacodata.policy.training import FrameBank
+
+    policy, pre, post = _load(tmp_path / "run" / "checkpoints" / "last" / "pretrained_model")
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, extra = bank.batch(torch.arange(0, label_ds.num_frames, 3))
+    batch = pre(obs)
+    batch["frame_fraction"] = extra["frame_fraction"]
+    noise = torch.randn(len(extra["frame_fraction"]), policy.config.chunk_size, 7,
+                        generator=torch.Generator().manual_seed(0))
+    pos = post(policy.predict_action_chunk(batch, noise=noise, label=1))[..., 0].mean().item()
+    neg = post(policy.predict_action_chunk(batch, noise=noise, label=0, guidance=1.0))[..., 0].mean().item()
+    assert pos > 0.2 and neg < -0.2, (pos, neg)
+
+
+@pytest.mark.slow
+def test_lerobot_train_warm_start_freezes_the_trunk(sim_train, tmp_path):
+    """Warm start through lerobot-train: --policy.path with --policy.freeze_trunk=true (the plugin
+    given at the top level, since lerobot passes every --policy.* argument to the saved config)."""
+    from safetensors.torch import load_file
+
+    from tacodata.policy import train_policy
+
+    base = train_policy(sim_train, tmp_path / "pi0", steps=3, batch_size=8, threads=1)
+    res = _lerobot_train(sim_train.root, tmp_path / "run", "--discover_packages_path=tacodata.policy",
+                         f"--policy.path={base}", "--policy.freeze_trunk=true", "--steps=3", "--batch_size=4",
+                         "--save_freq=3")
+    assert res.returncode == 0, res.stderr[-3000:]
+    w0 = load_file(base / "model.safetensors")
+    w1 = load_file(tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
+    assert all(torch.equal(w0[k], w1[k]) for k in w0 if k.startswith("model.trunk."))
+    assert any(not torch.equal(w0[k], w1[k]) for k in w0 if k.startswith("model.expert."))
