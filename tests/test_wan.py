@@ -278,6 +278,13 @@ def test_cli_train_writes_a_checkpoint(base, sim_demos, tmp_path):
     assert "wan train" in res.output and (tmp_path / "ck" / "model.safetensors").is_file()
     doc = json.loads((tmp_path / "ck" / "config.json").read_text())
     assert doc["config"]["lora_rank"] == 2 and doc["config"]["height"] == 32
+    res = CliRunner().invoke(app, ["wan", "sample", str(sim_demos.root), "--model", str(tmp_path / "ck"), "-o",
+                                   str(tmp_path / "strip.png"), "--frame", "2", "--seeds", "1,2", "--horizon", "4"])
+    assert res.exit_code == 0, res.output
+    import cv2
+
+    strip = cv2.imread(str(tmp_path / "strip.png"))
+    assert strip.shape[0] == 3 * 66 and strip.shape[1] == 5 * 64 + 128  # real + 2 rows; 5 frames + the fz plot
 
 
 def test_gpu_check_refuses_without_cuda(capsys):

@@ -90,5 +90,56 @@ def train(
     print_table("wan train", rows)
 
 
+@wan_app.command()
+def sample(
+    src: Annotated[Path, typer.Argument(help="Dataset version to take the anchor from.", show_default=False)],
+    model: Annotated[Path, typer.Option("--model", help="Checkpoint directory (from `tacodata wan train`).",
+                                        show_default=False)],
+    out: Annotated[Path, typer.Option("-o", "--out", help="PNG contact strip to write.", show_default=False)],
+    episode: Annotated[int, typer.Option(help="Episode of the anchor.")] = 0,
+    frame: Annotated[int, typer.Option(help="Anchor frame t within the episode.")] = 0,
+    seeds: Annotated[str, typer.Option(help="Comma-separated candidate seeds.")] = "0,1,2",
+    horizon: Annotated[int, typer.Option(help="Frames after the anchor.")] = 48,
+    steps: Annotated[int | None, typer.Option(help="Euler steps (default: the checkpoint's).")] = None,
+    guidance: Annotated[float | None, typer.Option(help="Classifier-free guidance (default: the checkpoint's; "
+                                                   "1 = off).")] = None,
+    cell: Annotated[int, typer.Option(help="Cell size in px of the strip.")] = 64,
+) -> None:
+    """Sample candidates from one anchor; a PNG strip under the real continuation (as `vtdit sample`).
+
+    Example: [bold]tacodata wan sample data/wipe --model ckpt/wan --episode 3 --frame 10 -o strip.png[/bold]
+    """
+    import numpy as np
+
+    import tacodata.dataset as td
+    from tacodata.backends import Anchor
+    from tacodata.backends.vtdit import contact_strip
+    from tacodata.backends.wan import WanGenerator
+    from tacodata.errors import TacoError
+
+    try:
+        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    except ValueError:
+        raise TacoError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
+    if out.exists():
+        raise TacoError(f"{out}: already exists")
+    ds = td.open(src)
+    if not 0 <= episode < ds.num_episodes:
+        raise TacoError(f"--episode {episode}: the dataset has episodes 0..{ds.num_episodes - 1}")
+    gen = WanGenerator(str(model), steps=steps, guidance=guidance)
+    cam = gen.model.cfg.camera if gen.model.cfg.camera in ds.camera_keys else None
+    frames = ds.frames(episode, cam)
+    tactile = ds.column("observation.tactile")[ds.episode_slice(episode)].astype(np.float32)
+    if not 0 <= frame < len(frames):
+        raise TacoError(f"--frame {frame}: episode {episode} has frames 0..{len(frames) - 1}")
+    anchor = Anchor(episode=episode, frame=frame, task=ds.episode_task(episode), image=frames[frame],
+                    tactile=tactile[frame], fps=ds.fps)
+    segs = gen.sample(anchor, seed_list, horizon)
+    real = (frames[frame:frame + horizon + 1], tactile[frame:frame + horizon + 1])
+    contact_strip(real, [(s.frames, s.tactile) for s in segs], out, cell=cell)
+    print(f"{out}: real continuation + {len(segs)} candidates of {horizon + 1} frames "
+          f"(episode {episode}, frame {frame}, seeds {', '.join(map(str, seed_list))})")
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(wan_app, name="wan")
