@@ -58,3 +58,68 @@ def test_a_new_task_is_one_class_and_one_registration(new_task):
     # the same scene and plan; the stricter fading erases less (the task's own physics ran)
     assert np.array_equal(cols["observation.sim_state"][0], base_cols["observation.sim_state"][0])
     assert mets[-1]["erased"] < 0.5 < base_mets[-1]["erased"] and side["outcome"] == "failure"
+
+
+VARIANTS = ("wipe_whiteboard_touch", "insert_touch")
+
+
+@pytest.fixture(scope="module")
+def variants():
+    from tacodata.sim.record import episode_seeds
+
+    seeds = episode_seeds(7, 12)
+    return {task: {src: [simulate(task, s, source=src, render=False, policy_seed=p) for s, p in seeds[:n]]
+                   for src, n in (("demo", 6), ("rollout", 12))} for task in VARIANTS}
+
+
+@pytest.mark.parametrize("task", VARIANTS)
+def test_touch_variants_expert_succeeds_base_policy_fails_by_contact(variants, task):
+    from tacodata.sim.tasks.wipe_whiteboard import WIPE_THRESHOLD
+
+    demos, rollouts = variants[task]["demo"], variants[task]["rollout"]
+    assert [s["outcome"] for _, s, _ in demos].count("success") >= 5
+    fails = [(c, s, m) for c, s, m in rollouts if s["outcome"] == "failure"]
+    assert 2 <= len(fails) <= 10, len(fails)
+    for _, side, mets in fails:          # every failure is a contact failure the simulator can point at
+        assert side["keyframes"], "grasped"
+        onset = side["failure_onset"]
+        if task.startswith("wipe"):
+            assert mets[onset]["normal_force"] < WIPE_THRESHOLD
+        else:
+            assert mets[onset]["contact"]
+
+
+def test_touch_variants_randomise_what_the_camera_barely_sees(variants):
+    from tacodata.sim.env import U_PARAMS
+    from tacodata.sim.record import episode_seeds
+
+    s, _ = episode_seeds(7, 1)[0]
+    for task, base, slot in (("wipe_whiteboard_touch", "wipe_whiteboard", 4), ("insert_touch", "insert", 5)):
+        with SimEnv(task, render=False) as env, SimEnv(base, render=False) as ref:
+            env.reset(s)
+            ref.reset(s)
+            # the same object positions as the original task's seed, plus a hidden height
+            assert np.array_equal(env.ud[U_PARAMS][1:slot], ref.ud[U_PARAMS][1:slot])
+            heights = {float(_height(task, c, slot)) for c, _, _ in variants[task]["demo"]}
+            assert len(heights) == 6 and max(heights) - min(heights) > 0.002
+
+
+def _height(task, cols, slot):
+    from tacodata.sim import restore
+    from tacodata.sim.env import U_PARAMS
+
+    env = restore(task, cols["observation.sim_state"][0], render=False)
+    return env.ud[U_PARAMS][slot]
+
+
+@pytest.mark.parametrize("task", VARIANTS)
+def test_touch_variants_restore_exactly(variants, task):
+    """A restored frame carries the hidden height into a fresh scene (what the sim generator needs)."""
+    from tacodata.sim import restore
+
+    cols, _, _ = variants[task]["rollout"][0]
+    t0 = 25
+    env = restore(task, cols["observation.sim_state"][t0], render=False)
+    for t in range(t0, t0 + 8):
+        assert np.array_equal(env.get_state(), cols["observation.sim_state"][t])
+        env.step(cols["action"][t])

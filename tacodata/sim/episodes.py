@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from tacodata.errors import TacoError
-from tacodata.sim.env import SimEnv, phase_frames
+from tacodata.sim.env import U_PARAMS, SimEnv, phase_frames
 from tacodata.sim.tasks import get
 from tacodata.sim.tasks.base import SUBTASK_VALUES
 from tacodata.sim.tasks.insert import INSERT_DEPTH, INSERT_TOL  # noqa: F401  (older imports)
@@ -22,7 +22,8 @@ class BasePolicy:
         self.env = env
         rng = np.random.default_rng(seed)
         self.rng = rng
-        self.offset_from, self.offset = env.spec.failure_mode(rng, env.length, phase_frames(env.task, env.length))
+        self.offset_from, self.offset = env.spec.failure_mode(rng, env.length, phase_frames(env.task, env.length),
+                                                              env.ud[U_PARAMS].copy())
 
     def __call__(self) -> np.ndarray:
         env = self.env

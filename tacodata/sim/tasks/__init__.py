@@ -10,7 +10,9 @@ from __future__ import annotations
 from tacodata.errors import TacoError
 from tacodata.sim.tasks.base import SimTask
 from tacodata.sim.tasks.insert import Insert
+from tacodata.sim.tasks.insert_touch import InsertTouch
 from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
+from tacodata.sim.tasks.wipe_whiteboard_touch import WipeWhiteboardTouch
 
 REGISTRY: dict[str, SimTask] = {}
 TASKS: dict[str, str] = {}       # name -> instruction (the dataset's task string)
@@ -34,5 +36,9 @@ def get(name: str) -> SimTask:
 
 register(WipeWhiteboard())
 register(Insert())
+# variants where what only touch reveals is randomised (issue 16 item 4); the tasks above keep
+# their parameters, so earlier datasets stay reproducible
+register(WipeWhiteboardTouch())
+register(InsertTouch())
 
 __all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]

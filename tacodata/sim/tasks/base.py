@@ -76,7 +76,8 @@ class SimTask:
         raise NotImplementedError
 
     # --- the base policy -----------------------------------------------------------------------
-    def failure_mode(self, rng: np.random.Generator, length: int, phases: dict) -> tuple[int, np.ndarray]:
+    def failure_mode(self, rng: np.random.Generator, length: int, phases: dict,
+                     params: np.ndarray) -> tuple[int, np.ndarray]:
         """(first frame, offset in m) of the base policy's error on the commanded position: the
-        task's failure mode, drawn per rollout (subclass)."""
+        task's failure mode, drawn per rollout (subclass). ``params``: the scene's plan parameters."""
         raise NotImplementedError

@@ -17,14 +17,16 @@ INSERT_DEPTH = 0.025         # peg bottom below this height = inserted
 INSERT_TOL = 0.004           # peg centre within this of the hole axis
 
 
-def block_xml(h: float = HOLE_HALF, t: float = HOLE_TOP, c: float = CHAMFER, b: float = BLOCK_HALF) -> str:
+def block_xml(h: float = HOLE_HALF, t: float = HOLE_TOP, c: float = CHAMFER, b: float = BLOCK_HALF,
+              bottom: float = 0.0) -> str:
     """The block with its square hole: per side a lower wall up to t - c at |u| >= h, an upper
     wall at |u| >= h + c, and a 45-degree chamfer box whose face runs from (h, t - c) to (h + c, t).
-    Walls normal to x span the block; walls normal to y fit between them."""
+    Walls normal to x span the block; walls normal to y fit between them. The walls start at
+    ``bottom`` (below 0: hidden in the table, for a block whose height varies)."""
     geoms = []
     rgba = "0.75 0.55 0.3 1"
     for k, (ax, sgn) in enumerate([(0, 1), (0, -1), (1, 1), (1, -1)]):
-        for name, inner, z0, z1 in (("low", h, 0.0, t - c), ("up", h + c, t - c, t)):
+        for name, inner, z0, z1 in (("low", h, bottom, t - c), ("up", h + c, t - c, t)):
             hw = (b - inner) / 2
             across = b if ax == 0 else inner
             size = (hw, across, (z1 - z0) / 2) if ax == 0 else (across, hw, (z1 - z0) / 2)
@@ -92,13 +94,17 @@ class Insert(SimTask):
 
         env.model.body_pos[env.handles["hole_body"]][:2] = env.ud[U_PARAMS][3:5]
 
+    def block_z(self, params) -> float:
+        """How far the block is raised (m) from its nominal height."""
+        return 0.0
+
     def waypoints(self, params) -> list[tuple]:
         from tacodata.sim.env import START_POS
 
         px, py, hx, hy = params[1:5]
         grasp = 2 * self.peg_half[2] - 0.014
         below = 2 * self.peg_half[2] - 0.014           # TCP height above the peg's bottom
-        top = self.hole_top
+        top = self.hole_top + self.block_z(params)
         return [(0, *START_POS, 0), (8, px, py, grasp + 0.08, 0), (13, px, py, grasp, 0), (16, px, py, grasp, 1),
                 (21, px, py, 0.2, 1), (29, hx, hy, top + below + 0.02, 1),
                 (32, hx, hy, top + below + 0.005, 1), (42, hx, hy, below + 0.015, 1),
@@ -126,26 +132,27 @@ class Insert(SimTask):
         out["hole_error"] = float(np.linalg.norm(obj[:2] - env.ud[U_PARAMS][3:5]))
         out["lateral_force"] = float(np.linalg.norm(lateral))
         out["hole"] = env.ud[U_PARAMS][3:5].copy()
+        out["hole_z"] = float(self.block_z(env.ud[U_PARAMS]))
 
     def done(self, met) -> bool:
-        return met["peg_bottom"] < INSERT_DEPTH and met["hole_error"] < INSERT_TOL
+        return met["peg_bottom"] < INSERT_DEPTH + met["hole_z"] and met["hole_error"] < INSERT_TOL
 
     def failure_onset(self, mets, k1, phases, length) -> int:
         """The first frame of peg–block contact while the peg is still above the hole."""
         rim = [t for t in range(k1, length)
-               if mets[t]["contact"] and mets[t]["peg_bottom"] > self.hole_top - 0.012]
+               if mets[t]["contact"] and mets[t]["peg_bottom"] > self.hole_top + mets[t]["hole_z"] - 0.012]
         return rim[0] if rim else phases["insert"]
 
     def work_start(self, met0) -> np.ndarray:
-        return np.array([*met0["hole"], self.hole_top - self.chamfer + self.peg_half[2]])
+        return np.array([*met0["hole"], self.hole_top + met0["hole_z"] - self.chamfer + self.peg_half[2]])
 
     def depth(self, met) -> float:
         """How far the peg's bottom went below the chamfer towards the inserted depth, in [0, 1];
         0 unless the peg is over the hole (inside the chamfer's outer edge)."""
         if met["hole_error"] > self.hole_half + self.chamfer - self.peg_half[0]:
             return 0.0
-        top = self.hole_top - self.chamfer
-        return float(np.clip((top - met["peg_bottom"]) / (top - INSERT_DEPTH), 0, 1))
+        top = self.hole_top + met["hole_z"] - self.chamfer
+        return float(np.clip((top - met["peg_bottom"]) / (top - INSERT_DEPTH - met["hole_z"]), 0, 1))
 
     def work_done(self, met) -> float:
         return self.depth(met)
@@ -154,7 +161,7 @@ class Insert(SimTask):
         """The insertion depth fraction (1 when inserted)."""
         return 1.0 if self.done(met) else self.depth(met)
 
-    def failure_mode(self, rng, length, phases):
+    def failure_mode(self, rng, length, phases, params):
         """A lateral bias of 0 to :attr:`max_bias` to the hole, in a random direction, from the
         lift on: the peg lands on the chamfer or the rim and jams."""
         ang, mag = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, self.max_bias)

@@ -74,12 +74,16 @@ class WipeWhiteboard(SimTask):
             a = float(np.clip(env.ud[U_MEM][i], 0, 1))
             env.model.geom_rgba[g] = a * h["mark_rgba"] + (1 - a) * h["board_rgba"]
 
+    def board_top(self, params) -> float:
+        """Height of the board's surface (m)."""
+        return 2 * BOARD_HALF[2]
+
     def waypoints(self, params) -> list[tuple]:
         from tacodata.sim.env import START_POS
 
         ex, ey, mx = params[1], params[2], params[3]
         grasp = 2 * ERASER_HALF[2] - 0.014
-        contact = 2 * BOARD_HALF[2] + 2 * ERASER_HALF[2] - 0.014
+        contact = self.board_top(params) + 2 * ERASER_HALF[2] - 0.014
         press = contact - WIPE_DEPTH
         y0, y1 = STROKE_Y
         return [(0, *START_POS, 0), (8, ex, ey, grasp + 0.08, 0), (13, ex, ey, grasp, 0), (16, ex, ey, grasp, 1),
@@ -102,6 +106,7 @@ class WipeWhiteboard(SimTask):
                 contact = True
         out["contact"] = contact
         out["mark_x"] = float(env.ud[U_PARAMS][3])
+        out["board_top"] = float(self.board_top(env.ud[U_PARAMS]))
         out["normal_force"] = normal
         out["erased"] = float(1 - np.mean(np.clip(env.ud[U_MEM][:MARK_CELLS], 0, 1)))
 
@@ -135,7 +140,7 @@ class WipeWhiteboard(SimTask):
         return light[0] if light else phases["press"]
 
     def work_start(self, met0) -> np.ndarray:
-        return np.array([met0["mark_x"], STROKE_Y[0], 2 * BOARD_HALF[2] + ERASER_HALF[2]])
+        return np.array([met0["mark_x"], STROKE_Y[0], met0["board_top"] + ERASER_HALF[2]])
 
     def work_done(self, met) -> float:
         """The fraction of the mark erased, 1 at the success threshold."""
@@ -145,7 +150,7 @@ class WipeWhiteboard(SimTask):
         """The fraction of the mark erased."""
         return float(np.clip(met["erased"], 0, 1))
 
-    def failure_mode(self, rng, length, phases):
+    def failure_mode(self, rng, length, phases, params):
         """Too little pressure (60 % of rollouts): the command lifts 6–16 mm from first contact
         or from mid-wipe on."""
         if rng.random() < 0.6:
