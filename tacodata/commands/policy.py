@@ -69,8 +69,8 @@ def train(
     rec = json.loads((path / "training.json").read_text())
     rows = [("policy", str(path)), ("dataset", f"{rec['dataset']} ({rec['episodes']} episodes, {rec['frames']} "
                                                "frames)"),
-            ("CFG-RL", f"label {'yes' if rec['use_advantage'] else 'no (BC)'}, w = {rec['guidance']:g}, tactile "
-                       f"{'yes' if rec['use_tactile'] else 'no'}"),
+            ("CFG-RL", (f"label yes, w = {rec['guidance']:g}" if rec["use_advantage"] else "label no (BC)")
+             + f", tactile {'yes' if rec['use_tactile'] else 'no'}"),
             ("warm start", f"{rec['init']} (frozen: {', '.join(rec['frozen'])})" if rec["init"] else "-"),
             ("parameters (trainable)", f"{rec['parameters']} ({rec['trainable_parameters']})"),
             ("steps", f"{rec['steps']} in {rec['seconds']:.0f} s, final loss {rec['final_loss']:.4f}")]
