@@ -1,0 +1,602 @@
+"""Table 1 and Table 2 in simulation (issue 16 item 5): the CFG-RL policy after two TACO
+iterations against the base policy, RFT, a DreamGen-like baseline and vision-only TACO.
+
+    uv run python benchmarks/bench_policy.py --quick                    # <= 10 min on 2 cores
+    uv run python benchmarks/bench_policy.py --tasks wipe_whiteboard --seeds 0   # one piece of the main rows
+    uv run python benchmarks/bench_policy.py --ablations --tasks insert --seeds 0
+
+Every row is ``tacodata.loop.Loop`` run from the task's recipe (``recipes/<task>_sim.yaml``) with a
+``policy`` section, one output directory per task / seed / row under ``--out``, so a rerun
+resumes and finished work is reused. Rows of one (task, seed) share what is identical between
+them through symlinks (the annotated set, U₀, π₀ and its iteration-1 rollouts), never recompute it.
+
+Rows (``seed s`` = simulated data seed s and policy/IDVM training seed s; every row is evaluated
+on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no training set uses):
+
+- ``base``: π₀, warm-started on the demonstrations (Algorithm 1's first line).
+- ``rft``: RFT. π_k is trained supervised (``use_advantage`` off) on the demos plus the successful
+  rollouts of iterations 1..k, from π_{k-1} (image trunk frozen, as every post-training row);
+  π_{k-1} collects iteration k's rollouts.
+- ``dreamgen``: DreamGen-like. From the initial state (frame 0) of every rollout of iteration k,
+  the ``sim`` generator imagines whole episodes (``dg_k1`` per state, horizon = episode length - 1:
+  the simulator replaying the scripted expert with seeded offsets, which is what our generator can
+  do from an initial state), a vision-only IDVM (``use_tactile`` false) labels their actions and
+  progress, the filter keeps the top ``dg_k2`` per state by predicted progress gain with FR3
+  kinematics but no tactile check; π_k = supervised (``use_advantage`` off) on demos + the kept
+  imagined episodes of iterations 1..k. Its policy has the same inputs as π₀ (tactile included).
+- ``vision``: vision-only TACO. The IDVM trained with ``use_tactile`` false, the filter with no
+  tactile check (every tactile bound open), and the policy (π₀ included) without tactile.
+- ``taco-sim`` / ``taco-vtdit``: TACO iteration 1 and 2, the ``sim`` and the ``vtdit`` generator.
+- ablations (``--ablations``, on the ``sim`` generator): ``nofilter`` (every tactile bound open, no
+  workspace box, no gain ranking: k2 = k1, tau_p = -inf; the FR3 IK check stays because filter
+  derives the joint state from it), ``commanded`` (corrections carry the simulator's commanded
+  actions ``action.commanded`` instead of the IDVM's), ``notac`` (TACO data, policy without
+  tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
+  policies and the rollouts are those of ``taco-sim``, trained at the recipe's w).
+
+Output: ``OUT/results.json`` (every row, seed and iteration, with the base policy's failure
+breakdown and TACO's diagnostics: anchors against the simulator's true onsets, the filter's
+rejections, IDVM action error against the commanded actions, imagined/real frames) and the
+markdown table on stdout and in ``OUT/table.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TASKS = ("wipe_whiteboard", "insert")
+MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
+ABLATION_ROWS = ("nofilter", "commanded", "notac", "w")
+W_GRID = (1.0, 1.5, 2.0, 3.0)
+
+PROFILES = {
+    # tiny everything: the pipeline end to end, numbers meaningless (10 episodes per row)
+    "quick": {"seeds": [0], "episodes": 10, "demos": 4, "annotated": 6, "rollouts": 6, "size": 64,
+              "warm_steps": 120, "steps": 60, "batch_size": 32, "idvm_steps": 60,
+              "vtdit": {"steps": 20, "ae_steps": 20, "batch_size": 4, "threads": 1},
+              "k1": 4, "horizon": 8, "max_anchors": 2, "k2": 2, "dg_k1": 2, "dg_k2": 1},
+    # the main rows: >= 200 held-out episodes, 2 training seeds
+    "main": {"seeds": [0, 1], "episodes": 200, "demos": 6, "annotated": 12, "rollouts": 20, "size": 64,
+             "warm_steps": 1500, "steps": 800, "batch_size": 64, "idvm_steps": 300,
+             "vtdit": {"steps": 400, "ae_steps": 300, "threads": 1},
+             "k1": 8, "horizon": 12, "max_anchors": 3, "k2": 4, "dg_k1": 4, "dg_k2": 2},
+}
+OPEN = 1e12  # an open tactile bound
+
+
+# ---- recipes ----------------------------------------------------------------------------------------------
+def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> dict:
+    """The task's recipe with the profile's sizes and a policy section; ``row`` sets what differs."""
+    from tacodata.recipe import load_recipe, merge_recipe
+
+    r = load_recipe(ROOT / "recipes" / f"{task}_sim.yaml")
+    notac = row in ("vision", "notac")
+    over = {
+        "iterations": 2,
+        "data": {"sim": {"demos": prof["demos"], "annotated": prof["annotated"], "rollouts": prof["rollouts"],
+                         "size": prof["size"], "seed": seed}},
+        "anchor": {"max_anchors": prof["max_anchors"]},
+        "imagine": {"k1": prof["k1"], "horizon": prof["horizon"], "seed": seed},
+        "filter": {"k2": prof["k2"]},
+        "backends": {"value": {"type": "idvm", "refit": "none" if row == "dreamgen" else "rollouts",
+                               "train": {"steps": prof["idvm_steps"], "batch_size": 32, "image_size": 64,
+                                         "seed": seed, "threads": threads,
+                                         "use_tactile": row not in ("vision", "dreamgen")}},
+                     "generator": ({"type": "vtdit", "refit": "real", "train": dict(prof["vtdit"])}
+                                   if row == "taco-vtdit" else {"type": "sim"})},
+    }
+    r = merge_recipe(r, over)
+    if row == "nofilter":
+        r["filter"] = {**r["filter"], "k2": prof["k1"], "tau_p": -1e9, "workspace": [-10, 10, -10, 10, -10, 10]}
+    r["policy"] = {"train": {"steps": prof["steps"], "batch_size": prof["batch_size"], "seed": seed,
+                             "threads": threads, "use_tactile": not notac,
+                             "use_advantage": row not in ("rft", "dreamgen")},
+                   "warm_start_steps": prof["warm_steps"], "eval": {"episodes": prof["episodes"], "seed": 0}}
+    r["name"] = f"{task}-{row}-seed{seed}"
+    return r
+
+
+def open_bounds(bounds: dict) -> dict:
+    """Tactile bounds no candidate can fail: the vision-only filter."""
+    n = len(bounds["channels"])
+    out = {k: v for k, v in bounds.items() if k not in ("max_spike", "max_roughness", "max_repeat")}
+    out.update(min=[-OPEN] * n, max=[OPEN] * n, max_change=[OPEN] * n, source="open (no tactile check)")
+    return out
+
+
+# ---- evaluation with the failure breakdown -----------------------------------------------------------------
+def failure_class(task: str, mets: list[dict], ok: bool) -> str:
+    """Why an episode failed, from the simulator's per-frame metrics: ``no grasp`` / ``dropped``
+    (imitation), ``missed`` (never reached the contact the task needs: perception/trajectory) or a
+    contact failure (``light pressure`` on the board, ``jammed`` on the hole)."""
+    from tacodata.sim.episodes import lift_frame
+
+    if ok:
+        return "success"
+    if lift_frame(mets) is None:
+        return "no grasp"
+    if not mets[-1]["grasped"]:
+        return "dropped"
+    if task == "wipe_whiteboard":
+        return "light pressure (contact)" if any(m["contact"] for m in mets) else "missed the board"
+    from tacodata.sim.tasks import get
+
+    spec = get(task)
+    over = spec.hole_half + spec.chamfer - spec.peg_half[0]
+    if min(m["hole_error"] for m in mets) > over:
+        return "missed the hole"
+    return "jammed (contact)"
+
+
+def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int, length) -> dict:
+    """``tacodata.sim.deploy.evaluate``'s result (same seeds, same numbers) plus each episode's
+    failure class and contact statistics."""
+    import numpy as np
+
+    from tacodata.sim.deploy import EVAL_SEED_BASE, _episodes, _policy_name, eval_seeds, wilson
+    from tacodata.sim.episodes import task_score
+
+    seeds = eval_seeds(seed, episodes)
+    per = []
+    for s, (_, side, mets) in zip(seeds, _episodes(task, policy, seeds, size, length, False, "eval"), strict=True):
+        ok = side["outcome"] == "success"
+        row = {"seed": s, "outcome": side["outcome"], "task_score": task_score(task, mets),
+               "completion_step": int(side["keyframes"][-1]) if ok else None,
+               "failure_onset": int(side["failure_onset"]), "length": len(mets),
+               "class": failure_class(task, mets, ok)}
+        if task == "wipe_whiteboard":
+            f = [m["normal_force"] for m in mets if m["contact"]]
+            row["contact_frames"], row["mean_contact_force"] = len(f), float(np.mean(f)) if f else 0.0
+        else:
+            row["min_hole_error_mm"] = 1000 * float(min(m["hole_error"] for m in mets))
+        per.append(row)
+    wins = sum(r["outcome"] == "success" for r in per)
+    steps = [r["completion_step"] for r in per if r["completion_step"] is not None]
+    classes = {}
+    for r in per:
+        classes[r["class"]] = classes.get(r["class"], 0) + 1
+    return {"task": task, "episodes": episodes, "seed": seed, "policy": _policy_name(policy),
+            "success_rate": wins / episodes, "wilson95": wilson(wins, episodes),
+            "task_score": float(np.mean([r["task_score"] for r in per])),
+            "completion_steps": float(np.mean(steps)) if steps else None,
+            "classes": classes, "per_episode": per, "seeds": seeds,
+            "seed_scheme": f"scene seed = {EVAL_SEED_BASE} + SeedSequence([seed, i]) draw (32 bits)"}
+
+
+# ---- the loops -----------------------------------------------------------------------------------------------
+def _loop_classes():
+    import numpy as np
+
+    import tacodata.dataset as td
+    from tacodata.loop import Loop
+
+    class BenchLoop(Loop):
+        """The loop, with shared paths linked in, a one-process annotated set and the breakdown eval."""
+
+        def __init__(self, recipe, out, *, links=(), open_filter=False, guidance=None, **kw):
+            super().__init__(recipe, out, **kw)
+            self.links, self.open_filter, self.guidance = dict(links), open_filter, guidance
+
+        def run(self, iterations=None):
+            for rel, target in self.links.items():
+                p = self.out / rel
+                if not p.exists() and Path(target).exists():
+                    p.parent.mkdir(parents=True, exist_ok=True)
+                    p.symlink_to(Path(target).resolve())
+            return super().run(iterations)
+
+        def _annotated_source(self):
+            data = self.r["data"]
+            sim = data["sim"]
+
+            def make(path):
+                from tacodata.sim import generate
+
+                return generate(sim["task"], path, demos=sim["demos"], rollouts=sim["annotated"], seed=sim["seed"],
+                                size=sim["size"], length=sim["length"], progress=False, workers=1)
+
+            return self._step("source", self.out / "base" / "source", make)
+
+        def prepare(self):
+            ann, labelled, bounds = super().prepare()
+            return ann, labelled, (open_bounds(bounds) if self.open_filter else bounds)
+
+        def _evaluate(self, policy, path):
+            from tacodata.dataset import atomic_write_text
+            from tacodata.policy import load_sim_policy
+
+            if not path.exists():
+                sim, ev = self.r["data"]["sim"], self.r["policy"]["eval"]
+                t0 = time.perf_counter()
+                res = evaluate_breakdown(sim["task"], load_sim_policy(policy, seed=ev["seed"], guidance=self.guidance),
+                                         episodes=ev["episodes"], seed=ev["seed"], size=sim["size"],
+                                         length=sim["length"])
+                res["seconds"] = round(time.perf_counter() - t0, 1)
+                atomic_write_text(path, json.dumps(res, indent=2))
+                self.log(f"policy eval: {res['seconds']} s → {path} (success {res['success_rate']:.0%})")
+            res = json.loads(path.read_text())
+            return {"policy": str(policy), "policy_success": res["success_rate"], "policy_wilson95": res["wilson95"],
+                    "policy_task_score": res["task_score"], "policy_eval_episodes": res["episodes"]}
+
+        def _demos(self, labelled):
+            demos = [r["episode_index"] for r in labelled.episodes_sidecar.to_pylist() if r["source"] == "demo"]
+            return self._step("demos", self.out / "base" / "demos",
+                              lambda p: td.select_episodes(labelled, demos, p, stage="demos"))
+
+    class RFTLoop(BenchLoop):
+        """Rejection-sampling fine-tuning: D(k) = demos + successful rollouts 1..k, supervised."""
+
+        def prepare(self):
+            ann, labelled, bounds = super().prepare()
+            return ann, self._demos(labelled), bounds
+
+        def _value_model(self, base, annotated):
+            return None, None
+
+        def _generator(self, base, real):
+            return None
+
+        def _refit(self, k, d, annotated, anchored, value, generator):
+            return value, generator
+
+        def iteration(self, k, src, value, generator, bounds, train_prev):
+            d = self.out / f"iter-{k}"
+            side = src.episodes_sidecar.to_pylist()
+            wins = [r["episode_index"] for r in side if r["outcome"] == "success"]
+            train = train_prev
+            if wins:
+                succ = self._step("successes", d / "successes",
+                                  lambda p: td.select_episodes(src, wins, p, stage="rft-successes"))
+                train = self._concat([train_prev, succ], d / "train", "aggregate")
+            summary = {"iteration": k, "rollouts": src.num_episodes, "source": str(src.root),
+                       "rollout_success": round(len(wins) / max(1, len(side)), 4), "failed_rollouts": len(side) - len(wins),
+                       "train_episodes": train.num_episodes, "train_frames": train.num_frames, "train": str(train.root)}
+            return None, train, summary
+
+    class DreamGenLoop(BenchLoop):
+        """DreamGen-like: whole episodes imagined from the rollouts' initial states, labelled by a
+        vision-only IDVM, filtered without tactile; supervised on demos + kept imagined episodes."""
+
+        def __init__(self, recipe, out, *, dg_k1, dg_k2, **kw):
+            super().__init__(recipe, out, open_filter=True, **kw)
+            self.dg_k1, self.dg_k2 = dg_k1, dg_k2
+
+        def prepare(self):
+            ann, labelled, bounds = super().prepare()
+            return ann, self._demos(labelled), bounds
+
+        def _refit(self, k, d, annotated, anchored, value, generator):
+            return value, generator
+
+        def iteration(self, k, src, value, generator, bounds, train_prev):
+            import pyarrow as pa
+
+            from tacodata.dataset.sidecar import rows_to_table
+            from tacodata.errors import NothingKept
+            from tacodata.stages.filter import filter_candidates
+            from tacodata.stages.imagine import imagine
+            from tacodata.stages.label import label
+            from tacodata.stages.progress import progress
+
+            d = self.out / f"iter-{k}"
+            spec, model = value
+            prog = self._step("progress", d / "progress", lambda p: progress(src, model, out=p, spec=spec))
+            side = prog.episodes_sidecar.to_pylist()
+            eps = [r["episode_index"] for r in side]
+            p0 = [float(prog.column("progress_pred")[prog.episode_slice(e).start]) for e in eps]
+
+            def make_anchors(p):
+                for r in side:
+                    r["estimated_onset"] = -1
+                n = len(eps)
+                table = pa.table({"episode_index": pa.array(eps, pa.int64()), "frame_index": pa.array([0] * n, pa.int64()),
+                                  "progress_pred": pa.array(p0, pa.float64()), "is_onset": pa.array([False] * n),
+                                  "window": pa.array([0] * n, pa.int64()), "eps": pa.array([0.0] * n),
+                                  "column": pa.array(["progress_pred"] * n)})
+                return td.with_columns(prog, {}, p, stage="anchor", params={"dreamgen": "initial states"},
+                                       sidecars={"anchors": table, "episodes": rows_to_table(side)})
+
+            anc = self._step("initial states", d / "anchored", make_anchors)
+            horizon = int(min(anc.lengths)) - 1
+            gspec, gen = generator
+            cands = self._step("imagine", d / "candidates", lambda p: imagine(
+                anc, gen, model, out=p, k1=self.dg_k1, horizon=horizon, seed=self.r["imagine"]["seed"] + k - 1,
+                generator_spec=gspec, model_spec=spec, runner=self._runner))
+            summary = {"iteration": k, "rollouts": src.num_episodes, "source": str(src.root),
+                       "rollout_success": round(sum(r["outcome"] == "success" for r in side) / max(1, len(side)), 4),
+                       "anchors": len(eps), "candidates": cands.num_episodes, "horizon": horizon, "kept": 0}
+            train = train_prev
+            try:
+                kept = self._step("filter", d / "kept", lambda p: filter_candidates(
+                    cands, out=p, bounds=bounds, k2=self.dg_k2, tau_p=-1e9, runner=self._runner)[0])
+            except NothingKept as exc:
+                summary["rejections"] = dict(exc.reasons)
+                kept = None
+            if kept is not None:
+                summary["kept"] = kept.num_episodes
+                lab = self._step("label", d / "labelled", lambda p: label(anc, out=p, corrections=kept))
+                imag = [r["episode_index"] for r in lab.episodes_sidecar.to_pylist() if r["source"] == "imagined"]
+                only = self._step("imagined", d / "imagined",
+                                  lambda p: td.select_episodes(lab, imag, p, stage="dreamgen-imagined"))
+                train = self._concat([train_prev, only], d / "train", "aggregate")
+            summary.update(train_episodes=train.num_episodes, train_frames=train.num_frames, train=str(train.root))
+            return anc, train, summary
+
+    class CommandedLabels:
+        """The IDVM's progress, but no actions for imagined segments: imagine then takes the
+        generator's commanded actions (``action.commanded``)."""
+
+        def __init__(self, inner):
+            self.inner, self.name = inner, f"{inner.name}+commanded"
+
+        def predict(self, episode):
+            a, p = self.inner.predict(episode)
+            return (None, p) if type(episode).__name__ == "SegmentInput" else (a, p)
+
+        def __getattr__(self, k):
+            return getattr(self.inner, k)
+
+    class CommandedLoop(BenchLoop):
+        def _value_model(self, base, annotated):
+            spec, model = super()._value_model(base, annotated)
+            return f"{spec}+commanded", CommandedLabels(model)
+
+        def _train_idvm(self, path, data):
+            spec, model = super()._train_idvm(path, data)
+            return f"{spec}+commanded", CommandedLabels(model)
+
+    return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop}
+
+
+# ---- diagnostics -----------------------------------------------------------------------------------------------
+def diagnose(row_dir: Path, task: str) -> list[dict]:
+    """Per iteration: anchors against the simulator's true onsets, the filter's rejections, the
+    IDVM's action error against the commanded actions, imagined/real frames in D_train."""
+    import numpy as np
+
+    import tacodata.dataset as td
+
+    out = []
+    for k in (1, 2):
+        d = row_dir / f"iter-{k}"
+        if not (d / "train").exists():
+            continue
+        doc = {"iteration": k}
+        src = td.open(d / "source")
+        truth = {r["episode_index"]: r for r in src.episodes_sidecar.to_pylist()}
+        if (d / "anchored").exists():
+            anc = td.open(d / "anchored")
+            errs, missing, late = [], 0, 0
+            for r in anc.episodes_sidecar.to_pylist():
+                if r["outcome"] != "failure":
+                    continue
+                t_true, t_hat = int(truth[r["episode_index"]].get("eval_failure_onset", -1)), int(r["estimated_onset"])
+                if t_hat < 0:
+                    missing += 1
+                elif t_true >= 0:
+                    errs.append(t_hat - t_true)
+                    late += t_hat > t_true
+            e = np.asarray(errs, dtype=float)
+            doc["anchors"] = {"failures": missing + len(errs), "no_anchor": missing,
+                              "onset_error_mean": float(e.mean()) if len(e) else None,
+                              "onset_abs_error_mean": float(np.abs(e).mean()) if len(e) else None,
+                              "within_3_frames": int((np.abs(e) <= 3).sum()), "late": int(late)}
+        if (d / "candidates").exists():
+            c = td.open(d / "candidates")
+            if "action.commanded" in c.features:
+                diff = np.abs(c.column("action") - c.column("action.commanded"))
+                doc["idvm_action_mae_candidates"] = {"xyz": float(diff[:, :3].mean()), "rot": float(diff[:, 3:6].mean()),
+                                                     "gripper": float(diff[:, 6].mean())}
+                cmd = np.abs(c.column("action.commanded"))
+                doc["commanded_action_abs_mean"] = {"xyz": float(cmd[:, :3].mean()), "gripper": float(cmd[:, 6].mean())}
+            doc["candidates"] = c.num_episodes
+        if (d / "kept").exists():
+            kept = td.open(d / "kept")
+            verdicts = kept.sidecar("verdicts")
+            reasons = {}
+            if verdicts is not None:
+                for r in verdicts.to_pylist():
+                    key = "kept" if r["kept"] else (r["reason"].split(":")[0] or "?")
+                    reasons[key] = reasons.get(key, 0) + 1
+            doc["filter"] = reasons
+        train = td.open(d / "train")
+        lengths = np.asarray(train.lengths)
+        src_kind = train.episodes_sidecar["source"].to_pylist()
+        imag = int(sum(n for n, s in zip(lengths, src_kind, strict=True) if s == "imagined"))
+        doc["train_frames"] = {"real": int(lengths.sum()) - imag, "imagined": imag,
+                               "imagined_per_real": round(imag / max(1, int(lengths.sum()) - imag), 4)}
+        if "advantage" in train.features:
+            doc["label_positive_share"] = round(float(np.mean(train.column("advantage"))), 4)
+        out.append(doc)
+    return out
+
+
+# ---- driver ------------------------------------------------------------------------------------------------------
+def run_task_seed(task: str, seed: int, prof: dict, out: Path, rows: list[str], threads: int, log) -> dict:
+    classes = _loop_classes()
+    base = out / task / f"seed-{seed}"
+    res: dict = {}
+
+    def go(row, cls="bench", links=(), **kw):
+        d = base / row
+        t0 = time.perf_counter()
+        loop = classes[cls](recipe_for(task, seed, prof, threads=threads, row=row), d,
+                            links=links, log=lambda m: log(f"[{task} s{seed} {row}] {m}"), **kw)
+        loop.run()
+        doc = json.loads((d / "summary.json").read_text())
+        doc["seconds"] = round(time.perf_counter() - t0, 1)
+        if (d / "base" / "eval.json").exists():
+            ev = json.loads((d / "base" / "eval.json").read_text())
+            doc["base_breakdown"] = ev.get("classes")
+        doc["diagnostics"] = diagnose(d, task) if row not in ("rft",) else []
+        res[row] = doc
+        return d
+
+    ts = base / "taco-sim"
+    shared_base = {f"base/{p}": ts / "base" / p for p in ("source", "annotated", "labelled", "bounds.json", "demos")}
+    pi0 = {f"base/{p}": ts / "base" / p for p in ("policy", "eval.json")}
+    it1 = {"iter-1/source": ts / "iter-1" / "source"}
+    want = set(rows)
+    if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac"}:
+        go("taco-sim")
+    if "taco-vtdit" in want:
+        go("taco-vtdit", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
+                                "iter-1/progress": ts / "iter-1/progress", "iter-1/anchored": ts / "iter-1/anchored"})
+    if "rft" in want:
+        go("rft", "rft", links={**shared_base, **pi0, **it1})
+    vis = base / "vision"
+    if want & {"vision", "dreamgen", "notac"}:
+        go("vision", links=shared_base, open_filter=True)
+    if "dreamgen" in want:
+        go("dreamgen", "dreamgen", links={**shared_base, **pi0, **it1, "base/idvm": vis / "base/idvm"},
+           dg_k1=prof["dg_k1"], dg_k2=prof["dg_k2"])
+    if "nofilter" in want:
+        go("nofilter", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
+                              **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored", "candidates")}},
+           open_filter=True)
+    if "commanded" in want:
+        go("commanded", "commanded", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
+                                            **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}})
+    if "notac" in want:
+        go("notac", links={**shared_base, **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json")},
+                           "base/idvm": ts / "base/idvm", "iter-1/source": vis / "iter-1/source"})
+    if "w" in want:
+        from tacodata.dataset import atomic_write_text
+        from tacodata.policy import load_sim_policy
+
+        r = recipe_for(task, seed, prof, threads=threads, row="taco-sim")
+        sim, ev = r["data"]["sim"], r["policy"]["eval"]
+        (ts / "ablation-w").mkdir(exist_ok=True)
+        res["w"] = {}
+        for w in W_GRID:
+            p = ts / "ablation-w" / f"w{w}.json"
+            if not p.exists():
+                t0 = time.perf_counter()
+                doc = evaluate_breakdown(task, load_sim_policy(ts / "iter-2/policy", seed=ev["seed"], guidance=w),
+                                         episodes=ev["episodes"], seed=ev["seed"], size=sim["size"], length=sim["length"])
+                doc["seconds"] = round(time.perf_counter() - t0, 1)
+                atomic_write_text(p, json.dumps(doc, indent=2))
+                log(f"[{task} s{seed} w={w}] success {doc['success_rate']:.0%}")
+            doc = json.loads(p.read_text())
+            res["w"][str(w)] = {k: doc[k] for k in ("success_rate", "wilson95", "task_score", "episodes", "classes")}
+    return res
+
+
+def table(results: dict, episodes: int) -> str:
+    """Markdown: one line per row and iteration; success (Wilson 95 %, pooled over seeds), TS
+    (mean over seeds, and each seed)."""
+    from tacodata.sim.deploy import wilson
+
+    def cell(evals):
+        n = sum(e["n"] for e in evals)
+        wins = round(sum(e["success"] * e["n"] for e in evals))
+        lo, hi = wilson(wins, n)
+        ts = [e["ts"] for e in evals]
+        return (f"{wins / n:.3f} [{lo:.3f}, {hi:.3f}]", f"{sum(ts) / len(ts):.3f}",
+                " / ".join(f"{t:.3f}" for t in ts), n)
+
+    lines = ["| task | row | iteration | success (Wilson 95 %) | task score | TS per seed | episodes |",
+             "|---|---|---|---|---|---|---|"]
+    names = {"base": "base policy π₀", "rft": "RFT", "dreamgen": "DreamGen-like", "vision": "vision-only TACO",
+             "taco-sim": "TACO (sim)", "taco-vtdit": "TACO (vtdit)", "nofilter": "ablation: no filter",
+             "commanded": "ablation: commanded actions", "notac": "ablation: policy without tactile"}
+    for task, seeds in results.items():
+        def gather(row, it):
+            evs = []
+            for s in seeds.values():
+                doc = s.get(row)
+                if doc is None:
+                    continue
+                if it == 0:
+                    b = doc.get("base_policy")
+                    if b:
+                        evs.append({"success": b["policy_success"], "ts": b["policy_task_score"],
+                                    "n": b["policy_eval_episodes"]})
+                else:
+                    its = [x for x in doc["iterations"] if x["iteration"] == it and "policy_success" in x]
+                    if its:
+                        evs.append({"success": its[0]["policy_success"], "ts": its[0]["policy_task_score"],
+                                    "n": its[0]["policy_eval_episodes"]})
+            return evs
+
+        for label, row in (("base", "taco-sim"), ("vision π₀ (no tactile)", "vision")):
+            evs = gather(row, 0)
+            if evs:
+                c = cell(evs)
+                lines.append(f"| {task} | {names['base'] if label == 'base' else label} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
+        for row in ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit", "nofilter", "commanded", "notac"):
+            for it in (1, 2):
+                evs = gather(row, it)
+                if evs:
+                    c = cell(evs)
+                    lines.append(f"| {task} | {names[row]} | {it} | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
+        for w in W_GRID:
+            evs = [{"success": s["w"][str(w)]["success_rate"], "ts": s["w"][str(w)]["task_score"],
+                    "n": s["w"][str(w)]["episodes"]} for s in seeds.values() if "w" in s]
+            if evs:
+                c = cell(evs)
+                lines.append(f"| {task} | ablation: TACO (sim) π₂ at w = {w} | 2 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="tiny sizes, 10 episodes per row (<= 10 min)")
+    ap.add_argument("--ablations", action="store_true", help="the ablation rows instead of the main rows")
+    ap.add_argument("--rows", default=None, help="comma-separated rows (default: the main rows, or the ablations)")
+    ap.add_argument("--tasks", default=",".join(TASKS))
+    ap.add_argument("--seeds", default=None, help="comma-separated training seeds (default: the profile's)")
+    ap.add_argument("--episodes", type=int, default=None, help="held-out evaluation episodes per row")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    args = ap.parse_args()
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    prof = dict(PROFILES["quick" if args.quick else "main"])
+    if args.episodes:
+        prof["episodes"] = args.episodes
+    seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else prof["seeds"]
+    rows = (args.rows.split(",") if args.rows else list(ABLATION_ROWS if args.ablations else MAIN_ROWS))
+    bad = [r for r in rows if r not in MAIN_ROWS + ABLATION_ROWS]
+    if bad:
+        ap.error(f"unknown row {bad[0]!r}; rows: {', '.join(MAIN_ROWS + ABLATION_ROWS)}")
+    tasks = args.tasks.split(",")
+    out = args.out or ROOT / "benchmarks" / "out" / ("policy-quick" if args.quick else "policy")
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+
+    def log(msg):
+        print(f"{time.perf_counter() - t_start:7.1f}s {msg}", file=sys.stderr, flush=True)
+
+    raw_path = out / "results.json"
+    raw = json.loads(raw_path.read_text()) if raw_path.exists() else {"results": {}}
+    for task in tasks:
+        for seed in seeds:
+            t0 = time.perf_counter()
+            res = run_task_seed(task, seed, prof, out, rows, args.threads, log)
+            raw["results"].setdefault(task, {}).setdefault(str(seed), {}).update(res)
+            raw.setdefault("timing", {})[f"{task}/seed-{seed}/{','.join(rows)}"] = round(time.perf_counter() - t0, 1)
+            raw["profile"], raw["machine"] = prof, {"python": platform.python_version(), "cpus": os.cpu_count(),
+                                                    "load_avg": os.getloadavg(), "threads": args.threads}
+            raw_path.write_text(json.dumps(raw, indent=2))
+    md = table(raw["results"], prof["episodes"])
+    (out / "table.md").write_text(md + "\n")
+    print(md)
+    print(f"\ntotal {time.perf_counter() - t_start:.0f} s; raw JSON: {raw_path}")
+
+
+if __name__ == "__main__":
+    main()
