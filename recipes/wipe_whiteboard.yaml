@@ -21,6 +21,10 @@ imagine: {k1: 32, horizon: 48, seed: 0}
 calibrate: {sources: [demo], quantile: 0.001, margin: 0.25}
 filter: {k2: 8, tau_p: 0.05, workspace: [0.2, 0.8, -0.45, 0.45, 0.0, 0.6]}
 label: {ratio: "1:1"}
+# On a GPU host (docs/gpu.md), the paper's models:
+#   value: {type: idvm, train: {epochs: 20, image_size: 224, backbone: "dinov2:weights/dinov2-with-registers-base"}}
+#   generator: {type: wan, checkpoint: ckpt/wan}          # tacodata wan train … --base weights/Wan2.2-TI2V-5B-Diffusers
+# (the CNN value backbone and the vtdit generator below are the CPU fallback)
 backends:
   value: {type: idvm, train: {epochs: 20, batch_size: 64, image_size: 224, backbone: cnn}}
   generator: {type: vtdit, train: {}}

@@ -261,6 +261,13 @@ def _check_checkpoint(spec: dict, role: str) -> None:
     if not p.exists():
         raise TacoError(f"backends.{role}.checkpoint: {p} does not exist")
     try:
+        if spec["type"] == "wan":  # 5B parameters: check the files, not the model
+            from tacodata.models.wan import WanConfig, check_base, read_config
+
+            cfg = WanConfig.from_dict(read_config(p)["config"], str(p))
+            base = Path(cfg.base).expanduser()
+            check_base(base if base.is_absolute() else p / base)
+            return
         build_backend(spec)
     except TacoError as exc:
         raise TacoError(f"backends.{role}.checkpoint: {exc}") from None

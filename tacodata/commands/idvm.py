@@ -29,7 +29,10 @@ def train(
                                             "a multiple of 14 for dinov2).")] = 64,
     seed: Annotated[int, typer.Option(help="Seed of the split, the initialization and the batches.")] = 0,
     backbone: Annotated[str, typer.Option(help="'cnn' (small CNN from scratch) or 'dinov2:PATH' (local "
-                                          "DINOv2-with-registers weights, frozen; needs transformers).")] = "cnn",
+                                          "DINOv2-with-registers weights; needs the wan or dinov2 extra).")
+                       ] = "cnn",
+    tune_blocks: Annotated[int, typer.Option("--tune-blocks", help="dinov2: fine-tune its last N blocks "
+                                             "(0: frozen).")] = 0,
     no_tactile: Annotated[bool, typer.Option("--no-tactile", help="Vision only (the paper's Table 2 ablation).")]
     = False,
     val_fraction: Annotated[float, typer.Option("--val-fraction", help="Share of episodes held out, per outcome.")]
@@ -52,8 +55,8 @@ def train(
 
     ds = td.open(src)
     opts = TrainOptions(epochs=epochs, steps=steps, batch_size=batch_size, image_size=image_size, seed=seed,
-                        backbone=backbone, use_tactile=not no_tactile, val_fraction=val_fraction, lr=lr,
-                        device=device, threads=threads)
+                        backbone=backbone, tune_blocks=tune_blocks, use_tactile=not no_tactile,
+                        val_fraction=val_fraction, lr=lr, device=device, threads=threads)
     cols = (TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
             TimeElapsedColumn())
     with Progress(*cols, console=Console(stderr=True), transient=True) as prog:

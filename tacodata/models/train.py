@@ -26,6 +26,7 @@ class TrainOptions:
     image_size: int = 64
     seed: int = 0
     backbone: str = "cnn"
+    tune_blocks: int = 0  # dinov2: fine-tune the last N blocks (0: frozen)
     use_tactile: bool = True
     val_fraction: float = 0.2
     lr: float = 1e-3
@@ -147,7 +148,8 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
         raise TacoError(f"{ds.root}: {ds.num_episodes} episode; a validation split needs at least 2 "
                         "(or pass --val-fraction 0)")
     train_eps, val_eps = split_episodes(outcomes, opts.val_fraction, opts.seed)
-    cfg = IDVMConfig(backbone=opts.backbone, image_size=opts.image_size, use_tactile=opts.use_tactile, camera=camera)
+    cfg = IDVMConfig(backbone=opts.backbone, image_size=opts.image_size, use_tactile=opts.use_tactile, camera=camera,
+                     tune_blocks=opts.tune_blocks)
     cfg.check("idvm train")
     if opts.backbone.startswith("dinov2:"):
         check_dinov2(opts.backbone.partition(":")[2])  # before minutes of frame decoding
