@@ -1,7 +1,8 @@
 """Simulator generation speed: frames per second on this machine, physics alone, rendering, and
-``tacodata.sim.generate`` end to end (simulate + render + encode + write) on 1 and 2 workers.
+``tacodata.sim.generate`` end to end (simulate + render + encode + write) on 1 and 2 workers, and
+``tacodata.sim.deploy.evaluate`` (a policy deployed in-process: physics, rendering, observations).
 
-    uv run python benchmarks/bench_sim.py [--episodes 8] [--size 96]
+    uv run python benchmarks/bench_sim.py [--episodes 8] [--size 96] [--tasks wipe_whiteboard insert ...]
 
 Prints a markdown table (paste it into benchmarks/RESULTS-sim.md). Each number is the best of
 ``--repeat`` runs, after a warm-up that pays the one-off imports (pyarrow's pandas shim, lerobot
@@ -62,24 +63,48 @@ def generate_fps(task: str, episodes: int, size: int, workers: int) -> tuple[flo
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+class _Hold:
+    """A SimPolicy that costs nothing: what evaluate spends besides the policy."""
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, obs):
+        import numpy as np
+
+        return np.zeros(7, np.float32)
+
+
+def evaluate_fps(task: str, episodes: int, size: int) -> float:
+    from tacodata.sim.deploy import evaluate
+
+    t0 = time.perf_counter()
+    res = evaluate(task, _Hold(), episodes=episodes, seed=0, size=size)
+    return sum(r["length"] for r in res["per_episode"]) / (time.perf_counter() - t0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--size", type=int, default=96)
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--tasks", nargs="+", default=["wipe_whiteboard", "insert"])
     args = ap.parse_args()
     generate_fps("insert", 2, 32, 2)            # warm-up: one-off imports in this process and the workers
     r = args.repeat
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
     print("| task | physics only, 1 core (frames/s) | render 64 / 96 / 128 px (ms/frame) "
-          f"| generate {args.episodes} episodes at {args.size} px, 1 worker (frames/s, s) | same, 2 workers |")
-    print("|---|---|---|---|---|")
-    for task in ("wipe_whiteboard", "insert"):
+          f"| generate {args.episodes} episodes at {args.size} px, 1 worker (frames/s, s) | same, 2 workers "
+          f"| deploy.evaluate at {args.size} px, idle policy (frames/s) |")
+    print("|---|---|---|---|---|---|")
+    for task in args.tasks:
         phys = best(partial(physics_fps, task, 4), r)
         rend = " / ".join(f"{min(render_ms(task, s) for _ in range(r)):.1f}" for s in (64, 96, 128))
         g1, t1 = best(partial(generate_fps, task, args.episodes, args.size, 1), r)
         g2, t2 = best(partial(generate_fps, task, args.episodes, args.size, 2), r)
-        print(f"| {task} | {phys:.0f} | {rend} | {g1:.0f} ({t1:.1f} s) | {g2:.0f} ({t2:.1f} s) |", flush=True)
+        ev = best(partial(evaluate_fps, task, max(2, args.episodes // 2), args.size), r)
+        print(f"| {task} | {phys:.0f} | {rend} | {g1:.0f} ({t1:.1f} s) | {g2:.0f} ({t2:.1f} s) | {ev:.0f} |",
+              flush=True)
     quick = min(_quick() for _ in range(r))
     print(f"\n`tacodata demo --quick` setting (2 demos + 4 rollouts, 30 frames, 64 px, 2 workers): {quick:.1f} s")
     print(f"\nload average after: {os.getloadavg()[0]:.1f}")

@@ -41,7 +41,7 @@ def sim(
 
     Records video, 12-D tactile, joints, delta end-effector actions and the MuJoCo state per frame.
 
-    Outcome, keyframes and failure onset come from the simulator (meta/tacodata/episodes.parquet);
+    Outcome, keyframes and failure onset come from the simulator (the episodes sidecar);
     with --outcome-only the rollouts carry their outcome only, as a real policy's do.
 
     Example: [bold]tacodata sim wipe_whiteboard -o data/wipe --demos 4 --rollouts 8 --seed 0[/bold]

@@ -4,9 +4,14 @@
     env = restore_frame(ds, 10)          # or restore(task, ds.column("observation.sim_state")[10])
     env.step(env.expert_action()); env.render(); env.tactile()
 
-Tasks (:data:`TASKS`): ``wipe_whiteboard`` (grasp an eraser, wipe a mark that fades only under
-enough normal force; failure: too little pressure) and ``insert`` (grasp a peg, insert it into
-a chamfered square hole with 1.5 mm clearance; failure: misalignment and jamming).
+Tasks (:data:`TASKS`, one :class:`~tacodata.sim.tasks.base.SimTask` module each in
+:mod:`tacodata.sim.tasks`): ``wipe_whiteboard`` (grasp an eraser, wipe a mark that fades only
+under enough normal force; failure: too little pressure), ``insert`` (grasp a peg, insert it into
+a chamfered square hole with 1.5 mm clearance; failure: misalignment and jamming), and their
+touch variants ``wipe_whiteboard_touch`` and ``insert_touch`` (hidden board or block height).
+
+Deploying any policy (``reset()``, ``act(obs)``): :mod:`tacodata.sim.deploy` (``record``,
+``evaluate``).
 """
 
 from tacodata.sim.env import FPS, TASKS, SimEnv, restore, restore_frame

@@ -294,7 +294,7 @@ class SimEnv:
 
 def restore_frame(ds, index: int, *, size: int | None = None, render: bool = True) -> SimEnv:
     """:func:`restore` at global frame ``index`` of a dataset written by ``tacodata sim`` (or
-    derived from one): the task comes from ``meta/tacodata/sim.json``, the image size from the
+    derived from one): the task comes from its ``sim.json`` sidecar, the image size from the
     dataset unless ``size`` is given."""
     from tacodata.dataset.layout import read_json
 
