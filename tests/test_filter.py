@@ -9,9 +9,20 @@ import pytest
 
 import tacodata.dataset as td
 from tacodata import synthetic
+from tacodata.errors import NothingKept
 from tacodata.robot import FR3_HOME, fk
 from tacodata.stages.calibrate import bounds_kernel, calibrate
-from tacodata.stages.filter import KinematicCheck, Workspace, commanded_poses, select, tactile_reason
+from tacodata.stages.filter import (
+    Code,
+    FilterStats,
+    KinematicCheck,
+    Workspace,
+    commanded_poses,
+    filter_candidates,
+    gripper_opening,
+    select,
+    tactile_reason,
+)
 
 from .test_cli import assert_user_error, run
 
@@ -126,7 +137,7 @@ def test_bounds_kernel_ignores_episode_boundaries():
 
 
 def test_calibrate_on_demos(lerobot_ds):
-    doc = calibrate(td.open(lerobot_ds), margin=0.0, quantile=0.0, floor=0.0)
+    doc = calibrate(td.open(lerobot_ds), sources=("demo",), failures="exclude", margin=0.0, quantile=0.0, floor=0.0)
     ds = td.open(lerobot_ds)
     demos = [e for e, s in enumerate(ds.episodes_sidecar["source"].to_pylist()) if s == "demo"]
     x = np.concatenate([ds.column("observation.tactile")[ds.episode_slice(e)] for e in demos])
@@ -191,8 +202,13 @@ def test_calibrate_cli_and_bad_inputs(lerobot_ds, tmp_path):
     doc = json.loads((tmp_path / "b.json").read_text())
     assert len(doc["min"]) == 12 and all(lo < hi for lo, hi in zip(doc["min"], doc["max"], strict=True))
     assert_user_error(run("calibrate", lerobot_ds, "-o", tmp_path / "b.json"), "already exists")
+    assert doc["version"] == 2 and doc["source"]["failures"] == "whole" and "quantiles" in doc
+    ds = td.open(lerobot_ds)
+    assert doc["source"]["episodes"] == ds.num_episodes  # all real episodes, failed ones included
     assert_user_error(run("calibrate", lerobot_ds, "--sources", "imagined", "-o", tmp_path / "c.json"),
-                      "no successful episode")
+                      "not real data")
+    assert_user_error(run("calibrate", lerobot_ds, "--failures", "some", "-o", tmp_path / "c.json"), "--failures")
+    assert not (tmp_path / "c.json").exists()
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({**BOUNDS, "min": [0.0] * 11}))
     assert_user_error(run("filter", lerobot_ds, "--bounds", bad, "-o", tmp_path / "k"), "min")
@@ -203,36 +219,114 @@ def test_calibrate_cli_and_bad_inputs(lerobot_ds, tmp_path):
     assert not (tmp_path / "k").exists()
 
 
-# ---- replay in MuJoCo -------------------------------------------------------------------------------
-def test_replay_passes_gentle_and_rejects_table_collision():
-    from tacodata.stages.replay import Replayer
+# ---- typed reasons, stats, nothing kept -------------------------------------------------------------------
+def test_reasons_are_typed_and_render_as_text():
+    x = np.zeros((5, 12))
+    x[3, 8] = 25.0
+    r = tactile_reason(x, BOUNDS)
+    assert r.code is Code.TACTILE and r.frame == 3 and r.value == 25.0
+    assert r.detail == "right.fz = 25.000 at frame 3 outside [-5.000, 20.000]"
+    assert r == "tactile: " + r.detail  # stored in the verdicts as its text
+    import pickle
 
-    chk = KinematicCheck(fps=10)
-    rep = Replayer("wipe_whiteboard", fps=10)
-    gentle_a = np.zeros((20, 7))
-    gentle_a[:, 0] = 0.003
-    down = np.zeros((20, 7))
-    down[:, 2] = -0.04  # straight down through the table top
-    results = {}
-    for name, a in (("gentle", gentle_a), ("down", down)):
-        reason, qs = chk.check(FR3_HOME, a)
-        assert reason is None  # kinematically fine: only the replay sees the table
-        tcp = commanded_poses(chk.tcp(FR3_HOME), a)[:, :3, 3]
-        results[name] = rep.run(qs, tcp)
-    assert results["gentle"].passed and results["gentle"].max_tracking_error < 0.005
-    assert not results["down"].passed
-    assert results["down"].reason.startswith("collision:") and "with the table" in results["down"].reason
+    again = pickle.loads(pickle.dumps(r))  # through a Ray worker
+    assert again.code is Code.TACTILE and again.frame == 3 and again == r
+    a = np.zeros((T, 7))
+    a[:2, 1] = 0.2
+    reason, _ = KinematicCheck(fps=10, workspace=Workspace.parse("-5,5,-5,5,-5,5")).check(FR3_HOME, a)
+    assert reason.code is Code.JOINT_VELOCITY and reason.frame is not None
 
 
-def test_replay_cli_report(tmp_path):
+def test_anchor_frame_values_are_never_rejected():
+    x = np.zeros((4, 12))
+    x[:, 2] = 30.0  # above max 20 on every frame, changes 0: the anchor (frame 0) has it, so it passes
+    assert tactile_reason(x, BOUNDS) is None
+    x[2, 2] = 31.0  # beyond the anchor's own value: rejected
+    assert tactile_reason(x, BOUNDS).code is Code.TACTILE
+
+
+def test_v2_checks_spike_noise_frozen():
     rng = np.random.default_rng(0)
-    down = np.zeros((T, 7), np.float32)
-    down[:, 2] = -0.045
-    cands = write(tmp_path, [candidate(gentle(rng), seed=0), candidate(down, seed=1)])
-    res = run("replay", cands.root, "--report", tmp_path / "r.json")
+    smooth = np.cumsum(rng.normal(0, 0.05, (200, 12)), axis=0) + 0.001 * rng.normal(size=(200, 12))
+    b = {"channels": synthetic.TACTILE_NAMES,
+         **bounds_kernel(smooth, np.array([100, 100]), quantile=0.0, margin=0.5, floor=0.01)}
+    seg = smooth[20:33].copy()
+    assert tactile_reason(seg, b) is None
+    spike = seg.copy()
+    spike[6, 4] += 0.9 * b["max_change"][4]  # within the change bound, but up and back
+    assert tactile_reason(spike, b).code is Code.TACTILE_SPIKE
+    frozen = seg.copy()
+    frozen[5:] = frozen[5]
+    r = tactile_reason(frozen, b)
+    assert r.code is Code.TACTILE_FROZEN and r.frame == 5
+    noisy = seg + rng.normal(0, 1, seg.shape) * np.asarray(b["max_roughness"]) * 1.5
+    wide = {**b, "min": [-100.0] * 12, "max": [100.0] * 12, "max_change": [100.0] * 12, "max_spike": [100.0] * 12}
+    assert tactile_reason(noisy, wide).code is Code.TACTILE_NOISE  # in range, small steps, but rough
+    assert b["max_repeat"] == [0] * 12 and b["roughness_window"] == 9
+
+
+def test_filter_stats_and_nothing_kept(tmp_path):
+    rng = np.random.default_rng(0)
+    spike = rng.normal(0, 0.3, (T, 12))
+    spike[7, 2] = 500.0
+    fast = np.zeros((T, 7), np.float32)
+    fast[:2, 1] = 0.2
+    cands = write(tmp_path, [candidate(gentle(rng), seed=0), candidate(gentle(rng), tactile=spike, seed=1),
+                             candidate(fast, seed=2), candidate(gentle(rng), progress_end=0.1, seed=3)])
+    res, stats = filter_candidates(cands, out=tmp_path / "kept", bounds=BOUNDS)
+    assert isinstance(stats, FilterStats)
+    assert (stats.candidates, stats.valid, stats.kept) == (4, 2, 1)
+    assert stats.rejected == {Code.TACTILE: 1, Code.JOINT_VELOCITY: 1, Code.RANKED_OUT: 1}
+    assert stats.shares()["kept"] == 0.25 and stats.as_dict()["tactile"] == 1
+    assert res.lineage["params"]["rejected"] == {"tactile": 1, "joint velocity": 1, "ranked out": 1}
+    bad = write(tmp_path, [candidate(gentle(rng), tactile=spike, seed=1)], name="bad")
+    with pytest.raises(NothingKept) as err:
+        filter_candidates(bad, out=tmp_path / "none", bounds=BOUNDS)
+    assert err.value.reasons == {"tactile": 1}
+    assert not (tmp_path / "none").exists()
+
+
+# ---- observation.state for candidates without one (vtdit) -----------------------------------------------
+def test_gripper_opening_follows_the_command():
+    # anchor holds an object at 24 mm, closed; keeps it, then opens fully
+    np.testing.assert_allclose(gripper_opening(0.024, np.array([1, 1, 1, 0, 0])), [0.024, 0.024, 0.024, 0.024, 0.08])
+    # anchor open at 80 mm; closes on nothing known
+    np.testing.assert_allclose(gripper_opening(0.08, np.array([0, 1, 1])), [0.08, 0.08, 0.0])
+
+
+def test_filter_derives_state_for_candidates_without_one(tmp_path):
+    rng = np.random.default_rng(3)
+    eps = []
+    for seed in range(3):
+        ep = candidate(gentle(rng), seed=seed, frame=seed)
+        a = ep.columns["action"]
+        a[:, 6] = [1.0] * 6 + [0.0] * (T - 6)  # closed, then opens at action 6
+        ep.columns.pop("observation.state")
+        ep.sidecar["anchor_state"] = [*FR3_HOME.tolist(), 0.03]
+        eps.append(ep)
+    feats = {k: v for k, v in {**synthetic.features(SIZE), "progress_pred": {"dtype": "float32", "shape": [1],
+                                                                              "names": None}}.items()
+             if k != "observation.state"}
+    cands = td.append_episodes(None, eps, tmp_path / "cands", stage="imagine", fps=10, features=feats,
+                               robot_type="fr3", sidecars={"robot.json": synthetic.ROBOT_JSON})
+    assert "observation.state" not in cands.features
+    res = run("filter", cands.root, "--bounds", _bounds_file(tmp_path), "-o", tmp_path / "kept")
     assert res.returncode == 0, res.stderr
-    doc = json.loads((tmp_path / "r.json").read_text())
-    assert doc["replayed"] == 2 and doc["passed"] == 1 and doc["replay_pass_rate"] == 0.5
-    assert doc["candidates"][0]["passed"] and "collision" in doc["candidates"][1]["reason"]
-    assert_user_error(run("replay", cands.root, "--report", tmp_path / "r.json"), "already exists")
-    assert_user_error(run("replay", cands.root, "--sample", "0"), "--sample")
+    kept = td.open(tmp_path / "kept")
+    feat = kept.features["observation.state"]
+    assert feat["shape"] == [8] and feat["dtype"] == "float32"
+    state, actions = kept.column("observation.state"), kept.column("action")
+    for e in range(kept.num_episodes):
+        sl = kept.episode_slice(e)
+        poses = commanded_poses(fk(FR3_HOME), actions[sl].astype(np.float64))
+        for s in range(T):
+            assert np.linalg.norm(fk(state[sl][s, :7].astype(np.float64))[:3, 3] - poses[s, :3, 3]) < 1.5e-3
+        np.testing.assert_allclose(state[sl][:, 7], [0.03] * 7 + [0.08] * (T - 7), atol=1e-6)
+    assert "observation.state" in kept.lineage["params"]["derived"]
+    assert td.lineage_parent(kept).resolve() == cands.root.resolve()
+
+
+def _bounds_file(tmp_path):
+    path = tmp_path / "bounds.json"
+    path.write_text(json.dumps(BOUNDS))
+    return path

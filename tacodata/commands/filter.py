@@ -15,29 +15,31 @@ def calibrate(
     src: Annotated[Path, typer.Argument(help="Dataset with valid real trajectories.", show_default=False)],
     out: Annotated[Path, typer.Option("-o", "--out", help="Bounds JSON to write (must not exist).",
                                       show_default=False)],
-    sources: Annotated[str, typer.Option(help="Comma-separated sources whose successful episodes count as "
-                                              "valid (demo, rollout).")] = "demo",
+    sources: Annotated[str, typer.Option(help="Comma-separated real sources to calibrate on (demo, rollout).")
+                       ] = "demo,rollout",
+    failures: Annotated[str, typer.Option(help="Failed episodes: whole (all real physics), before-onset (cut at "
+                                               "their failure onset) or exclude.")] = "whole",
     quantile: Annotated[float, typer.Option(help="Robust quantile q: bounds from the q and 1−q quantiles.")] = 0.001,
-    margin: Annotated[float, typer.Option(help="Widen each range by this share of its width.")] = 0.25,
-    floor: Annotated[float, typer.Option(help="Smallest half-margin and change bound (N or N·m).")] = 0.05,
+    margin: Annotated[float, typer.Option(help="Widen each bound by this share of its magnitude.")] = 1.5,
+    floor: Annotated[float, typer.Option(help="Added to every bound (N or N·m).")] = 0.05,
+    window: Annotated[int, typer.Option(help="Frames per window of the noise (roughness) statistic.")] = 9,
 ) -> None:
-    """Per-channel tactile bounds (magnitude and frame-to-frame change) from valid trajectories.
+    """Per-channel tactile bounds (value, change, spikes, noise, frozen runs) from valid real trajectories.
 
     Example: [bold]tacodata calibrate demo/source -o bounds.json[/bold]
     """
     import tacodata.dataset as td
-    from tacodata.dataset.write import check_target
     from tacodata.stages.calibrate import calibrate as run
 
-    check_target(out)
-    doc = run(td.open(src), sources=tuple(s.strip() for s in sources.split(",") if s.strip()),
-              quantile=quantile, margin=margin, floor=floor)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.rename(out)
-    rows = [(name, f"[{lo:8.3f}, {hi:8.3f}]  Δ ≤ {d:.3f}") for name, lo, hi, d in
-            zip(doc["channels"], doc["min"], doc["max"], doc["max_change"], strict=True)]
-    print_table(f"calibrate → {out} ({doc['source']['episodes']} episodes, {doc['source']['frames']} frames)", rows)
+    td.check_target(out)
+    doc = run(td.open(src), sources=tuple(s.strip() for s in sources.split(",") if s.strip()), failures=failures,
+              quantile=quantile, margin=margin, floor=floor, window=window)
+    td.atomic_write_text(out, json.dumps(doc, indent=2) + "\n", overwrite=False)
+    rows = [(name, f"[{lo:8.3f}, {hi:8.3f}]  Δ ≤ {d:.3f}  spike ≤ {sp:.3f}") for name, lo, hi, d, sp in
+            zip(doc["channels"], doc["min"], doc["max"], doc["max_change"], doc["max_spike"], strict=True)]
+    src_doc = doc["source"]
+    print_table(f"calibrate → {out} ({src_doc['episodes']} episodes, {src_doc['frames']} frames; "
+                f"{', '.join(f'{k} {v}' for k, v in src_doc['by_kind'].items())})", rows)
 
 
 def filter(  # noqa: A001 - the command's name
@@ -63,13 +65,13 @@ def filter(  # noqa: A001 - the command's name
     ds = td.open(cands)
     doc = load_bounds(bounds)
     ws = Workspace.parse(workspace) if workspace else None
-    res, summary = filter_candidates(ds, out=out, bounds=doc, k2=k2, tau_p=tau_p, workspace=ws,
-                                     parent=td.open(parent) if parent else None, progress=bar("filter"))
+    res, stats = filter_candidates(ds, out=out, bounds=doc, k2=k2, tau_p=tau_p, workspace=ws,
+                                   parent=td.open(parent) if parent else None, progress=bar("filter"))
     verdicts = res.sidecar("verdicts")
     gains = [g for g, k in zip(verdicts["gain"].to_pylist(), verdicts["kept"].to_pylist(), strict=True) if k]
-    rows = [("output", str(res.root)), ("candidates", str(verdicts.num_rows)),
-            ("kept", f"{summary['kept']} (gain {min(gains):.3f} … {max(gains):.3f})")]
-    rows += [(f"  {k}", str(v)) for k, v in sorted(summary.items(), key=lambda kv: -kv[1]) if k != "kept"]
+    rows = [("output", str(res.root)), ("candidates", str(stats.candidates)),
+            ("kept", f"{stats.kept} (gain {min(gains):.3f} … {max(gains):.3f})")]
+    rows += [(f"  {code.value}", f"{v} ({v / stats.candidates:.0%})") for code, v in stats.rejected.items()]
     print_table("filter: reasons", rows)
 
 
@@ -81,27 +83,28 @@ def replay(
     report: Annotated[Path | None, typer.Option(help="Write the JSON report here (must not exist).")] = None,
     render: Annotated[Path | None, typer.Option(help="Write an mp4 of each replay into this directory.")] = None,
     tol: Annotated[float, typer.Option(help="Largest TCP tracking error that passes (m).")] = 0.02,
-    parent: Annotated[Path | None, typer.Option(help="The dataset the anchors came from, when the sidecar lacks "
-                                                     "anchor states.")] = None,
+    parent: Annotated[Path | None, typer.Option(help="The dataset the anchors came from (default: from lineage): "
+                                                     "anchor states, and observation.sim_state for the scene.")] = None,
+    scene: Annotated[str | None, typer.Option(help="Scene to replay in: a simulated task, or 'table' (the arm and "
+                                                   "table alone). Default: the episode's task.")] = None,
 ) -> None:
     """Replay candidates' joint trajectories on the MuJoCo FR3; the Replay Pass rate.
 
     Example: [bold]tacodata replay demo/kept --sample 16 --report replay.json --render replays/[/bold]
     """
     import tacodata.dataset as td
-    from tacodata.dataset.write import check_target
     from tacodata.stages.replay import replay as run
 
     if report is not None:
-        check_target(report)
+        td.check_target(report)
     ds = td.open(cands)
     doc = run(ds, sample=sample, seed=seed, render_dir=render, tol_tracking=tol,
-              parent=td.open(parent) if parent else None, progress=bar("replay"))
+              parent=td.open(parent) if parent else None, scene=scene, progress=bar("replay"))
     if report is not None:
-        tmp = report.with_name(f".{report.name}.tmp")
-        tmp.write_text(json.dumps(doc, indent=2) + "\n")
-        tmp.rename(report)
-    rows = [("replayed", str(doc["replayed"])), ("Replay Pass", f"{doc['passed']} ({doc['replay_pass_rate']:.0%})")]
+        td.atomic_write_text(report, json.dumps(doc, indent=2) + "\n", overwrite=False)
+    rows = [("scene", doc["scene"]), ("replayed", str(doc["replayed"])),
+            ("Replay Pass", f"{doc['passed']} ({doc['replay_pass_rate']:.0%})")]
+    rows += [(f"  {code}", str(v)) for code, v in doc["failures"].items()]
     rows += [(f"  episode {r['episode_index']}", r["reason"]) for r in doc["candidates"] if not r["passed"]][:20]
     print_table("replay", rows)
 

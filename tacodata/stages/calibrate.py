@@ -1,15 +1,27 @@
 """calibrate: tactile plausibility bounds from valid real trajectories (paper §3.2, "task-specific
 bounds calibrated on valid real trajectories").
 
-Per channel of ``observation.tactile`` (left fx … right tz):
+"Valid" means physically valid: every real recording is physics, whatever its task outcome. By
+default the bounds are calibrated on all real episodes (demos and rollouts, failed ones
+included), because the candidates start at anchors inside failed rollouts, whose contact states
+(a jammed peg, a light press) the demos never show. ``failures="before-onset"`` cuts failed
+rollouts at their onset, ``failures="exclude"`` drops them (the old demo-only behaviour with
+``sources=("demo",)``); docs/filter.md has the measurements behind the default.
 
-- value bounds [lo, hi]: the q and 1 − q quantiles of the channel's values, widened by
-  ``margin`` × (hi − lo) on each side (and by at least ``floor`` N or N·m, so a channel that
-  never moves does not reject sensor noise);
-- change bound: the 1 − q quantile of |F[t+1] − F[t]| within episodes, times (1 + margin),
-  and at least ``floor``.
+Per channel c of ``observation.tactile`` (left fx … right tz), from the robust quantile q:
 
-Valid real trajectories are the successful episodes of the chosen sources (demos by default).
+- value bounds: [lo − margin·|lo| − floor, hi + margin·|hi| + floor] with lo, hi the q and 1 − q
+  quantiles. The margin scales with the bound's own magnitude, not the range, so a channel that
+  never changes sign (a pad's normal force only pushes) keeps its sign;
+- ``max_change``: the 1 − q quantile of |F[t+1] − F[t]| within episodes × (1 + margin) + floor;
+- ``max_spike``: the 1 − q quantile of one-frame excursions that come back (the smaller of the
+  two changes around a frame whose neighbours are both on the same side of it) × (1 + margin)
+  + floor: contact steps go up and stay, sensor spikes come back;
+- ``max_roughness``: the largest median |F[t+1] − 2F[t] + F[t−1]| over any window of
+  ``roughness_window`` frames × (1 + margin) + floor/10: contact events are sparse, so they do not
+  move a window's median; white noise does;
+- ``max_repeat``: the longest run of exactly repeated consecutive values in the real data (a
+  frozen sensor repeats; a live one, even at rest, does not).
 """
 
 from __future__ import annotations
@@ -21,49 +33,133 @@ import numpy as np
 from tacodata.errors import TacoError
 
 CHANNELS = [f"{s}.{a}" for s in ("left", "right") for a in ("fx", "fy", "fz", "tx", "ty", "tz")]
+VERSION = 2
+FAILURES = ("whole", "before-onset", "exclude")
+ROUGHNESS_WINDOW = 9
+
+
+def _episodes(x: np.ndarray, lengths: np.ndarray):
+    start = 0
+    for n in lengths:
+        yield x[start:start + int(n)]
+        start += int(n)
+
+
+def spikes(x: np.ndarray) -> np.ndarray:
+    """(T − 2, C): per interior frame, the size of a one-frame excursion that returns (else 0)."""
+    if len(x) < 3:
+        return np.zeros((0, x.shape[1]))
+    a, b = x[1:-1] - x[:-2], x[1:-1] - x[2:]
+    return np.where(a * b > 0, np.minimum(np.abs(a), np.abs(b)), 0.0)
+
+
+def roughness(x: np.ndarray, window: int) -> np.ndarray:
+    """(C,): the largest median |second difference| over the windows of ``window`` frames
+    (the whole segment when it is shorter)."""
+    d2 = np.abs(np.diff(x, n=2, axis=0))
+    if len(d2) == 0:
+        return np.zeros(x.shape[1])
+    w = max(1, min(window - 2, len(d2)))
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    return np.median(sliding_window_view(d2, w, axis=0), axis=-1).max(axis=0)
+
+
+def repeat_run(x: np.ndarray) -> np.ndarray:
+    """(C,): the longest run of frames whose value exactly equals the previous frame's."""
+    same = np.diff(x, axis=0) == 0
+    best = np.zeros(x.shape[1], dtype=int)
+    run = np.zeros(x.shape[1], dtype=int)
+    for row in same:
+        run = np.where(row, run + 1, 0)
+        best = np.maximum(best, run)
+    return best
 
 
 def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: float, margin: float,
-                  floor: float) -> dict:
+                  floor: float, window: int = ROUGHNESS_WINDOW) -> dict:
     """Bounds from (N, 12) tactile values of whole episodes (consecutive, of the given lengths)."""
     x = np.asarray(values, dtype=np.float64)
+    lengths = np.asarray(episode_lengths, dtype=int)
     lo = np.quantile(x, quantile, axis=0)
     hi = np.quantile(x, 1 - quantile, axis=0)
-    pad = np.maximum(margin * (hi - lo), floor)
-    starts = np.concatenate([[0], np.cumsum(episode_lengths)[:-1]])
-    same_episode = np.ones(len(x) - 1, dtype=bool)
-    same_episode[starts[1:] - 1] = False  # no difference across an episode boundary
-    diffs = np.abs(np.diff(x, axis=0))[same_episode]
+    eps = list(_episodes(x, lengths))
+    zero = np.zeros((0, x.shape[1]))
+    diffs = np.concatenate([np.abs(np.diff(e, axis=0)) for e in eps if len(e) > 1] or [zero])
+    spk = np.concatenate([spikes(e) for e in eps] or [zero])
     change = np.quantile(diffs, 1 - quantile, axis=0) if len(diffs) else np.zeros(x.shape[1])
-    change = np.maximum(change * (1 + margin), floor)
-    return {"min": (lo - pad).tolist(), "max": (hi + pad).tolist(), "max_change": change.tolist()}
+    spike = np.quantile(spk, 1 - quantile, axis=0) if len(spk) else np.zeros(x.shape[1])
+    rough = np.max([roughness(e[i:i + window], window) for e in eps for i in range(max(1, len(e) - window + 1))],
+                   axis=0)
+    repeat = np.max([repeat_run(e) for e in eps if len(e) > 1] or [np.zeros(x.shape[1], int)], axis=0)
+    return {"min": (lo - margin * np.abs(lo) - floor).tolist(), "max": (hi + margin * np.abs(hi) + floor).tolist(),
+            "max_change": (change * (1 + margin) + floor).tolist(),
+            "max_spike": (spike * (1 + margin) + floor).tolist(),
+            "max_roughness": (rough * (1 + margin) + floor / 10).tolist(), "roughness_window": int(window),
+            "max_repeat": repeat.astype(int).tolist(),
+            "quantiles": {"q": quantile, "lo": lo.tolist(), "hi": hi.tolist(), "change": change.tolist(),
+                          "spike": spike.tolist(), "roughness": rough.tolist()}}
 
 
-def calibrate(ds, *, sources: tuple[str, ...] = ("demo",), quantile: float = 0.001, margin: float = 0.25,
-              floor: float = 0.05) -> dict:
-    """The bounds document (schemas/bounds.schema.json) for a dataset."""
+def calibration_slices(ds, *, sources: tuple[str, ...], failures: str) -> list[tuple[int, int]]:
+    """(episode, frames used) of the valid real episodes of ``sources``."""
+    if failures not in FAILURES:
+        raise TacoError(f"--failures must be one of {', '.join(FAILURES)}, got {failures!r}")
+    out = []
+    for r in ds.episodes_sidecar.to_pylist():
+        if r["source"] not in sources:
+            continue
+        n = int(ds.lengths[r["episode_index"]])
+        if r["outcome"] != "success":
+            onset = r.get("failure_onset")
+            if failures == "exclude" or r["outcome"] != "failure":
+                continue
+            if failures == "before-onset":
+                if onset is None or onset < 0:
+                    continue
+                n = min(n, int(onset))
+        if n >= 1:
+            out.append((int(r["episode_index"]), n))
+    return out
+
+
+def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: str = "whole",
+              quantile: float = 0.001, margin: float = 1.5, floor: float = 0.05,
+              window: int = ROUGHNESS_WINDOW) -> dict:
+    """The bounds document (schemas/bounds.schema.json, version 2) for a dataset."""
     ds.require("observation.tactile")
     if not 0 <= quantile < 0.5:
         raise TacoError(f"--quantile must be in [0, 0.5), got {quantile}")
     if margin < 0 or floor < 0:
         raise TacoError("--margin and --floor must be ≥ 0")
-    side = ds.episodes_sidecar.to_pylist()
-    chosen = [r["episode_index"] for r in side if r["source"] in sources and r["outcome"] == "success"]
+    if window < 3:
+        raise TacoError(f"--window must be at least 3 frames, got {window}")
+    bad = [s for s in sources if s not in ("demo", "rollout")]
+    if bad:
+        raise TacoError(f"--sources: {bad[0]!r} is not real data (demo or rollout)")
+    chosen = calibration_slices(ds, sources=tuple(sources), failures=failures)
     if not chosen:
-        raise TacoError(f"{ds.root}: no successful episode with source {' or '.join(sources)} to calibrate on")
+        raise TacoError(f"{ds.root}: no {' or '.join(sources)} episode to calibrate on (failures: {failures})")
     tactile = ds.column("observation.tactile")
     if tactile.shape[1:] != (12,):
         raise TacoError(f"{ds.root}: observation.tactile must have 12 channels, has {tactile.shape[1:]}")
-    x = np.concatenate([tactile[ds.episode_slice(e)] for e in chosen])
+    x = np.concatenate([tactile[ds.episode_slice(e)][:n] for e, n in chosen])
     if not np.isfinite(x).all():
         raise TacoError(f"{ds.root}: observation.tactile has non-finite values in the calibration episodes")
-    lengths = ds.lengths[chosen]
-    b = bounds_kernel(x, lengths, quantile=quantile, margin=margin, floor=floor)
+    lengths = np.array([n for _, n in chosen])
+    b = bounds_kernel(x, lengths, quantile=quantile, margin=margin, floor=floor, window=window)
     names = ds.features["observation.tactile"].get("names")
-    return {"channels": names if isinstance(names, list) and len(names) == 12 else CHANNELS, **b,
+    side = {r["episode_index"]: r for r in ds.episodes_sidecar.to_pylist()}
+    by_kind: dict[str, int] = {}
+    for e, _ in chosen:
+        kind = f"{side[e]['source']} {side[e]['outcome']}"
+        by_kind[kind] = by_kind.get(kind, 0) + 1
+    return {"version": VERSION, "channels": names if isinstance(names, list) and len(names) == 12 else CHANNELS,
+            **b,
             "source": {"dataset": str(Path(ds.root).resolve()), "lineage_id": (ds.lineage or {}).get("id"),
-                       "episodes": len(chosen), "frames": int(lengths.sum()), "sources": list(sources)},
-            "params": {"quantile": quantile, "margin": margin, "floor": floor}}
+                       "episodes": len(chosen), "frames": int(lengths.sum()), "sources": list(sources),
+                       "failures": failures, "by_kind": by_kind},
+            "params": {"quantile": quantile, "margin": margin, "floor": floor, "window": window}}
 
 
 def load_bounds(path: Path) -> dict:

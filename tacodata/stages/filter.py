@@ -1,17 +1,24 @@
 """filter: validity (FR3 kinematics, tactile plausibility), then gain ranking (CONTRACT §4, paper §3.2).
 
 Per candidate j of anchor (τ, t), the checks run in this order and the first failure is the
-candidate's ``reason`` (with the frame and the value):
+candidate's ``reason`` (a :class:`Reason`: a :class:`Code`, the frame and the value, rendered as
+``"code: detail"``):
 
 1. ``non-finite``: NaN or inf in the tactile, action or progress columns;
-2. ``tactile``: a channel outside its calibrated [min, max];
+2. ``tactile``: a channel outside its calibrated [min, max], each widened to the candidate's own
+   frame 0 (the real anchor frame: a candidate is never rejected for a value its anchor has);
 3. ``tactile change``: a frame-to-frame change above the channel's ``max_change``;
-4. ``workspace``: the commanded TCP position leaves the workspace box;
-5. ``unreachable``: no IK solution continuing from the previous frame's (damped least squares
+4. ``tactile spike``: a one-frame excursion that comes back, above ``max_spike``;
+5. ``tactile noise``: a window's median |second difference| above ``max_roughness``;
+6. ``tactile frozen``: a value repeated exactly on more frames than any real recording did;
+7. ``workspace``: the commanded TCP position leaves the workspace box;
+8. ``unreachable``: no IK solution continuing from the previous frame's (damped least squares
    with Pinocchio, warm-started, at most ``max_iters`` steps, to 1 mm and 0.01 rad);
-6. ``joint position``, ``joint velocity``, ``joint acceleration``: the FR3's published limits,
+9. ``joint position``, ``joint velocity``, ``joint acceleration``: the FR3's published limits,
    with finite differences at the dataset's fps (acceleration over the candidate's own frames;
    the arm's motion before the anchor is not known).
+
+Checks 4–6 run only when the bounds document has their fields (version 2, ``tacodata calibrate``).
 
 The commanded trajectory starts at the TCP pose of the anchor's recorded joint configuration and
 integrates the candidate's actions (``delta_ee``: p ← p + Δp, R ← R(Δθ) R, with R(Δθ) the
@@ -20,16 +27,114 @@ Action s moves the command from frame s to frame s + 1.
 
 Gain g_j = p̂^(j)[H] − p̂[t]. Per anchor, at most K2 valid candidates with g_j ≥ τ_p are kept, the
 highest gains first (ties: the lower seed).
+
+Candidates without ``observation.state`` (the vtdit generator makes none) get one in the kept
+set: the 7 joint angles of the continuous IK solution of the commanded trajectory, and, when the
+anchor's state has a gripper opening (index 7), that opening shifted by the change of the
+commanded opening (:func:`gripper_opening`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
-from tacodata.errors import TacoError
+from tacodata.errors import NothingKept, TacoError
+
+
+class Code(StrEnum):
+    """Why a candidate was not kept (the text before the colon of its reason)."""
+
+    NON_FINITE = "non-finite"
+    TACTILE = "tactile"
+    TACTILE_CHANGE = "tactile change"
+    TACTILE_SPIKE = "tactile spike"
+    TACTILE_NOISE = "tactile noise"
+    TACTILE_FROZEN = "tactile frozen"
+    WORKSPACE = "workspace"
+    UNREACHABLE = "unreachable"
+    JOINT_POSITION = "joint position"
+    JOINT_VELOCITY = "joint velocity"
+    JOINT_ACCELERATION = "joint acceleration"
+    RANKED_OUT = "ranked out"
+
+
+TACTILE_CODES = frozenset({Code.TACTILE, Code.TACTILE_CHANGE, Code.TACTILE_SPIKE, Code.TACTILE_NOISE,
+                           Code.TACTILE_FROZEN})
+KINEMATIC_CODES = frozenset({Code.WORKSPACE, Code.UNREACHABLE, Code.JOINT_POSITION, Code.JOINT_VELOCITY,
+                             Code.JOINT_ACCELERATION})
+
+
+class Reason(str):
+    """A verdict's reason: behaves as its text (``"tactile: left.fz = … at frame 3 …"``, what the
+    verdicts table stores) and carries ``code``, ``frame`` and ``value`` for code that counts."""
+
+    code: Code
+    frame: int | None
+    value: float | None
+
+    def __new__(cls, code: Code | str, detail: str, frame: int | None = None, value: float | None = None):
+        code = Code(code)
+        obj = super().__new__(cls, f"{code.value}: {detail}")
+        obj.code, obj.frame, obj.value = code, frame, value
+        return obj
+
+    def __reduce__(self):  # pickles (Ray) as itself, not as a plain str
+        return (_rebuild_reason, (self.code.value, str(self), self.frame, self.value))
+
+    @property
+    def detail(self) -> str:
+        return str(self)[len(self.code.value) + 2:]
+
+
+def _rebuild_reason(code, text, frame, value):
+    return Reason(code, text[len(code) + 2:], frame, value)
+
+
+def reason_code(text: str) -> Code | None:
+    """The code of a stored reason text ('' is None); for verdicts read back from parquet."""
+    if not text:
+        return None
+    head = text.split(":")[0]
+    try:
+        return Code(head)
+    except ValueError:
+        return None
+
+
+@dataclass
+class FilterStats:
+    """What the filter did: candidates, valid, kept, and rejections per reason code."""
+
+    candidates: int
+    valid: int
+    kept: int
+    rejected: dict[Code, int] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, reasons: list[Reason | None], valid: np.ndarray, kept: np.ndarray) -> FilterStats:
+        counts: dict[Code, int] = {}
+        for r, k in zip(reasons, kept, strict=True):
+            if not k and r:
+                counts[r.code] = counts.get(r.code, 0) + 1
+        return cls(len(reasons), int(np.sum(valid)), int(np.sum(kept)),
+                   dict(sorted(counts.items(), key=lambda kv: -kv[1])))
+
+    def shares(self) -> dict[str, float]:
+        """Share of all candidates rejected per reason code (``kept`` included)."""
+        n = max(1, self.candidates)
+        return {"kept": self.kept / n, **{c.value: v / n for c, v in self.rejected.items()}}
+
+    def as_dict(self) -> dict[str, int]:
+        """``{"kept": n, "<code>": count, …}`` (JSON-ready)."""
+        return {"kept": self.kept, **{c.value: v for c, v in self.rejected.items()}}
+
+    def text(self) -> str:
+        return ", ".join(f"{k} {v}" for k, v in self.as_dict().items() if v)
+
 
 # FR3 reach (m) around the base: a default workspace that only excludes what the arm cannot reach.
 DEFAULT_WORKSPACE = ((-0.855, -0.855, -0.36), (0.855, 0.855, 1.19))
@@ -128,13 +233,13 @@ class KinematicCheck:
             rot[i] = m.rotation
 
     def check(self, q0: np.ndarray, actions: np.ndarray, action_space: str = "delta_ee"
-              ) -> tuple[str | None, np.ndarray]:
+              ) -> tuple[Reason | None, np.ndarray]:
         """One candidate: (reason or None, joint trajectory (T, 7))."""
         reasons, qs = self.check_batch(np.asarray(q0)[None], np.asarray(actions)[None], action_space)
         return reasons[0], qs[0]
 
     def check_batch(self, q0: np.ndarray, actions: np.ndarray, action_space: str = "delta_ee"
-                    ) -> tuple[list[str | None], np.ndarray]:
+                    ) -> tuple[list[Reason | None], np.ndarray]:
         """Candidates (J, T, 7) from anchor configurations (J, 7): (reasons, joint trajectories (J, T, 7))."""
         from scipy.spatial.transform import Rotation
 
@@ -142,14 +247,15 @@ class KinematicCheck:
         n_j, n_t = actions.shape[:2]
         start = np.stack([self.tcp(q) for q in q0])
         poses = commanded_poses(start, actions, action_space)
-        reasons: list[str | None] = [None] * n_j
+        reasons: list[Reason | None] = [None] * n_j
         lo, hi = np.asarray(self.workspace.lo), np.asarray(self.workspace.hi)
         p = poses[:, :, :3, 3]
         out = (p < lo) | (p > hi)
         for j in np.flatnonzero(out.any(axis=(1, 2))):
             s, k = np.argwhere(out[j])[0]
             side, bound = ("below", lo[k]) if p[j, s, k] < lo[k] else ("above", hi[k])
-            reasons[j] = f"workspace: {'xyz'[k]} = {p[j, s, k]:.3f} m at frame {s} is {side} {bound:.3f}"
+            reasons[j] = Reason(Code.WORKSPACE, f"{'xyz'[k]} = {p[j, s, k]:.3f} m at frame {s} is {side} {bound:.3f}",
+                                int(s), float(p[j, s, k]))
         active = np.array([r is None for r in reasons])
         qs = np.repeat(q0[:, None], n_t, axis=1)
         q = q0.copy()
@@ -176,22 +282,23 @@ class KinematicCheck:
                 self._pose_jac(q, pos, rot, jac, todo)
             for j in todo:  # not converged within max_iters
                 e = np.linalg.norm(poses[j, s, :3, 3] - pos[j])
-                reasons[j] = f"unreachable: pose at frame {s} (IK error {e * 1000:.1f} mm)"
+                reasons[j] = Reason(Code.UNREACHABLE, f"pose at frame {s} (IK error {e * 1000:.1f} mm)", int(s),
+                                    float(e))
                 active[j] = False
             qs[active, s] = q[active]
         for j in np.flatnonzero(active):
             reasons[j] = self.limits(qs[j])
         return reasons, qs
 
-    def limits(self, qs: np.ndarray) -> str | None:
+    def limits(self, qs: np.ndarray) -> Reason | None:
         """The first FR3 joint limit a joint trajectory (T, 7) violates, or None."""
         for name, values, lo, hi, unit, offset in self._series(qs):
             bad = (values < lo) | (values > hi)
             if bad.any():
                 s, j = np.argwhere(bad)[0]
                 limit = lo[j] if values[s, j] < lo[j] else hi[j]
-                return (f"joint {name}: joint {j + 1} = {values[s, j]:.3f} {unit} at frame {s + offset} "
-                        f"exceeds {limit:.3f}")
+                return Reason(Code(f"joint {name}"), f"joint {j + 1} = {values[s, j]:.3f} {unit} at frame "
+                              f"{s + offset} exceeds {limit:.3f}", int(s + offset), float(values[s, j]))
         return None
 
     def _series(self, qs):
@@ -205,30 +312,67 @@ class KinematicCheck:
 
 
 # ---- tactile plausibility --------------------------------------------------------------------------
-def tactile_reason(tactile: np.ndarray, bounds: dict) -> str | None:
-    """The first frame/channel outside the bounds (value, then change), or None."""
+def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
+    """The first tactile check a candidate (T, 12) fails, or None. Frame 0 is the real anchor
+    frame: the value bounds are widened to include it."""
+    from tacodata.stages.calibrate import repeat_run, roughness, spikes
+
     x = np.asarray(tactile, dtype=np.float64)
     names = bounds["channels"]
     lo, hi, dmax = (np.asarray(bounds[k], dtype=np.float64) for k in ("min", "max", "max_change"))
+    if len(x):
+        lo, hi = np.minimum(lo, x[0]), np.maximum(hi, x[0])
     bad = (x < lo) | (x > hi)
     if bad.any():
         s, c = np.argwhere(bad)[0]
-        return f"tactile: {names[c]} = {x[s, c]:.3f} at frame {s} outside [{lo[c]:.3f}, {hi[c]:.3f}]"
+        return Reason(Code.TACTILE, f"{names[c]} = {x[s, c]:.3f} at frame {s} outside [{lo[c]:.3f}, {hi[c]:.3f}]",
+                      int(s), float(x[s, c]))
     if len(x) > 1:
         d = np.abs(np.diff(x, axis=0))
         bad = d > dmax
         if bad.any():
             s, c = np.argwhere(bad)[0]
-            return f"tactile change: {names[c]} changes {d[s, c]:.3f} at frame {s + 1} (max {dmax[c]:.3f})"
+            return Reason(Code.TACTILE_CHANGE, f"{names[c]} changes {d[s, c]:.3f} at frame {s + 1} "
+                          f"(max {dmax[c]:.3f})", int(s + 1), float(d[s, c]))
+    if "max_spike" in bounds and len(x) > 2:
+        sp, smax = spikes(x), np.asarray(bounds["max_spike"], dtype=np.float64)
+        bad = sp > smax
+        if bad.any():
+            s, c = np.argwhere(bad)[0]
+            return Reason(Code.TACTILE_SPIKE, f"{names[c]} jumps {sp[s, c]:.3f} and back at frame {s + 1} "
+                          f"(max {smax[c]:.3f})", int(s + 1), float(sp[s, c]))
+    if "max_roughness" in bounds and len(x) > 2:
+        window = int(bounds.get("roughness_window", 9))
+        rough, rmax = roughness(x, window), np.asarray(bounds["max_roughness"], dtype=np.float64)
+        bad = rough > rmax
+        if bad.any():
+            c = int(np.argmax(bad))
+            return Reason(Code.TACTILE_NOISE, f"{names[c]} median |second difference| {rough[c]:.4f} over "
+                          f"{window} frames (max {rmax[c]:.4f})", None, float(rough[c]))
+    if "max_repeat" in bounds and len(x) > 1:
+        runs, allowed = repeat_run(x), np.asarray(bounds["max_repeat"]) + 1
+        bad = runs > allowed
+        if bad.any():
+            c = int(np.argmax(bad))
+            same = np.diff(x[:, c]) == 0
+            run, start = 0, 0
+            for s, v in enumerate(same):
+                run = run + 1 if v else 0
+                if run > allowed[c]:
+                    start = s - run + 1
+                    break
+            return Reason(Code.TACTILE_FROZEN, f"{names[c]} repeats {x[start, c]:.4f} exactly from frame {start} "
+                          f"(real data repeats at most {allowed[c] - 1} times)", int(start), float(x[start, c]))
     return None
 
 
-def nonfinite_reason(columns: dict[str, np.ndarray]) -> str | None:
+def nonfinite_reason(columns: dict[str, np.ndarray]) -> Reason | None:
     for name, values in columns.items():
         v = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
         bad = ~np.isfinite(v)
         if bad.any():
-            return f"non-finite: {name} at frame {int(np.argwhere(bad)[0][0])}"
+            s = int(np.argwhere(bad)[0][0])
+            return Reason(Code.NON_FINITE, f"{name} at frame {s}", s)
     return None
 
 
@@ -245,50 +389,91 @@ def select(groups: np.ndarray, valid: np.ndarray, gain: np.ndarray, seeds: np.nd
     return keep
 
 
+# ---- derived state ------------------------------------------------------------------------------------
+def gripper_opening(anchor_opening: float, grip: np.ndarray) -> np.ndarray:
+    """(T,) gripper opening (m, both fingers) for gripper commands ``grip`` (T,), 1 = closed.
+
+    Frame 0 is the anchor's recorded opening; action s − 1 moves frame s. The opening follows the
+    commanded opening 2·FINGER_MAX·(1 − g) by its change since the anchor, clipped to
+    [0, 2·FINGER_MAX]: an unchanged command keeps the anchor's opening (an object held at its
+    width stays held), opening fully reaches 2·FINGER_MAX, closing with nothing known to stop the
+    fingers reaches 0. Position-controlled fingers reach their target within one frame (0.1 s).
+    """
+    from tacodata.robot import FINGER_MAX
+
+    g = np.clip(np.asarray(grip, dtype=np.float64), 0.0, 1.0)
+    w = 2 * FINGER_MAX * (1 - g)
+    out = np.empty(len(g))
+    out[0] = anchor_opening
+    if len(g) > 1:
+        out[1:] = np.clip(anchor_opening + (w[:-1] - w[0]), 0.0, 2 * FINGER_MAX)
+    return out
+
+
+def derived_state(qs: np.ndarray, anchor_state: np.ndarray, grip: np.ndarray) -> np.ndarray:
+    """observation.state of a candidate without one: (T, D) float32, D = the anchor state's width."""
+    a = np.asarray(anchor_state, dtype=np.float64).reshape(-1)
+    out = np.zeros((len(qs), max(7, len(a))), dtype=np.float64)
+    out[:, :7] = qs
+    if len(a) > 7:
+        out[:, 7] = gripper_opening(float(a[7]), grip)
+        out[:, 8:] = a[8:]
+    out[0] = a if len(a) >= 7 else out[0]
+    return out.astype(np.float32)
+
+
 # ---- stage -------------------------------------------------------------------------------------------
 def _parent(cands, parent):
-    if parent is not None:
-        return parent
     import tacodata.dataset as td
 
-    lineage = cands.lineage or {}
-    for p in lineage.get("parents", []):
-        path = Path(p["path"])
-        for cand in (path, Path(cands.root).parent / path.name):
-            if (cand / "meta" / "info.json").is_file():
-                return td.open(cand)
-    return None
+    if parent is not None:
+        return parent
+    p = td.lineage_parent(cands)
+    return td.open(p) if p is not None else None
+
+
+def anchor_states(cands, parent=None) -> np.ndarray:
+    """(E, D) anchor ``observation.state`` of every candidate (full width, gripper included)."""
+    side = cands.episodes_sidecar
+    cols = side.column_names
+    if "anchor_state" in cols and side["anchor_state"].null_count == 0:
+        return np.array(side["anchor_state"].to_pylist(), dtype=np.float64)
+    if "observation.state" in cands.features:
+        return cands.column("observation.state")[cands.from_index].astype(np.float64)
+    par = _parent(cands, parent)
+    if par is None:
+        raise TacoError(f"{cands.root}: anchor states are not in the sidecar and the parent dataset is not found "
+                        "(pass --parent DIR)")
+    return par.column("observation.state")[_parent_rows(cands, par)].astype(np.float64)
+
+
+def _parent_rows(cands, par) -> np.ndarray:
+    cols = cands.episodes_sidecar.column_names
+    for c in ("parent_episode", "anchor_frame"):
+        if c not in cols:
+            raise TacoError(f"{cands.root}: episodes sidecar lacks {c!r}")
+    side = cands.episodes_sidecar
+    return par.from_index[np.array(side["parent_episode"].to_pylist())] + np.array(side["anchor_frame"].to_pylist())
 
 
 def anchor_context(cands, parent=None) -> tuple[np.ndarray, np.ndarray]:
     """(q0 (E, 7), p̂[t] (E,)) for every candidate, from the candidates' sidecar
     (``anchor_state``, ``anchor_progress``), else frame 0 / the parent dataset."""
     side = cands.episodes_sidecar
-    n = cands.num_episodes
     cols = side.column_names
-    q0 = p0 = None
-    if "anchor_state" in cols and side["anchor_state"].null_count == 0:
-        q0 = np.array(side["anchor_state"].to_pylist(), dtype=np.float64)[:, :7]
+    q0 = anchor_states(cands, parent)[:, :7]
+    p0 = None
     if "anchor_progress" in cols and side["anchor_progress"].null_count == 0:
         p0 = np.array(side["anchor_progress"].to_pylist(), dtype=np.float64)
-    if q0 is None and "observation.state" in cands.features:
-        q0 = cands.column("observation.state")[cands.from_index][:, :7].astype(np.float64)
-    if q0 is None or p0 is None:
+    if p0 is None:
         par = _parent(cands, parent)
         if par is None:
-            raise TacoError(f"{cands.root}: anchor states/progress are not in the sidecar and the parent dataset "
-                            "is not found (pass --parent DIR)")
-        for c in ("parent_episode", "anchor_frame"):
-            if c not in cols:
-                raise TacoError(f"{cands.root}: episodes sidecar lacks {c!r}")
-        rows = par.from_index[np.array(side["parent_episode"].to_pylist())] + np.array(side["anchor_frame"].to_pylist())
-        if q0 is None:
-            q0 = par.column("observation.state")[rows][:, :7].astype(np.float64)
-        if p0 is None:
-            if "progress_pred" not in par.features:
-                raise TacoError(f"{par.root}: no progress_pred for the anchors' p̂[t]")
-            p0 = par.column("progress_pred")[rows].astype(np.float64)
-    assert len(q0) == len(p0) == n
+            raise TacoError(f"{cands.root}: anchor progress is not in the sidecar and the parent dataset is not "
+                            "found (pass --parent DIR)")
+        if "progress_pred" not in par.features:
+            raise TacoError(f"{par.root}: no progress_pred for the anchors' p̂[t]")
+        p0 = par.column("progress_pred")[_parent_rows(cands, par)].astype(np.float64)
+    assert len(q0) == len(p0) == cands.num_episodes
     return q0, p0
 
 
@@ -300,8 +485,8 @@ class _KinematicWorker:
     def __call__(self, item: dict) -> dict:
         batch = item["episodes"]
         acts = np.stack([self.actions[self.cands.episode_slice(e)] for e in batch])
-        found, _ = self.checker.check_batch(self.q0[batch], acts, self.action_space)
-        return {"episodes": batch, "reasons": found}
+        found, qs = self.checker.check_batch(self.q0[batch], acts, self.action_space)
+        return {"episodes": batch, "reasons": found, "qs": qs.astype(np.float32)}
 
 
 class _KinematicFactory:
@@ -318,9 +503,11 @@ class _KinematicFactory:
 
 
 def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: float = 0.0,
-                      workspace: Workspace | None = None, parent=None, progress=None, runner=None):
-    """Verdicts for every candidate; a new version with the retained ones (CONTRACT §4)."""
-    import tacodata.dataset as td
+                      workspace: Workspace | None = None, parent=None, progress=None, runner=None
+                      ) -> tuple[object, FilterStats]:
+    """Verdicts for every candidate; a new version with the retained ones (CONTRACT §4) and the
+    :class:`FilterStats`. Nothing kept raises :class:`~tacodata.errors.NothingKept` (its
+    ``reasons`` counts the rejections per code) and writes nothing."""
     from tacodata.dataset.sidecar import rows_to_table
 
     cands.require("observation.tactile", "action", "progress_pred")
@@ -338,16 +525,16 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
     checker = KinematicCheck(fps=cands.fps, workspace=workspace)
     tactile, actions, pred = (cands.column(c) for c in ("observation.tactile", "action", "progress_pred"))
     n = cands.num_episodes
-    reasons: list[str] = [""] * n
+    reasons: list[Reason | None] = [None] * n
     gain = np.full(n, np.nan)
     for e in range(n):
         sl = cands.episode_slice(e)
         tac, act, pp = tactile[sl], actions[sl], pred[sl]
         gain[e] = float(pp[-1]) - float(p0[e]) if np.isfinite(pp[-1]) else np.nan
         reasons[e] = (nonfinite_reason({"observation.tactile": tac, "action": act, "progress_pred": pp})
-                      or tactile_reason(tac, bounds) or "")
+                      or tactile_reason(tac, bounds))
     # Kinematics in batches of equal-length candidates (all of them, for one imagine run), on the runner.
-    pending = [e for e in range(n) if not reasons[e]]
+    pending = [e for e in range(n) if reasons[e] is None]
     batches = [[e for e in pending if cands.lengths[e] == length] for length in np.unique(cands.lengths[pending])]
     batches = [b[i:i + 256] for b in batches for i in range(0, len(b), 256)]
     from tacodata.runners import LocalRunner
@@ -360,41 +547,72 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
         factory = _KinematicFactory(str(Path(cands.root).resolve()), q0.tolist(), checker.fps,
                                     (checker.workspace.lo, checker.workspace.hi), action_space)
     results = runner.map(factory, [{"episodes": [int(e) for e in b]} for b in batches])
+    joints: dict[int, np.ndarray] = {}
     for rec in (results if progress is None else progress(results, total=len(batches))):
-        for e, r in zip(rec["episodes"], rec["reasons"], strict=True):
-            reasons[e] = r or ""
-    valid = np.array([r == "" for r in reasons])
+        for e, r, q in zip(rec["episodes"], rec["reasons"], rec["qs"], strict=True):
+            reasons[e] = r
+            joints[e] = q
+    valid = np.array([r is None for r in reasons])
     groups = np.array([f"{r.get('parent_episode')}:{r.get('anchor_frame')}" for r in side])
     seeds = np.array([r.get("seed") if r.get("seed") is not None else i for i, r in enumerate(side)])
     kept = select(groups, valid, np.nan_to_num(gain, nan=-np.inf), seeds, k2=k2, tau_p=tau_p)
     for i, r in enumerate(side):
         if valid[i] and not kept[i]:
-            reasons[i] = "ranked out: gain below τ_p" if gain[i] < tau_p else f"ranked out: not in the top {k2}"
-        r.update(valid=bool(valid[i]), reason=reasons[i], gain=float(gain[i]))
+            reasons[i] = Reason(Code.RANKED_OUT, "gain below τ_p" if gain[i] < tau_p else f"not in the top {k2}",
+                                None, float(gain[i]))
+        r.update(valid=bool(valid[i]), reason=str(reasons[i] or ""), gain=float(gain[i]))
+    stats = FilterStats.of(reasons, valid, kept)
+    if not kept.any():
+        raise NothingKept(f"{cands.root}: none of {n} candidates was kept ({stats.text()})",
+                          {c.value: v for c, v in stats.rejected.items()})
     verdicts = rows_to_table([{**r, "candidate_index": r["episode_index"], "kept": bool(kept[i])}
                               for i, r in enumerate(side)]).drop_columns(["episode_index"])
-    summary = summarize(reasons, kept)
-    if not kept.any():
-        raise TacoError(f"{cands.root}: none of {n} candidates was kept ({summary_text(summary)})")
     kept_idx = np.flatnonzero(kept)
     kept_rows = [{**side[i], "episode_index": j} for j, i in enumerate(kept_idx)]
     params = {"k2": k2, "tau_p": tau_p, "workspace": [workspace.lo, workspace.hi], "bounds": bounds.get("source"),
-              "candidates": n, "kept": int(kept.sum())}
-    res = td.select_episodes(cands, kept_idx.tolist(), out, stage="filter", params=params,
-                             sidecars={"episodes": rows_to_table(kept_rows), "verdicts": verdicts})
-    return res, summary
+              "bounds_version": bounds.get("version", 1), "candidates": n, "kept": int(kept.sum()),
+              "rejected": {c.value: v for c, v in stats.rejected.items()}}
+    sidecars = {"episodes": rows_to_table(kept_rows), "verdicts": verdicts}
+    columns = None
+    if "observation.state" not in cands.features:
+        anchor = anchor_states(cands, parent)
+        columns = {"observation.state": np.concatenate([
+            derived_state(joints[int(i)], anchor[i], actions[cands.episode_slice(int(i))][:, 6]) for i in kept_idx])}
+        params["derived"] = {"observation.state": (
+            "7 joints: the continuous IK solution (Pinocchio, FR3) of the commanded TCP trajectory from the anchor's "
+            "state; index 7 (when the anchor has it): the anchor's gripper opening shifted by the change of the "
+            "commanded opening 2*0.04*(1-g), clipped to [0, 0.08] m")}
+    res = _write(cands, kept_idx, out, params, sidecars, columns)
+    return res, stats
 
 
-def summarize(reasons: list[str], kept: np.ndarray) -> dict[str, int]:
-    """Counts per reason kind (the text before the first colon), plus ``kept``."""
-    out: dict[str, int] = {"kept": int(np.sum(kept))}
-    for r, k in zip(reasons, kept, strict=True):
-        if k:
-            continue
-        kind = r.split(":")[0] if r else "valid"
-        out[kind] = out.get(kind, 0) + 1
-    return out
+def _write(cands, kept_idx: np.ndarray, out: Path, params: dict, sidecars: dict, columns: dict | None):
+    """The kept subset as one new version (with derived columns, when there are any)."""
+    import inspect
 
+    import tacodata.dataset as td
 
-def summary_text(summary: dict[str, int]) -> str:
-    return ", ".join(f"{k} {v}" for k, v in summary.items() if v)
+    if columns is None:
+        return td.select_episodes(cands, kept_idx.tolist(), out, stage="filter", params=params, sidecars=sidecars)
+    if "columns" in inspect.signature(td.select_episodes).parameters:
+        return td.select_episodes(cands, kept_idx.tolist(), out, stage="filter", params=params, sidecars=sidecars,
+                                  columns=columns)
+    # The dataset layer cannot add columns while selecting: select into a hidden sibling, then add
+    # the columns into ``out``; the lineage records the candidates as the parent of both steps.
+    import shutil
+
+    out = td.check_target(Path(out))
+    tmp = out.parent / f".{out.name}.filter-select"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        sel = td.select_episodes(cands, kept_idx.tolist(), tmp, stage="filter", params=params, sidecars=sidecars)
+        names = {"observation.state": [f"fr3_joint{i}" for i in range(1, 8)] + (
+            ["gripper_opening"] if columns["observation.state"].shape[1] > 7 else [])}
+        res = td.with_columns(sel, columns, out, stage="filter", params=params, names=names)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    from tacodata.dataset.lineage import write_lineage
+
+    # lineage.json is outside the content id: the version's id stays, its parent becomes the candidates
+    write_lineage(res.root, "filter", params, [((cands.lineage or {}).get("id"), Path(cands.root).resolve())])
+    return td.open(res.root)

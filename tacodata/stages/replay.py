@@ -1,12 +1,28 @@
 """replay: execute candidates' joint trajectories on the MuJoCo FR3 (the paper's Replay Pass).
 
 Each sampled candidate's joint trajectory (the filter's continuous IK solution of its commanded
-TCP trajectory, from the anchor's recorded configuration) is tracked in the simulated table
-scene by the FR3's position-controlled joints, one frame per 1/fps s. A candidate passes when
+TCP trajectory, from the anchor's recorded configuration) is tracked by the FR3's
+position-controlled joints, one frame per 1/fps s, with the candidate's gripper commands.
 
-- the TCP stays within ``tol_tracking`` (m) of its commanded position at every frame, and
-- no arm geometry (links, hand, fingers) touches the table or the floor, and no two arm parts
-  that do not touch at the home pose touch each other.
+The scene: when the anchors' dataset carries ``observation.sim_state`` (found through the
+lineage: the dataset imagine read), the anchor's full scene is restored from it — objects, the
+grasped one in the gripper, the hole where it was — through :func:`tacodata.sim.restore`.
+Without it, the arm and the table alone (the report says so). The task comes from the episode's
+instruction; an instruction that is not a simulated task's is an error unless ``scene`` names
+one (a task, or ``table`` for the arm and table alone).
+
+A candidate passes when
+
+- no arm link or the hand touches anything but the arm, and no finger or pad touches the table
+  or the floor (fingers and pads may touch objects: that is manipulation);
+- no two arm parts touch that do not already touch at the home pose, except finger and pad
+  against finger and pad of the other side, and a pad against the held object, while the
+  gripper is commanded closed (a grasp, not a self-collision);
+- the TCP stays within ``tol_tracking`` (m) of its command (of the commanded path from the
+  previous frame's command to this one's: position control lags by up to one frame) while the
+  gripper and what it holds move freely, and within ``TOL_CONTACT`` while they touch the scene
+  (there the command may lead the arm: a wipe presses below the board's surface, a jammed peg
+  stops the hand; driving a held object into the table does not pass).
 
 The replay scene enables collisions for the arm's links, which the data-collection scene leaves
 visual-only.
@@ -16,6 +32,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +40,16 @@ import numpy as np
 from tacodata.errors import TacoError
 
 SUBSTEPS_PER_SECOND = 500  # the scene's 2 ms timestep
+TABLE = "table"
+GRIP_CLOSED = 0.5
+TOL_CONTACT = 0.04  # m the command may lead the TCP while the gripper or its load touches the scene
+
+
+class ReplayCode(StrEnum):
+    COLLISION = "collision"
+    SELF_COLLISION = "self-collision"
+    TRACKING = "tracking"
+    NO_TRAJECTORY = "no joint trajectory"
 
 
 @dataclass
@@ -31,50 +58,108 @@ class ReplayResult:
     reason: str
     max_tracking_error: float
     frames: np.ndarray | None = None
+    code: ReplayCode | None = None
+
+
+def arm_table_xml(size: int = 64) -> str:
+    """MJCF of the FR3 on its table with nothing else: the replay scene without a simulator state."""
+    from tacodata.robot import mjcf_arm
+
+    bodies, acts, sensors = mjcf_arm()
+    return f"""<mujoco model="fr3_table">
+<compiler angle="radian" autolimits="true"/>
+<option timestep="0.002" integrator="implicitfast" cone="elliptic" impratio="5"/>
+<visual><global offwidth="{max(size, 64)}" offheight="{max(size, 64)}"/><quality shadowsize="0"/></visual>
+<worldbody>
+  <light pos="0.6 -0.4 1.5" dir="-0.2 0.3 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
+  <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" rgba="0.3 0.32 0.35 1"/>
+  <geom name="table" type="box" size="0.55 0.6 0.02" pos="0.45 0 -0.02" rgba="0.42 0.33 0.25 1"/>
+  <camera name="front" pos="1.02 0 0.42" xyaxes="0 1 0 -0.3 0 0.95" fovy="50"/>
+  <body name="base" pos="0 0 0">{bodies}</body>
+</worldbody>
+<actuator>{acts}</actuator>
+<sensor>{sensors}</sensor>
+</mujoco>"""
 
 
 class Replayer:
-    """A replay scene for one task (its objects included), reused across candidates."""
+    """A replay scene, reused across candidates: ``table`` (arm and table alone) or a simulated
+    task's, restored per candidate from its anchor's ``observation.sim_state``."""
 
-    def __init__(self, task: str = "wipe_whiteboard", *, fps: int = 10, tol_tracking: float = 0.02,
-                 render_size: int = 0):
+    def __init__(self, scene: str = TABLE, *, fps: int = 10, tol_tracking: float = 0.02, render_size: int = 0,
+                 sim_state: np.ndarray | None = None, tol_contact: float = TOL_CONTACT):
         os.environ.setdefault("MUJOCO_GL", "egl")
         import mujoco
 
         from tacodata.robot import FR3_HOME
-        from tacodata.sim.scene import scene_xml
 
-        self.mj = mujoco
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(task, max(64, render_size)))
-        self.data = mujoco.MjData(self.model)
-        self.fps, self.tol = fps, tol_tracking
+        self.mj, self.scene = mujoco, scene
+        self.env = None
+        if scene == TABLE:
+            self.model = mujoco.MjModel.from_xml_string(arm_table_xml(max(64, render_size)))
+            self.data = mujoco.MjData(self.model)
+        else:
+            if sim_state is None:
+                raise TacoError(f"replay: the {scene} scene needs an anchor's observation.sim_state")
+            from tacodata.sim import restore
+
+            self.env = restore(scene, np.asarray(sim_state, dtype=np.float64), render=False)
+            self.model, self.data = self.env.model, self.env.data
+        self.fps, self.tol, self.tol_contact = fps, tol_tracking, tol_contact
         m = self.model
         self.substeps = max(1, round(SUBSTEPS_PER_SECOND / fps))
         self.arm_q = np.array([m.joint(f"fr3_joint{i}").qposadr[0] for i in range(1, 8)])
         self.fingers = np.array([m.joint(f"{s}_finger").qposadr[0] for s in ("left", "right")])
+        self.finger_act = np.array([m.actuator(f"{s}_finger_act").id for s in ("left", "right")])
+        self.arm_act = np.array([m.actuator(f"act{i}").id for i in range(1, 8)])
         self.tcp = m.site("tcp").id
-        arm_bodies = {m.body(f"fr3_link{i}").id for i in range(1, 8)} | {
-            m.body(n).id for n in ("hand", "left_finger", "right_finger", "left_pad", "right_pad")}
-        self.arm_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] in arm_bodies}
+        body = lambda n: m.body(n).id  # noqa: E731
+        link_bodies = {body(f"fr3_link{i}") for i in range(1, 8)} | {body("hand")}
+        side = {body(f"{s}_{p}"): s for s in ("left", "right") for p in ("finger", "pad")}
+        self.side = {g: side[int(m.geom_bodyid[g])] for g in range(m.ngeom) if int(m.geom_bodyid[g]) in side}
+        self.gripper_geoms = set(self.side)
+        self.link_geoms = {g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in link_bodies}
+        self.arm_geoms = self.link_geoms | self.gripper_geoms
         for g in self.arm_geoms:  # make every arm part collide (the data scene keeps links visual-only)
-            m.geom_contype[g], m.geom_conaffinity[g] = 2, 2
-        self.ground = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("table", "floor")}
-        for g in self.ground:
-            m.geom_conaffinity[g] |= 2
             m.geom_contype[g] |= 2
-        self._excluded = set()
-        self._reset(FR3_HOME, 0.0)
-        self._excluded = {pair for pair, _ in self._contacts()
-                          if pair[0] in self.arm_geoms and pair[1] in self.arm_geoms}
+            m.geom_conaffinity[g] |= 2
+        self.ground = {g for g in (mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("table", "floor"))
+                       if g >= 0}
+        for g in range(m.ngeom):  # the scene collides with the links too
+            if g not in self.arm_geoms:
+                m.geom_conaffinity[g] |= 2
+                m.geom_contype[g] |= 2
+        self._initial = self.env.get_state() if self.env is not None else None
+        self._excluded: set = set()
+        self._excluded = self._home_pairs(FR3_HOME)
         self.renderer = mujoco.Renderer(m, render_size, render_size) if render_size else None
 
-    def _reset(self, q0: np.ndarray, grip: float) -> None:
+    def _home_pairs(self, q_home: np.ndarray) -> set:
+        """Arm-arm geom pairs that touch at the open home pose: part of the arm's shape."""
         mj, m, d = self.mj, self.model, self.data
-        mj.mj_resetData(m, d)
+        saved = d.qpos.copy()
+        d.qpos[self.arm_q] = q_home
+        d.qpos[self.fingers] = 0.04
+        mj.mj_forward(m, d)
+        pairs = {pair for pair, _ in self._contacts() if pair[0] in self.arm_geoms and pair[1] in self.arm_geoms}
+        d.qpos[:] = saved
+        mj.mj_forward(m, d)
+        return pairs
+
+    def _reset(self, q0: np.ndarray, grip: float, sim_state: np.ndarray | None) -> None:
+        mj, m, d = self.mj, self.model, self.data
+        if self.env is not None and sim_state is not None:
+            self.env.set_state(sim_state)  # the anchor exactly: arm (moving as it was), gripper, objects
+            return
+        if self.env is not None:
+            self.env.set_state(self._initial)
+        else:
+            mj.mj_resetData(m, d)
+            d.qpos[self.fingers] = 0.04 * (1 - grip)
         d.qpos[self.arm_q] = q0
-        d.qpos[self.fingers] = 0.04 * (1 - grip)
-        d.ctrl[:7] = q0
-        d.ctrl[7:9] = 0.04 * (1 - grip)
+        d.qvel[:] = 0
+        d.ctrl[self.arm_act] = q0
+        d.ctrl[self.finger_act] = d.qpos[self.fingers]
         mj.mj_forward(m, d)
 
     def _contacts(self):
@@ -84,48 +169,80 @@ class Replayer:
             pair = tuple(sorted((int(c.geom1), int(c.geom2))))
             yield pair, float(c.dist)
 
-    def _collision(self) -> str | None:
-        m = self.model
-        for (g1, g2), dist in self._contacts():
-            if dist > 0:
-                continue
-            a1, a2 = g1 in self.arm_geoms, g2 in self.arm_geoms
-            if (a1 and g2 in self.ground) or (a2 and g1 in self.ground):
-                arm, ground = (g1, g2) if a1 else (g2, g1)
-                name = self.mj.mj_id2name(m, self.mj.mjtObj.mjOBJ_GEOM, ground)
-                return f"collision: {self._body(arm)} with the {name}"
-            if a1 and a2 and (g1, g2) not in self._excluded:
-                return f"self-collision: {self._body(g1)} with {self._body(g2)}"
-        return None
+    def _name(self, geom: int) -> str:
+        return self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_GEOM, int(geom)) or self._body(geom)
 
     def _body(self, geom: int) -> str:
         return self.mj.mj_id2name(self.model, self.mj.mjtObj.mjOBJ_BODY, int(self.model.geom_bodyid[geom]))
 
+    def _step_check(self, closed: bool) -> tuple[tuple[ReplayCode, str] | None, bool]:
+        """(the first forbidden contact, whether the gripper or what it holds touches the scene)."""
+        touching = [(g1, g2) for (g1, g2), dist in self._contacts() if dist <= 0]
+        bid = self.model.geom_bodyid
+        held = set()  # bodies the pads touch: a grasped object moves with the hand
+        for g1, g2 in touching:
+            for a, b in ((g1, g2), (g2, g1)):
+                if a in self.gripper_geoms and b not in self.arm_geoms and b not in self.ground:
+                    held.add(int(bid[b]))
+        constrained = False
+        for g1, g2 in touching:
+            a1, a2 = g1 in self.arm_geoms, g2 in self.arm_geoms
+            if a1 and a2:
+                if (g1, g2) in self._excluded:
+                    continue
+                if closed and g1 in self.gripper_geoms and g2 in self.gripper_geoms and self.side[g1] != self.side[g2]:
+                    continue
+                return (ReplayCode.SELF_COLLISION, f"{self._body(g1)} with {self._body(g2)}"), constrained
+            if a1 or a2:
+                arm, other = (g1, g2) if a1 else (g2, g1)
+                if other in self.ground:
+                    return (ReplayCode.COLLISION, f"{self._body(arm)} with the {self._name(other)}"), constrained
+                if arm in self.link_geoms:
+                    return (ReplayCode.COLLISION, f"{self._body(arm)} with {self._name(other)}"), constrained
+                continue  # a finger or pad on an object: manipulation
+            # two scene geoms: the held object against the world constrains the hand
+            if int(bid[g1]) in held or int(bid[g2]) in held:
+                if not (int(bid[g1]) in held and int(bid[g2]) in held):
+                    constrained = True
+        return None, constrained
+
     def run(self, qs: np.ndarray, commanded_tcp: np.ndarray, grip: np.ndarray | None = None,
-            render: bool = False) -> ReplayResult:
-        """Track joint targets ``qs`` (T, 7); ``commanded_tcp`` (T, 3) is what the TCP should reach."""
+            render: bool = False, sim_state: np.ndarray | None = None) -> ReplayResult:
+        """Track joint targets ``qs`` (T, 7); ``commanded_tcp`` (T, 3) is what the TCP should reach;
+        ``grip`` (T,) the gripper commands (1 = closed), action s moving frame s to s + 1."""
         mj, m, d = self.mj, self.model, self.data
         grip = np.zeros(len(qs)) if grip is None else np.clip(np.asarray(grip, float), 0, 1)
-        self._reset(qs[0], float(grip[0]))
+        self._reset(qs[0], float(grip[0]), sim_state)
         frames = [] if render and self.renderer is not None else None
         worst = 0.0
         for s in range(len(qs)):
+            constrained = False
             if s > 0:
-                d.ctrl[:7] = qs[s]
-                d.ctrl[7:9] = 0.04 * (1 - grip[s])
+                g = grip[s - 1]
+                d.ctrl[self.arm_act] = qs[s]
+                d.ctrl[self.finger_act] = 0.04 * (1 - g)
+                closed = g >= GRIP_CLOSED
                 for _ in range(self.substeps):
                     mj.mj_step(m, d)
-                    hit = self._collision()
+                    hit, touch = self._step_check(closed)
+                    constrained |= touch
                     if hit:
-                        return ReplayResult(False, f"{hit} at frame {s}", worst, self._stack(frames))
-            err = float(np.linalg.norm(d.site_xpos[self.tcp] - commanded_tcp[s]))
-            worst = max(worst, err)
+                        code, what = hit
+                        return ReplayResult(False, f"{code.value}: {what} at frame {s}", worst, self._stack(frames),
+                                            code)
+            else:
+                _, constrained = self._step_check(grip[0] >= GRIP_CLOSED)
             if frames is not None:
                 self.renderer.update_scene(d, camera="front")
                 frames.append(self.renderer.render().copy())
-            if err > self.tol:
-                return ReplayResult(False, f"tracking: TCP {err * 1000:.1f} mm from its command at frame {s}",
-                                    worst, self._stack(frames))
+            err = _to_segment(d.site_xpos[self.tcp], commanded_tcp[max(0, s - 1)], commanded_tcp[s])
+            limit = self.tol_contact if constrained else self.tol
+            if not constrained:
+                worst = max(worst, err)
+            if err > limit:
+                where = " in contact" if constrained else ""
+                return ReplayResult(False, f"tracking: TCP {err * 1000:.1f} mm from its command{where} at frame {s}",
+                                    worst, self._stack(frames), ReplayCode.TRACKING)
         return ReplayResult(True, "", worst, self._stack(frames))
 
     @staticmethod
@@ -135,12 +252,63 @@ class Replayer:
     def close(self):
         if self.renderer is not None:
             self.renderer.close()
+        if self.env is not None:
+            self.env.close()
 
 
+def _to_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from p to the segment a–b: the TCP may lag its command by up to one frame's step."""
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+# ---- which scene ------------------------------------------------------------------------------------
+def scene_of(instruction: str, scene: str | None) -> str:
+    """The scene for an episode: ``scene`` when given (a task or ``table``), else the simulated
+    task whose instruction it is; an unknown instruction is an error."""
+    from tacodata.sim import TASKS
+
+    known = [*TASKS, TABLE]
+    if scene is not None:
+        if scene not in known:
+            raise TacoError(f"replay: --scene {scene!r} is not a scene (known: {', '.join(known)})")
+        return scene
+    for task, text in TASKS.items():
+        if text == instruction:
+            return task
+    raise TacoError(f"replay: the instruction {instruction!r} is not a simulated task's; name the scene with "
+                    f"--scene ({', '.join(known)})")
+
+
+def anchor_sim_states(cands, parent=None) -> np.ndarray | None:
+    """(E, S) ``observation.sim_state`` of every candidate's anchor frame, or None when the
+    anchors' dataset (``parent``, else the dataset imagine read, through the lineage) has none."""
+    import tacodata.dataset as td
+    from tacodata.stages.filter import _parent_rows
+
+    source = parent
+    if source is None:
+        current = cands
+        for _ in range(16):  # kept → candidates → the dataset imagine read
+            lin = current.lineage or {}
+            up = td.lineage_parent(current)
+            if up is None:
+                return None
+            up_ds = td.open(up)
+            if lin.get("stage") == "imagine":
+                source = up_ds
+                break
+            current = up_ds
+    if source is None or "observation.sim_state" not in source.features:
+        return None
+    return source.column("observation.sim_state")[_parent_rows(cands, source)]
+
+
+# ---- the stage ----------------------------------------------------------------------------------------
 def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path | None = None,
-           tol_tracking: float = 0.02, parent=None, progress=None) -> dict:
+           tol_tracking: float = 0.02, parent=None, scene: str | None = None, progress=None) -> dict:
     """Replay a sample of candidates; the report of CONTRACT's Replay Pass rate."""
-    from tacodata.sim.env import TASKS
     from tacodata.stages.filter import KinematicCheck, Workspace, anchor_context, commanded_poses
 
     cands.require("action")
@@ -150,44 +318,70 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
         if sample < 1:
             raise TacoError(f"--sample must be at least 1, got {sample}")
         order = np.sort(np.random.default_rng(seed).permutation(n)[:sample])
-    by_instruction = {v: k for k, v in TASKS.items()}
+    scenes_of = {int(e): scene_of(cands.episode_task(int(e)), scene) for e in order}  # errors before any work
     q0, _ = anchor_context(cands, parent)
+    states = anchor_sim_states(cands, parent) if any(s != TABLE for s in scenes_of.values()) else None
     action_space = (cands.robot or {}).get("action_space", "delta_ee")
     chk = KinematicCheck(fps=cands.fps, workspace=Workspace.parse("-10,10,-10,10,-10,10"))
     actions = cands.column("action")
-    scenes: dict[str, Replayer] = {}
+    replayers: dict[str, Replayer] = {}
     size = 128 if render_dir else 0
     results = []
+    used = {"restored": 0, "table": 0}
     if render_dir:
         Path(render_dir).mkdir(parents=True, exist_ok=True)
     try:
         for e in (order if progress is None else progress(order)):
-            task = by_instruction.get(cands.episode_task(int(e)), "wipe_whiteboard")
-            rep = scenes.get(task) or scenes.setdefault(task, Replayer(task, fps=cands.fps, tol_tracking=tol_tracking,
-                                                                        render_size=size))
-            act = actions[cands.episode_slice(int(e))]
+            e = int(e)
+            name = scenes_of[e] if states is not None else TABLE
+            state = states[e] if states is not None and name != TABLE else None
+            rep = replayers.get(name)
+            if rep is None:
+                rep = replayers[name] = Replayer(name, fps=cands.fps, tol_tracking=tol_tracking, render_size=size,
+                                                 sim_state=state)
+            used["restored" if state is not None else "table"] += 1
+            act = actions[cands.episode_slice(e)]
             reason, qs = chk.check(q0[e], act, action_space)
-            row = {"episode_index": int(e), "task": task}
-            if reason and not reason.startswith("joint"):
-                row.update(passed=False, reason=f"no joint trajectory ({reason})", max_tracking_error_m=None)
+            row = {"episode_index": e, "task": scenes_of[e], "scene": "restored" if state is not None else TABLE}
+            if reason is not None and not reason.code.value.startswith("joint"):
+                row.update(passed=False, reason=f"{ReplayCode.NO_TRAJECTORY.value} ({reason})",
+                           code=ReplayCode.NO_TRAJECTORY.value, max_tracking_error_m=None)
             else:
-                if len(qs) < len(act):
-                    row.update(passed=False, reason=f"no joint trajectory ({reason})", max_tracking_error_m=None)
-                else:
-                    tcp = commanded_poses(chk.tcp(q0[e]), act, action_space)[:, :3, 3]
-                    res = rep.run(qs, tcp, act[:, 6], render=bool(render_dir))
-                    row.update(passed=res.passed, reason=res.reason,
-                               max_tracking_error_m=round(res.max_tracking_error, 5))
-                    if render_dir and res.frames is not None:
-                        _write_mp4(Path(render_dir) / f"candidate-{int(e):05d}.mp4", res.frames, cands.fps)
+                tcp = commanded_poses(chk.tcp(q0[e]), act, action_space)[:, :3, 3]
+                res = rep.run(qs, tcp, act[:, 6], render=bool(render_dir), sim_state=state)
+                row.update(passed=res.passed, reason=res.reason, code=res.code.value if res.code else None,
+                           max_tracking_error_m=round(res.max_tracking_error, 5))
+                if render_dir and res.frames is not None:
+                    _write_mp4(Path(render_dir) / f"candidate-{e:05d}.mp4", res.frames, cands.fps)
             results.append(row)
     finally:
-        for rep in scenes.values():
+        for rep in replayers.values():
             rep.close()
     passed = sum(r["passed"] for r in results)
+    failures: dict[str, int] = {}
+    for r in results:
+        if not r["passed"]:
+            failures[r["code"]] = failures.get(r["code"], 0) + 1
+    note = ("the anchors' scenes restored from observation.sim_state" if used["table"] == 0 else
+            "the arm and the table alone (no observation.sim_state for the anchors: objects are not replayed)"
+            if used["restored"] == 0 else
+            f"{used['restored']} restored from observation.sim_state, {used['table']} on the arm and table alone")
     return {"dataset": str(Path(cands.root).resolve()), "lineage_id": (cands.lineage or {}).get("id"),
             "replayed": len(results), "passed": passed, "replay_pass_rate": passed / max(1, len(results)),
-            "tol_tracking_m": tol_tracking, "candidates": results}
+            "tol_tracking_m": tol_tracking, "scene": note, "failures": failures, "candidates": results}
+
+
+def replay_pass(kept, sample: int | None = None, *, seed: int = 0, scene: str | None = None) -> dict:
+    """The Replay Pass of a kept set, for summaries: ``{"rate", "n", "passed", "failures"
+    (code → count), "scene"}``. A dataset whose instruction is not a simulated task's is replayed
+    on the arm and table alone unless ``scene`` names another."""
+    from tacodata.sim import TASKS
+
+    if scene is None and any(kept.episode_task(e) not in TASKS.values() for e in range(kept.num_episodes)):
+        scene = TABLE
+    doc = replay(kept, sample=sample, seed=seed, scene=scene)
+    return {"rate": doc["replay_pass_rate"], "n": doc["replayed"], "passed": doc["passed"],
+            "failures": doc["failures"], "scene": doc["scene"]}
 
 
 def _write_mp4(path: Path, frames: np.ndarray, fps: int) -> None:

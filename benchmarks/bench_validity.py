@@ -1,0 +1,337 @@
+"""The validity checks as classifiers: false rejects on ground truth, detection of corruptions.
+
+For each simulated task, on fresh simulator seeds (a calibration dataset with one seed, an
+evaluation dataset with another):
+
+- ground truth (every segment is physics, made by MuJoCo):
+  - ``sim segments``: the ``sim`` generator's candidates (the anchor's physics state restored, the
+    scripted expert with seeded perturbations), anchored in failed rollouts around their onset,
+    with the commands the simulator executed as actions;
+  - ``rollouts before onset``: windows of held-out rollouts that end before the failure onset
+    (any window of a successful one), with their recorded actions;
+  - ``demos``: held-out demonstrations, whole, replayed from their first frame;
+- corrupted copies of the sim segments (frame 0, the real anchor frame, is never corrupted):
+  - tactile: ``noise`` (white, σ = 10% of each channel's calibration range), ``spike`` (one frame
+    of one channel moved by 50% of its range), ``frozen`` (every channel held from a random
+    frame on), ``swapped fingers`` (left and right pads exchanged), ``sign flip`` (all channels
+    negated), ``time reversal`` (frames 1..H reversed);
+  - kinematic: ``teleport`` (one action jumps 0.15 m sideways), ``joint-limit excursion``
+    (0.35 rad per frame about the TCP's approach axis, about 4 rad in all), ``into the table``
+    (3 cm down per frame), ``3x speed`` (every motion increment tripled), ``unreachable pose``
+    (one action commands a pose 1.2 m further out, past the FR3's 0.855 m reach).
+
+Each row says how many items one check rejects: ``tactile`` (the filter's tactile checks with the
+calibrated bounds), ``kinematic`` (the filter's workspace, IK and joint-limit checks),
+``replay`` (the MuJoCo replay in the anchor's restored scene), ``filter`` (tactile or kinematic)
+and ``any``. Calibration variants are compared on the tactile checks.
+
+    uv run python benchmarks/bench_validity.py --out /tmp/validity [--markdown benchmarks/RESULTS-validity.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+TACTILE_CORRUPTIONS = ("noise", "spike", "frozen", "swapped fingers", "sign flip", "time reversal")
+KINEMATIC_CORRUPTIONS = ("teleport", "joint-limit excursion", "into the table", "3x speed", "unreachable pose")
+
+
+# ---- corruptions (frame 0 is the real anchor frame and stays) ------------------------------------------
+def corrupt_tactile(tactile: np.ndarray, kind: str, rng: np.random.Generator, scale: np.ndarray) -> np.ndarray:
+    """A corrupted copy of a (T, 12) tactile segment; ``scale`` (12,) is each channel's real range."""
+    x = np.array(tactile, dtype=np.float32)
+    n = len(x)
+    if kind == "noise":
+        x[1:] += (rng.normal(0, 1, (n - 1, 12)) * 0.1 * scale).astype(np.float32)
+    elif kind == "spike":
+        f, c = int(rng.integers(1, n - 1)), int(rng.integers(0, 12))
+        x[f, c] += np.float32(rng.choice([-1, 1]) * 0.5 * scale[c])
+    elif kind == "frozen":
+        f = int(rng.integers(1, n - 3))
+        x[f:] = x[f]
+    elif kind == "swapped fingers":
+        x[1:] = np.concatenate([x[1:, 6:], x[1:, :6]], axis=1)
+    elif kind == "sign flip":
+        x[1:] = -x[1:]
+    elif kind == "time reversal":
+        x[1:] = x[1:][::-1]
+    else:
+        raise ValueError(kind)
+    return x
+
+
+def corrupt_actions(actions: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
+    """A corrupted copy of (T, 7) delta-EE actions (action s moves frame s to s + 1)."""
+    a = np.array(actions, dtype=np.float64)
+    n = len(a)
+    if kind == "teleport":
+        f, ang = int(rng.integers(0, n - 1)), rng.uniform(0, 2 * np.pi)
+        a[f, :2] += 0.15 * np.array([np.cos(ang), np.sin(ang)])
+    elif kind == "joint-limit excursion":
+        a[:-1, 5] += 0.35 * np.sign(rng.normal())  # about base z, which the downward TCP's approach axis is
+    elif kind == "into the table":
+        a[:-1, 2] -= 0.03
+    elif kind == "3x speed":
+        a[:, :6] *= 3.0
+    elif kind == "unreachable pose":
+        f = int(rng.integers(0, n - 1))
+        a[f, 0] += 1.2
+    else:
+        raise ValueError(kind)
+    return a.astype(np.float32)
+
+
+# ---- data ---------------------------------------------------------------------------------------------
+def sim_segments(ds, *, horizon: int, per_anchor: int, seed: int) -> list[dict]:
+    """The sim generator's segments anchored in the failed rollouts of ``ds`` (onset − 8 … onset + 2)."""
+    from tacodata.backends import Anchor
+    from tacodata.backends.sim import SimGenerator
+
+    gen = SimGenerator()
+    tac, state, sim = (ds.column(c) for c in ("observation.tactile", "observation.state", "observation.sim_state"))
+    out = []
+    try:
+        for r in ds.episodes_sidecar.to_pylist():
+            if r["outcome"] != "failure":
+                continue
+            e, onset = r["episode_index"], r["failure_onset"]
+            for t in range(max(1, onset - 8), min(onset + 3, int(ds.lengths[e]) - 1), 2):
+                row = ds.from_index[e] + t
+                anchor = Anchor(episode=e, frame=t, task=ds.episode_task(e), image=np.zeros((32, 32, 3), np.uint8),
+                                tactile=tac[row], state=state[row], sim_state=sim[row])
+                seeds = [int(s) for s in np.random.SeedSequence([seed, e, t]).generate_state(per_anchor)]
+                for seg in gen.sample(anchor, seeds, horizon):
+                    x = seg.tactile.copy()
+                    x[0] = tac[row]  # imagine puts the real anchor frame first
+                    out.append({"kind": "sim segments", "task": ds.episode_task(e), "tactile": x,
+                                "action": seg.extra["action.commanded"], "q0": state[row].astype(np.float64),
+                                "sim_state": sim[row]})
+    finally:
+        gen.close()
+    return out
+
+
+def real_windows(ds, *, horizon: int) -> list[dict]:
+    """Windows of T = horizon + 1 frames of the rollouts of ``ds`` that end before their onset."""
+    tac, state, act, sim = (ds.column(c) for c in ("observation.tactile", "observation.state", "action",
+                                                    "observation.sim_state"))
+    out = []
+    for r in ds.episodes_sidecar.to_pylist():
+        if r["source"] != "rollout":
+            continue
+        e, n = r["episode_index"], int(ds.lengths[r["episode_index"]])
+        end = r["failure_onset"] if r["outcome"] == "failure" else n
+        for t in range(0, end - horizon, 3):
+            sl = slice(ds.from_index[e] + t, ds.from_index[e] + t + horizon + 1)
+            out.append({"kind": "rollouts before onset", "task": ds.episode_task(e), "tactile": tac[sl],
+                        "action": act[sl], "q0": state[sl][0].astype(np.float64), "sim_state": sim[sl][0]})
+    return out
+
+
+def demos(ds) -> list[dict]:
+    tac, state, act, sim = (ds.column(c) for c in ("observation.tactile", "observation.state", "action",
+                                                    "observation.sim_state"))
+    out = []
+    for r in ds.episodes_sidecar.to_pylist():
+        if r["source"] == "demo":
+            sl = ds.episode_slice(r["episode_index"])
+            out.append({"kind": "demos", "task": ds.episode_task(r["episode_index"]), "tactile": tac[sl],
+                        "action": act[sl], "q0": state[sl][0].astype(np.float64), "sim_state": sim[sl][0]})
+    return out
+
+
+# ---- checks ---------------------------------------------------------------------------------------------
+class Checks:
+    """The filter's tactile and kinematic checks and the replay, on single items."""
+
+    def __init__(self, task: str, bounds: dict, workspace):
+        from tacodata.stages.filter import KinematicCheck, Workspace
+
+        self.task, self.bounds = task, bounds
+        self.kin = KinematicCheck(fps=10, workspace=Workspace(tuple(workspace[0]), tuple(workspace[1])))
+        self._replayer = None
+
+    def tactile(self, item, bounds=None):
+        from tacodata.stages.filter import tactile_reason
+
+        return tactile_reason(item["tactile"], bounds or self.bounds)
+
+    def kinematic(self, item):
+        reason, qs = self.kin.check(item["q0"][:7], item["action"])
+        item["_qs"] = qs
+        return reason
+
+    def replay(self, item):
+        from tacodata.stages.filter import commanded_poses
+        from tacodata.stages.replay import Replayer
+
+        if self._replayer is None:
+            self._replayer = Replayer(self.task, fps=10, sim_state=item["sim_state"])
+        reason, qs = self.kin.check(item["q0"][:7], item["action"])
+        if reason is not None and not reason.code.value.startswith("joint"):
+            return f"no joint trajectory ({reason})"
+        tcp = commanded_poses(self.kin.tcp(item["q0"][:7]), item["action"])[:, :3, 3]
+        res = self._replayer.run(qs, tcp, np.asarray(item["action"])[:, 6], sim_state=item["sim_state"])
+        return None if res.passed else res.reason
+
+    def close(self):
+        if self._replayer is not None:
+            self._replayer.close()
+
+
+def head(reason) -> str | None:
+    return None if reason is None else str(reason).split(":")[0].split(" (")[0]
+
+
+def evaluate(items: list[dict], checks: Checks, which: tuple[str, ...]) -> dict:
+    rows = {w: Counter() for w in which}
+    for it in items:
+        for w in which:
+            rows[w][head(getattr(checks, w)(it))] += 1
+    n = len(items)
+    return {"n": n, **{w: {"rejected": n - c[None], "reasons": {k: v for k, v in c.items() if k}}
+                       for w, c in rows.items()}}
+
+
+def run_task(task: str, args) -> dict:
+    from tacodata.sim import generate
+    from tacodata.sim.record import ROBOT_JSON
+    from tacodata.stages.calibrate import calibrate
+
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    cal = generate(task, out / f"{task}-cal-{args.seed_cal}", demos=args.demos, rollouts=args.rollouts,
+                   seed=args.seed_cal, size=32, progress=False) if not (out / f"{task}-cal-{args.seed_cal}").exists() \
+        else __import__("tacodata.dataset", fromlist=["open"]).open(out / f"{task}-cal-{args.seed_cal}")
+    ev_path = out / f"{task}-eval-{args.seed_eval}"
+    import tacodata.dataset as td
+
+    ev = td.open(ev_path) if ev_path.exists() else generate(
+        task, ev_path, demos=args.eval_demos, rollouts=args.eval_rollouts, seed=args.seed_eval, size=32, progress=False)
+    variants = {"demos only (old default)": calibrate(cal, sources=("demo",), failures="exclude", margin=0.25),
+                "demos + rollouts before onset": calibrate(cal, failures="before-onset"),
+                "all real episodes (default)": calibrate(cal)}
+    bounds = variants["all real episodes (default)"]
+    x = cal.column("observation.tactile").astype(np.float64)
+    scale = np.quantile(x, 0.999, axis=0) - np.quantile(x, 0.001, axis=0)
+    ws = ROBOT_JSON["workspace"]
+    checks = Checks(task, bounds, (ws["min"], ws["max"]))
+    segs = sim_segments(ev, horizon=args.horizon, per_anchor=args.per_anchor, seed=args.seed_eval)
+    truth = {"sim segments": segs, "rollouts before onset": real_windows(ev, horizon=args.horizon),
+             "demos": demos(ev)}
+    t_data = time.perf_counter() - t0
+    res = {"task": task, "ground truth": {}, "corruptions": {}, "calibration variants": {}}
+    try:
+        for name, items in truth.items():
+            res["ground truth"][name] = evaluate(items, checks, ("tactile", "kinematic", "replay"))
+            filt = sum(1 for it in items if checks.tactile(it) is not None or checks.kinematic(it) is not None)
+            res["ground truth"][name]["filter"] = {"rejected": filt}
+        for vname, b in variants.items():
+            res["calibration variants"][vname] = {
+                name: sum(checks.tactile(it, b) is not None for it in items) / max(1, len(items))
+                for name, items in truth.items()}
+        rng = np.random.default_rng(args.seed_eval)
+        for kind in TACTILE_CORRUPTIONS:
+            items = []
+            noop = 0
+            for s in segs:
+                c = corrupt_tactile(s["tactile"], kind, rng, scale)
+                if np.abs(c.astype(np.float64) - s["tactile"]).max() < 0.05:  # nothing changed above the floor
+                    noop += 1
+                    continue
+                items.append({**s, "tactile": c})
+            res["corruptions"][kind] = {**evaluate(items, checks, ("tactile",)), "unchanged": noop}
+            for vname, b in variants.items():
+                res["calibration variants"][vname][kind] = (
+                    sum(checks.tactile(it, b) is not None for it in items) / max(1, len(items)))
+        for kind in KINEMATIC_CORRUPTIONS:
+            items = [{**s, "action": corrupt_actions(s["action"], kind, rng)} for s in segs]
+            r = evaluate(items, checks, ("kinematic", "replay"))
+            r["any"] = {"rejected": sum(1 for it in items if checks.kinematic(it) is not None
+                                        or checks.replay(it) is not None)}
+            res["corruptions"][kind] = r
+    finally:
+        checks.close()
+    res["seconds"] = {"data": round(t_data, 1), "total": round(time.perf_counter() - t0, 1)}
+    res["bounds"] = {k: bounds[k] for k in ("source", "params")}
+    return res
+
+
+def markdown(results: list[dict], args) -> str:
+    def pct(k, n):
+        return f"{k}/{n} ({k / max(1, n):.1%})"
+
+    lines = [f"Command: `uv run python benchmarks/bench_validity.py --out DIR --seed-cal {args.seed_cal} "
+             f"--seed-eval {args.seed_eval} --demos {args.demos} --rollouts {args.rollouts} --eval-demos "
+             f"{args.eval_demos} --eval-rollouts {args.eval_rollouts} --horizon {args.horizon} "
+             f"--per-anchor {args.per_anchor}`", "",
+             "**False rejects on ground truth** (rejected / items):", "",
+             "| task | ground truth | tactile | kinematic | filter (either) | replay | replay reasons |",
+             "|---|---|---|---|---|---|---|"]
+    for r in results:
+        for name, g in r["ground truth"].items():
+            n = g["n"]
+            lines.append(f"| {r['task']} | {name} | {pct(g['tactile']['rejected'], n)} | "
+                         f"{pct(g['kinematic']['rejected'], n)} | {pct(g['filter']['rejected'], n)} | "
+                         f"{pct(g['replay']['rejected'], n)} | {_reasons(g['replay']['reasons'])} |")
+    lines += ["", "**Detection of corrupted sim segments** (rejected / copies; tactile corruptions by the "
+              "tactile checks, kinematic ones by the filter's kinematic checks and by the replay):", "",
+              "| task | corruption | check | detected | reasons |", "|---|---|---|---|---|"]
+    for r in results:
+        for kind, c in r["corruptions"].items():
+            n = c["n"]
+            if kind in TACTILE_CORRUPTIONS:
+                extra = f" (+{c['unchanged']} copies unchanged by it, left out)" if c["unchanged"] else ""
+                lines.append(f"| {r['task']} | {kind}{extra} | tactile | {pct(c['tactile']['rejected'], n)} | "
+                             f"{_reasons(c['tactile']['reasons'])} |")
+            else:
+                for w in ("kinematic", "replay"):
+                    lines.append(f"| {r['task']} | {kind} | {w} | {pct(c[w]['rejected'], n)} | "
+                                 f"{_reasons(c[w]['reasons'])} |")
+                lines.append(f"| {r['task']} | {kind} | either | {pct(c['any']['rejected'], n)} | |")
+    lines += ["", "**Calibration variants** (share rejected by the tactile checks):", "",
+              "| task | calibrated on | " + " | ".join(["sim segments", "rollouts before onset", "demos",
+                                                         *TACTILE_CORRUPTIONS]) + " |",
+              "|---|---|" + "---|" * (3 + len(TACTILE_CORRUPTIONS))]
+    for r in results:
+        for vname, v in r["calibration variants"].items():
+            lines.append(f"| {r['task']} | {vname} | " + " | ".join(f"{v[k]:.1%}" for k in (
+                "sim segments", "rollouts before onset", "demos", *TACTILE_CORRUPTIONS)) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _reasons(c: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in sorted(c.items(), key=lambda kv: -kv[1]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="Work directory (simulated datasets are kept and reused).")
+    ap.add_argument("--tasks", default="wipe_whiteboard,insert")
+    ap.add_argument("--seed-cal", type=int, default=11)
+    ap.add_argument("--seed-eval", type=int, default=12)
+    ap.add_argument("--demos", type=int, default=8)
+    ap.add_argument("--rollouts", type=int, default=24)
+    ap.add_argument("--eval-demos", type=int, default=4)
+    ap.add_argument("--eval-rollouts", type=int, default=24)
+    ap.add_argument("--horizon", type=int, default=12)
+    ap.add_argument("--per-anchor", type=int, default=4)
+    ap.add_argument("--markdown", help="Also write the tables here.")
+    args = ap.parse_args()
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    results = [run_task(t, args) for t in args.tasks.split(",")]
+    (Path(args.out) / "validity.json").write_text(json.dumps(results, indent=2, default=str))
+    text = markdown(results, args)
+    print(text)
+    if args.markdown:
+        Path(args.markdown).write_text("# Validity checks as classifiers\n\n" + text)
+
+
+if __name__ == "__main__":
+    main()

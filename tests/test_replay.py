@@ -1,0 +1,112 @@
+"""replay: the MuJoCo FR3 tracks candidates; grasps are not self-collisions; the anchor's scene is
+restored from observation.sim_state; an unknown instruction needs --scene."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import tacodata.dataset as td
+from tacodata.robot import FR3_HOME
+from tacodata.stages.filter import KinematicCheck, commanded_poses
+from tacodata.stages.replay import Replayer, replay, replay_pass
+
+from .test_cli import assert_user_error, run
+from .test_filter import T, candidate, gentle, write
+
+
+def _track(rep, a, q0=FR3_HOME):
+    chk = KinematicCheck(fps=10)
+    reason, qs = chk.check(q0, a)
+    assert reason is None  # kinematically fine: only the replay sees the scene
+    return rep.run(qs, commanded_poses(chk.tcp(q0), a)[:, :3, 3], a[:, 6])
+
+
+def test_replay_passes_gentle_and_rejects_table_collision():
+    rep = Replayer("table", fps=10)
+    gentle_a = np.zeros((20, 7))
+    gentle_a[:, 0] = 0.003
+    down = np.zeros((20, 7))
+    down[:, 2] = -0.04  # straight down through the table top
+    ok, hit = _track(rep, gentle_a), _track(rep, down)
+    assert ok.passed and ok.max_tracking_error < 0.005
+    assert not hit.passed and hit.code == "collision" and "with the table" in hit.reason
+
+
+def test_closed_gripper_segment_passes_replay():
+    rep = Replayer("table", fps=10)
+    a = np.zeros((15, 7))
+    a[:, 0] = 0.003
+    a[:, 6] = 1.0  # commanded closed with nothing between the pads: they meet
+    res = _track(rep, a)
+    assert res.passed, res.reason
+    # pads pressed into each other (1 mm each): a grasp while commanded closed, a self-collision when open
+    rep.data.qpos[rep.fingers] = -0.001
+    rep.mj.mj_forward(rep.model, rep.data)
+    assert rep._step_check(closed=True)[0] is None
+    code, what = rep._step_check(closed=False)[0]
+    assert code == "self-collision" and what in ("left_pad with right_pad", "right_pad with left_pad")
+
+
+@pytest.fixture(scope="module")
+def sim_demo(tmp_path_factory):
+    from tacodata.sim import generate
+
+    return generate("wipe_whiteboard", tmp_path_factory.mktemp("replay") / "sim", demos=1, rollouts=0, seed=3,
+                    size=32, length=30, workers=1, progress=False)
+
+
+def _candidates(sim, out, frames, *, down=False):
+    """Windows of the demo as imagined candidates (their recorded actions), with lineage to ``sim``."""
+    state, act, tac = (sim.column(c) for c in ("observation.state", "action", "observation.tactile"))
+    eps = []
+    for f in frames:
+        sl = slice(f, f + 9)
+        a = act[sl].copy()
+        if down:
+            a[:, 2] -= 0.03
+        eps.append(td.Episode({"observation.state": state[sl], "action": a, "observation.tactile": tac[sl]},
+                              sim.episode_task(0),
+                              {"source": "imagined", "parent_episode": 0, "anchor_frame": f, "seed": f,
+                               "anchor_state": state[f].tolist(), "anchor_progress": 0.0}))
+    feats = {k: sim.features[k] for k in ("observation.state", "action", "observation.tactile")}
+    return td.append_episodes(None, eps, out, stage="imagine", fps=10, features=feats, robot_type="fr3",
+                              sidecars={"robot.json": sim.robot}, parents=[sim])
+
+
+def test_replay_restores_the_anchor_scene_with_the_held_object(sim_demo, tmp_path):
+    closed = np.flatnonzero(sim_demo.column("action")[:, 6] > 0.5)
+    frames = [int(closed[2]), int(closed[6])]  # holding the eraser
+    cands = _candidates(sim_demo, tmp_path / "cands", frames)
+    doc = replay(cands)
+    assert doc["scene"].startswith("the anchors' scenes restored")
+    assert all(r["scene"] == "restored" for r in doc["candidates"])
+    assert doc["passed"] == 2, doc["candidates"]
+    down = _candidates(sim_demo, tmp_path / "down", frames, down=True)
+    bad = replay(down)
+    assert bad["passed"] == 0 and set(bad["failures"]) <= {"collision", "tracking", "no joint trajectory"}
+    summary = replay_pass(cands)
+    assert summary == {"rate": 1.0, "n": 2, "passed": 2, "failures": {}, "scene": doc["scene"]}
+
+
+def test_replay_cli_report_and_unknown_instruction(tmp_path):
+    rng = np.random.default_rng(0)
+    down = np.zeros((T, 7), np.float32)
+    down[:, 2] = -0.045
+    cands = write(tmp_path, [candidate(gentle(rng), seed=0), candidate(down, seed=1)])  # instruction "wipe"
+    res = run("replay", cands.root, "--report", tmp_path / "r.json")
+    assert_user_error(res, "'wipe' is not a simulated task's", "--scene")
+    assert not (tmp_path / "r.json").exists()
+    res = run("replay", cands.root, "--scene", "table", "--report", tmp_path / "r.json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert doc["replayed"] == 2 and doc["passed"] == 1 and doc["replay_pass_rate"] == 0.5
+    assert doc["scene"].startswith("the arm and the table alone")
+    assert doc["candidates"][0]["passed"] and doc["candidates"][1]["code"] == "collision"
+    assert doc["failures"] == {"collision": 1}
+    assert_user_error(run("replay", cands.root, "--scene", "table", "--report", tmp_path / "r.json"),
+                      "already exists")
+    assert_user_error(run("replay", cands.root, "--scene", "kitchen"), "--scene 'kitchen'")
+    assert_user_error(run("replay", cands.root, "--scene", "table", "--sample", "0"), "--sample")
