@@ -110,7 +110,8 @@ def evaluate(
     policy = load_sim_policy(policy_dir, seed=seed, guidance=guidance)
     result = run(task, policy, episodes=episodes, seed=seed, size=size, length=length)
     doc = {"policy": str(policy_dir), "task": task, "episodes": episodes, "seed": seed,
-           "guidance": policy.config.guidance if guidance is None else guidance, **_jsonable(result)}
+           "guidance": (policy.config.guidance if guidance is None else guidance) if policy.config.use_advantage
+           else None, **_jsonable(result)}
     text = json.dumps(doc, indent=2, allow_nan=False)
     if out is not None:
         tmp = out.with_name(f".{out.name}.partial")
