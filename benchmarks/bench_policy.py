@@ -60,15 +60,45 @@ W_GRID = (1.0, 1.5, 2.0, 3.0)
 
 PROFILES = {
     # tiny everything: the pipeline end to end, numbers meaningless (10 episodes per row)
-    "quick": {"seeds": [0], "episodes": 10, "demos": 4, "annotated": 6, "rollouts": 6, "size": 64,
-              "warm_steps": 120, "steps": 60, "batch_size": 32, "idvm_steps": 60,
-              "vtdit": {"steps": 20, "ae_steps": 20, "batch_size": 4, "threads": 1},
-              "k1": 4, "horizon": 8, "max_anchors": 2, "k2": 2, "dg_k1": 2, "dg_k2": 1},
+    "quick": {
+        "seeds": [0],
+        "episodes": 10,
+        "demos": 4,
+        "annotated": 6,
+        "rollouts": 6,
+        "size": 64,
+        "warm_steps": 120,
+        "steps": 60,
+        "batch_size": 32,
+        "idvm_steps": 60,
+        "vtdit": {"steps": 20, "ae_steps": 20, "batch_size": 4, "threads": 1},
+        "k1": 4,
+        "horizon": 8,
+        "max_anchors": 2,
+        "k2": 2,
+        "dg_k1": 2,
+        "dg_k2": 1,
+    },
     # the main rows: >= 200 held-out episodes, 2 training seeds
-    "main": {"seeds": [0, 1], "episodes": 200, "demos": 6, "annotated": 12, "rollouts": 20, "size": 64,
-             "warm_steps": 1500, "steps": 800, "batch_size": 64, "idvm_steps": 300,
-             "vtdit": {"steps": 400, "ae_steps": 300, "threads": 1},
-             "k1": 8, "horizon": 12, "max_anchors": 3, "k2": 4, "dg_k1": 4, "dg_k2": 2},
+    "main": {
+        "seeds": [0, 1],
+        "episodes": 200,
+        "demos": 6,
+        "annotated": 12,
+        "rollouts": 20,
+        "size": 64,
+        "warm_steps": 1500,
+        "steps": 800,
+        "batch_size": 64,
+        "idvm_steps": 300,
+        "vtdit": {"steps": 400, "ae_steps": 300, "threads": 1},
+        "k1": 8,
+        "horizon": 12,
+        "max_anchors": 3,
+        "k2": 4,
+        "dg_k1": 4,
+        "dg_k2": 2,
+    },
 }
 OPEN = 1e12  # an open tactile bound
 
@@ -82,25 +112,53 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
     notac = row in ("vision", "notac")
     over = {
         "iterations": 2,
-        "data": {"sim": {"demos": prof["demos"], "annotated": prof["annotated"], "rollouts": prof["rollouts"],
-                         "size": prof["size"], "seed": seed}},
+        "data": {
+            "sim": {
+                "demos": prof["demos"],
+                "annotated": prof["annotated"],
+                "rollouts": prof["rollouts"],
+                "size": prof["size"],
+                "seed": seed,
+            }
+        },
         "anchor": {"max_anchors": prof["max_anchors"]},
         "imagine": {"k1": prof["k1"], "horizon": prof["horizon"], "seed": seed},
         "filter": {"k2": prof["k2"]},
-        "backends": {"value": {"type": "idvm", "refit": "none" if row == "dreamgen" else "rollouts",
-                               "train": {"steps": prof["idvm_steps"], "batch_size": 32, "image_size": 64,
-                                         "seed": seed, "threads": threads,
-                                         "use_tactile": row not in ("vision", "dreamgen")}},
-                     "generator": ({"type": "vtdit", "refit": "real", "train": dict(prof["vtdit"])}
-                                   if row == "taco-vtdit" else {"type": "sim"})},
+        "backends": {
+            "value": {
+                "type": "idvm",
+                "refit": "none" if row == "dreamgen" else "rollouts",
+                "train": {
+                    "steps": prof["idvm_steps"],
+                    "batch_size": 32,
+                    "image_size": 64,
+                    "seed": seed,
+                    "threads": threads,
+                    "use_tactile": row not in ("vision", "dreamgen"),
+                },
+            },
+            "generator": (
+                {"type": "vtdit", "refit": "real", "train": dict(prof["vtdit"])}
+                if row == "taco-vtdit"
+                else {"type": "sim"}
+            ),
+        },
     }
     r = merge_recipe(r, over)
     if row == "nofilter":
         r["filter"] = {**r["filter"], "k2": prof["k1"], "tau_p": -1e9, "workspace": [-10, 10, -10, 10, -10, 10]}
-    r["policy"] = {"train": {"steps": prof["steps"], "batch_size": prof["batch_size"], "seed": seed,
-                             "threads": threads, "use_tactile": not notac,
-                             "use_advantage": row not in ("rft", "dreamgen")},
-                   "warm_start_steps": prof["warm_steps"], "eval": {"episodes": prof["episodes"], "seed": 0}}
+    r["policy"] = {
+        "train": {
+            "steps": prof["steps"],
+            "batch_size": prof["batch_size"],
+            "seed": seed,
+            "threads": threads,
+            "use_tactile": not notac,
+            "use_advantage": row not in ("rft", "dreamgen"),
+        },
+        "warm_start_steps": prof["warm_steps"],
+        "eval": {"episodes": prof["episodes"], "seed": 0},
+    }
     r["name"] = f"{task}-{row}-seed{seed}"
     return r
 
@@ -149,10 +207,15 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
     per = []
     for s, (_, side, mets) in zip(seeds, _episodes(task, policy, seeds, size, length, False, "eval"), strict=True):
         ok = side["outcome"] == "success"
-        row = {"seed": s, "outcome": side["outcome"], "task_score": task_score(task, mets),
-               "completion_step": int(side["keyframes"][-1]) if ok else None,
-               "failure_onset": int(side["failure_onset"]), "length": len(mets),
-               "class": failure_class(task, mets, ok)}
+        row = {
+            "seed": s,
+            "outcome": side["outcome"],
+            "task_score": task_score(task, mets),
+            "completion_step": int(side["keyframes"][-1]) if ok else None,
+            "failure_onset": int(side["failure_onset"]),
+            "length": len(mets),
+            "class": failure_class(task, mets, ok),
+        }
         if task == "wipe_whiteboard":
             f = [m["normal_force"] for m in mets if m["contact"]]
             row["contact_frames"], row["mean_contact_force"] = len(f), float(np.mean(f)) if f else 0.0
@@ -164,17 +227,24 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
     classes = {}
     for r in per:
         classes[r["class"]] = classes.get(r["class"], 0) + 1
-    return {"task": task, "episodes": episodes, "seed": seed, "policy": _policy_name(policy),
-            "success_rate": wins / episodes, "wilson95": wilson(wins, episodes),
-            "task_score": float(np.mean([r["task_score"] for r in per])),
-            "completion_steps": float(np.mean(steps)) if steps else None,
-            "classes": classes, "per_episode": per, "seeds": seeds,
-            "seed_scheme": f"scene seed = {EVAL_SEED_BASE} + SeedSequence([seed, i]) draw (32 bits)"}
+    return {
+        "task": task,
+        "episodes": episodes,
+        "seed": seed,
+        "policy": _policy_name(policy),
+        "success_rate": wins / episodes,
+        "wilson95": wilson(wins, episodes),
+        "task_score": float(np.mean([r["task_score"] for r in per])),
+        "completion_steps": float(np.mean(steps)) if steps else None,
+        "classes": classes,
+        "per_episode": per,
+        "seeds": seeds,
+        "seed_scheme": f"scene seed = {EVAL_SEED_BASE} + SeedSequence([seed, i]) draw (32 bits)",
+    }
 
 
 # ---- the loops -----------------------------------------------------------------------------------------------
 def _loop_classes():
-    import numpy as np
 
     import tacodata.dataset as td
     from tacodata.loop import Loop
@@ -201,8 +271,17 @@ def _loop_classes():
             def make(path):
                 from tacodata.sim import generate
 
-                return generate(sim["task"], path, demos=sim["demos"], rollouts=sim["annotated"], seed=sim["seed"],
-                                size=sim["size"], length=sim["length"], progress=False, workers=1)
+                return generate(
+                    sim["task"],
+                    path,
+                    demos=sim["demos"],
+                    rollouts=sim["annotated"],
+                    seed=sim["seed"],
+                    size=sim["size"],
+                    length=sim["length"],
+                    progress=False,
+                    workers=1,
+                )
 
             return self._step("source", self.out / "base" / "source", make)
 
@@ -217,20 +296,31 @@ def _loop_classes():
             if not path.exists():
                 sim, ev = self.r["data"]["sim"], self.r["policy"]["eval"]
                 t0 = time.perf_counter()
-                res = evaluate_breakdown(sim["task"], load_sim_policy(policy, seed=ev["seed"], guidance=self.guidance),
-                                         episodes=ev["episodes"], seed=ev["seed"], size=sim["size"],
-                                         length=sim["length"])
+                res = evaluate_breakdown(
+                    sim["task"],
+                    load_sim_policy(policy, seed=ev["seed"], guidance=self.guidance),
+                    episodes=ev["episodes"],
+                    seed=ev["seed"],
+                    size=sim["size"],
+                    length=sim["length"],
+                )
                 res["seconds"] = round(time.perf_counter() - t0, 1)
                 atomic_write_text(path, json.dumps(res, indent=2))
                 self.log(f"policy eval: {res['seconds']} s → {path} (success {res['success_rate']:.0%})")
             res = json.loads(path.read_text())
-            return {"policy": str(policy), "policy_success": res["success_rate"], "policy_wilson95": res["wilson95"],
-                    "policy_task_score": res["task_score"], "policy_eval_episodes": res["episodes"]}
+            return {
+                "policy": str(policy),
+                "policy_success": res["success_rate"],
+                "policy_wilson95": res["wilson95"],
+                "policy_task_score": res["task_score"],
+                "policy_eval_episodes": res["episodes"],
+            }
 
         def _demos(self, labelled):
             demos = [r["episode_index"] for r in labelled.episodes_sidecar.to_pylist() if r["source"] == "demo"]
-            return self._step("demos", self.out / "base" / "demos",
-                              lambda p: td.select_episodes(labelled, demos, p, stage="demos"))
+            return self._step(
+                "demos", self.out / "base" / "demos", lambda p: td.select_episodes(labelled, demos, p, stage="demos")
+            )
 
     class RFTLoop(BenchLoop):
         """Rejection-sampling fine-tuning: D(k) = demos + successful rollouts 1..k, supervised."""
@@ -254,12 +344,20 @@ def _loop_classes():
             wins = [r["episode_index"] for r in side if r["outcome"] == "success"]
             train = train_prev
             if wins:
-                succ = self._step("successes", d / "successes",
-                                  lambda p: td.select_episodes(src, wins, p, stage="rft-successes"))
+                succ = self._step(
+                    "successes", d / "successes", lambda p: td.select_episodes(src, wins, p, stage="rft-successes")
+                )
                 train = self._concat([train_prev, succ], d / "train", "aggregate")
-            summary = {"iteration": k, "rollouts": src.num_episodes, "source": str(src.root),
-                       "rollout_success": round(len(wins) / max(1, len(side)), 4), "failed_rollouts": len(side) - len(wins),
-                       "train_episodes": train.num_episodes, "train_frames": train.num_frames, "train": str(train.root)}
+            summary = {
+                "iteration": k,
+                "rollouts": src.num_episodes,
+                "source": str(src.root),
+                "rollout_success": round(len(wins) / max(1, len(side)), 4),
+                "failed_rollouts": len(side) - len(wins),
+                "train_episodes": train.num_episodes,
+                "train_frames": train.num_frames,
+                "train": str(train.root),
+            }
             return None, train, summary
 
     class DreamGenLoop(BenchLoop):
@@ -298,26 +396,64 @@ def _loop_classes():
                 for r in side:
                     r["estimated_onset"] = -1
                 n = len(eps)
-                table = pa.table({"episode_index": pa.array(eps, pa.int64()), "frame_index": pa.array([0] * n, pa.int64()),
-                                  "progress_pred": pa.array(p0, pa.float64()), "is_onset": pa.array([False] * n),
-                                  "window": pa.array([0] * n, pa.int64()), "eps": pa.array([0.0] * n),
-                                  "column": pa.array(["progress_pred"] * n)})
-                return td.with_columns(prog, {}, p, stage="anchor", params={"dreamgen": "initial states"},
-                                       sidecars={"anchors": table, "episodes": rows_to_table(side)})
+                table = pa.table(
+                    {
+                        "episode_index": pa.array(eps, pa.int64()),
+                        "frame_index": pa.array([0] * n, pa.int64()),
+                        "progress_pred": pa.array(p0, pa.float64()),
+                        "is_onset": pa.array([False] * n),
+                        "window": pa.array([0] * n, pa.int64()),
+                        "eps": pa.array([0.0] * n),
+                        "column": pa.array(["progress_pred"] * n),
+                    }
+                )
+                return td.with_columns(
+                    prog,
+                    {},
+                    p,
+                    stage="anchor",
+                    params={"dreamgen": "initial states"},
+                    sidecars={"anchors": table, "episodes": rows_to_table(side)},
+                )
 
             anc = self._step("initial states", d / "anchored", make_anchors)
             horizon = int(min(anc.lengths)) - 1
             gspec, gen = generator
-            cands = self._step("imagine", d / "candidates", lambda p: imagine(
-                anc, gen, model, out=p, k1=self.dg_k1, horizon=horizon, seed=self.r["imagine"]["seed"] + k - 1,
-                generator_spec=gspec, model_spec=spec, runner=self._runner))
-            summary = {"iteration": k, "rollouts": src.num_episodes, "source": str(src.root),
-                       "rollout_success": round(sum(r["outcome"] == "success" for r in side) / max(1, len(side)), 4),
-                       "anchors": len(eps), "candidates": cands.num_episodes, "horizon": horizon, "kept": 0}
+            cands = self._step(
+                "imagine",
+                d / "candidates",
+                lambda p: imagine(
+                    anc,
+                    gen,
+                    model,
+                    out=p,
+                    k1=self.dg_k1,
+                    horizon=horizon,
+                    seed=self.r["imagine"]["seed"] + k - 1,
+                    generator_spec=gspec,
+                    model_spec=spec,
+                    runner=self._runner,
+                ),
+            )
+            summary = {
+                "iteration": k,
+                "rollouts": src.num_episodes,
+                "source": str(src.root),
+                "rollout_success": round(sum(r["outcome"] == "success" for r in side) / max(1, len(side)), 4),
+                "anchors": len(eps),
+                "candidates": cands.num_episodes,
+                "horizon": horizon,
+                "kept": 0,
+            }
             train = train_prev
             try:
-                kept = self._step("filter", d / "kept", lambda p: filter_candidates(
-                    cands, out=p, bounds=bounds, k2=self.dg_k2, tau_p=-1e9, runner=self._runner)[0])
+                kept = self._step(
+                    "filter",
+                    d / "kept",
+                    lambda p: filter_candidates(
+                        cands, out=p, bounds=bounds, k2=self.dg_k2, tau_p=-1e9, runner=self._runner
+                    )[0],
+                )
             except NothingKept as exc:
                 summary["rejections"] = dict(exc.reasons)
                 kept = None
@@ -325,8 +461,9 @@ def _loop_classes():
                 summary["kept"] = kept.num_episodes
                 lab = self._step("label", d / "labelled", lambda p: label(anc, out=p, corrections=kept))
                 imag = [r["episode_index"] for r in lab.episodes_sidecar.to_pylist() if r["source"] == "imagined"]
-                only = self._step("imagined", d / "imagined",
-                                  lambda p: td.select_episodes(lab, imag, p, stage="dreamgen-imagined"))
+                only = self._step(
+                    "imagined", d / "imagined", lambda p: td.select_episodes(lab, imag, p, stage="dreamgen-imagined")
+                )
                 train = self._concat([train_prev, only], d / "train", "aggregate")
             summary.update(train_episodes=train.num_episodes, train_frames=train.num_frames, train=str(train.root))
             return anc, train, summary
@@ -386,16 +523,23 @@ def diagnose(row_dir: Path, task: str) -> list[dict]:
                     errs.append(t_hat - t_true)
                     late += t_hat > t_true
             e = np.asarray(errs, dtype=float)
-            doc["anchors"] = {"failures": missing + len(errs), "no_anchor": missing,
-                              "onset_error_mean": float(e.mean()) if len(e) else None,
-                              "onset_abs_error_mean": float(np.abs(e).mean()) if len(e) else None,
-                              "within_3_frames": int((np.abs(e) <= 3).sum()), "late": int(late)}
+            doc["anchors"] = {
+                "failures": missing + len(errs),
+                "no_anchor": missing,
+                "onset_error_mean": float(e.mean()) if len(e) else None,
+                "onset_abs_error_mean": float(np.abs(e).mean()) if len(e) else None,
+                "within_3_frames": int((np.abs(e) <= 3).sum()),
+                "late": int(late),
+            }
         if (d / "candidates").exists():
             c = td.open(d / "candidates")
             if "action.commanded" in c.features:
                 diff = np.abs(c.column("action") - c.column("action.commanded"))
-                doc["idvm_action_mae_candidates"] = {"xyz": float(diff[:, :3].mean()), "rot": float(diff[:, 3:6].mean()),
-                                                     "gripper": float(diff[:, 6].mean())}
+                doc["idvm_action_mae_candidates"] = {
+                    "xyz": float(diff[:, :3].mean()),
+                    "rot": float(diff[:, 3:6].mean()),
+                    "gripper": float(diff[:, 6].mean()),
+                }
                 cmd = np.abs(c.column("action.commanded"))
                 doc["commanded_action_abs_mean"] = {"xyz": float(cmd[:, :3].mean()), "gripper": float(cmd[:, 6].mean())}
             doc["candidates"] = c.num_episodes
@@ -412,8 +556,11 @@ def diagnose(row_dir: Path, task: str) -> list[dict]:
         lengths = np.asarray(train.lengths)
         src_kind = train.episodes_sidecar["source"].to_pylist()
         imag = int(sum(n for n, s in zip(lengths, src_kind, strict=True) if s == "imagined"))
-        doc["train_frames"] = {"real": int(lengths.sum()) - imag, "imagined": imag,
-                               "imagined_per_real": round(imag / max(1, int(lengths.sum()) - imag), 4)}
+        doc["train_frames"] = {
+            "real": int(lengths.sum()) - imag,
+            "imagined": imag,
+            "imagined_per_real": round(imag / max(1, int(lengths.sum()) - imag), 4),
+        }
         if "advantage" in train.features:
             doc["label_positive_share"] = round(float(np.mean(train.column("advantage"))), 4)
         out.append(doc)
@@ -421,7 +568,11 @@ def diagnose(row_dir: Path, task: str) -> list[dict]:
 
 
 # ---- driver ------------------------------------------------------------------------------------------------------
-def run_task_seed(task: str, seed: int, prof: dict, out: Path, rows: list[str], threads: int, log) -> dict:
+def run_task_seed(
+    task: str, seed: int, prof: dict, out: Path, rows: list[str], threads: int, log, save=lambda res: None
+) -> dict:
+    """The rows of one (task, seed), in an order that lets each reuse what the rows before it made;
+    ``save(res)`` after each row, so an interrupted piece keeps what finished."""
     classes = _loop_classes()
     base = out / task / f"seed-{seed}"
     res: dict = {}
@@ -429,8 +580,13 @@ def run_task_seed(task: str, seed: int, prof: dict, out: Path, rows: list[str], 
     def go(row, cls="bench", links=(), **kw):
         d = base / row
         t0 = time.perf_counter()
-        loop = classes[cls](recipe_for(task, seed, prof, threads=threads, row=row), d,
-                            links=links, log=lambda m: log(f"[{task} s{seed} {row}] {m}"), **kw)
+        loop = classes[cls](
+            recipe_for(task, seed, prof, threads=threads, row=row),
+            d,
+            links=links,
+            log=lambda m: log(f"[{task} s{seed} {row}] {m}"),
+            **kw,
+        )
         loop.run()
         doc = json.loads((d / "summary.json").read_text())
         doc["seconds"] = round(time.perf_counter() - t0, 1)
@@ -439,6 +595,7 @@ def run_task_seed(task: str, seed: int, prof: dict, out: Path, rows: list[str], 
             doc["base_breakdown"] = ev.get("classes")
         doc["diagnostics"] = diagnose(d, task) if row not in ("rft",) else []
         res[row] = doc
+        save(res)
         return d
 
     ts = base / "taco-sim"
@@ -448,27 +605,65 @@ def run_task_seed(task: str, seed: int, prof: dict, out: Path, rows: list[str], 
     want = set(rows)
     if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac"}:
         go("taco-sim")
-    if "taco-vtdit" in want:
-        go("taco-vtdit", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
-                                "iter-1/progress": ts / "iter-1/progress", "iter-1/anchored": ts / "iter-1/anchored"})
     if "rft" in want:
         go("rft", "rft", links={**shared_base, **pi0, **it1})
     vis = base / "vision"
     if want & {"vision", "dreamgen", "notac"}:
         go("vision", links=shared_base, open_filter=True)
     if "dreamgen" in want:
-        go("dreamgen", "dreamgen", links={**shared_base, **pi0, **it1, "base/idvm": vis / "base/idvm"},
-           dg_k1=prof["dg_k1"], dg_k2=prof["dg_k2"])
+        go(
+            "dreamgen",
+            "dreamgen",
+            links={**shared_base, **pi0, **it1, "base/idvm": vis / "base/idvm"},
+            dg_k1=prof["dg_k1"],
+            dg_k2=prof["dg_k2"],
+        )
+    if "taco-vtdit" in want:
+        go(
+            "taco-vtdit",
+            links={
+                **shared_base,
+                **pi0,
+                **it1,
+                "base/idvm": ts / "base/idvm",
+                "iter-1/progress": ts / "iter-1/progress",
+                "iter-1/anchored": ts / "iter-1/anchored",
+            },
+        )
     if "nofilter" in want:
-        go("nofilter", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
-                              **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored", "candidates")}},
-           open_filter=True)
+        go(
+            "nofilter",
+            links={
+                **shared_base,
+                **pi0,
+                **it1,
+                "base/idvm": ts / "base/idvm",
+                **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored", "candidates")},
+            },
+            open_filter=True,
+        )
     if "commanded" in want:
-        go("commanded", "commanded", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
-                                            **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}})
+        go(
+            "commanded",
+            "commanded",
+            links={
+                **shared_base,
+                **pi0,
+                **it1,
+                "base/idvm": ts / "base/idvm",
+                **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")},
+            },
+        )
     if "notac" in want:
-        go("notac", links={**shared_base, **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json")},
-                           "base/idvm": ts / "base/idvm", "iter-1/source": vis / "iter-1/source"})
+        go(
+            "notac",
+            links={
+                **shared_base,
+                **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json")},
+                "base/idvm": ts / "base/idvm",
+                "iter-1/source": vis / "iter-1/source",
+            },
+        )
     if "w" in want:
         from tacodata.dataset import atomic_write_text
         from tacodata.policy import load_sim_policy
@@ -481,13 +676,20 @@ def run_task_seed(task: str, seed: int, prof: dict, out: Path, rows: list[str], 
             p = ts / "ablation-w" / f"w{w}.json"
             if not p.exists():
                 t0 = time.perf_counter()
-                doc = evaluate_breakdown(task, load_sim_policy(ts / "iter-2/policy", seed=ev["seed"], guidance=w),
-                                         episodes=ev["episodes"], seed=ev["seed"], size=sim["size"], length=sim["length"])
+                doc = evaluate_breakdown(
+                    task,
+                    load_sim_policy(ts / "iter-2/policy", seed=ev["seed"], guidance=w),
+                    episodes=ev["episodes"],
+                    seed=ev["seed"],
+                    size=sim["size"],
+                    length=sim["length"],
+                )
                 doc["seconds"] = round(time.perf_counter() - t0, 1)
                 atomic_write_text(p, json.dumps(doc, indent=2))
                 log(f"[{task} s{seed} w={w}] success {doc['success_rate']:.0%}")
             doc = json.loads(p.read_text())
             res["w"][str(w)] = {k: doc[k] for k in ("success_rate", "wilson95", "task_score", "episodes", "classes")}
+        save(res)
     return res
 
 
@@ -501,16 +703,31 @@ def table(results: dict, episodes: int) -> str:
         wins = round(sum(e["success"] * e["n"] for e in evals))
         lo, hi = wilson(wins, n)
         ts = [e["ts"] for e in evals]
-        return (f"{wins / n:.3f} [{lo:.3f}, {hi:.3f}]", f"{sum(ts) / len(ts):.3f}",
-                " / ".join(f"{t:.3f}" for t in ts), n)
+        return (
+            f"{wins / n:.3f} [{lo:.3f}, {hi:.3f}]",
+            f"{sum(ts) / len(ts):.3f}",
+            " / ".join(f"{t:.3f}" for t in ts),
+            n,
+        )
 
-    lines = ["| task | row | iteration | success (Wilson 95 %) | task score | TS per seed | episodes |",
-             "|---|---|---|---|---|---|---|"]
-    names = {"base": "base policy π₀", "rft": "RFT", "dreamgen": "DreamGen-like", "vision": "vision-only TACO",
-             "taco-sim": "TACO (sim)", "taco-vtdit": "TACO (vtdit)", "nofilter": "ablation: no filter",
-             "commanded": "ablation: commanded actions", "notac": "ablation: policy without tactile"}
+    lines = [
+        "| task | row | iteration | success (Wilson 95 %) | task score | TS per seed | episodes |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    names = {
+        "base": "base policy π₀",
+        "rft": "RFT",
+        "dreamgen": "DreamGen-like",
+        "vision": "vision-only TACO",
+        "taco-sim": "TACO (sim)",
+        "taco-vtdit": "TACO (vtdit)",
+        "nofilter": "ablation: no filter",
+        "commanded": "ablation: commanded actions",
+        "notac": "ablation: policy without tactile",
+    }
     for task, seeds in results.items():
-        def gather(row, it):
+
+        def gather(row, it, seeds=seeds):
             evs = []
             for s in seeds.values():
                 doc = s.get(row)
@@ -519,20 +736,31 @@ def table(results: dict, episodes: int) -> str:
                 if it == 0:
                     b = doc.get("base_policy")
                     if b:
-                        evs.append({"success": b["policy_success"], "ts": b["policy_task_score"],
-                                    "n": b["policy_eval_episodes"]})
+                        evs.append(
+                            {
+                                "success": b["policy_success"],
+                                "ts": b["policy_task_score"],
+                                "n": b["policy_eval_episodes"],
+                            }
+                        )
                 else:
                     its = [x for x in doc["iterations"] if x["iteration"] == it and "policy_success" in x]
                     if its:
-                        evs.append({"success": its[0]["policy_success"], "ts": its[0]["policy_task_score"],
-                                    "n": its[0]["policy_eval_episodes"]})
+                        evs.append(
+                            {
+                                "success": its[0]["policy_success"],
+                                "ts": its[0]["policy_task_score"],
+                                "n": its[0]["policy_eval_episodes"],
+                            }
+                        )
             return evs
 
         for label, row in (("base", "taco-sim"), ("vision π₀ (no tactile)", "vision")):
             evs = gather(row, 0)
             if evs:
                 c = cell(evs)
-                lines.append(f"| {task} | {names['base'] if label == 'base' else label} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
+                name = names["base"] if label == "base" else label
+                lines.append(f"| {task} | {name} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
         for row in ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit", "nofilter", "commanded", "notac"):
             for it in (1, 2):
                 evs = gather(row, it)
@@ -540,8 +768,15 @@ def table(results: dict, episodes: int) -> str:
                     c = cell(evs)
                     lines.append(f"| {task} | {names[row]} | {it} | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
         for w in W_GRID:
-            evs = [{"success": s["w"][str(w)]["success_rate"], "ts": s["w"][str(w)]["task_score"],
-                    "n": s["w"][str(w)]["episodes"]} for s in seeds.values() if "w" in s]
+            evs = [
+                {
+                    "success": s["w"][str(w)]["success_rate"],
+                    "ts": s["w"][str(w)]["task_score"],
+                    "n": s["w"][str(w)]["episodes"],
+                }
+                for s in seeds.values()
+                if "w" in s
+            ]
             if evs:
                 c = cell(evs)
                 lines.append(f"| {task} | ablation: TACO (sim) π₂ at w = {w} | 2 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
@@ -569,7 +804,7 @@ def main() -> None:
     if args.episodes:
         prof["episodes"] = args.episodes
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else prof["seeds"]
-    rows = (args.rows.split(",") if args.rows else list(ABLATION_ROWS if args.ablations else MAIN_ROWS))
+    rows = args.rows.split(",") if args.rows else list(ABLATION_ROWS if args.ablations else MAIN_ROWS)
     bad = [r for r in rows if r not in MAIN_ROWS + ABLATION_ROWS]
     if bad:
         ap.error(f"unknown row {bad[0]!r}; rows: {', '.join(MAIN_ROWS + ABLATION_ROWS)}")
@@ -582,16 +817,33 @@ def main() -> None:
         print(f"{time.perf_counter() - t_start:7.1f}s {msg}", file=sys.stderr, flush=True)
 
     raw_path = out / "results.json"
-    raw = json.loads(raw_path.read_text()) if raw_path.exists() else {"results": {}}
+    raw: dict = {"results": {}}
     for task in tasks:
         for seed in seeds:
             t0 = time.perf_counter()
-            res = run_task_seed(task, seed, prof, out, rows, args.threads, log)
-            raw["results"].setdefault(task, {}).setdefault(str(seed), {}).update(res)
-            raw.setdefault("timing", {})[f"{task}/seed-{seed}/{','.join(rows)}"] = round(time.perf_counter() - t0, 1)
-            raw["profile"], raw["machine"] = prof, {"python": platform.python_version(), "cpus": os.cpu_count(),
-                                                    "load_avg": os.getloadavg(), "threads": args.threads}
-            raw_path.write_text(json.dumps(raw, indent=2))
+
+            def save(res, task=task, seed=seed, t0=t0):
+                # re-read: another piece (another task, in another process) may have written since
+                doc = json.loads(raw_path.read_text()) if raw_path.exists() else {"results": {}}
+                doc["results"].setdefault(task, {}).setdefault(str(seed), {}).update(res)
+                doc.setdefault("timing", {})[f"{task}/seed-{seed}/{','.join(rows)}"] = round(
+                    time.perf_counter() - t0, 1
+                )
+                doc.setdefault("profile", {})["quick" if args.quick else "main"] = prof
+                doc.setdefault("machine", {})[f"{task}/seed-{seed}"] = {
+                    "python": platform.python_version(),
+                    "cpus": os.cpu_count(),
+                    "load_avg": os.getloadavg(),
+                    "threads": args.threads,
+                }
+                tmp = raw_path.with_name(f".{raw_path.name}.{os.getpid()}")
+                tmp.write_text(json.dumps(doc, indent=2))
+                tmp.replace(raw_path)
+                raw.clear()
+                raw.update(doc)
+
+            run_task_seed(task, seed, prof, out, rows, args.threads, log, save)
+    raw = json.loads(raw_path.read_text())
     md = table(raw["results"], prof["episodes"])
     (out / "table.md").write_text(md + "\n")
     print(md)
