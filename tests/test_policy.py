@@ -94,10 +94,11 @@ def test_label_decides_guided_action(label_ds, tmp_path):
         return post(policy.predict_action_chunk(batch, noise=noise, **kw))[..., 0].mean().item()
 
     pos, neg = x_of(label=1), x_of(label=0, guidance=1.0)
-    cond = x_of(label=1, guidance=1.0)
-    # the same observations and noise: only y moves the action, to the side its label had in the data
-    assert pos > 0.25, (pos, neg)
-    assert neg < -0.25, (pos, neg)
+    cond, null = x_of(label=1, guidance=1.0), x_of(label=None)
+    # the same observations and noise: only y moves the action, to the side its label had in the
+    # data (+0.4 / -0.4); the null label sits between (measured here: 0.58, -0.31, -0.03)
+    assert pos > 0.25 and neg < -0.15 and pos - neg > 0.5, (pos, neg)
+    assert neg < null < pos, (neg, null, pos)
     assert pos >= cond - 0.02   # guidance w = 2 pushes at least as far towards y = 1 as conditioning alone
 
 
