@@ -1,0 +1,144 @@
+"""The validity checks on MuJoCo-made ground truth and on the corruptions of benchmarks/bench_validity.py:
+real physics passes every check; each corruption is caught, for its own reason."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tacodata.stages.calibrate import calibrate
+from tacodata.stages.filter import Code, KinematicCheck, Workspace, tactile_reason
+
+_spec = importlib.util.spec_from_file_location(
+    "bench_validity", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_validity.py")
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+
+@pytest.fixture(scope="module")
+def insert(tmp_path_factory):
+    """Bounds calibrated on one simulator seed; sim-generator segments anchored in another's failures."""
+    from tacodata.sim import generate
+    from tacodata.sim.record import ROBOT_JSON
+
+    root = tmp_path_factory.mktemp("validity")
+    cal = generate("insert", root / "cal", demos=3, rollouts=9, seed=21, size=32, progress=False)
+    ev = generate("insert", root / "eval", demos=0, rollouts=4, seed=22, size=32, progress=False)
+    segs = bench.sim_segments(ev, horizon=8, per_anchor=2, seed=0)
+    x = cal.column("observation.tactile").astype(np.float64)
+    scale = np.quantile(x, 0.999, axis=0) - np.quantile(x, 0.001, axis=0)
+    ws = ROBOT_JSON["workspace"]
+    checks = bench.Checks("insert", calibrate(cal), (ws["min"], ws["max"]))
+    yield segs, checks, scale
+    checks.close()
+
+
+def test_mujoco_made_segments_pass_every_check(insert):
+    segs, checks, _ = insert
+    assert len(segs) >= 8
+    verdicts = [(checks.tactile(s), checks.kinematic(s), checks.replay(s)) for s in segs]
+    clean = [v for v in verdicts if v == (None, None, None)]
+    # measured on this fixture; benchmarks/RESULTS-validity.md has the large-sample rates
+    assert len(clean) >= 0.8 * len(segs), [v for v in verdicts if v != (None, None, None)]
+    assert sum(v[2] is None for v in verdicts) >= 0.9 * len(segs)
+
+
+def _first_caught(segs, make, check):
+    """(reasons of every caught copy, number of copies)."""
+    found = [check(make(s)) for s in segs]
+    return [r for r in found if r is not None], len(found)
+
+
+TACTILE_EXPECTED = {
+    "frozen": {Code.TACTILE_FROZEN},
+    "sign flip": {Code.TACTILE},                                         # a pad's normal force pulls
+    "noise": {Code.TACTILE_NOISE, Code.TACTILE_SPIKE, Code.TACTILE, Code.TACTILE_CHANGE},
+    "swapped fingers": {Code.TACTILE, Code.TACTILE_CHANGE, Code.TACTILE_SPIKE, Code.TACTILE_NOISE},
+}
+
+
+@pytest.mark.parametrize("kind", list(TACTILE_EXPECTED))
+def test_tactile_corruptions_are_caught_for_their_reason(insert, kind):
+    segs, checks, scale = insert
+    rng = np.random.default_rng(1)
+    if kind == "noise":  # σ = 30% of each channel's range here; the benchmark's 10% is caught less often
+        scale = 3 * scale
+    caught, n = _first_caught(segs, lambda s: {**s, "tactile": bench.corrupt_tactile(s["tactile"], kind, rng, scale)},
+                              checks.tactile)
+    assert caught, f"no {kind} copy was caught"
+    assert {r.code for r in caught} <= TACTILE_EXPECTED[kind]
+    if kind in ("frozen", "sign flip"):
+        assert len(caught) == n  # every copy
+
+
+def test_time_reversal_is_caught_at_the_anchor_seam_only(insert):
+    """Per-frame and local checks are blind to the direction of time; a reversed segment shows
+    only where it meets the real anchor frame (docs/filter.md: detection is low)."""
+    segs, checks, _ = insert
+    b = checks.bounds
+    s = next(s for s in segs if checks.tactile(s) is None)
+    x = np.array(s["tactile"], dtype=np.float64)
+    c = 8  # right.fz
+    rise = min(2.5 * b["max_change"][c], 0.9 * (b["max"][c] - x[0, c]))
+    ramp = x.copy()
+    ramp[1:, c] = x[0, c] + np.linspace(1 / (len(x) - 1), 1, len(x) - 1) * rise
+    assert rise > b["max_change"][c] and tactile_reason(ramp, b) is None  # a rise the checks accept …
+    rev = ramp.copy()
+    rev[1:] = ramp[1:][::-1]
+    r = tactile_reason(rev, b)  # … reversed, it jumps at frame 1
+    assert r.code is Code.TACTILE_CHANGE and r.frame == 1
+
+
+def test_a_spike_is_caught_as_a_spike(insert):
+    segs, checks, _ = insert
+    s = next(s for s in segs if checks.tactile(s) is None)
+    b = checks.bounds
+    x = np.array(s["tactile"], dtype=np.float64)
+    c = int(np.argmax(np.asarray(b["max_change"]) - np.asarray(b["max_spike"])))
+    amp = (b["max_change"][c] + b["max_spike"][c]) / 2  # above the spike bound, within the change bound
+    f = 4
+    sign = 1.0 if x[f, c] + amp <= b["max"][c] else -1.0
+    x[f, c] += sign * amp
+    r = tactile_reason(x, b)
+    assert r.code is Code.TACTILE_SPIKE and r.frame == f
+
+
+KINEMATIC_EXPECTED = {
+    "teleport": {Code.JOINT_VELOCITY, Code.JOINT_ACCELERATION},
+    "joint-limit excursion": {Code.JOINT_POSITION, Code.JOINT_VELOCITY, Code.JOINT_ACCELERATION},
+    "into the table": {Code.WORKSPACE},
+    "3x speed": {Code.WORKSPACE, Code.UNREACHABLE, Code.JOINT_VELOCITY, Code.JOINT_ACCELERATION},
+    "unreachable pose": {Code.WORKSPACE},
+}
+
+
+@pytest.mark.parametrize("kind", list(KINEMATIC_EXPECTED))
+def test_kinematic_corruptions_are_caught_for_their_reason(insert, kind):
+    segs, checks, _ = insert
+    rng = np.random.default_rng(2)
+    caught, n = _first_caught(segs, lambda s: {**s, "action": bench.corrupt_actions(s["action"], kind, rng)},
+                              checks.kinematic)
+    assert caught and {r.code for r in caught} <= KINEMATIC_EXPECTED[kind]
+    if kind in ("teleport", "into the table", "unreachable pose"):
+        assert len(caught) == n
+
+
+def test_out_of_reach_inside_the_box_is_unreachable(insert):
+    segs, _, _ = insert
+    s = segs[0]
+    a = np.array(s["action"], dtype=np.float64)
+    chk = KinematicCheck(fps=10, workspace=Workspace.parse(None))
+    a[0, :3] = np.array([0.7, 0.7, 0.5]) - chk.tcp(s["q0"][:7])[:3, 3]  # inside the reach box, 1 m from the shoulder
+    reason, _ = chk.check(s["q0"][:7], a)
+    assert reason.code is Code.UNREACHABLE
+
+
+def test_table_corruption_fails_replay(insert):
+    segs, checks, _ = insert
+    s = next(s for s in segs if checks.replay(s) is None)
+    a = np.array(s["action"], dtype=np.float64)
+    a[:-1, 2] -= 0.02
+    assert checks.replay({**s, "action": a}) is not None
