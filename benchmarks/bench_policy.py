@@ -54,6 +54,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 TASKS = ("wipe_whiteboard", "insert")
+ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "notac", "w")
 W_GRID = (1.0, 1.5, 2.0, 3.0)
@@ -577,11 +578,14 @@ def run_task_seed(
     base = out / task / f"seed-{seed}"
     res: dict = {}
 
-    def go(row, cls="bench", links=(), **kw):
+    def go(row, cls="bench", links=(), iterations=None, **kw):
         d = base / row
         t0 = time.perf_counter()
+        recipe = recipe_for(task, seed, prof, threads=threads, row=row)
+        if iterations is not None:
+            recipe["iterations"] = iterations
         loop = classes[cls](
-            recipe_for(task, seed, prof, threads=threads, row=row),
+            recipe,
             d,
             links=links,
             log=lambda m: log(f"[{task} s{seed} {row}] {m}"),
@@ -603,6 +607,11 @@ def run_task_seed(
     pi0 = {f"base/{p}": ts / "base" / p for p in ("policy", "eval.json")}
     it1 = {"iter-1/source": ts / "iter-1" / "source"}
     want = set(rows)
+    if want == {"base"}:  # π₀ alone: the annotated set, the warm start and its evaluation
+        go("taco-sim", iterations=0)
+        res["base"] = res.pop("taco-sim")
+        save(res)
+        return res
     if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac"}:
         go("taco-sim")
     if "rft" in want:
@@ -730,7 +739,7 @@ def table(results: dict, episodes: int) -> str:
         def gather(row, it, seeds=seeds):
             evs = []
             for s in seeds.values():
-                doc = s.get(row)
+                doc = s.get(row) or (s.get("base") if row == "taco-sim" and it == 0 else None)
                 if doc is None:
                     continue
                 if it == 0:
@@ -780,6 +789,21 @@ def table(results: dict, episodes: int) -> str:
             if evs:
                 c = cell(evs)
                 lines.append(f"| {task} | ablation: TACO (sim) π₂ at w = {w} | 2 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
+    lines += [
+        "",
+        "Failures of π₀ on the held-out episodes (classes from the simulator's metrics: `failure_class`):",
+        "",
+        "| task | seed | policy | episodes | classes |",
+        "|---|---|---|---|---|",
+    ]
+    for task, seeds in results.items():
+        for seed, s in seeds.items():
+            for row, name in (("taco-sim", "π₀"), ("base", "π₀"), ("vision", "π₀ without tactile")):
+                doc = s.get(row)
+                if doc and doc.get("base_breakdown"):
+                    n = sum(doc["base_breakdown"].values())
+                    cls = ", ".join(f"{k} {v}" for k, v in sorted(doc["base_breakdown"].items(), key=lambda kv: -kv[1]))
+                    lines.append(f"| {task} | {seed} | {name} | {n} | {cls} |")
     return "\n".join(lines)
 
 
@@ -791,6 +815,10 @@ def main() -> None:
     ap.add_argument("--tasks", default=",".join(TASKS))
     ap.add_argument("--seeds", default=None, help="comma-separated training seeds (default: the profile's)")
     ap.add_argument("--episodes", type=int, default=None, help="held-out evaluation episodes per row")
+    ap.add_argument("--warm-steps", type=int, default=None, help="π₀ training steps (profile's by default)")
+    ap.add_argument("--steps", type=int, default=None, help="post-training steps per iteration")
+    ap.add_argument("--demos", type=int, default=None, help="demonstrations in the annotated set")
+    ap.add_argument("--batch-size", type=int, default=None, help="policy batch size")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     args = ap.parse_args()
@@ -801,13 +829,16 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     prof = dict(PROFILES["quick" if args.quick else "main"])
-    if args.episodes:
-        prof["episodes"] = args.episodes
+    for key in ("episodes", "warm_steps", "steps", "demos", "batch_size"):
+        if getattr(args, key) is not None:
+            prof[key] = getattr(args, key)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else prof["seeds"]
     rows = args.rows.split(",") if args.rows else list(ABLATION_ROWS if args.ablations else MAIN_ROWS)
-    bad = [r for r in rows if r not in MAIN_ROWS + ABLATION_ROWS]
+    bad = [r for r in rows if r not in ONLY_ROWS + MAIN_ROWS + ABLATION_ROWS]
     if bad:
-        ap.error(f"unknown row {bad[0]!r}; rows: {', '.join(MAIN_ROWS + ABLATION_ROWS)}")
+        ap.error(f"unknown row {bad[0]!r}; rows: {', '.join(ONLY_ROWS + MAIN_ROWS + ABLATION_ROWS)}")
+    if "base" in rows and len(rows) > 1:
+        ap.error("--rows base runs π₀ alone; every other row includes it")
     tasks = args.tasks.split(",")
     out = args.out or ROOT / "benchmarks" / "out" / ("policy-quick" if args.quick else "policy")
     out.mkdir(parents=True, exist_ok=True)
