@@ -59,22 +59,28 @@ def _known(roots: Iterable[Path]) -> dict[tuple[int, int, int, int], str]:
 
 def digests(root: Path, reuse_from: Iterable[Path] = ()) -> dict[str, dict]:
     """Manifest entries of every content file of ``root`` (sorted by path): digests reused from
-    the manifests of ``root`` and ``reuse_from`` where the stat matches, else read and hashed."""
-    root = Path(root)
-    known = _known([root, *reuse_from])
+    the manifests of ``root`` and ``reuse_from`` where the stat matches, else read and hashed.
+
+    Plain strings and ``os`` calls, not pathlib: a version may hold thousands of files, and
+    the per-file cost is all that remains once the bytes are not read.
+    """
+    top = os.fspath(root)
+    known = _known([Path(top), *reuse_from])
     out = {}
-    for dirpath, dirnames, filenames in os.walk(root):
+    for dirpath, dirnames, filenames in os.walk(top):
         dirnames.sort()
-        for name in sorted(filenames):
-            path = Path(dirpath) / name
-            rel = path.relative_to(root).as_posix()
+        prefix = os.path.relpath(dirpath, top).replace(os.sep, "/")
+        prefix = "" if prefix == "." else prefix + "/"
+        for name in filenames:
+            rel = prefix + name
             if rel in VERSION_OWN:
                 continue
-            st = path.stat()
+            full = os.path.join(dirpath, name)
+            st = os.stat(full)
             key = _stat_key(st)
             digest = known.get(key) or _inode_digests.get(key)
             if digest is None:
-                with open(path, "rb") as fh:
+                with open(full, "rb") as fh:
                     digest = hashlib.file_digest(fh, "blake2b").hexdigest()
             _inode_digests[key] = digest
             out[rel] = {"blake2b": digest, "size": st.st_size, "mtime_ns": st.st_mtime_ns,

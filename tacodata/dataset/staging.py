@@ -99,14 +99,29 @@ def link_file(src: Path, dst: Path) -> None:
 def link_tree(src_root: Path, dst_root: Path, skip: Iterable[str] = ()) -> None:
     """Hard-link every file of ``src_root`` into ``dst_root`` except the relative paths and
     directory prefixes in ``skip`` and the files that describe a version itself (lineage.json,
-    manifest.json: the new version writes its own)."""
+    manifest.json: the new version writes its own). Plain ``os`` calls: the per-file cost is
+    what a stage that links thousands of files pays."""
     from tacodata.dataset.layout import VERSION_OWN
 
-    skips = (*skip, *VERSION_OWN)
-    for dirpath, _, filenames in os.walk(src_root):
+    exact = {s.rstrip("/") for s in (*skip, *VERSION_OWN)}
+    prefixes = tuple(s + "/" for s in exact)
+    top, dst_top = os.fspath(src_root), os.fspath(dst_root)
+    for dirpath, dirnames, filenames in os.walk(top):
+        rel_dir = os.path.relpath(dirpath, top).replace(os.sep, "/")
+        rel_dir = "" if rel_dir == "." else rel_dir + "/"
+        if rel_dir and (rel_dir.rstrip("/") in exact or rel_dir.startswith(prefixes)):
+            dirnames[:] = []
+            continue
+        made = False
         for name in filenames:
-            path = Path(dirpath) / name
-            rel = path.relative_to(src_root).as_posix()
-            if any(rel == s or rel.startswith(s.rstrip("/") + "/") for s in skips):
+            rel = rel_dir + name
+            if rel in exact or rel.startswith(prefixes):
                 continue
-            link_file(path, dst_root / rel)
+            dst = os.path.join(dst_top, rel)
+            if not made:
+                os.makedirs(os.path.dirname(dst), exist_ok=True)
+                made = True
+            try:
+                os.link(os.path.join(dirpath, name), dst)
+            except OSError:
+                shutil.copy2(os.path.join(dirpath, name), dst)
