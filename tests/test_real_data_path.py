@@ -62,13 +62,13 @@ data:
 {rollouts}
 anchor: {{window: 2, eps: 0.05, max_anchors: 2}}
 imagine: {{k1: 4, horizon: 4}}
-calibrate: {{sources: [demo, rollout], quantile: 0.0, margin: 2.0, floor: 1.0}}
+calibrate: {{sources: [demo, rollout], quantile: 0.0, margin: 2.0, floor: 30.0}}  # wide: the tiny generator is untrained
 filter: {{k2: 2, tau_p: -10}}
 backends:
   value: {{type: idvm, train: {{steps: 20, batch_size: 16, image_size: 32, val_fraction: 0.0}}}}
   generator: {{type: vtdit, train: {{image_size: 16, dim: 32, depth: 1, heads: 2, tactile_hidden: 32,
-                                    ae_channels: [8], latent_channels: 4, sample_steps: 2,
-                                    steps: 4, ae_steps: 4, batch_size: 4, val_fraction: 0.0}}}}
+                                    ae_channels: [8], latent_channels: 4, sample_steps: 4,
+                                    steps: 30, ae_steps: 30, batch_size: 8, val_fraction: 0.0}}}}
 """
 ROLLOUTS_1 = "    - rollouts-1"
 ROLLOUTS_2 = "    - {path: rollouts-2, outcomes: rollouts-2.outcomes.json}"
@@ -139,9 +139,10 @@ def test_two_iterations_of_outcome_only_rollouts(team):
     # lerobot's loader, with the history and chunk a policy asks for
     lr = load_lerobot(train.root, delta_timestamps={"observation.tactile": [-i / 10 for i in range(7, -1, -1)],
                                                     "action": [i / 10 for i in range(4)]})
-    item = lr[len(lr) - 1]
+    last_correction = imagined[-1]["episode_index"]
+    item = lr[int(train.to_index[last_correction]) - 1]
     assert item["observation.tactile"].shape == (8, 12) and item["action"].shape == (4, 7)
-    assert int(item["advantage"]) == 1
+    assert int(item["advantage"]) == 1 and int(item["episode_index"]) == last_correction
 
 
 def test_check_prints_the_plan_and_writes_nothing(team):
@@ -191,8 +192,10 @@ def test_remote_generator_served_by_tacodata_serve(team, tmp_path):
     server = subprocess.Popen([sys.executable, "-m", "tacodata.cli", "serve", f"vtdit:{ckpt}", "--port", str(port)],
                               stderr=subprocess.PIPE, text=True, env=env)
     try:
-        line = server.stderr.readline()
-        assert re.search(rf"serving vtdit:.* on http://127\.0\.0\.1:{port}", line), line
+        said = ""
+        while f":{port}" not in said and server.poll() is None:  # rich may wrap the line
+            said += server.stderr.readline()
+        assert re.search(rf"serving vtdit:.*http://127\.0\.0\.1:{port}", said.replace("\n", "")), said
         remote = (RECIPE.format(rollouts=ROLLOUTS_1 + "\n" + ROLLOUTS_2)
                   .replace("generator: {{type: vtdit,".replace("{{", "{"),
                            f"generator: {{type: remote, url: 'http://127.0.0.1:{port}', token_env: TEAM_GPU_TOKEN, ")
