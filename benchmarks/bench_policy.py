@@ -609,8 +609,6 @@ def run_task_seed(
     want = set(rows)
     if want == {"base"}:  # π₀ alone: the annotated set, the warm start and its evaluation
         go("taco-sim", iterations=0)
-        res["base"] = res.pop("taco-sim")
-        save(res)
         return res
     if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac"}:
         go("taco-sim")
@@ -739,7 +737,7 @@ def table(results: dict, episodes: int) -> str:
         def gather(row, it, seeds=seeds):
             evs = []
             for s in seeds.values():
-                doc = s.get(row) or (s.get("base") if row == "taco-sim" and it == 0 else None)
+                doc = s.get(row)
                 if doc is None:
                     continue
                 if it == 0:
@@ -798,7 +796,7 @@ def table(results: dict, episodes: int) -> str:
     ]
     for task, seeds in results.items():
         for seed, s in seeds.items():
-            for row, name in (("taco-sim", "π₀"), ("base", "π₀"), ("vision", "π₀ without tactile")):
+            for row, name in (("taco-sim", "π₀"), ("vision", "π₀ without tactile")):
                 doc = s.get(row)
                 if doc and doc.get("base_breakdown"):
                     n = sum(doc["base_breakdown"].values())
