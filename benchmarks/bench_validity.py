@@ -215,8 +215,8 @@ def run_task(task: str, args) -> dict:
     ev = td.open(ev_path) if ev_path.exists() else generate(
         task, ev_path, demos=args.eval_demos, rollouts=args.eval_rollouts, seed=args.seed_eval, size=32, progress=False)
     variants = {"demos only (old default)": calibrate(cal, sources=("demo",), failures="exclude", margin=0.25),
-                "demos + rollouts before onset": calibrate(cal, failures="before-onset"),
-                "all real episodes (default)": calibrate(cal)}
+                "demos + rollouts before onset": calibrate(cal, failures="before-onset", margin=args.margin),
+                "all real episodes (default)": calibrate(cal, margin=args.margin)}
     bounds = variants["all real episodes (default)"]
     x = cal.column("observation.tactile").astype(np.float64)
     scale = np.quantile(x, 0.999, axis=0) - np.quantile(x, 0.001, axis=0)
@@ -270,7 +270,7 @@ def markdown(results: list[dict], args) -> str:
     lines = [f"Command: `uv run python benchmarks/bench_validity.py --out DIR --seed-cal {args.seed_cal} "
              f"--seed-eval {args.seed_eval} --demos {args.demos} --rollouts {args.rollouts} --eval-demos "
              f"{args.eval_demos} --eval-rollouts {args.eval_rollouts} --horizon {args.horizon} "
-             f"--per-anchor {args.per_anchor}`", "",
+             f"--per-anchor {args.per_anchor} --margin {args.margin}`", "",
              "**False rejects on ground truth** (rejected / items):", "",
              "| task | ground truth | tactile | kinematic | filter (either) | replay | replay reasons |",
              "|---|---|---|---|---|---|---|"]
@@ -322,6 +322,7 @@ def main() -> None:
     ap.add_argument("--eval-rollouts", type=int, default=24)
     ap.add_argument("--horizon", type=int, default=12)
     ap.add_argument("--per-anchor", type=int, default=4)
+    ap.add_argument("--margin", type=float, default=1.5, help="calibrate's --margin for the bounds under test")
     ap.add_argument("--markdown", help="Also write the tables here.")
     args = ap.parse_args()
     Path(args.out).mkdir(parents=True, exist_ok=True)
