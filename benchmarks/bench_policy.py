@@ -86,7 +86,7 @@ PROFILES = {
         "episodes": 200,
         "demos": 6,
         "annotated": 12,
-        "rollouts": 20,
+        "rollouts": 16,
         "size": 64,
         "warm_steps": 1500,
         "steps": 800,
