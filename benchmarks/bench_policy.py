@@ -176,7 +176,8 @@ def open_bounds(bounds: dict) -> dict:
 def failure_class(task: str, mets: list[dict], ok: bool) -> str:
     """Why an episode failed, from the simulator's per-frame metrics: ``no grasp`` / ``dropped``
     (imitation), ``missed`` (never reached the contact the task needs: perception/trajectory) or a
-    contact failure (``light pressure`` on the board, ``jammed`` on the hole)."""
+    contact failure (``under-erased``: the eraser touched the board but left > 10 % of the mark,
+    ``jammed``: the peg reached the hole's chamfer but did not go in)."""
     from tacodata.sim.episodes import lift_frame
 
     if ok:
@@ -186,7 +187,7 @@ def failure_class(task: str, mets: list[dict], ok: bool) -> str:
     if not mets[-1]["grasped"]:
         return "dropped"
     if task == "wipe_whiteboard":
-        return "light pressure (contact)" if any(m["contact"] for m in mets) else "missed the board"
+        return "under-erased (contact)" if any(m["contact"] for m in mets) else "missed the board"
     from tacodata.sim.tasks import get
 
     spec = get(task)
@@ -220,6 +221,10 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
         if task == "wipe_whiteboard":
             f = [m["normal_force"] for m in mets if m["contact"]]
             row["contact_frames"], row["mean_contact_force"] = len(f), float(np.mean(f)) if f else 0.0
+            # frames pressing hard enough to erase (the task's WIPE_THRESHOLD); few of them = pressure,
+            # many with the mark left = coverage (the stroke off the mark)
+            row["pressing_frames"] = int(sum(x >= 8.0 for x in f))
+            row["erased"] = float(mets[-1]["erased"])
         else:
             row["min_hole_error_mm"] = 1000 * float(min(m["hole_error"] for m in mets))
         per.append(row)
