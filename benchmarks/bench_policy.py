@@ -223,7 +223,9 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
             row["contact_frames"], row["mean_contact_force"] = len(f), float(np.mean(f)) if f else 0.0
             # frames pressing hard enough to erase (the task's WIPE_THRESHOLD); few of them = pressure,
             # many with the mark left = coverage (the stroke off the mark)
-            row["pressing_frames"] = int(sum(x >= 8.0 for x in f))
+            from tacodata.sim.tasks.wipe_whiteboard import WIPE_THRESHOLD
+
+            row["pressing_frames"] = int(sum(x >= WIPE_THRESHOLD for x in f))
             row["erased"] = float(mets[-1]["erased"])
         else:
             row["min_hole_error_mm"] = 1000 * float(min(m["hole_error"] for m in mets))
