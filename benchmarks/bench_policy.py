@@ -553,6 +553,9 @@ def diagnose(row_dir: Path, task: str) -> list[dict]:
             doc["candidates"] = c.num_episodes
         if (d / "kept").exists():
             kept = td.open(d / "kept")
+            if "action.commanded" in kept.features:
+                diff = np.abs(kept.column("action") - kept.column("action.commanded"))
+                doc["idvm_action_mae_kept"] = {"xyz": float(diff[:, :3].mean()), "gripper": float(diff[:, 6].mean())}
             verdicts = kept.sidecar("verdicts")
             reasons = {}
             if verdicts is not None:
