@@ -862,7 +862,14 @@ def main() -> None:
             t0 = time.perf_counter()
 
             def save(res, task=task, seed=seed, t0=t0):
-                # re-read: another piece (another task, in another process) may have written since
+                # re-read under a lock: another piece (another process) may have written since
+                import fcntl
+
+                with open(out / ".results.lock", "w") as lock:
+                    fcntl.flock(lock, fcntl.LOCK_EX)
+                    _save_locked(res, task, seed, t0)
+
+            def _save_locked(res, task, seed, t0):
                 doc = json.loads(raw_path.read_text()) if raw_path.exists() else {"results": {}}
                 doc["results"].setdefault(task, {}).setdefault(str(seed), {}).update(res)
                 doc.setdefault("timing", {})[f"{task}/seed-{seed}/{','.join(rows)}"] = round(
