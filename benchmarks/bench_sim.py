@@ -3,6 +3,13 @@
 ``tacodata.sim.deploy.evaluate`` (a policy deployed in-process: physics, rendering, observations).
 
     uv run python benchmarks/bench_sim.py [--episodes 8] [--size 96] [--tasks wipe_whiteboard insert ...]
+    uv run python benchmarks/bench_sim.py --bc --tasks wipe_whiteboard_touch [--bc-demos 20] [--bc-steps 600]
+
+``--bc`` instead measures a behaviour-cloning baseline per task: ``--bc-demos`` expert demos at
+64 px, the ``taco`` policy trained on them with ``use_advantage=False`` (plain BC on y = 1), and
+``tacodata.sim.deploy.evaluate`` on 30 held-out seeds, with the failures split into "no grasp"
+(the onset is the grasp frame: imitation or perception) and "after the grasp" (pressure or jam:
+contact).
 
 Prints a markdown table (paste it into benchmarks/RESULTS-sim.md). Each number is the best of
 ``--repeat`` runs, after a warm-up that pays the one-off imports (pyarrow's pandas shim, lerobot
@@ -83,13 +90,60 @@ def evaluate_fps(task: str, episodes: int, size: int) -> float:
     return sum(r["length"] for r in res["per_episode"]) / (time.perf_counter() - t0)
 
 
+def bc_baseline(task: str, demos: int, steps: int, episodes: int = 30) -> dict:
+    from collections import Counter
+
+    from tacodata.policy import load_sim_policy, train_policy
+    from tacodata.sim import generate
+    from tacodata.sim.deploy import evaluate
+    from tacodata.stages.label import label
+
+    tmp = Path(tempfile.mkdtemp())
+    try:
+        t0 = time.perf_counter()
+        ds = generate(task, tmp / "demos", demos=demos, rollouts=0, seed=0, size=64, workers=1, progress=False)
+        pi = train_policy(label(ds, out=tmp / "train", onsets="annotated"), tmp / "pi", steps=steps, batch_size=32,
+                          use_advantage=False, threads=1, seed=0)
+        t1 = time.perf_counter()
+        res = evaluate(task, load_sim_policy(pi), episodes=episodes, seed=0, size=64)
+        from tacodata.sim.env import phase_frames
+
+        g = phase_frames(task, res["per_episode"][0]["length"])["grasp_closed"]
+        kinds = Counter("success" if r["outcome"] == "success" else "no grasp" if r["failure_onset"] == g
+                        else "after the grasp" for r in res["per_episode"])
+        return {**{k: res[k] for k in ("success_rate", "wilson95", "task_score")}, "failures": dict(kinds),
+                "train_s": t1 - t0}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main_bc(args) -> None:
+    print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
+    print("| task | demos | steps | success (30 held-out seeds) | Wilson 95 % | task score | outcomes | "
+          "generate + train (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for task in args.tasks:
+        r = bc_baseline(task, args.bc_demos, args.bc_steps)
+        lo, hi = r["wilson95"]
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(r["failures"].items()))
+        print(f"| {task} | {args.bc_demos} | {args.bc_steps} | {r['success_rate']:.2f} | {lo:.2f}–{hi:.2f} | "
+              f"{r['task_score']:.2f} | {kinds} | {r['train_s']:.0f} |", flush=True)
+    print(f"\nload average after: {os.getloadavg()[0]:.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--size", type=int, default=96)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--tasks", nargs="+", default=["wipe_whiteboard", "insert"])
+    ap.add_argument("--bc", action="store_true", help="measure the behaviour-cloning baseline instead")
+    ap.add_argument("--bc-demos", type=int, default=20)
+    ap.add_argument("--bc-steps", type=int, default=600)
     args = ap.parse_args()
+    if args.bc:
+        main_bc(args)
+        return
     generate_fps("insert", 2, 32, 2)            # warm-up: one-off imports in this process and the workers
     r = args.repeat
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
