@@ -710,6 +710,48 @@ def run_task_seed(
     return res
 
 
+def collect(out: Path) -> dict:
+    """Results from the row directories' eval files alone (``--collect``): an interrupted piece's
+    finished evaluations, in the same shape as ``results.json``."""
+    res: dict = {}
+    for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and p.name in TASKS):
+        for seed_dir in sorted(task_dir.glob("seed-*")):
+            seed = seed_dir.name.removeprefix("seed-")
+            for row_dir in sorted(p for p in seed_dir.iterdir() if p.is_dir()):
+                if row_dir.name not in MAIN_ROWS + ABLATION_ROWS:
+                    continue
+                doc: dict = {"iterations": [], "partial": True}
+                b = row_dir / "base" / "eval.json"
+                if b.exists():
+                    ev = json.loads(b.read_text())
+                    doc["base_policy"] = _summary_of(ev)
+                    doc["base_breakdown"] = ev.get("classes")
+                for k in (1, 2):
+                    e = row_dir / f"iter-{k}" / "eval.json"
+                    if e.exists():
+                        doc["iterations"].append({"iteration": k, **_summary_of(json.loads(e.read_text()))})
+                doc["diagnostics"] = diagnose(row_dir, task_dir.name) if row_dir.name != "rft" else []
+                res.setdefault(task_dir.name, {}).setdefault(seed, {})[row_dir.name] = doc
+            w_dir = seed_dir / "taco-sim" / "ablation-w"
+            for w in W_GRID:
+                f = w_dir / f"w{w}.json"
+                if f.exists():
+                    ev = json.loads(f.read_text())
+                    res.setdefault(task_dir.name, {}).setdefault(seed, {}).setdefault("w", {})[str(w)] = {
+                        k: ev[k] for k in ("success_rate", "wilson95", "task_score", "episodes", "classes")
+                    }
+    return res
+
+
+def _summary_of(ev: dict) -> dict:
+    return {
+        "policy_success": ev["success_rate"],
+        "policy_wilson95": ev["wilson95"],
+        "policy_task_score": ev["task_score"],
+        "policy_eval_episodes": ev["episodes"],
+    }
+
+
 def table(results: dict, episodes: int) -> str:
     """Markdown: one line per row and iteration; success (Wilson 95 %, pooled over seeds), TS
     (mean over seeds, and each seed)."""
@@ -829,6 +871,11 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=None, help="policy batch size")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument(
+        "--collect",
+        action="store_true",
+        help="run nothing: the table from every finished evaluation under --out (collected.json)",
+    )
     args = ap.parse_args()
 
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -851,6 +898,13 @@ def main() -> None:
     out = args.out or ROOT / "benchmarks" / "out" / ("policy-quick" if args.quick else "policy")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    if args.collect:
+        res = collect(out)
+        (out / "collected.json").write_text(json.dumps({"results": res}, indent=2))
+        md = table(res, prof["episodes"])
+        (out / "table-collected.md").write_text(md + "\n")
+        print(md)
+        return
 
     def log(msg):
         print(f"{time.perf_counter() - t_start:7.1f}s {msg}", file=sys.stderr, flush=True)
