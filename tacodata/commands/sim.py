@@ -36,13 +36,13 @@ def sim(
 ) -> None:
     """Simulate an FR3 with fingertip force-torque sensors and write a LeRobot v3.0 dataset.
 
-    Demos come from a scripted expert and rollouts from a perturbed base policy, or from a trained
-    policy with --policy DIR.
+    Demos come from a scripted expert, rollouts from a perturbed base policy or --policy DIR.
 
     Records video, 12-D tactile, joints, delta end-effector actions and the MuJoCo state per frame.
 
-    Outcome, keyframes and failure onset come from the simulator (the episodes sidecar);
-    with --outcome-only the rollouts carry their outcome only, as a real policy's do.
+    Outcome, keyframes and failure onset come from the simulator (the episodes sidecar).
+
+    With --outcome-only the rollouts carry their outcome only, as a real policy's do.
 
     Example: [bold]tacodata sim wipe_whiteboard -o data/wipe --demos 4 --rollouts 8 --seed 0[/bold]
 
