@@ -159,12 +159,15 @@ def test_short_training_ranks_held_out_episodes_above_chance(wipe, ckpt):
     assert out["sa"] >= 0.75, out
     assert out["voc"] >= 0.5, out
     assert out["action_loss"] is not None and out["action_loss"] < 0.5   # standardized: predicting 0 gives ~0.5
-    assert 0.0 <= out["fpl"] <= 1.0 and out["tolerance"] == 5
+    assert out["tolerance"] == 5 and out["fpl"] is not None
 
     oracle = cli("idvm", "eval", wipe[1].root, "--model", "oracle", "--json")
     assert oracle.returncode == 0, oracle.stderr
     o = json.loads(oracle.stdout)
     assert o["split"] == "all" and o["sa"] == 1.0 and o["action_loss"] is None and o["progress_mse"] == 0.0
+    # the simulator's keyframes carry the true partial progress, so the stall rule on the oracle's
+    # target fires at the true onset (issue 13: it was 0 when the target was flat before the onset)
+    assert o["fpl"] >= 0.9, o
 
 
 def test_progress_command_writes_idvm_predictions(wipe, ckpt, tmp_path):

@@ -102,7 +102,9 @@ def test_imagine_resumes_after_kill(anchored, tmp_path):
     stamp = {u: u.stat().st_mtime_ns for u in units}
     res = subprocess.run(args + [str(tmp_path / "killed")], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
-    assert all(not u.exists() or u.stat().st_mtime_ns == t for u, t in stamp.items())  # reused, not redone
+    # the finished units were reused, not redone (the work directory is gone afterwards, so the
+    # command's own count is the evidence)
+    assert f"imagine: reused {len(stamp)} finished anchors" in res.stderr, res.stderr
     a, b = td.open(tmp_path / "full"), td.open(tmp_path / "killed")
     for col in ("observation.tactile", "observation.state", "action", "progress_pred", "action.commanded"):
         np.testing.assert_array_equal(a.column(col), b.column(col))

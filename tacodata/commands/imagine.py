@@ -37,8 +37,10 @@ def imagine(
     gen = resolve(generator, Generator)
     lab = resolve(model, ProgressModel)
     per_anchor: list[tuple[str, str]] = []
+    reused = []
 
     def note(row, path):
+        reused.append(bool(row.get("reused")))
         with np.load(path) as z:
             gains = z["progress_pred"][:, -1] - z["anchor_progress"][0]
         per_anchor.append((f"  episode {row['episode_index']} frame {row['frame_index']}",
@@ -50,6 +52,11 @@ def imagine(
     finally:
         if hasattr(gen, "close"):
             gen.close()
+    if any(reused):
+        from rich.console import Console
+
+        Console(stderr=True, soft_wrap=True).print(f"imagine: reused {sum(reused)} finished anchors of an "
+                                                   f"interrupted run", highlight=False)
     print_table("imagine", [("output", str(res.root)), ("anchors", str(len(per_anchor))),
                             ("candidates", f"{res.num_episodes} × {horizon + 1} frames")] + per_anchor[:20]
                 + ([("  …", f"{len(per_anchor) - 20} more anchors")] if len(per_anchor) > 20 else []))

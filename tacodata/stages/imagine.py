@@ -156,10 +156,11 @@ class _Worker:
 
     def __call__(self, row: dict) -> dict:
         path = self.work / f"{unit_key(self.config, row['episode_index'], row['frame_index'])}.npz"
-        if not path.is_file():
+        reused = path.is_file()
+        if not reused:
             _save_unit(path, run_anchor(self.src, self.generator, self.labeler, row, k1=self.k1, horizon=self.horizon,
                                         seed=self.seed, camera=self.camera))
-        return {**row, "path": str(path)}
+        return {**row, "path": str(path), "reused": reused}
 
 
 class _RemoteFactory:
