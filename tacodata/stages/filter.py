@@ -587,32 +587,13 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
 
 
 def _write(cands, kept_idx: np.ndarray, out: Path, params: dict, sidecars: dict, columns: dict | None):
-    """The kept subset as one new version (with derived columns, when there are any)."""
-    import inspect
-
+    """The kept subset as one new version, with the derived columns when there are any."""
     import tacodata.dataset as td
 
-    if columns is None:
-        return td.select_episodes(cands, kept_idx.tolist(), out, stage="filter", params=params, sidecars=sidecars)
-    if "columns" in inspect.signature(td.select_episodes).parameters:
-        return td.select_episodes(cands, kept_idx.tolist(), out, stage="filter", params=params, sidecars=sidecars,
-                                  columns=columns)
-    # The dataset layer cannot add columns while selecting: select into a hidden sibling, then add
-    # the columns into ``out``; the lineage records the candidates as the parent of both steps.
-    import shutil
-
-    out = td.check_target(Path(out))
-    tmp = out.parent / f".{out.name}.filter-select"
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        sel = td.select_episodes(cands, kept_idx.tolist(), tmp, stage="filter", params=params, sidecars=sidecars)
+    names = None
+    if columns is not None:
+        width = columns["observation.state"].shape[1]
         names = {"observation.state": [f"fr3_joint{i}" for i in range(1, 8)] + (
-            ["gripper_opening"] if columns["observation.state"].shape[1] > 7 else [])}
-        res = td.with_columns(sel, columns, out, stage="filter", params=params, names=names)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    from tacodata.dataset.lineage import write_lineage
-
-    # lineage.json is outside the content id: the version's id stays, its parent becomes the candidates
-    write_lineage(res.root, "filter", params, [((cands.lineage or {}).get("id"), Path(cands.root).resolve())])
-    return td.open(res.root)
+            ["gripper_opening"] if width > 7 else []) + [f"state_{i}" for i in range(8, width)]}
+    return td.select_episodes(cands, kept_idx.tolist(), out, stage="filter", params=params, sidecars=sidecars,
+                              columns=columns, names=names)
