@@ -300,6 +300,8 @@ def test_select_reencode_respects_video_file_size(lerobot_ds, tmp_path):
     sub = td.select_episodes(td.open(tmp_path / "small"), [0, 2, 4], tmp_path / "sub", stage="t")
     files = [sub.video_file(cam, i)[0] for i in range(3)]
     assert len(set(files)) >= 2 and all(f.is_file() for f in files)
+    lr = load_lerobot(sub.root)  # lerobot finds each episode in its own file
+    assert len(lr) == 60 and int(lr[59]["episode_index"]) == 2
     for i, ep in enumerate((0, 2, 4)):
         start, stop = sub.video_file(cam, i)[1:]
         assert stop - start == pytest.approx(2.0)
