@@ -235,5 +235,6 @@ def outcomes(src, doc: dict[int, str], *, out: Path, where: str = "outcomes"):
         raise TacoError(f"{src.root}: episode {imagined[0]} is imagined; outcomes are for policy rollouts")
     for r in side:
         r.update(source="rollout", outcome=doc[r["episode_index"]], failure_onset=-1, keyframes=[])
+        r.pop("keyframe_values", None)  # nothing of an annotation stays in an outcome-only row
     return td.with_columns(src, {}, out, stage="outcomes", params={"source": str(where)},
                            sidecars={"episodes": rows_to_table(side)})
