@@ -879,6 +879,9 @@ def main() -> None:
     args = ap.parse_args()
 
     os.environ.setdefault("MUJOCO_GL", "egl")
+    # Mesa's llvmpipe renders in the calling thread: the same pixels (checked), half the wall time
+    # per frame on a busy 2-core machine (0.42 against 1.04 s per 45-frame evaluation episode)
+    os.environ.setdefault("LP_NUM_THREADS", "0")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     import torch
 
