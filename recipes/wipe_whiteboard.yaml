@@ -18,7 +18,7 @@ data:
     - {path: data/wipe_whiteboard-rollouts-2, outcomes: data/wipe_whiteboard-rollouts-2.outcomes.json}
 anchor: {window: 10, eps: 0.01, max_anchors: 10}
 imagine: {k1: 32, horizon: 48, seed: 0}
-calibrate: {sources: [demo], quantile: 0.001, margin: 0.25}
+calibrate: {sources: [demo, rollout], failures: whole, quantile: 0.001, margin: 1.5}   # all real episodes (docs/calibrate.md)
 filter: {k2: 8, tau_p: 0.05, workspace: [0.2, 0.8, -0.45, 0.45, 0.0, 0.6]}
 label: {ratio: "1:1"}
 # On a GPU host (docs/gpu.md), the paper's models:

@@ -8,7 +8,7 @@ data:
   sim: {task: wipe_whiteboard, demos: 6, annotated: 12, rollouts: 12, size: 64, seed: 0}
 anchor: {window: 3, eps: 0.01, max_anchors: 3}
 imagine: {k1: 8, horizon: 12, seed: 0}
-calibrate: {sources: [demo], quantile: 0.001, margin: 0.25}
+calibrate: {sources: [demo, rollout], failures: whole, quantile: 0.001, margin: 1.5}   # all real episodes (docs/calibrate.md)
 filter: {k2: 4, tau_p: 0.0}
 label: {ratio: "1:1"}
 backends:

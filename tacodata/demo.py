@@ -21,7 +21,7 @@ def demo_recipe(quick: bool, seed: int) -> dict:
                                  "length": 30, "seed": seed}},
                 "anchor": {"window": 3, "eps": 0.01, "max_anchors": 2},
                 "imagine": {"k1": 4, "horizon": 8, "seed": seed},
-                "calibrate": {"sources": ["demo"], "quantile": 0.0, "margin": 0.5, "floor": 0.05},
+                "calibrate": {"sources": ["demo", "rollout"], "quantile": 0.0, "margin": 1.5, "floor": 0.05},
                 "filter": {"k2": 2, "tau_p": 0.0},
                 "backends": {"value": {"type": "idvm", "train": {"steps": 120, "batch_size": 32, "image_size": 64,
                                                                  "val_fraction": 0.0, "seed": seed}},
@@ -31,7 +31,7 @@ def demo_recipe(quick: bool, seed: int) -> dict:
                                  "seed": seed}},
                 "anchor": {"window": 3, "eps": 0.01, "max_anchors": 3},
                 "imagine": {"k1": 8, "horizon": 16, "seed": seed},
-                "calibrate": {"sources": ["demo"], "quantile": 0.001, "margin": 0.5, "floor": 0.05},
+                "calibrate": {"sources": ["demo", "rollout"], "quantile": 0.001, "margin": 1.5, "floor": 0.05},
                 "filter": {"k2": 4, "tau_p": 0.0},
                 "label": {"ratio": "1:1", "seed": seed},
                 "backends": {"value": {"type": "idvm", "train": {"steps": 600, "batch_size": 32, "image_size": 64,
@@ -40,6 +40,13 @@ def demo_recipe(quick: bool, seed: int) -> dict:
     recipe = merge_recipe(DEFAULTS, {"name": "demo", "subtasks": ["grasp the eraser", "wipe off the mark"], **over})
     recipe["iterations"] = 1
     return recipe
+
+
+def _shares(summary: dict) -> str:
+    """The filter's rejections per reason, as shares of the candidates."""
+    rej = summary.get("rejections") or {}
+    n = max(1, summary.get("candidates") or 0)
+    return ", ".join(f"{k} {v / n:.0%}" for k, v in sorted(rej.items(), key=lambda kv: -kv[1])) or "none"
 
 
 def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
@@ -82,6 +89,9 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
         ("anchors", f"{summary['anchors']} failure-adjacent states (value model: IDVM)"),
         ("candidates", f"{summary['candidates']} imagined by the sim generator"),
         ("kept", f"{summary['kept']} after FR3 kinematic + tactile filtering and gain ranking"),
+        ("filter drops", _shares(summary)),
+        ("replay pass", f"{summary['replay_pass']:.0%} of {summary['replayed']} kept corrections replayed in MuJoCo"
+                        if summary.get("replay_pass") is not None else "nothing kept to replay"),
         ("training set", f"{summary['train_episodes']} episodes, {summary['train_frames']} frames, "
                          f"y=1 on {summary['label_positive_share']:.0%}"),
         ("recording", f"{rrd}  (rerun {rrd})"),

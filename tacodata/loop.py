@@ -45,6 +45,8 @@ from tacodata.recipe import (  # noqa: F401 - the loop's public names
     plan,
 )
 
+REPLAY_SAMPLE = 16  # kept corrections replayed per iteration for the summary's Replay Pass
+
 
 # ---- kernels --------------------------------------------------------------------------------------------
 def pseudo_progress(pred, outcome: str, onset: int):
@@ -329,6 +331,10 @@ class Loop:
                 self.log(f"filter: {exc}")
                 summary["rejections"] = dict(exc.reasons)
             summary["kept"] = kept.num_episodes if kept is not None else 0
+            if kept is not None:
+                summary["rejections"] = {k: v for k, v in (kept.lineage["params"].get("rejected") or {}).items()
+                                         if k != "kept"}
+                summary.update(self._replay(kept, d / "replay.json"))
         lb = r["label"]
         ratio = parse_ratio(lb["ratio"]) if lb["ratio"] and kept is not None else None
         lab = self._step("label", d / "labelled", lambda p: label(anc, out=p, corrections=kept, ratio=ratio,
@@ -397,6 +403,17 @@ class Loop:
                "base_policy": self.base_policy}
         atomic_write_text(self.out / "summary.json", json.dumps(doc, indent=2))
         return self.summaries
+
+    def _replay(self, kept, path: Path) -> dict:
+        """Replay Pass of (a seeded sample of) the kept corrections in MuJoCo (docs/replay.md)."""
+        from tacodata.dataset import atomic_write_text
+
+        if not path.exists():
+            from tacodata.stages.replay import replay_pass
+
+            atomic_write_text(path, json.dumps(replay_pass(kept, sample=REPLAY_SAMPLE), indent=2))
+        doc = json.loads(path.read_text())
+        return {"replay_pass": doc["rate"], "replayed": doc["n"], "replay_failures": doc["failures"]}
 
     # ---- the policy (CFG-RL) ----------------------------------------------------------------------
     def _policy(self, name: str, path: Path, data, init: Path | None, steps: int | None = None) -> Path:

@@ -486,7 +486,10 @@ class _KinematicWorker:
         batch = item["episodes"]
         acts = np.stack([self.actions[self.cands.episode_slice(e)] for e in batch])
         found, qs = self.checker.check_batch(self.q0[batch], acts, self.action_space)
-        return {"episodes": batch, "reasons": found, "qs": qs.astype(np.float32)}
+        # plain JSON values: a distributed runner sends the record back as JSON
+        return {"episodes": batch, "qs": qs.astype(np.float32).tolist(),
+                "reasons": [None if r is None else [r.code.value, r.detail, None if r.frame is None else int(r.frame),
+                                                    None if r.value is None else float(r.value)] for r in found]}
 
 
 class _KinematicFactory:
@@ -550,8 +553,8 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
     joints: dict[int, np.ndarray] = {}
     for rec in (results if progress is None else progress(results, total=len(batches))):
         for e, r, q in zip(rec["episodes"], rec["reasons"], rec["qs"], strict=True):
-            reasons[e] = r
-            joints[e] = q
+            reasons[e] = None if r is None else Reason(r[0], r[1], r[2], r[3])
+            joints[e] = np.asarray(q, dtype=np.float32)
     valid = np.array([r is None for r in reasons])
     groups = np.array([f"{r.get('parent_episode')}:{r.get('anchor_frame')}" for r in side])
     seeds = np.array([r.get("seed") if r.get("seed") is not None else i for i, r in enumerate(side)])
