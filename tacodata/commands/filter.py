@@ -31,7 +31,7 @@ def calibrate(
     import tacodata.dataset as td
     from tacodata.stages.calibrate import calibrate as run
 
-    td.check_target(out)
+    td.check_target(out, [src])
     doc = run(td.open(src), sources=tuple(s.strip() for s in sources.split(",") if s.strip()), failures=failures,
               quantile=quantile, margin=margin, floor=floor, window=window)
     td.atomic_write_text(out, json.dumps(doc, indent=2) + "\n", overwrite=False)
@@ -96,7 +96,7 @@ def replay(
     from tacodata.stages.replay import replay as run
 
     if report is not None:
-        td.check_target(report)
+        td.check_target(report, [cands])
     ds = td.open(cands)
     doc = run(ds, sample=sample, seed=seed, render_dir=render, tol_tracking=tol,
               parent=td.open(parent) if parent else None, scene=scene, progress=bar("replay"))

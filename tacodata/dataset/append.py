@@ -137,7 +137,7 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
     """
     from tacodata.dataset.video import DEFAULT_VIDEO_INFO, probe
 
-    out = check_target(out)
+    out = check_target(out, [src] if src is not None else [])
     if not episodes:
         raise BadInput("no episodes to append")
     if src is None:

@@ -159,18 +159,16 @@ def push(plans: list[VersionPlan], repo_id: str, *, branch: str | None = None, p
 def _with_card(v: VersionPlan):
     """A temporary folder beside the version holding its files (hard links, or copies across file
     systems) and the card, so one commit uploads both and the version itself is never touched."""
-    import shutil
     import tempfile
+
+    from tacodata.dataset.staging import link_file
 
     with tempfile.TemporaryDirectory(dir=v.root.parent, prefix=f".{v.root.name}.push-") as tmp:
         for name, _ in v.files:
             if name == "README.md":
                 continue
-            src, dst = v.root / name, Path(tmp) / name
+            dst = Path(tmp) / name
             dst.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                os.link(src, dst)
-            except OSError:
-                shutil.copy2(src, dst)
+            link_file(v.root / name, dst)
         (Path(tmp) / "README.md").write_text(v.card)
         yield Path(tmp)

@@ -31,6 +31,11 @@ OPTIONAL_TYPES = {
     "anchor_state": pa.list_(pa.float64()),  # imagine: observation.state at the anchor
     "keyframe_values": pa.list_(pa.float64()),  # annotate: the value reached at each keyframe
     "estimated_onset": pa.int64(),  # anchor: t* (−1 when the candidate set is empty or not a failed rollout)
+    # the simulator's ground truth of outcome-only rollouts: evaluation only, no stage reads it
+    "eval_keyframes": pa.list_(pa.int64()),
+    "eval_keyframe_values": pa.list_(pa.float64()),
+    "eval_failure_onset": pa.int64(),
+    "eval_task_score": pa.float64(),
 }
 
 

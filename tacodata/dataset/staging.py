@@ -17,7 +17,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from tacodata.errors import OutputExists
+from tacodata.errors import BadInput, OutputExists
 
 STAGING_MARK = ".staging-"
 
@@ -27,11 +27,18 @@ def staging_name(target: Path) -> Path:
     return target.parent / f".{target.name}{STAGING_MARK}{uuid.uuid4().hex[:8]}"
 
 
-def check_target(out: Path | str) -> Path:
-    """``out`` as a Path; OutputExists if something is already there (versions are never overwritten)."""
+def check_target(out: Path | str, inputs=()) -> Path:
+    """``out`` as a Path; OutputExists if something is already there (versions are never
+    overwritten), BadInput if it lies inside one of ``inputs`` (datasets or paths), which a new
+    version would then modify."""
     out = Path(out)
     if out.exists() or out.is_symlink():
         raise OutputExists(f"{out}: already exists; stages write a new version, pick a new path")
+    where = out.resolve()
+    for src in inputs:
+        root = Path(getattr(src, "root", src)).resolve()
+        if where == root or root in where.parents:
+            raise BadInput(f"{out}: is inside the input {root}; a new version goes beside its input, not in it")
     return out
 
 

@@ -74,7 +74,7 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
     Rewrites only data/ parquet, info.json, stats.json and the meta/episodes stats of those
     columns; everything else (videos included) is hard-linked.
     """
-    out = check_target(out)
+    out = check_target(out, [src])
     feats = _column_features(src, columns, src.num_frames, names)
     replaced = list(map(sidecar_rel, sidecars or {}))
     if not columns:  # only sidecars change: every other file is linked
@@ -112,7 +112,7 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
     into new files. Sidecar tables with an ``episode_index`` column are filtered and renumbered
     the same way.
     """
-    out = check_target(out)
+    out = check_target(out, [src])
     keep = sorted(set(int(k) for k in keep))
     if not keep:
         raise NothingKept("no episodes selected")
@@ -202,7 +202,7 @@ def concatenate(parts: list[tuple[Dataset, dict[str, np.ndarray]]], out: Path | 
     tasks are merged, numeric stats are recomputed exactly, and the episodes sidecars are
     concatenated (other sidecars come from the first part).
     """
-    out = check_target(out)
+    out = check_target(out, [ds for ds, _ in parts])
     info = _concat_info(parts, keep)
     cams = layout.video_keys(info)
     tasks: list[str] = []
@@ -259,7 +259,7 @@ def with_files(src: Dataset, files: dict[str, pa.Table], out: Path | str, *, sta
     inside the dataset, e.g. ``meta/advantages_tacodata.parquet``."""
     import pyarrow.parquet as pq
 
-    out = check_target(out)
+    out = check_target(out, [src])
     for rel in files:
         p = Path(rel)
         if p.is_absolute() or ".." in p.parts or rel in (layout.INFO, layout.STATS, *layout.VERSION_OWN):

@@ -83,7 +83,7 @@ def split(src, *, out: Path, val: float, seed: int = 0):
     side = src.require_sidecar("split").to_pylist()
     first, second = split_indices(side, val, seed)
     out = Path(out)
-    td.check_target(out)
+    td.check_target(out, [src])
     with td.staged_dir(out) as tmp:
         a = td.select_episodes(src, first, tmp / "train", stage="split", params={"part": "train", "val": val,
                                                                                  "seed": seed, "episodes": first})

@@ -189,7 +189,7 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
     from tacodata.dataset.write import check_target
     from tacodata.runners import LocalRunner
 
-    out = check_target(Path(out))
+    out = check_target(Path(out), [src])
     if k1 < 1 or horizon < 1:
         raise TacoError(f"--k1 and --horizon must be at least 1 (got {k1}, {horizon})")
     anchors = src.sidecar("anchors")
