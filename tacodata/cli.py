@@ -26,7 +26,7 @@ app = typer.Typer(
 
 # Every module in tacodata.commands registers its commands; these come first in --help.
 _FIRST = ["demo", "inspect", "edit", "sim", "ingest", "stages", "imagine", "filter", "view", "export", "push", "run",
-          "serve"]
+          "policy", "serve"]
 
 
 def _command_modules() -> list[str]:

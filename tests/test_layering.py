@@ -20,8 +20,6 @@ import ast
 import re
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 SCANNED = [ROOT / "tacodata", ROOT / "viewer"]
 LAYER = ROOT / "tacodata" / "dataset"
@@ -83,7 +81,6 @@ w = "metadata/"
     assert offenders("viewer/other.py", 'e = "/videos/" + name') != []
 
 
-@pytest.mark.xfail(strict=False, reason="modules owned by other sessions still name layout paths; see the list")
 def test_no_module_outside_the_dataset_layer_knows_layouts():
     found = all_offenders()
     assert not found, "layout knowledge outside tacodata/dataset/:\n" + "\n".join(found)

@@ -226,8 +226,8 @@ def _open(path):
     import tacodata.dataset as td
 
     p = Path(path)
-    if not (p / "meta" / "info.json").is_file():
-        raise TacoError(f"{p}: not a LeRobot dataset (no meta/info.json)")
+    if not td.is_dataset(p):
+        raise TacoError(f"{p}: not a LeRobot v3.0 dataset")
     return td.open(p)
 
 
