@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -70,3 +72,20 @@ def load_lerobot(root: Path, **kwargs):
     from tacodata._quiet import video_backend
 
     return LeRobotDataset("test/out", root=root, video_backend=video_backend(), **kwargs)
+
+
+def cli(*args, cwd=None, env=None, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``tacodata ARGS...`` in a fresh process, offline, as a user would."""
+    full = {**os.environ, "HF_HUB_OFFLINE": "1", **(env or {})}
+    return subprocess.run([sys.executable, "-m", "tacodata.cli", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, env=full, timeout=timeout)
+
+
+def assert_user_error(res, *needles) -> None:
+    """CONTRACT §5: exit status 2, one stderr line starting with ``error:``, no traceback."""
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    assert "Traceback" not in res.stderr + res.stdout
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])

@@ -10,22 +10,8 @@ import sys
 
 import pytest
 
-from .conftest import tree_digest
-
-
-def run(*args, cwd=None):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    return subprocess.run([sys.executable, "-m", "tacodata.cli", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, env=env, timeout=300)
-
-
-def assert_user_error(res, *needles):
-    assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    assert "Traceback" not in res.stderr + res.stdout
-    for needle in needles:
-        assert needle in lines[0]
+from .conftest import assert_user_error, tree_digest
+from .conftest import cli as run
 
 
 def test_info_and_log(lerobot_ds):

@@ -13,8 +13,8 @@ import pytest
 
 import tacodata.dataset as td
 
-from .conftest import load_lerobot, tree_digest
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error, load_lerobot, tree_digest
+from .conftest import cli as run
 
 
 def test_select_by_source_and_outcome_keeps_the_sidecar(lerobot_ds, tmp_path):

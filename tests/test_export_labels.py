@@ -7,8 +7,8 @@ import pyarrow.parquet as pq
 
 import tacodata.dataset as td
 
-from .conftest import load_lerobot, tree_digest
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error, load_lerobot, tree_digest
+from .conftest import cli as run
 
 
 def _labelled(tmp_path, lerobot_ds):

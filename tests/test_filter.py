@@ -24,7 +24,8 @@ from tacodata.stages.filter import (
     tactile_reason,
 )
 
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error
+from .conftest import cli as run
 
 T = 13
 SIZE = 32

@@ -8,9 +8,6 @@ annotated with `tacodata.stages.annotate` from the keyframes the simulator recor
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,23 +15,11 @@ import pytest
 
 from tacodata.errors import TacoError
 
+from .conftest import assert_user_error, cli
+
 pytest.importorskip("torch")
 
 TRAIN_ARGS = ["--steps", "150", "--image-size", "32", "--threads", "1", "--val-fraction", "0.4", "--seed", "0"]
-
-
-def cli(*args):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    return subprocess.run([sys.executable, "-m", "tacodata.cli", *map(str, args)], capture_output=True, text=True,
-                          env=env, timeout=600)
-
-
-def assert_user_error(res, *needles):
-    assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")

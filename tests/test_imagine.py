@@ -13,8 +13,8 @@ import pytest
 
 import tacodata.dataset as td
 
-from .conftest import load_lerobot, tree_digest
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error, load_lerobot, tree_digest
+from .conftest import cli as run
 
 K1, H = 2, 5
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import cli as run_cli
 from tests.conftest import tree_digest
 
 pytest.importorskip("lerobot")
@@ -23,8 +24,7 @@ ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "OMP_NUM
 
 
 def cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "tacodata.cli", *map(str, args)], capture_output=True, text=True,
-                          env=ENV, timeout=timeout)
+    return run_cli(*args, env=ENV, timeout=timeout)
 
 
 def write_label_dataset(root: Path, *, episodes: int = 8, length: int = 20, size: int = 32, seed: int = 0):

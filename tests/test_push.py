@@ -15,7 +15,8 @@ import tacodata.dataset as td
 from tacodata.dataset.hub import plan, push
 from tacodata.errors import TacoError
 
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error
+from .conftest import cli as run
 
 
 @pytest.fixture(scope="module")

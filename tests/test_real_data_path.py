@@ -12,8 +12,8 @@ import pytest
 
 import tacodata.dataset as td
 
-from .conftest import load_lerobot
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error, load_lerobot
+from .conftest import cli as run
 
 LENGTH, SIZE = 24, 32
 
@@ -62,7 +62,7 @@ data:
 {rollouts}
 anchor: {{window: 2, eps: 0.05, max_anchors: 2}}
 imagine: {{k1: 4, horizon: 4}}
-calibrate: {{sources: [demo, rollout], quantile: 0.0, margin: 2.0, floor: 30.0}}  # wide: the tiny generator is untrained
+calibrate: {{sources: [demo, rollout], quantile: 0.0, margin: 2.0, floor: 30.0}}  # wide: tiny G
 filter: {{k2: 2, tau_p: -10}}
 backends:
   value: {{type: idvm, train: {{steps: 20, batch_size: 16, image_size: 32, val_fraction: 0.0}}}}
@@ -178,7 +178,6 @@ def test_remote_generator_served_by_tacodata_serve(team, tmp_path):
     import socket
     import subprocess
     import sys
-    import time
 
     base, truth = team
     ckpt = base / "out/base/vtdit"

@@ -13,7 +13,8 @@ from tacodata.robot import FR3_HOME
 from tacodata.stages.filter import KinematicCheck, commanded_poses
 from tacodata.stages.replay import Replayer, replay, replay_pass
 
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error
+from .conftest import cli as run
 from .test_filter import T, candidate, gentle, write
 
 

@@ -9,8 +9,8 @@ import pytest
 
 import tacodata.dataset as td
 
-from .conftest import load_lerobot
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error, load_lerobot
+from .conftest import cli as run
 
 RECIPE = """
 name: tiny

@@ -4,8 +4,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -20,7 +18,11 @@ from tacodata.sim.env import WIPE_THRESHOLD, phase_frames  # noqa: E402
 from tacodata.sim.episodes import simulate  # noqa: E402
 from tacodata.sim.record import episode_seeds  # noqa: E402
 
-from .conftest import load_lerobot  # noqa: E402
+from .conftest import (
+    assert_user_error,
+    cli,
+    load_lerobot,  # noqa: E402
+)
 
 TASKS = ("wipe_whiteboard", "insert")
 N_DEMOS, N_ROLLOUTS = 6, 12
@@ -308,11 +310,7 @@ def test_cli_errors_are_one_line_and_exit_2(tmp_path):
     (tmp_path / "exists").mkdir()
     for args, needle in ((["sim", "nope", "-o", tmp_path / "a"], "unknown task"),
                          (["sim", "insert", "-o", tmp_path / "exists"], "already exists")):
-        res = subprocess.run([sys.executable, "-m", "tacodata.cli", *map(str, args)], capture_output=True,
-                             text=True, timeout=120)
-        assert res.returncode == 2, res.stderr
-        lines = res.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
+        assert_user_error(cli(*args, timeout=120), needle)
     assert not (tmp_path / "a").exists()
 
 

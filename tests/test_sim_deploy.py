@@ -24,7 +24,11 @@ from tacodata.sim.deploy import EVAL_SEED_BASE, SimPolicy, eval_seeds, evaluate,
 from tacodata.sim.episodes import simulate  # noqa: E402
 from tacodata.sim.record import EVAL_TYPES, episode_seeds  # noqa: E402
 
-from .conftest import load_lerobot  # noqa: E402
+from .conftest import (
+    assert_user_error,
+    cli,
+    load_lerobot,  # noqa: E402
+)
 
 TASK, SIZE, LENGTH = "insert", 32, 30
 
@@ -185,11 +189,7 @@ def test_cli_policy_and_outcome_only_errors_are_one_line(tmp_path):
              (["sim", TASK, "-o", tmp_path / "a", "--outcome-only", "--demos", "2"], "outcome-only"),
              (["sim", TASK, "-o", tmp_path / "a", "--policy", tmp_path, "--demos", "1"], "rollouts only"))
     for args, needle in cases:
-        res = subprocess.run([sys.executable, "-m", "tacodata.cli", *map(str, args)], capture_output=True,
-                             text=True, timeout=120)
-        assert res.returncode == 2, res.stderr
-        lines = res.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
+        assert_user_error(cli(*args, timeout=120), needle)
     assert not (tmp_path / "a").exists()
 
 

@@ -11,8 +11,8 @@ import tacodata.dataset as td
 from tacodata import synthetic
 from tacodata.stages.anchor import candidate_set
 
-from .conftest import load_lerobot, tree_digest
-from .test_cli import assert_user_error, run
+from .conftest import assert_user_error, load_lerobot, tree_digest
+from .conftest import cli as run
 
 
 def keyframe_doc(ds):

@@ -9,9 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -33,6 +30,8 @@ from tacodata.models.vtdit import (
     tactile_positions,
 )
 from tacodata.models.vtdit_train import TrainOptions, train
+
+from .conftest import cli
 
 TINY = dict(image_size=16, horizon=8, ae_channels=(8, 16), latent_channels=4, dim=64, depth=2, heads=4,
             tactile_hidden=32, task_buckets=64, sample_steps=8)
@@ -250,9 +249,7 @@ def test_bad_generator_input(trained, sim_demos, tmp_path):
 
 # ---- the CLI -----------------------------------------------------------------------------------
 def _cli(*args):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    return subprocess.run([sys.executable, "-m", "tacodata.cli", "vtdit", *map(str, args)], capture_output=True,
-                          text=True, env=env, timeout=300)
+    return cli("vtdit", *args, timeout=300)
 
 
 def test_cli_train_writes_a_checkpoint(sim_demos, tmp_path):

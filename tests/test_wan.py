@@ -38,6 +38,8 @@ from tacodata.models.wan import (  # noqa: E402
 )
 from tacodata.models.wan_train import TrainOptions, resume_dir, train  # noqa: E402
 
+from .conftest import assert_user_error, cli  # noqa: E402
+
 SIZE = 64
 
 
@@ -255,13 +257,8 @@ def test_bad_inputs(base, ckpt, sim_demos, tmp_path):
 
 
 def test_cli_bad_base_is_one_error_line(sim_demos, tmp_path):
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    res = subprocess.run([sys.executable, "-m", "tacodata.cli", "wan", "train", str(sim_demos.root), "-o",
-                          str(tmp_path / "ck"), "--base", str(tmp_path / "missing")], capture_output=True, text=True,
-                         env=env, timeout=300)
-    assert res.returncode == 2, res.stderr
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "no such directory" in lines[0]
+    assert_user_error(cli("wan", "train", sim_demos.root, "-o", tmp_path / "ck", "--base", tmp_path / "missing",
+                          timeout=300), "no such directory")
     assert not (tmp_path / "ck").exists()
 
 
