@@ -107,34 +107,11 @@ def sample(
 
     Example: [bold]tacodata vtdit sample demo/sim --model ckpt/vtdit --episode 3 --frame 10 -o strip.png[/bold]
     """
-    import numpy as np
+    from tacodata.backends.vtdit import VTDiTGenerator
+    from tacodata.commands._sample import sample_strip
 
-    import tacodata.dataset as td
-    from tacodata.backends import Anchor
-    from tacodata.backends.vtdit import VTDiTGenerator, contact_strip
-    from tacodata.errors import TacoError
-
-    try:
-        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    except ValueError:
-        raise TacoError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
-    if out.exists():
-        raise TacoError(f"{out}: already exists")
-    ds = td.open(src)
-    if not 0 <= episode < ds.num_episodes:
-        raise TacoError(f"--episode {episode}: the dataset has episodes 0..{ds.num_episodes - 1}")
-    gen = VTDiTGenerator(str(model))
-    frames = ds.frames(episode, gen.model.cfg.camera if gen.model.cfg.camera in ds.camera_keys else None)
-    tactile = ds.column("observation.tactile")[ds.episode_slice(episode)].astype(np.float32)
-    if not 0 <= frame < len(frames):
-        raise TacoError(f"--frame {frame}: episode {episode} has frames 0..{len(frames) - 1}")
-    anchor = Anchor(episode=episode, frame=frame, task=ds.episode_task(episode), image=frames[frame],
-                    tactile=tactile[frame], fps=ds.fps)
-    segs = gen.sample(anchor, seed_list, horizon)
-    real = (frames[frame:frame + horizon + 1], tactile[frame:frame + horizon + 1])
-    contact_strip(real, [(s.frames, s.tactile) for s in segs], out, cell=cell)
-    print(f"{out}: real continuation + {len(segs)} candidates of {horizon + 1} frames "
-          f"(episode {episode}, frame {frame}, seeds {', '.join(map(str, seed_list))})")
+    sample_strip(src, lambda: VTDiTGenerator(str(model)), out=out, episode=episode, frame=frame,
+                 seeds=seeds, horizon=horizon, cell=cell)
 
 
 def register(app: typer.Typer) -> None:
