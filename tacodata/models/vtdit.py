@@ -28,15 +28,16 @@ from __future__ import annotations
 import hashlib
 import math
 import re
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from tacodata.errors import TacoError
+from tacodata.models.timeline import config_from_dict, tactile_positions  # noqa: F401 - re-exported
+from tacodata.models.timeline import latent_frames as _latent_frames
 
 FORMAT = "tacodata-vtdit"
 VERSION = 1
@@ -100,28 +101,13 @@ class VTDiTConfig:
 
     @classmethod
     def from_dict(cls, doc: dict, where: str = "config") -> VTDiTConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(doc) - known)
-        if unknown:
-            raise TacoError(f"{where}: unknown vtdit config keys {unknown}")
-        try:
-            return cls(**doc)
-        except TypeError as exc:
-            raise TacoError(f"{where}: {exc}") from None
+        return config_from_dict(cls, doc, where, "vtdit")
 
 
 # ---- shapes and positions ----------------------------------------------------------------------
 def latent_frames(num_frames: int) -> int:
-    """f = 1 + (T − 1)/4: the first frame alone, then one latent frame per group of four."""
-    if num_frames < 1 or (num_frames - 1) % 4:
-        raise TacoError(f"vtdit: a segment needs T = 1 + 4k frames, got {num_frames}")
-    return 1 + (num_frames - 1) // 4
-
-
-def tactile_positions(num_frames: int) -> np.ndarray:
-    """ρ(i) = ⌈i/4⌉: the latent frame a tactile token shares its temporal rotation with."""
-    i = np.arange(num_frames)
-    return -(-i // 4)
+    """f = 1 + (T − 1)/4 (see :mod:`tacodata.models.timeline`)."""
+    return _latent_frames(num_frames, "vtdit")
 
 
 def rope_split(head_dim: int) -> tuple[int, int, int]:

@@ -29,15 +29,16 @@ diffusers directory it adapts; the 5B base weights are read from there, not copi
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from tacodata.errors import TacoError
+from tacodata.models.timeline import config_from_dict, tactile_positions  # noqa: F401 - re-exported
+from tacodata.models.timeline import latent_frames as _latent_frames
 
 FORMAT = "tacodata-wan"
 VERSION = 1
@@ -83,28 +84,13 @@ class WanConfig:
 
     @classmethod
     def from_dict(cls, doc: dict, where: str = "config") -> WanConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(doc) - known)
-        if unknown:
-            raise TacoError(f"{where}: unknown wan config keys {unknown}")
-        try:
-            return cls(**doc)
-        except TypeError as exc:
-            raise TacoError(f"{where}: {exc}") from None
+        return config_from_dict(cls, doc, where, "wan")
 
 
 # ---- shapes and positions ----------------------------------------------------------------------
 def latent_frames(num_frames: int) -> int:
-    """f = 1 + (T − 1)/4 (the Wan VAE's causal 4× temporal compression)."""
-    if num_frames < 1 or (num_frames - 1) % 4:
-        raise TacoError(f"wan: a segment needs T = 1 + 4k frames, got {num_frames}")
-    return 1 + (num_frames - 1) // 4
-
-
-def tactile_positions(num_frames: int) -> np.ndarray:
-    """ρ(i) = ⌈i/4⌉: the latent frame whose temporal rotation tactile token i shares."""
-    i = np.arange(num_frames)
-    return -(-i // 4)
+    """f = 1 + (T − 1)/4 (see :mod:`tacodata.models.timeline`)."""
+    return _latent_frames(num_frames, "wan")
 
 
 def tactile_rotary(rope, num_frames: int) -> tuple[torch.Tensor, torch.Tensor]:
