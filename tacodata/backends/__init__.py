@@ -91,6 +91,19 @@ class Segment:
     extra: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+def check_anchor(anchor: Anchor, horizon: int, model: str) -> tuple[np.ndarray, np.ndarray]:
+    """(image, F₀) of an anchor a generator can sample from, or one TacoError saying what is wrong."""
+    image = np.asarray(anchor.image)
+    f0 = np.asarray(anchor.tactile, dtype=np.float32)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise TacoError(f"{model}: the anchor image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    if f0.shape != (12,) or not np.isfinite(f0).all():
+        raise TacoError(f"{model}: the anchor tactile reading must be 12 finite values, got shape {f0.shape}")
+    if int(horizon) < 1:
+        raise TacoError(f"{model}: horizon must be at least 1, got {horizon}")
+    return image, f0
+
+
 @runtime_checkable
 class Generator(Protocol):
     """Samples k candidate segments of ``horizon`` + 1 frames from an anchor, one per seed."""

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.backends import Anchor, Segment
+from tacodata.backends import Anchor, Segment, check_anchor
 from tacodata.errors import TacoError
 
 
@@ -40,14 +40,7 @@ class VTDiTGenerator:
 
         from tacodata.models.vtdit_train import resize_frames
 
-        image = np.asarray(anchor.image)
-        f0 = np.asarray(anchor.tactile, dtype=np.float32)
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise TacoError(f"vtdit: the anchor image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
-        if f0.shape != (12,) or not np.isfinite(f0).all():
-            raise TacoError(f"vtdit: the anchor tactile reading must be 12 finite values, got shape {f0.shape}")
-        if int(horizon) < 1:
-            raise TacoError(f"vtdit: horizon must be at least 1, got {horizon}")
+        image, f0 = check_anchor(anchor, horizon, "vtdit")
         if not seeds:
             return []
         horizon = int(horizon)

@@ -77,14 +77,20 @@ def parse_keyframes(obj: dict, where: str = "keyframes") -> Keyframes:
     return Keyframes(subtasks, episodes)
 
 
-def load_keyframes(path: Path) -> Keyframes:
+def read_json(path: Path):
+    """A JSON file a user gives, or one TacoError saying why it cannot be read."""
     try:
-        obj = json.loads(Path(path).read_text())
+        return json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise TacoError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise TacoError(f"{path}: is a directory, not a JSON file") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise TacoError(f"{path}: not valid JSON ({exc})") from None
-    return parse_keyframes(obj, str(path))
+
+
+def load_keyframes(path: Path) -> Keyframes:
+    return parse_keyframes(read_json(path), str(path))
 
 
 def check_episode(ek: EpisodeKeyframes, length: int, subtasks: int, where: str) -> None:
@@ -199,12 +205,7 @@ def load_outcomes(path: Path) -> dict[int, str]:
     """An outcomes file (schemas/outcomes.schema.json) → {episode_index: success | failure}."""
     from tacodata.schemas import validate
 
-    try:
-        obj = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise TacoError(f"{path}: file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise TacoError(f"{path}: not valid JSON ({exc})") from None
+    obj = read_json(path)
     validate(obj, "outcomes", str(path))
     out: dict[int, str] = {}
     for entry in obj["episodes"]:
