@@ -13,7 +13,7 @@ from pathlib import Path
 from tacodata.dataset.write import check_target
 
 
-def demo_recipe(quick: bool, seed: int) -> dict:
+def demo_recipe(quick: bool, seed: int, policy: bool = False) -> dict:
     from tacodata.loop import DEFAULTS, merge_recipe
 
     if quick:
@@ -39,7 +39,24 @@ def demo_recipe(quick: bool, seed: int) -> dict:
                              "generator": {"type": "sim"}}}
     recipe = merge_recipe(DEFAULTS, {"name": "demo", "subtasks": ["grasp the eraser", "wipe off the mark"], **over})
     recipe["iterations"] = 1
+    if policy:  # the policy steps of Algorithm 1: π₀ on the demos, π₁ by CFG-RL on D_train(1)
+        recipe["policy"] = {"train": {"steps": 300 if quick else 1500, "seed": seed, "threads": 1},
+                            "eval": {"episodes": 10 if quick else 30, "seed": seed}}
     return recipe
+
+
+def _policy_rows(base: dict | None, summary: dict) -> list[tuple[str, str]]:
+    """π₀ and π₁ on held-out scenes (with --policy)."""
+    if not base:
+        return []
+
+    def fmt(d: dict) -> str:
+        lo, hi = d["policy_wilson95"]
+        return f"{d['policy_success']:.0%} [{lo:.0%}, {hi:.0%}], TS {d['policy_task_score']:.2f}"
+
+    n = base["policy_eval_episodes"]
+    return [("policy π₀", f"{fmt(base)} on {n} held-out scenes (warm start on the demos)"),
+            ("policy π₁", f"{fmt(summary)} (CFG-RL on the training set)")]
 
 
 def _shares(summary: dict) -> str:
@@ -49,7 +66,7 @@ def _shares(summary: dict) -> str:
     return ", ".join(f"{k} {v / n:.0%}" for k, v in sorted(rej.items(), key=lambda kv: -kv[1])) or "none"
 
 
-def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
+def run_demo(out: Path, *, quick: bool = False, seed: int = 0, policy: bool = False) -> dict:
     from rich.console import Console
     from rich.table import Table
 
@@ -61,7 +78,7 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
     out = Path(out)
     check_target(out)
     t0 = time.perf_counter()
-    loop = Loop(demo_recipe(quick, seed), out, log=lambda m: con.print(f"  {m}", highlight=False),
+    loop = Loop(demo_recipe(quick, seed, policy), out, log=lambda m: con.print(f"  {m}", highlight=False),
                 progress=bar("imagine"))
     summary = loop.run()[0]
     d = out / "iter-1"
@@ -95,6 +112,7 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0) -> dict:
         ("training set", f"{summary['train_episodes']} episodes, {summary['train_frames']} frames, "
                          f"y=1 on {summary['label_positive_share']:.0%}"),
         ("recording", f"{rrd}  (rerun {rrd})"),
+        *_policy_rows(loop.base_policy, summary),
         ("versions", f"{out / 'base'}/{{source,annotated,labelled}}, {d}/{{source,progress,anchored,candidates,"
                      f"kept,labelled,train}}"),
     ]

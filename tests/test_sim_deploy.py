@@ -133,8 +133,14 @@ def test_generate_outcome_only(tmp_path):
 
 
 def test_no_stage_reads_the_evaluation_fields():
+    """Only the simulator (which writes them) and the sidecar's type table (which types them, so they
+    survive a rewrite) name the eval_* fields; no stage, model or command does."""
+    from tacodata.dataset.sidecar import OPTIONAL_TYPES
+
+    assert all(OPTIONAL_TYPES[f] == t for f, t in EVAL_TYPES.items())
     root = Path(__file__).resolve().parents[1] / "tacodata"
-    readers = [p for p in root.rglob("*.py") if "sim" not in p.relative_to(root).parts
+    table = root / "dataset" / "sidecar.py"
+    readers = [p for p in root.rglob("*.py") if "sim" not in p.relative_to(root).parts and p != table
                and any(f in p.read_text() for f in EVAL_TYPES)]
     assert not readers, readers
 

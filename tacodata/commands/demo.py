@@ -14,6 +14,9 @@ def demo(
     ),
     quick: Annotated[bool, typer.Option("--quick", help="Few, short episodes.")] = False,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    policy: Annotated[bool, typer.Option("--policy", help="Also warm-start π₀ on the demos, train π₁ by CFG-RL on "
+                                                          "the training set and evaluate both on held-out scenes "
+                                                          "(several minutes more).")] = False,
 ) -> None:
     """One full iteration of the TACO loop on the simulated FR3, ending with a Rerun recording.
 
@@ -21,7 +24,7 @@ def demo(
     """
     from tacodata.demo import run_demo
 
-    run_demo(out, quick=quick, seed=seed)
+    run_demo(out, quick=quick, seed=seed, policy=policy)
 
 
 def register(app: typer.Typer) -> None:

@@ -36,7 +36,7 @@ def check_target(out: Path | str, inputs=()) -> Path:
         raise OutputExists(f"{out}: already exists; stages write a new version, pick a new path")
     where = out.resolve()
     for src in inputs:
-        root = Path(getattr(src, "root", src)).resolve()
+        root = Path(src if isinstance(src, str | os.PathLike) else src.root).resolve()
         if where == root or root in where.parents:
             raise BadInput(f"{out}: is inside the input {root}; a new version goes beside its input, not in it")
     return out
