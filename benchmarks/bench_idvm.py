@@ -54,7 +54,7 @@ def main() -> None:
 
     import tacodata.dataset as td
     from tacodata.backends import resolve
-    from tacodata.models.evaluate import evaluate
+    from tacodata.stages.evaluate import evaluate
     from tacodata.models.train import TrainOptions, train
     from tacodata.sim import generate
     from tacodata.stages.annotate import annotate

@@ -175,7 +175,7 @@ def test_progress_command_writes_idvm_predictions(wipe, ckpt, tmp_path):
 def test_bad_input(wipe, ckpt, tmp_path):
     from tacodata.backends import resolve
     from tacodata.commands.idvm import evaluate as eval_cmd
-    from tacodata.models.evaluate import evaluate
+    from tacodata.stages.evaluate import evaluate
     from tacodata.models.train import TrainOptions, train
 
     raw, ann = wipe

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tacodata.errors import TacoError
-from tacodata.models import metrics as m
+from tacodata.stages import metrics as m
 
 finite = st.floats(-10, 10, allow_nan=False, width=32)
 

@@ -103,7 +103,7 @@ def evaluate(
     import tacodata.dataset as td
     from tacodata.backends import ProgressModel, resolve
     from tacodata.errors import TacoError
-    from tacodata.models.evaluate import evaluate as run
+    from tacodata.stages.evaluate import evaluate as run
 
     if split not in ("auto", "val", "train", "all"):
         raise TacoError(f"--split must be auto, val, train or all, got {split!r}")

@@ -17,7 +17,7 @@ def evaluate(ds, model, episodes: list[int] | None = None, *, window: int = 5, e
              tolerance: int = 5, tail: int = 5, progress=None) -> dict:
     """Metrics over ``episodes`` (default: all) of an annotated dataset; a JSON-ready dict."""
     from tacodata.backends import EpisodeInput
-    from tacodata.models import metrics as m
+    from tacodata.stages import metrics as m
 
     if "progress" not in ds.features:
         raise TacoError(f"{ds.root}: no column 'progress' (run `tacodata annotate` first)")
