@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from tacodata.dataset.write import check_target
+from tacodata.dataset import check_target
 
 
 def demo_recipe(quick: bool, seed: int, policy: bool = False) -> dict:
@@ -45,81 +45,31 @@ def demo_recipe(quick: bool, seed: int, policy: bool = False) -> dict:
     return recipe
 
 
-def _policy_rows(base: dict | None, summary: dict) -> list[tuple[str, str]]:
-    """π₀ and π₁ on held-out scenes (with --policy)."""
-    if not base:
-        return []
-
-    def fmt(d: dict) -> str:
-        lo, hi = d["policy_wilson95"]
-        return f"{d['policy_success']:.0%} [{lo:.0%}, {hi:.0%}], TS {d['policy_task_score']:.2f}"
-
-    n = base["policy_eval_episodes"]
-    return [("policy π₀", f"{fmt(base)} on {n} held-out scenes (warm start on the demos)"),
-            ("policy π₁", f"{fmt(summary)} (CFG-RL on the training set)")]
-
-
-def _shares(summary: dict) -> str:
-    """The filter's rejections per reason, as shares of the candidates."""
-    rej = summary.get("rejections") or {}
-    n = max(1, summary.get("candidates") or 0)
-    return ", ".join(f"{k} {v / n:.0%}" for k, v in sorted(rej.items(), key=lambda kv: -kv[1])) or "none"
-
-
-def run_demo(out: Path, *, quick: bool = False, seed: int = 0, policy: bool = False) -> dict:
-    from rich.console import Console
-    from rich.table import Table
-
+def run_demo(out: Path, *, quick: bool = False, seed: int = 0, policy: bool = False, log=None,
+             progress=None) -> dict:
+    """Run the demo's loop into ``out`` and save the recording; returns what the summary shows.
+    The printing is the command's (tacodata/commands/demo.py)."""
     import tacodata.dataset as td
-    from tacodata.commands._ui import bar
     from tacodata.loop import Loop
 
-    con = Console(stderr=True)
     out = Path(out)
     check_target(out)
     t0 = time.perf_counter()
-    loop = Loop(demo_recipe(quick, seed, policy), out, log=lambda m: con.print(f"  {m}", highlight=False),
-                progress=bar("imagine"))
+    loop = Loop(demo_recipe(quick, seed, policy), out, log=log, progress=progress)
     summary = loop.run()[0]
     d = out / "iter-1"
     base = td.open(out / "base" / "source")
-    side = base.episodes_sidecar.to_pylist()
-    demos = sum(1 for r in side if r["source"] == "demo")
-    src = td.open(d / "source")
-    rollouts = src.episodes_sidecar.to_pylist()
+    demos = sum(1 for r in base.episodes_sidecar.to_pylist() if r["source"] == "demo")
+    rollouts = td.open(d / "source").episodes_sidecar.to_pylist()
     success = sum(1 for r in rollouts if r["outcome"] == "success") / max(1, len(rollouts))
-    kept_path = d / "kept"
+    kept = d / "kept"
     rrd = out / "tacodata-demo.rrd"
-    with con.status("view: saving a Rerun recording"):
-        from viewer import write_recording
+    if log:
+        log("view: saving a Rerun recording")
+    from viewer import write_recording
 
-        target = kept_path if kept_path.exists() else d / "labelled"
-        write_recording(target, rrd)
-
-    table = Table(title=f"tacodata demo → {out}", title_justify="left", show_header=False)
-    table.add_column(style="bold")
-    table.add_column()
-    rows = [
-        ("annotated set", f"{base.num_episodes} simulated episodes ({demos} demos, {base.num_episodes - demos} "
-                          f"annotated scripted), {base.num_frames} frames: trains the IDVM"),
-        ("rollouts", f"{src.num_episodes} outcome-only, {success:.0%} success ({summary['failed_rollouts']} failed)"),
-        ("anchors", f"{summary['anchors']} failure-adjacent states (value model: IDVM)"),
-        ("candidates", f"{summary['candidates']} imagined by the sim generator"),
-        ("kept", f"{summary['kept']} after FR3 kinematic + tactile filtering and gain ranking"),
-        ("filter drops", _shares(summary)),
-        ("replay pass", f"{summary['replay_pass']:.0%} of {summary['replayed']} kept corrections replayed in MuJoCo"
-                        if summary.get("replay_pass") is not None else "nothing kept to replay"),
-        ("training set", f"{summary['train_episodes']} episodes, {summary['train_frames']} frames, "
-                         f"y=1 on {summary['label_positive_share']:.0%}"),
-        ("recording", f"{rrd}  (rerun {rrd})"),
-        *_policy_rows(loop.base_policy, summary),
-        ("versions", f"{out / 'base'}/{{source,annotated,labelled}}, {d}/{{source,progress,anchored,candidates,"
-                     f"kept,labelled,train}}"),
-    ]
-    for k, v in rows:
-        table.add_row(k, v)
-    Console().print(table)
-    seconds = round(time.perf_counter() - t0, 1)
-    con.print(f"done in {seconds} s. Next: tacodata info {d / 'train'}  ·  tacodata log {d / 'train'}  ·  "
-              f"tacodata view {kept_path if kept_path.exists() else d / 'labelled'}")
-    return {**summary, "rollout_success_rate": success, "seconds": seconds, "recording": str(rrd)}
+    write_recording(kept if kept.exists() else d / "labelled", rrd)
+    return {**summary, "out": str(out), "annotated_episodes": base.num_episodes, "annotated_frames": base.num_frames,
+            "demos": demos, "rollout_success_rate": success, "base_policy": loop.base_policy,
+            "kept_path": str(kept) if kept.exists() else None, "recording": str(rrd),
+            "seconds": round(time.perf_counter() - t0, 1)}
