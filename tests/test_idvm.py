@@ -175,8 +175,8 @@ def test_progress_command_writes_idvm_predictions(wipe, ckpt, tmp_path):
 def test_bad_input(wipe, ckpt, tmp_path):
     from tacodata.backends import resolve
     from tacodata.commands.idvm import evaluate as eval_cmd
-    from tacodata.stages.evaluate import evaluate
     from tacodata.models.train import TrainOptions, train
+    from tacodata.stages.evaluate import evaluate
 
     raw, ann = wipe
     # through the CLI: one error line, exit 2, nothing written
@@ -198,6 +198,16 @@ def test_bad_input(wipe, ckpt, tmp_path):
     with pytest.raises(TacoError, match="annotate"):
         evaluate(raw, resolve("oracle"))
     assert not (tmp_path / "y").exists()
+
+
+@pytest.mark.parametrize("steps", [1, 2, 3, 10])
+def test_few_steps_train(wipe, tmp_path, steps):
+    """A short run used to end in a ZeroDivisionError (OneCycleLR with an empty warm-up phase)."""
+    res = cli("idvm", "train", wipe[1].root, "-o", tmp_path / "ck", "--steps", steps, "--batch-size", 8,
+              "--image-size", 32, "--val-fraction", 0, "--threads", 1)
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr
+    assert json.loads((tmp_path / "ck" / "config.json").read_text())["training"]["steps"] == steps
 
 
 def test_damaged_checkpoints_are_refused(ckpt, tmp_path):
