@@ -34,8 +34,10 @@ def annotate(
                                                   "policy rollouts with success/failure only, no progress "
                                                   "target.")] = None,
 ) -> None:
-    """Keyframes → the signed progress target column [bold]progress[/bold]; or, with --outcomes,
-    outcome-only rollouts (what each iteration of `tacodata run` reads).
+    """Keyframes → the signed progress target column [bold]progress[/bold]; --outcomes: outcome-only rollouts.
+
+    With --outcomes FILE, marks policy rollouts with their success/failure only (what each
+    iteration of `tacodata run` reads); no progress target is written.
 
     Example: [bold]tacodata annotate demo/sim -o demo/annotated --keyframes keyframes.json[/bold]
     """
