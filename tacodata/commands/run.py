@@ -22,8 +22,10 @@ def run(
                                                         "backends and checkpoints; print the plan; write nothing.")
                      ] = False,
 ) -> None:
-    """Run the recipe's loop (Algorithm 1): the annotated set once, then per iteration its
-    outcome-only rollouts through progress → anchor → imagine → filter → label → D_train.
+    """Run the recipe's loop (Algorithm 1): the annotated set once, then each iteration's rollouts.
+
+    Per iteration, its outcome-only rollouts go through progress → anchor → imagine → filter →
+    label → D_train (and, with a policy section, the CFG-RL policy).
 
     Rerunning the same command resumes where it stopped; with more data.rollouts listed, it
     runs the iterations that now have data.
