@@ -27,13 +27,15 @@ def view(
     web_port: Annotated[int, typer.Option("--web-port", help="HTTP port of the web viewer.")] = 9090,
     grpc_port: Annotated[int, typer.Option("--grpc-port", help="gRPC port the web viewer reads from.")] = 9876,
 ) -> None:
-    """Video (by reference, never re-encoded), the four force–torque plots, progress target and
-    prediction, anchors, failure onset and advantage; for a candidates dataset, each anchor's real
-    context beside its candidates with the filter's verdict, reason and gain.
+    """Show a dataset in Rerun: video, the four force–torque plots, progress, anchors, labels.
+
+    Video goes by reference (never re-encoded), with the progress target and prediction, anchors,
+    failure onset and advantage; for a candidates dataset, each anchor's real context beside its
+    candidates with the filter's verdict, reason and gain.
 
     Without --save or --web the native viewer opens (it needs a display).
 
-    Example: [bold]tacodata view tacodata-demo/labelled --episode 3 --save ep3.rrd[/bold]
+    Example: [bold]tacodata view tacodata-demo/iter-1/train --episode 3 --save ep3.rrd[/bold]
     Example: [bold]tacodata view CANDS --verdicts KEPT --web[/bold]
     """
     import os
