@@ -60,7 +60,7 @@ def info(path: DirArg, as_json: Annotated[bool, typer.Option("--json", help="Pri
 def log(path: DirArg) -> None:
     """The lineage chain of a version, back to the first one.
 
-    Example: [bold]tacodata log tacodata-demo/labelled[/bold]
+    Example: [bold]tacodata log tacodata-demo/iter-1/train[/bold]
     """
     from rich.console import Console
 

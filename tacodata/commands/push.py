@@ -19,7 +19,7 @@ def push(
 ) -> None:
     """Push versions (one commit each, tagged tacodata-<lineage id>; the last also v3.0).
 
-    Example: [bold]tacodata push tacodata-demo/labelled --repo-id me/wipe-taco --dry-run[/bold]
+    Example: [bold]tacodata push tacodata-demo/iter-1/train --repo-id me/wipe-taco --dry-run[/bold]
     """
     from rich.console import Console
 
