@@ -15,7 +15,7 @@ DirArg = Annotated[Path, typer.Argument(help="A LeRobot v3.0 dataset directory."
 def info(path: DirArg, as_json: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False) -> None:
     """Features, episodes, sources, outcomes and the lineage id of a dataset.
 
-    Example: [bold]tacodata info tacodata-demo/sim[/bold]
+    Example: [bold]tacodata info tacodata-demo/base/source[/bold]
     """
     from rich.console import Console
     from rich.table import Table
