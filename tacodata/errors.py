@@ -14,6 +14,19 @@ class BadInput(TacoError):
     """An input file, value or parameter that cannot be used as given."""
 
 
+class BadParameter(BadInput):
+    """A parameter value a stage cannot use. ``param`` is its keyword name; the message names it
+    as a CLI option (``--max-anchors``), and the loop re-words it as a recipe key
+    (``anchor.max_anchors``), so neither caller is told about the other's spelling."""
+
+    def __init__(self, param: str, problem: str):
+        self.param, self.problem = param, problem
+        super().__init__(f"--{param.replace('_', '-')} {problem}")
+
+    def in_recipe(self, where: str, section: str) -> BadInput:
+        return BadInput(f"{where}: {section}.{self.param} {self.problem}")
+
+
 class MissingColumn(BadInput):
     """A per-frame feature (or a sidecar column) a stage needs is absent."""
 

@@ -83,18 +83,26 @@ class Loop:
         self.base_policy: dict | None = None
 
     # ---- helpers ---------------------------------------------------------------------------------
-    def _step(self, name: str, path: Path, make):
+    def _step(self, name: str, path: Path, make, section: str | None = None):
+        """Reuse ``path`` if it exists, else make it. A bad parameter is reported as the recipe key
+        it came from (``section.key``), not as a CLI option."""
         import tacodata.dataset as td
+        from tacodata.errors import BadParameter
 
         if path.exists():
             self.log(f"{name}: reusing {path}")
             return td.open(path) if td.is_dataset(path) else path
         t0 = time.perf_counter()
-        result = make(path)
+        try:
+            result = make(path)
+        except BadParameter as exc:
+            if section is None:
+                raise
+            raise exc.in_recipe(self.r.get("_path", "recipe"), section) from None
         self.log(f"{name}: {time.perf_counter() - t0:.1f} s → {path}")
         return result
 
-    def _fit(self, name: str, path: Path, fit, data):
+    def _fit(self, name: str, path: Path, fit, data, section: str | None = None):
         """Train a model into ``path`` through a temporary directory renamed when complete."""
         import shutil
 
@@ -105,7 +113,7 @@ class Loop:
             tmp.rename(p)
             return p
 
-        return self._step(name, path, make)
+        return self._step(name, path, make, section)
 
     def _concat(self, parts: list, path: Path, stage: str, extra: list[dict] | None = None, carry=()):
         """The non-video features every part shares (derived columns dropped unless given or in ``carry``)."""
@@ -188,7 +196,7 @@ class Loop:
 
             train(ds, tmp, TrainOptions(**{**IDVM_TRAIN_DEFAULTS, **self.r["backends"]["value"].get("train", {})}))
 
-        self._fit("idvm train", path, fit, data)
+        self._fit("idvm train", path, fit, data, "backends.value.train")
         return f"idvm:{path}", resolve(f"idvm:{path}")
 
     def _generator(self, base: Path, real):
@@ -216,7 +224,7 @@ class Loop:
                                  **{k: v for k, v in options.items() if k in arch}})
             train(ds, tmp, cfg, TrainOptions(**{k: v for k, v in options.items() if k not in arch}))
 
-        self._fit("vtdit train", path, fit, data)
+        self._fit("vtdit train", path, fit, data, "backends.generator.train")
         return f"vtdit:{path}", resolve(f"vtdit:{path}")
 
     def _refit(self, k: int, d: Path, annotated, anchored: list, value, generator):
@@ -285,7 +293,7 @@ class Loop:
             atomic_write_text(p, json.dumps(doc, indent=2))
             return p
 
-        self._step("calibrate", bounds_path, make_bounds)
+        self._step("calibrate", bounds_path, make_bounds, "calibrate")
         return ann, labelled, json.loads(bounds_path.read_text())
 
     # ---- one iteration ---------------------------------------------------------------------------
@@ -306,7 +314,7 @@ class Loop:
         check_same_source(prog, src, k)
         a = r["anchor"]
         anc = self._step("anchor", d / "anchored", lambda p: anchor(prog, out=p, window=a["window"], eps=a["eps"],
-                                                                     max_anchors=a["max_anchors"]))
+                                                                     max_anchors=a["max_anchors"]), "anchor")
         n_anchors = anc.sidecar("anchors").num_rows
         side = src.episodes_sidecar.to_pylist()
         summary = {"iteration": k, "rollouts": src.num_episodes, "source": str(src.root),
@@ -319,14 +327,17 @@ class Loop:
             im = r["imagine"]
             cands = self._step("imagine", d / "candidates", lambda p: imagine(
                 anc, gen, model, out=p, k1=im["k1"], horizon=im["horizon"], seed=im["seed"] + k - 1,
-                generator_spec=gspec, model_spec=spec, progress=self.progress, runner=self._runner))
+                generator_spec=gspec, model_spec=spec, progress=self.progress, runner=self._runner), "imagine")
             summary["candidates"] = cands.num_episodes
             summary["generator"] = gspec
             f = r["filter"]
-            ws = Workspace.parse(",".join(map(str, f["workspace"]))) if f["workspace"] else None
+            def ws():
+                return Workspace.parse(",".join(map(str, f["workspace"]))) if f["workspace"] else None
+
             try:
                 kept = self._step("filter", d / "kept", lambda p: filter_candidates(
-                    cands, out=p, bounds=bounds, k2=f["k2"], tau_p=f["tau_p"], workspace=ws, runner=self._runner)[0])
+                    cands, out=p, bounds=bounds, k2=f["k2"], tau_p=f["tau_p"], workspace=ws(), runner=self._runner)[0],
+                    "filter")
             except NothingKept as exc:
                 self.log(f"filter: {exc}")
                 summary["rejections"] = dict(exc.reasons)
@@ -336,9 +347,9 @@ class Loop:
                                          if k != "kept"}
                 summary.update(self._replay(kept, d / "replay.json"))
         lb = r["label"]
-        ratio = parse_ratio(lb["ratio"]) if lb["ratio"] and kept is not None else None
-        lab = self._step("label", d / "labelled", lambda p: label(anc, out=p, corrections=kept, ratio=ratio,
-                                                                  seed=lb["seed"]))
+        lab = self._step("label", d / "labelled", lambda p: label(
+            anc, out=p, corrections=kept, ratio=parse_ratio(lb["ratio"]) if lb["ratio"] and kept is not None else None,
+            seed=lb["seed"]), "label")
         train = self._concat([train_prev, lab], d / "train", "aggregate", carry=("advantage",))
         y = train.column("advantage")
         sources = train.episodes_sidecar["source"].to_pylist()
@@ -359,12 +370,12 @@ class Loop:
     def _run(self, iterations: int | None) -> list[dict]:
         from tacodata.dataset import atomic_write_text
 
-        self.out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.out / "recipe.json",
-                          json.dumps({k: v for k, v in self.r.items() if not k.startswith("_")}, indent=2))
         total = iterations or self.r["iterations"]
         for line in plan(self.r, self.out, iterations):  # every path, column and backend, before any work
             self.log(line)
+        self.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(self.out / "recipe.json",
+                          json.dumps({k: v for k, v in self.r.items() if not k.startswith("_")}, indent=2))
         ann, train, bounds = self.prepare()
         value = self._value_model(self.out / "base", ann)
         policy = self._warm_start(train) if self.r.get("policy") else None

@@ -207,6 +207,7 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
                      f"scripted episodes")
         for k in range(1, total + 1):
             lines.append(f"iteration {k}: {s['rollouts']} outcome-only simulated rollouts")
+    _check_parameters(r)
     v, g = r["backends"]["value"], r["backends"]["generator"]
     for role, spec in (("value", v), ("generator", g)):
         if spec.get("checkpoint"):
@@ -273,3 +274,25 @@ def _check_checkpoint(spec: dict, role: str) -> None:
         raise TacoError(f"backends.{role}.checkpoint: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - any failure to load is a bad checkpoint
         raise TacoError(f"backends.{role}.checkpoint: {p} cannot be loaded ({type(exc).__name__}: {exc})") from None
+
+
+def _check_parameters(r: dict) -> None:
+    """The stage parameters a schema cannot judge, parsed as the stages will (errors name the recipe key)."""
+    import math
+
+    from tacodata.errors import BadParameter
+    from tacodata.stages.filter import Workspace
+    from tacodata.stages.label import parse_ratio
+
+    where = r.get("_path", "recipe")
+    checks = (("filter", lambda: Workspace.parse(",".join(map(str, r["filter"]["workspace"])))
+               if r["filter"]["workspace"] else None),
+              ("label", lambda: parse_ratio(r["label"]["ratio"])))
+    for section, check in checks:
+        try:
+            check()
+        except BadParameter as exc:
+            raise exc.in_recipe(where, section) from None
+    for key in ("eps",):
+        if not math.isfinite(r["anchor"][key]):
+            raise BadParameter(key, f"must be finite, got {r['anchor'][key]}").in_recipe(where, "anchor")

@@ -127,6 +127,13 @@ def test_recipe_errors(tmp_path):
     assert_user_error(run("run", bad, "-o", tmp_path / "o"), "TACO_NO_SUCH_VAR is not set")
     bad.write_text(sim + "backends: {generator: {type: remote}}\n")
     assert_user_error(run("run", bad, "-o", tmp_path / "o"), "needs url")
+    # a bad stage parameter names the recipe key, not a CLI option
+    bad.write_text(sim + "filter: {workspace: [0.8, 0.2, -0.4, 0.4, 0, 0.6]}\n")
+    res = run("run", bad, "-o", tmp_path / "o")
+    assert_user_error(res, "r.yaml: filter.workspace must be", "min < max")
+    assert "--workspace" not in res.stderr
+    bad.write_text(sim + "anchor: {eps: .inf}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o", "--check"), "anchor.eps must be finite")
     assert not (tmp_path / "o").exists()
 
 

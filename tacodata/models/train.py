@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.errors import TacoError
+from tacodata.errors import BadParameter, TacoError
 
 
 @dataclass
@@ -41,7 +41,7 @@ def split_episodes(outcomes: list[str], val_fraction: float, seed: int) -> tuple
     """(train, val) episode indices, stratified by outcome; every outcome with ≥ 2 episodes gets
     at least one held-out episode when val_fraction > 0."""
     if not 0 <= val_fraction < 1:
-        raise TacoError(f"--val-fraction must be in [0, 1), got {val_fraction}")
+        raise BadParameter("val_fraction", f"must be in [0, 1), got {val_fraction}")
     rng = np.random.default_rng(seed)
     train, val = [], []
     for outcome in sorted(set(outcomes)):
@@ -134,11 +134,11 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
     if opts.camera is not None and opts.camera not in ds.camera_keys:
         raise TacoError(f"{ds.root}: no camera {opts.camera!r} (cameras: {', '.join(ds.camera_keys)})")
     if opts.batch_size < 1:
-        raise TacoError(f"--batch-size must be at least 1, got {opts.batch_size}")
+        raise BadParameter("batch_size", f"must be at least 1, got {opts.batch_size}")
     if opts.steps is None and (opts.epochs is None or opts.epochs < 1):
-        raise TacoError(f"--epochs must be at least 1, got {opts.epochs}")
+        raise BadParameter("epochs", f"must be at least 1, got {opts.epochs}")
     if opts.steps is not None and opts.steps < 1:
-        raise TacoError(f"--steps must be at least 1, got {opts.steps}")
+        raise BadParameter("steps", f"must be at least 1, got {opts.steps}")
     camera = opts.camera or ds.camera_keys[0]
     side = ds.episodes_sidecar.to_pylist()
     if any(r["source"] == "imagined" for r in side):
@@ -156,7 +156,7 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
 
     if opts.threads is not None:
         if opts.threads < 1:
-            raise TacoError(f"--threads must be at least 1, got {opts.threads}")
+            raise BadParameter("threads", f"must be at least 1, got {opts.threads}")
         torch.set_num_threads(opts.threads)
     torch.manual_seed(opts.seed)
     gen = torch.Generator().manual_seed(opts.seed)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.errors import TacoError
+from tacodata.errors import BadParameter, TacoError
 
 
 # ---- kernels ---------------------------------------------------------------------------------------
@@ -63,11 +63,11 @@ def anchor(src, *, out: Path, column: str = "progress_pred", window: int = 5, ep
         hint = " (run `tacodata progress` first, or pass --column progress)" if column == "progress_pred" else ""
         raise TacoError(f"{src.root}: no column {column!r}{hint}")
     if window < 1:
-        raise TacoError(f"--window must be at least 1 frame, got {window}")
+        raise BadParameter("window", f"must be at least 1 frame, got {window}")
     if max_anchors < 1:
-        raise TacoError(f"--max-anchors must be at least 1, got {max_anchors}")
+        raise BadParameter("max_anchors", f"must be at least 1, got {max_anchors}")
     if not np.isfinite(eps):
-        raise TacoError(f"--eps must be finite, got {eps}")
+        raise BadParameter("eps", f"must be finite, got {eps}")
     p_all = src.column(column)
     if p_all.ndim != 1:
         raise TacoError(f"{src.root}: column {column!r} must hold one value per frame")

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.errors import TacoError
+from tacodata.errors import BadParameter, TacoError
 
 CHANNELS = [f"{s}.{a}" for s in ("left", "right") for a in ("fx", "fy", "fz", "tx", "ty", "tz")]
 VERSION = 2
@@ -104,7 +104,7 @@ def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: 
 def calibration_slices(ds, *, sources: tuple[str, ...], failures: str) -> list[tuple[int, int]]:
     """(episode, frames used) of the valid real episodes of ``sources``."""
     if failures not in FAILURES:
-        raise TacoError(f"--failures must be one of {', '.join(FAILURES)}, got {failures!r}")
+        raise BadParameter("failures", f"must be one of {', '.join(FAILURES)}, got {failures!r}")
     out = []
     for r in ds.episodes_sidecar.to_pylist():
         if r["source"] not in sources:
@@ -129,14 +129,15 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
     """The bounds document (schemas/bounds.schema.json, version 2) for a dataset."""
     ds.require("observation.tactile")
     if not 0 <= quantile < 0.5:
-        raise TacoError(f"--quantile must be in [0, 0.5), got {quantile}")
-    if margin < 0 or floor < 0:
-        raise TacoError("--margin and --floor must be ≥ 0")
+        raise BadParameter("quantile", f"must be in [0, 0.5), got {quantile}")
+    for name, value in (("margin", margin), ("floor", floor)):
+        if value < 0:
+            raise BadParameter(name, f"must be ≥ 0, got {value}")
     if window < 3:
-        raise TacoError(f"--window must be at least 3 frames, got {window}")
+        raise BadParameter("window", f"must be at least 3 frames, got {window}")
     bad = [s for s in sources if s not in ("demo", "rollout")]
     if bad:
-        raise TacoError(f"--sources: {bad[0]!r} is not real data (demo or rollout)")
+        raise BadParameter("sources", f"{bad[0]!r} is not real data (demo or rollout)")
     chosen = calibration_slices(ds, sources=tuple(sources), failures=failures)
     if not chosen:
         raise TacoError(f"{ds.root}: no {' or '.join(sources)} episode to calibrate on (failures: {failures})")

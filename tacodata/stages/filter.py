@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.errors import NothingKept, TacoError
+from tacodata.errors import BadParameter, NothingKept, TacoError
 
 
 class Code(StrEnum):
@@ -153,9 +153,9 @@ class Workspace:
         try:
             v = [float(x) for x in text.split(",")]
         except ValueError:
-            raise TacoError(f"--workspace must be xmin,xmax,ymin,ymax,zmin,zmax, got {text!r}") from None
+            raise BadParameter("workspace", f"must be xmin,xmax,ymin,ymax,zmin,zmax, got {text!r}") from None
         if len(v) != 6 or not all(np.isfinite(v)) or v[0] >= v[1] or v[2] >= v[3] or v[4] >= v[5]:
-            raise TacoError(f"--workspace must be xmin,xmax,ymin,ymax,zmin,zmax with min < max, got {text!r}")
+            raise BadParameter("workspace", f"must be xmin,xmax,ymin,ymax,zmin,zmax with min < max, got {text!r}")
         return cls((v[0], v[2], v[4]), (v[1], v[3], v[5]))
 
 
@@ -518,7 +518,7 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
     if any(r["source"] != "imagined" for r in side):
         raise TacoError(f"{cands.root}: filter runs on a candidates dataset (imagined episodes)")
     if k2 < 1:
-        raise TacoError(f"--k2 must be at least 1, got {k2}")
+        raise BadParameter("k2", f"must be at least 1, got {k2}")
     robot = cands.robot or {}
     action_space = robot.get("action_space", "delta_ee")
     if workspace is None:

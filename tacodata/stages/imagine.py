@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.errors import TacoError
+from tacodata.errors import BadParameter, TacoError
 
 LABEL_CHANNELS = ("action", "progress_pred")
 
@@ -190,8 +190,9 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
     from tacodata.runners import LocalRunner
 
     out = check_target(Path(out), [src])
-    if k1 < 1 or horizon < 1:
-        raise TacoError(f"--k1 and --horizon must be at least 1 (got {k1}, {horizon})")
+    for name, value in (("k1", k1), ("horizon", horizon)):
+        if value < 1:
+            raise BadParameter(name, f"must be at least 1, got {value}")
     anchors = src.sidecar("anchors")
     if anchors is None:
         raise TacoError(f"{src.root}: no anchors (run `tacodata anchor` first)")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.errors import TacoError
+from tacodata.errors import BadParameter, TacoError
 
 # Columns tacodata derives per version; they are not carried into an aggregate unless every part has them.
 DERIVED = ("progress", "progress_pred", "advantage", "action_pred")
@@ -62,9 +62,9 @@ def parse_ratio(text: str | None) -> float | None:
         a, b = text.split(":")
         real, imagined = float(a), float(b)
     except ValueError:
-        raise TacoError(f"--ratio must look like 1:N, got {text!r}") from None
+        raise BadParameter("ratio", f"must look like 1:N, got {text!r}") from None
     if real <= 0 or imagined < 0 or not np.isfinite(real + imagined):
-        raise TacoError(f"--ratio must look like 1:N with N ≥ 0, got {text!r}")
+        raise BadParameter("ratio", f"must look like 1:N with N ≥ 0, got {text!r}")
     return imagined / real
 
 
@@ -79,7 +79,7 @@ def labels_for(ds, onset_from: str = "anchor") -> np.ndarray:
     from tacodata.stages.anchor import onsets
 
     if onset_from not in ONSETS:
-        raise TacoError(f"--onsets must be one of {', '.join(ONSETS)}, got {onset_from!r}")
+        raise BadParameter("onsets", f"must be one of {', '.join(ONSETS)}, got {onset_from!r}")
     side = ds.require_sidecar("label").to_pylist()
     failed = [r for r in side if r["source"] == "rollout" and r["outcome"] == "failure"]
     if not failed:
@@ -109,7 +109,7 @@ def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed:
     y = labels_for(src, onsets)
     if corrections is None:
         if ratio is not None:
-            raise TacoError("--ratio applies only with --corrections")
+            raise BadParameter("ratio", "applies only with corrections (--corrections)")
         return td.with_columns(src, {"advantage": y}, out, stage="label", params={"onsets": onsets})
 
     sources = set(corrections.episodes_sidecar["source"].to_pylist())
