@@ -73,7 +73,9 @@ class Loop:
     """Runs a recipe's iterations under ``out``; every step is skipped when its output exists."""
 
     def __init__(self, recipe: dict, out: Path, *, runner: str | None = None, log=None, progress=None):
-        self.r = recipe
+        from tacodata.recipe import complete
+
+        self.r = complete(recipe)  # a recipe built in code gets the same defaults as a file's
         self.out = Path(out)
         self.runner = runner or recipe.get("runner", "local")
         self.log = log or (lambda msg: None)

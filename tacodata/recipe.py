@@ -85,16 +85,14 @@ def load_recipe(path: Path) -> dict:
             item["outcomes"] = str(inside(root, item["outcomes"], f"{path}: data.rollouts[{i}].outcomes"))
         rollouts.append(item)
     data["rollouts"] = rollouts
+    complete(recipe)
     if "sim" in data:
         from tacodata.sim import TASKS
 
-        data["sim"] = {**SIM_DEFAULTS, **data["sim"]}
         if data["sim"]["task"] not in TASKS:
             raise TacoError(f"{path}: data.sim.task: unknown task {data['sim']['task']!r}; "
                             f"available: {', '.join(sorted(TASKS))}")
     if recipe.get("policy") is not None:
-        recipe["policy"] = {"train": {}, **recipe["policy"]}
-        recipe["policy"]["eval"] = {"episodes": 50, "seed": 0, **(recipe["policy"].get("eval") or {})}
         from inspect import signature
 
         from tacodata.policy.training import train_policy
@@ -108,6 +106,19 @@ def load_recipe(path: Path) -> dict:
         if spec.get("checkpoint"):
             spec["checkpoint"] = str(inside(root, spec["checkpoint"], f"{path}: backends.{b}.checkpoint"))
         check_backend(b, spec, str(path))
+    return recipe
+
+
+def complete(recipe: dict) -> dict:
+    """Fill the defaults a merge over :data:`DEFAULTS` cannot (the simulator's data, the policy
+    section, the rollouts list), in place; for recipes from files and from code alike."""
+    data = recipe["data"]
+    data.setdefault("rollouts", [])
+    if "sim" in data:
+        data["sim"] = {**SIM_DEFAULTS, **data["sim"]}
+    if recipe.get("policy") is not None:
+        recipe["policy"] = {"train": {}, **recipe["policy"]}
+        recipe["policy"]["eval"] = {"episodes": 50, "seed": 0, **(recipe["policy"].get("eval") or {})}
     return recipe
 
 

@@ -28,3 +28,20 @@ def test_quick_demo_writes_the_loop_and_its_summary(tmp_path):
     res = cli("demo", "--quick", "-o", out)
     assert res.returncode == 2 and "already exists" in res.stderr
     assert sorted(p.name for p in out.iterdir()) == before
+
+
+def test_every_demo_recipe_is_a_complete_plan(tmp_path):
+    """The full demo (the README's first command) runs a recipe built in code: it must get the
+    same defaults as a recipe file (it once lacked data.sim.length and crashed at once)."""
+    from tacodata.demo import demo_recipe
+    from tacodata.loop import Loop
+    from tacodata.recipe import SIM_DEFAULTS, plan
+
+    for quick in (False, True):
+        for policy in (False, True):
+            loop = Loop(demo_recipe(quick, 0, policy), tmp_path / "never")
+            assert set(SIM_DEFAULTS) <= set(loop.r["data"]["sim"])
+            lines = plan(loop.r, tmp_path / "never")
+            assert any(line.startswith("iteration 1:") for line in lines)
+            assert any(line.startswith("policy:") for line in lines) == policy
+    assert not (tmp_path / "never").exists()
