@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import BadParameter, TacoError
 
 
@@ -56,7 +57,6 @@ def anchor(src, *, out: Path, column: str = "progress_pred", window: int = 5, ep
     episode's ``estimated_onset`` (t*, or −1). Only failed rollouts get anchors."""
     import pyarrow as pa
 
-    import tacodata.dataset as td
     from tacodata.dataset.sidecar import rows_to_table
 
     if column not in src.features:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import BadInput
 
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
@@ -70,16 +71,12 @@ def split_indices(side: list[dict], val: float, seed: int) -> tuple[list[int], l
 
 # ---- stages -------------------------------------------------------------------------------------------
 def select(src, episodes: list[int], *, out: Path):
-    import tacodata.dataset as td
-
     src.require_sidecar("select")
     return td.select_episodes(src, episodes, out, stage="select", params={"episodes": episodes})
 
 
 def split(src, *, out: Path, val: float, seed: int = 0):
     """``out/train`` and ``out/val``; returns both."""
-    import tacodata.dataset as td
-
     side = src.require_sidecar("split").to_pylist()
     first, second = split_indices(side, val, seed)
     out = Path(out)
@@ -94,8 +91,6 @@ def split(src, *, out: Path, val: float, seed: int = 0):
 
 def merge(parts: list, *, out: Path):
     """One dataset with every episode of each part, in order; the non-video features all parts share."""
-    import tacodata.dataset as td
-
     if len(parts) < 2:
         raise BadInput("merge needs at least two datasets")
     for p in parts:

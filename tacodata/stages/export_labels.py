@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+import tacodata.dataset as td
 from tacodata.errors import TacoError
 
 
@@ -43,8 +44,6 @@ def sarm_table(ds) -> pa.Table:
 
 
 def export_labels(ds, fmt: str, out: Path, *, tag: str = "tacodata"):
-    import tacodata.dataset as td
-
     if fmt == "rlinf":
         if not tag or any(c in tag for c in "/\\. "):
             raise TacoError(f"--tag must be a plain name, got {tag!r}")

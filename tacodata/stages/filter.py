@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import BadParameter, NothingKept, TacoError
 
 
@@ -424,8 +425,6 @@ def derived_state(qs: np.ndarray, anchor_state: np.ndarray, grip: np.ndarray) ->
 
 # ---- stage -------------------------------------------------------------------------------------------
 def _parent(cands, parent):
-    import tacodata.dataset as td
-
     if parent is not None:
         return parent
     p = td.lineage_parent(cands)
@@ -499,8 +498,6 @@ class _KinematicFactory:
         self.root, self.q0, self.fps, self.workspace, self.action_space = root, q0, fps, workspace, action_space
 
     def __call__(self) -> _KinematicWorker:
-        import tacodata.dataset as td
-
         chk = KinematicCheck(fps=self.fps, workspace=Workspace(tuple(self.workspace[0]), tuple(self.workspace[1])))
         return _KinematicWorker(td.open(self.root), np.asarray(self.q0), chk, self.action_space)
 
@@ -591,8 +588,6 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
 
 def _write(cands, kept_idx: np.ndarray, out: Path, params: dict, sidecars: dict, columns: dict | None):
     """The kept subset as one new version, with the derived columns when there are any."""
-    import tacodata.dataset as td
-
     names = None
     if columns is not None:
         width = columns["observation.state"].shape[1]

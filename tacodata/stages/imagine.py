@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import BadParameter, TacoError
 
 LABEL_CHANNELS = ("action", "progress_pred")
@@ -170,7 +171,6 @@ class _RemoteFactory:
         self.root, self.generator_spec, self.model_spec, self.kwargs = root, generator_spec, model_spec, kwargs
 
     def __call__(self) -> _Worker:
-        import tacodata.dataset as td
         from tacodata.backends import Generator, ProgressModel, resolve
 
         return _Worker(td.open(self.root), resolve(self.generator_spec, Generator),
@@ -185,7 +185,6 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
     A Ray runner builds the generator and the model from ``generator_spec``/``model_spec`` in
     each actor.
     """
-    import tacodata.dataset as td
     from tacodata.dataset.write import check_target
     from tacodata.runners import LocalRunner
 
@@ -239,8 +238,6 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
 
 def _episodes(src, units: list[Path], camera: str):
     """Candidate episodes (and their features) from the finished units, in anchor order."""
-    import tacodata.dataset as td
-
     feats = {camera: {k: v for k, v in src.features[camera].items() if k != "info"},
              "observation.tactile": src.features["observation.tactile"]}
     episodes = []

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import BadParameter, TacoError
 
 # Columns tacodata derives per version; they are not carried into an aggregate unless every part has them.
@@ -104,8 +105,6 @@ def labels_for(ds, onset_from: str = "anchor") -> np.ndarray:
 def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed: int = 0,
           onsets: str = "anchor"):
     """A new version with the ``advantage`` column; with ``corrections``, the aggregated set."""
-    import tacodata.dataset as td
-
     y = labels_for(src, onsets)
     if corrections is None:
         if ratio is not None:

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import TacoError
 
 
 def progress(src, model, *, out: Path, spec: str | None = None, progress=None):
     """A new version with ``progress_pred`` (float32) and, if predicted, ``action_pred`` (float32, 7)."""
-    import tacodata.dataset as td
     from tacodata.backends import EpisodeInput
 
     pred = np.empty(src.num_frames, dtype=np.float32)

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import TacoError
 
 SUBSTEPS_PER_SECOND = 500  # the scene's 2 ms timestep
@@ -284,7 +285,6 @@ def scene_of(instruction: str, scene: str | None) -> str:
 def anchor_sim_states(cands, parent=None) -> np.ndarray | None:
     """(E, S) ``observation.sim_state`` of every candidate's anchor frame, or None when the
     anchors' dataset (``parent``, else the dataset imagine read, through the lineage) has none."""
-    import tacodata.dataset as td
     from tacodata.stages.filter import _parent_rows
 
     source = parent
