@@ -104,6 +104,23 @@ def check_anchor(anchor: Anchor, horizon: int, model: str) -> tuple[np.ndarray, 
     return image, f0
 
 
+def anchored_segments(frames: np.ndarray, tactile: np.ndarray, image: np.ndarray, f0: np.ndarray) -> list[Segment]:
+    """Segments from a generator's (k, T, h, w, 3) uint8 frames and (k, T, 12) tactile, brought to
+    the anchor image's size, with frame 0 and F₀ set to the real anchor's exactly (CONTRACT §4)."""
+    import cv2
+
+    h, w = image.shape[:2]
+    out = []
+    for fr, tac in zip(frames, tactile, strict=True):
+        fr = fr.copy() if fr.shape[1:3] == (h, w) else np.stack(
+            [cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR) for f in fr])
+        fr[0] = image
+        tac = np.array(tac, dtype=np.float32)
+        tac[0] = f0
+        out.append(Segment(frames=fr, tactile=tac))
+    return out
+
+
 @runtime_checkable
 class Generator(Protocol):
     """Samples k candidate segments of ``horizon`` + 1 frames from an anchor, one per seed."""

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.backends import Anchor, Segment, check_anchor
+from tacodata.backends import Anchor, Segment, anchored_segments, check_anchor
 from tacodata.errors import TacoError
 
 
@@ -59,22 +59,7 @@ class VTDiTGenerator:
         frames = (frames[:, : horizon + 1].clamp(0, 1) * 255).round().to(torch.uint8)
         frames = frames.permute(0, 1, 3, 4, 2).cpu().numpy()
         tactile = tactile[:, : horizon + 1].cpu().numpy().astype(np.float32)
-        out = []
-        h, w = image.shape[:2]
-        for fr, tac in zip(frames, tactile, strict=True):
-            fr = _resize_to(fr, h, w)
-            fr[0] = image
-            tac[0] = f0
-            out.append(Segment(frames=fr, tactile=tac))
-        return out
-
-
-def _resize_to(frames: np.ndarray, h: int, w: int) -> np.ndarray:
-    import cv2
-
-    if frames.shape[1:3] == (h, w):
-        return frames.copy()
-    return np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR) for f in frames])
+        return anchored_segments(frames, tactile, image, f0)
 
 
 def contact_strip(real: tuple[np.ndarray, np.ndarray], candidates: list[tuple[np.ndarray, np.ndarray]],

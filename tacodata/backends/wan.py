@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacodata.backends import Anchor, Segment, check_anchor
+from tacodata.backends import Anchor, Segment, anchored_segments, check_anchor
 from tacodata.errors import TacoError
 
 
@@ -48,7 +48,6 @@ class WanGenerator:
     def sample(self, anchor: Anchor, seeds: list[int], horizon: int) -> list[Segment]:
         import torch
 
-        from tacodata.backends.vtdit import _resize_to
         from tacodata.models.wan_train import resize_frames
 
         image, f0 = check_anchor(anchor, horizon, "wan")
@@ -68,11 +67,4 @@ class WanGenerator:
                                             self.steps, self.batch)
         frames = (frames[:, : horizon + 1] * 255).round().to(torch.uint8).permute(0, 1, 3, 4, 2).cpu().numpy()
         tactile = tactile[:, : horizon + 1].cpu().numpy().astype(np.float32)
-        h, w = image.shape[:2]
-        out = []
-        for fr, tac in zip(frames, tactile, strict=True):
-            fr = _resize_to(fr, h, w)
-            fr[0] = image
-            tac[0] = f0
-            out.append(Segment(frames=fr, tactile=tac))
-        return out
+        return anchored_segments(frames, tactile, image, f0)
