@@ -23,8 +23,17 @@ def bar(description: str):
     return wrap
 
 
-def print_table(title: str, rows: list[tuple[str, str]]) -> None:
+def stdout_console():
+    """The console for results: the terminal's width, or 160 columns into a file or a pipe (rich's
+    80 would wrap every path in a log)."""
+    import sys
+
     from rich.console import Console
+
+    return Console(width=None if sys.stdout.isatty() else 160)
+
+
+def print_table(title: str, rows: list[tuple[str, str]]) -> None:
     from rich.table import Table
 
     table = Table(title=title, show_header=False, title_justify="left")
@@ -32,4 +41,4 @@ def print_table(title: str, rows: list[tuple[str, str]]) -> None:
     table.add_column()
     for k, v in rows:
         table.add_row(k, v)
-    Console().print(table)
+    stdout_console().print(table)

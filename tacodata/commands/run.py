@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from tacodata.commands._ui import bar
+from tacodata.commands._ui import bar, stdout_console
 
 
 def run(
@@ -62,7 +61,7 @@ def run(
         table.add_row(*(f"{s[c]:.0%}" if c in shares and s.get(c) is not None else
                         f"{s[c]:.3f}" if c == "policy_task_score" and s.get(c) is not None else
                         str(s.get(c, "")) for c in cols))
-    wide = Console(width=None if sys.stdout.isatty() else 160)  # a file or a pipe gets every column
+    wide = stdout_console()
     wide.print(table)
     if loop.base_policy:
         b = loop.base_policy
