@@ -77,9 +77,9 @@ def test_oracle_finds_the_failure_onsets_of_simulated_failures(physics, task):
     """The annotated target rises up to the onset and stalls there, so the stall rule's first
     hit t* lies one window before the onset (FPL 1 at the anchor's and the recipes' windows);
     with completion frames only (the old keyframes) it fires right after the grasp."""
-    from tacodata.stages.metrics import detected_onset, fpl
     from tacodata.sim.episodes import judge
     from tacodata.stages.annotate import progress_target
+    from tacodata.stages.metrics import detected_onset, fpl
 
     fails = [(c, s, m) for c, s, m in physics[task]["rollout"] if s["outcome"] == "failure"]
     assert fails
