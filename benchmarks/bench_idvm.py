@@ -54,10 +54,10 @@ def main() -> None:
 
     import tacodata.dataset as td
     from tacodata.backends import resolve
-    from tacodata.stages.evaluate import evaluate
     from tacodata.models.train import TrainOptions, train
     from tacodata.sim import generate
     from tacodata.stages.annotate import annotate
+    from tacodata.stages.evaluate import evaluate
 
     args.out.mkdir(parents=True, exist_ok=True)
     sim_path = args.sim or args.out / "sim"
