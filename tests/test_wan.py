@@ -284,12 +284,11 @@ def test_cli_train_writes_a_checkpoint(base, sim_demos, tmp_path):
     assert strip.shape[0] == 3 * 66 and strip.shape[1] == 5 * 64 + 128  # real + 2 rows; 5 frames + the fz plot
 
 
-def test_gpu_check_refuses_without_cuda(capsys):
+def test_gpu_check_refuses_without_cuda(capsys, monkeypatch):
     sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
     import gpu_check
 
-    if torch.cuda.is_available():
-        pytest.skip("a CUDA device is here: run benchmarks/gpu_check.py itself")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # the refusal, also on a CUDA host
     assert gpu_check.main([]) == 2 and "no CUDA device" in capsys.readouterr().err
     assert gpu_check.main(["--device", "cpu", "--sizes", "huge"]) == 2
 

@@ -7,13 +7,15 @@ ask the task for everything task-specific, so a new task is one new module regis
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
+
 import numpy as np
 
 SUBTASK_VALUES = (0.5, 1.0)     # progress at the grasp and at the second subtask's completion
 
 
-class SimTask:
-    """Base class; subclasses set the class attributes and implement the methods marked so."""
+class SimTask(ABC):
+    """Base class; subclasses set the class attributes and implement the abstract methods."""
 
     name: str = ""
     instruction: str = ""
@@ -23,61 +25,64 @@ class SimTask:
     phases: dict[str, int] = {}
 
     # --- scene ---------------------------------------------------------------------------------
+    @abstractmethod
     def objects_xml(self) -> str:
-        """MJCF of the task's objects, inserted into the world body (subclass)."""
-        raise NotImplementedError
+        """MJCF of the task's objects, inserted into the world body."""
 
     def bind(self, env) -> dict:
-        """Model ids the task needs at run time, looked up once per environment (subclass)."""
+        """Model ids the task needs at run time, looked up once per environment."""
         return {}
 
+    @abstractmethod
     def place(self, env, rng: np.random.Generator, params: np.ndarray) -> None:
         """Place the objects at seeded random positions and write the plan parameters
-        ``params[1:]`` (``params[0]`` is the episode length) (subclass)."""
-        raise NotImplementedError
+        ``params[1:]`` (``params[0]`` is the episode length)."""
 
     def sync_model(self, env) -> None:
         """Model fields that follow the state (a moved hole, a faded mark)."""
+        return None  # optional hook: nothing by default
 
     def after_step(self, env) -> None:
         """Task physics outside MuJoCo, after each frame's physics (e.g. the mark fading)."""
+        return None  # optional hook: nothing by default
 
     # --- plan ----------------------------------------------------------------------------------
+    @abstractmethod
     def waypoints(self, params: np.ndarray) -> list[tuple]:
-        """The expert's waypoints on the 45-frame schedule: (frame, x, y, z, gripper) (subclass)."""
-        raise NotImplementedError
+        """The expert's waypoints on the 45-frame schedule: (frame, x, y, z, gripper)."""
 
     # --- metrics -------------------------------------------------------------------------------
     def contact_metrics(self, env, out: dict) -> None:
-        """Add the task's contact quantities and state to the per-frame metrics (subclass)."""
+        """Add the task's contact quantities and state to the per-frame metrics."""
+        return None  # optional hook: nothing by default
 
+    @abstractmethod
     def done(self, met: dict) -> bool:
-        """The second subtask is complete in this frame (subclass)."""
-        raise NotImplementedError
+        """The second subtask is complete in this frame."""
 
     def succeeded(self, mets: list[dict]) -> bool:
         """Success at the end of the episode."""
         return bool(self.done(mets[-1]))
 
+    @abstractmethod
     def failure_onset(self, mets: list[dict], k1: int, phases: dict, length: int) -> int:
-        """The frame the failure starts, for an episode that grasped at ``k1`` (subclass)."""
-        raise NotImplementedError
+        """The frame the failure starts, for an episode that grasped at ``k1``."""
 
+    @abstractmethod
     def work_start(self, met0: dict) -> np.ndarray:
-        """Where the held object's centre is when the second subtask's work begins (subclass)."""
-        raise NotImplementedError
+        """Where the held object's centre is when the second subtask's work begins."""
 
+    @abstractmethod
     def work_done(self, met: dict) -> float:
-        """Fraction of the second subtask's work done in this frame, in [0, 1] (subclass)."""
-        raise NotImplementedError
+        """Fraction of the second subtask's work done in this frame, in [0, 1]."""
 
+    @abstractmethod
     def task_score(self, met: dict) -> float:
-        """Partial credit at the end of an episode, in [0, 1] (subclass)."""
-        raise NotImplementedError
+        """Partial credit at the end of an episode, in [0, 1]."""
 
     # --- the base policy -----------------------------------------------------------------------
+    @abstractmethod
     def failure_mode(self, rng: np.random.Generator, length: int, phases: dict,
                      params: np.ndarray) -> tuple[int, np.ndarray]:
         """(first frame, offset in m) of the base policy's error on the commanded position: the
-        task's failure mode, drawn per rollout (subclass). ``params``: the scene's plan parameters."""
-        raise NotImplementedError
+        task's failure mode, drawn per rollout. ``params``: the scene's plan parameters."""
