@@ -44,6 +44,8 @@ from tacodata.recipe import (  # noqa: F401 - the loop's public names
     merge_recipe,
     plan,
 )
+from tacodata.stats import line as stats_line
+from tacodata.stats import record
 
 REPLAY_SAMPLE = 16  # kept corrections replayed per iteration for the summary's Replay Pass
 
@@ -83,6 +85,7 @@ class Loop:
         self.summaries: list[dict] = []
         self.pending: dict | None = None
         self.base_policy: dict | None = None
+        self.base_stats: dict = {}
 
     # ---- helpers ---------------------------------------------------------------------------------
     def _step(self, name: str, path: Path, make, section: str | None = None):
@@ -102,6 +105,8 @@ class Loop:
                 raise
             raise exc.in_recipe(self.r.get("_path", "recipe"), section) from None
         self.log(f"{name}: {time.perf_counter() - t0:.1f} s → {path}")
+        if getattr(result, "stats", None) is not None:
+            self.log(stats_line(name, result.stats))
         return result
 
     def _fit(self, name: str, path: Path, fit, data, section: str | None = None):
@@ -296,6 +301,8 @@ class Loop:
             return p
 
         self._step("calibrate", bounds_path, make_bounds, "calibrate")
+        self.base_stats = {name: record(ds.stats) for name, ds in (("annotate", ann), ("label", labelled))
+                           if ds.stats is not None}
         return ann, labelled, json.loads(bounds_path.read_text())
 
     # ---- one iteration ---------------------------------------------------------------------------
@@ -348,10 +355,18 @@ class Loop:
                 summary["rejections"] = {k: v for k, v in (kept.lineage["params"].get("rejected") or {}).items()
                                          if k != "kept"}
                 summary.update(self._replay(kept, d / "replay.json"))
+            # the filter's stats from what its version records, so a resumed run reports the same
+            valid = summary["kept"] + summary.get("rejections", {}).get("ranked out", 0)
+            filter_stats = {"counts": {"candidates": cands.num_episodes, "valid": valid, "kept": summary["kept"]},
+                            "dropped": summary.get("rejections", {})}
         lb = r["label"]
         lab = self._step("label", d / "labelled", lambda p: label(
             anc, out=p, corrections=kept, ratio=parse_ratio(lb["ratio"]) if lb["ratio"] and kept is not None else None,
             seed=lb["seed"]), "label")
+        summary["stats"] = {name: record(ds.stats) for name, ds in (("progress", prog), ("anchor", anc))}
+        if n_anchors:
+            summary["stats"].update(imagine=record(cands.stats), filter=filter_stats)
+        summary["stats"]["label"] = record(lab.stats)
         train = self._concat([train_prev, lab], d / "train", "aggregate", carry=("advantage",))
         y = train.column("advantage")
         sources = train.episodes_sidecar["source"].to_pylist()
@@ -413,7 +428,7 @@ class Loop:
                             "message": f"iteration {n + 1} of {total} needs its rollouts: collect them with {who}, "
                                        f"add them as data.rollouts[{n}] and rerun"}
         doc = {"iterations": self.summaries, "train": str(train.root), "pending": self.pending,
-               "base_policy": self.base_policy}
+               "base_policy": self.base_policy, "base_stats": self.base_stats}
         atomic_write_text(self.out / "summary.json", json.dumps(doc, indent=2))
         return self.summaries
 

@@ -42,3 +42,10 @@ def print_table(title: str, rows: list[tuple[str, str]]) -> None:
     for k, v in rows:
         table.add_row(k, v)
     stdout_console().print(table)
+
+
+def print_stats(stage: str, stats) -> None:
+    """The stage's stats as one line on stdout (``anchor: 12 anchors, …; skipped: …``)."""
+    from tacodata.stats import line
+
+    stdout_console().print(line(stage, stats), highlight=False, soft_wrap=True)

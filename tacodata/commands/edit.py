@@ -11,10 +11,10 @@ Out = Annotated[Path, typer.Option("-o", "--out", help="The new version (must no
 In = Annotated[Path, typer.Argument(help="A dataset version.", show_default=False)]
 
 
-def _done(ds) -> None:
+def _done(ds, stage: str) -> None:
     from rich.console import Console
 
-    from tacodata.commands._ui import print_table
+    from tacodata.commands._ui import print_stats, print_table
 
     side = ds.episodes_sidecar.to_pylist()
     counts: dict[str, int] = {}
@@ -23,6 +23,7 @@ def _done(ds) -> None:
     groups = ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
     print_table(str(ds.root), [("episodes", f"{ds.num_episodes} ({groups})"), ("frames", str(ds.num_frames)),
                                ("lineage", ds.lineage["id"])])
+    print_stats(stage, ds.stats)
     Console(stderr=True).print(f"next: tacodata info {ds.root}", highlight=False)
 
 
@@ -48,7 +49,7 @@ def select(
     chosen &= set(matching(side, source, outcome))
     if not chosen:
         raise BadInput(f"{path}: no episode matches the selection")
-    _done(run(ds, sorted(chosen), out=out))
+    _done(run(ds, sorted(chosen), out=out), "select")
 
 
 def split(
@@ -65,7 +66,7 @@ def split(
     from tacodata.stages.edit import split as run
 
     for part in run(td.open(path), out=out, val=val, seed=seed):
-        _done(part)
+        _done(part, f"split ({part.root.name})")
 
 
 def merge(
@@ -79,7 +80,7 @@ def merge(
     import tacodata.dataset as td
     from tacodata.stages.edit import merge as run
 
-    _done(run([td.open(p) for p in paths], out=out))
+    _done(run([td.open(p) for p in paths], out=out), "merge")
 
 
 def register(app: typer.Typer) -> None:

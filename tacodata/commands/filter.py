@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from tacodata.commands._ui import bar, print_table
+from tacodata.commands._ui import bar, print_stats, print_table
 
 
 def calibrate(
@@ -73,6 +73,7 @@ def filter(  # noqa: A001 - the command's name
             ("kept", f"{stats.kept} (gain {min(gains):.3f} … {max(gains):.3f})")]
     rows += [(f"  {code.value}", f"{v} ({v / stats.candidates:.0%})") for code, v in stats.rejected.items()]
     print_table("filter: reasons", rows)
+    print_stats("filter", stats)
 
 
 def replay(

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from tacodata.commands._ui import bar, print_table
+from tacodata.commands._ui import bar, print_stats, print_table
 
 In = Annotated[Path, typer.Argument(help="Input dataset version (never modified).", show_default=False)]
 Out = Annotated[Path, typer.Option("-o", "--out", help="New dataset version to write (must not exist).",
@@ -57,6 +57,7 @@ def annotate(
             raise BadInput("give --keyframes (an annotated set) or --outcomes (rollouts), not both")
         res = mark(ds, load_outcomes(outcomes), out=out, where=str(outcomes))
         print_table("annotate --outcomes", _episode_summary(res))
+        print_stats("outcomes", res.stats)
         return
     kf = load_keyframes(keyframes) if keyframes else None
     res = run(ds, kf, out=out, subtasks=subtasks, where=str(keyframes) if keyframes else "keyframes",
@@ -68,6 +69,7 @@ def annotate(
         ("failures with onset", str(sum(1 for o in side["failure_onset"].to_pylist() if o >= 0))),
         ("progress range", f"{float(np.min(p)):.3f} … {float(np.max(p)):.3f}"),
     ])
+    print_stats("annotate", res.stats)
 
 
 def progress(
@@ -89,6 +91,7 @@ def progress(
     print_table("progress", _episode_summary(res) + [("model", model),
                                                       ("columns", ", ".join(c for c in ("progress_pred", "action_pred")
                                                                             if c in res.features))])
+    print_stats("progress", res.stats)
 
 
 def anchor(
@@ -124,6 +127,7 @@ def anchor(
         err = sum(abs(a - b) for a, b in with_truth) / len(with_truth)
         rows.append(("|t* − annotated onset|", f"mean {err:.1f} frames over {len(with_truth)} episodes"))
     print_table("anchor", _episode_summary(res) + [("column / Δ / ε", f"{column} / {window} / {eps:g}")] + rows)
+    print_stats("anchor", res.stats)
 
 
 def label(
@@ -160,6 +164,7 @@ def label(
         if dropped:
             rows.append(("columns not carried", ", ".join(dropped)))
     print_table("label", _episode_summary(res) + rows)
+    print_stats("label", res.stats)
 
 
 def register(app: typer.Typer) -> None:

@@ -34,6 +34,7 @@ from tacodata.dataset.staging import check_target, link_tree, staged_dir
 from tacodata.dataset.video_files import encode_episodes
 from tacodata.dataset.video_files import location_columns as video_location_columns
 from tacodata.errors import BadInput
+from tacodata.stats import StageStats
 
 
 @dataclass
@@ -126,7 +127,7 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
                     features: dict | None = None, robot_type: str | None = None,
                     video_info: dict | None = None, allow_nonfinite: bool = False,
                     sidecars: dict[str, pa.Table | dict] | None = None,
-                    parents: list[Dataset] | None = None) -> Dataset:
+                    parents: list[Dataset] | None = None, stage_stats: StageStats | None = None) -> Dataset:
     """A new version: ``src`` (or a new, empty dataset from ``fps``/``features``) plus
     ``episodes``, video encoded straight from the arrays into new mp4 files.
 
@@ -212,5 +213,6 @@ def append_episodes(src: Dataset | None, episodes: list[Episode], out: Path | st
         write_sidecars(tmp, {"episodes": validate_episodes(rows_to_table(old_rows + new_rows), base_ep + len(episodes),
                                                            "episodes sidecar"), **(sidecars or {})})
         set_totals(info, base_ep + len(episodes), base_frame + int(lengths.sum()), len(tasks))
-        finish(tmp, info, all_stats, stage, params or {}, parents if parents is not None else ([src] if src else []))
+        finish(tmp, info, all_stats, stage, params or {}, parents if parents is not None else ([src] if src else []),
+               stage_stats)
     return Dataset(out)

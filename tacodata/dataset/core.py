@@ -13,6 +13,7 @@ from tacodata.dataset import layout
 from tacodata.dataset.layout import read_json, read_parquet, sidecar_path
 from tacodata.dataset.lineage import read_lineage
 from tacodata.errors import BadInput, MissingColumn, MissingSidecar
+from tacodata.stats import Stats
 
 
 def arrow_to_numpy(col: pa.ChunkedArray | pa.Array, shape: tuple[int, ...], where: str) -> np.ndarray:
@@ -295,6 +296,13 @@ class Dataset:
     @property
     def lineage(self) -> dict | None:
         return read_lineage(self.root)
+
+    @property
+    def stats(self) -> Stats | None:
+        """What the stage that made this version did (counts, drop reasons), from lineage.json;
+        None for a version no tacodata stage wrote, or one written before stats were recorded."""
+        doc = (self.lineage or {}).get("stats")
+        return Stats.from_dict(doc) if doc is not None else None
 
     def __repr__(self) -> str:
         return f"Dataset({str(self.root)!r}, episodes={self.num_episodes}, frames={self.num_frames})"

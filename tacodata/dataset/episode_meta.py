@@ -18,6 +18,7 @@ from tacodata.dataset.core import Dataset
 from tacodata.dataset.data_files import set_columns
 from tacodata.dataset.layout import STAT_NAMES
 from tacodata.dataset.lineage import content_id, write_lineage
+from tacodata.stats import StageStats
 
 
 # ---- stats columns ---------------------------------------------------------------------------
@@ -145,15 +146,17 @@ def set_totals(info: dict, episodes: int, frames: int, tasks: int) -> None:
 
 
 # ---- info.json, stats.json and lineage: a version's last files -----------------------------------------
-def finish(tmp: Path, info: dict, all_stats: dict, stage: str, params: dict, parents: list[Dataset]) -> None:
+def finish(tmp: Path, info: dict, all_stats: dict, stage: str, params: dict, parents: list[Dataset],
+           stage_stats: StageStats | None = None) -> None:
     info = dict(info)
     info["splits"] = {"train": f"0:{info['total_episodes']}"}
     layout.write_json(tmp / layout.INFO, info)
     layout.write_json(tmp / layout.STATS, all_stats)
-    finish_lineage(tmp, stage, params, parents)
+    finish_lineage(tmp, stage, params, parents, stage_stats)
 
 
-def finish_lineage(tmp: Path, stage: str, params: dict, parents: list[Dataset]) -> None:
+def finish_lineage(tmp: Path, stage: str, params: dict, parents: list[Dataset],
+                   stage_stats: StageStats | None = None) -> None:
     # A parent without lineage (e.g. recorded by lerobot) is identified by its content hash.
     lineage_parents = [((p.lineage or {}).get("id") or content_id(p.root), p.root.resolve()) for p in parents]
-    write_lineage(tmp, stage, params, lineage_parents)
+    write_lineage(tmp, stage, params, lineage_parents, stage_stats)

@@ -22,6 +22,8 @@ from pathlib import Path
 
 from tacodata import __version__
 from tacodata.dataset.layout import LINEAGE, MANIFEST, VERSION_OWN, is_dataset, read_json, write_json
+from tacodata.stats import StageStats
+from tacodata.stats import record as stats_record
 
 MANIFEST_FORMAT = "tacodata-manifest/1"
 _inode_digests: dict[tuple[int, int, int, int], str] = {}  # this process's, for versions without a manifest
@@ -109,7 +111,8 @@ def write_manifest(root: Path, entries: dict[str, dict]) -> None:
     write_json(path, {"format": MANIFEST_FORMAT, "files": entries})
 
 
-def write_lineage(root: Path, stage: str, params: dict, parents: list[tuple[str, Path]]) -> dict:
+def write_lineage(root: Path, stage: str, params: dict, parents: list[tuple[str, Path]],
+                  stage_stats: StageStats | None = None) -> dict:
     """Write lineage.json for a finished version in ``root`` (before it is renamed in place).
 
     ``parents`` are (id, final path) pairs; the path is stored as given so a chain of versions
@@ -124,6 +127,8 @@ def write_lineage(root: Path, stage: str, params: dict, parents: list[tuple[str,
         "tacodata_version": __version__,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
+    if stage_stats is not None:  # what the stage did (tacodata.stats), read back as Dataset.stats
+        record["stats"] = stats_record(stage_stats)
     write_manifest(root, entries)
     path = root / LINEAGE
     if path.exists():

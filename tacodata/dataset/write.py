@@ -43,6 +43,7 @@ from tacodata.dataset.sidecar import renumber, rows_to_table, validate_episodes,
 from tacodata.dataset.staging import check_target, link_file, link_tree, staged_dir
 from tacodata.dataset.video_files import relink_videos, select_videos
 from tacodata.errors import BadInput, NothingKept
+from tacodata.stats import StageStats
 
 __all__ = ["Episode", "append_episodes", "check_target", "concatenate", "new_info", "select_episodes",
            "with_columns", "with_files"]
@@ -68,7 +69,7 @@ def _column_features(src: Dataset, columns: dict[str, np.ndarray], frames: int,
 
 def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, *, stage: str,
                  params: dict | None = None, names: dict[str, list[str]] | None = None,
-                 sidecars: dict[str, pa.Table | dict] | None = None) -> Dataset:
+                 sidecars: dict[str, pa.Table | dict] | None = None, stage_stats: StageStats | None = None) -> Dataset:
     """A new version of ``src`` with per-frame ``columns`` (global index order) added or replaced.
 
     Rewrites only data/ parquet, info.json, stats.json and the meta/episodes stats of those
@@ -81,7 +82,7 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
         with staged_dir(out) as tmp:
             link_tree(src.root, tmp, skip=replaced)
             write_sidecars(tmp, sidecars)
-            finish_lineage(tmp, stage, params or {}, [src])
+            finish_lineage(tmp, stage, params or {}, [src], stage_stats)
         return Dataset(out)
 
     info = layout.copy_info(src.info)
@@ -93,7 +94,7 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
         rewrite_episodes_meta(tmp, with_stats(src.episode_table, per))
         all_stats = layout.read_json(src.root / layout.STATS) if (src.root / layout.STATS).is_file() else {}
         write_sidecars(tmp, sidecars)
-        finish(tmp, info, {**all_stats, **glob}, stage, params or {}, [src])
+        finish(tmp, info, {**all_stats, **glob}, stage, params or {}, [src], stage_stats)
     return Dataset(out)
 
 
@@ -101,7 +102,7 @@ def with_columns(src: Dataset, columns: dict[str, np.ndarray], out: Path | str, 
 def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage: str,
                     params: dict | None = None, sidecars: dict[str, pa.Table | dict] | None = None,
                     columns: dict[str, np.ndarray] | None = None,
-                    names: dict[str, list[str]] | None = None) -> Dataset:
+                    names: dict[str, list[str]] | None = None, stage_stats: StageStats | None = None) -> Dataset:
     """A new version with only the episodes in ``keep`` (renumbered 0..K-1 in their order).
 
     ``columns`` adds or replaces per-frame features of the kept frames (in the new order, as
@@ -160,7 +161,7 @@ def select_episodes(src: Dataset, keep: Iterable[int], out: Path | str, *, stage
         et = set_columns(src.episode_table.take(pa.array(keep)), cols)
         all_stats = write_rewritten_episodes(tmp, info, et, stat_cols, lengths, tasks)
         write_sidecars(tmp, sidecars)
-        finish(tmp, info, all_stats, stage, params or {}, [src])
+        finish(tmp, info, all_stats, stage, params or {}, [src], stage_stats)
     return Dataset(out)
 
 
@@ -192,7 +193,8 @@ def _concat_info(parts: list[tuple[Dataset, dict[str, np.ndarray]]], keep: list[
 
 
 def concatenate(parts: list[tuple[Dataset, dict[str, np.ndarray]]], out: Path | str, *, stage: str,
-                keep: list[str], params: dict | None = None, parents: list[Dataset] | None = None) -> Dataset:
+                keep: list[str], params: dict | None = None, parents: list[Dataset] | None = None,
+                stage_stats: StageStats | None = None) -> Dataset:
     """One dataset holding every episode of each part, in order, with the non-video features in
     ``keep`` (every part must have them, or give them as an extra column) and the video features
     of the first part.
@@ -248,13 +250,13 @@ def concatenate(parts: list[tuple[Dataset, dict[str, np.ndarray]]], out: Path | 
         et = pa.concat_tables(ep_tables, promote_options="permissive")
         all_stats = write_rewritten_episodes(tmp, info, et, full, lengths, tasks)
         write_sidecars(tmp, {"episodes": validate_episodes(rows_to_table(side_rows), ep_off, "episodes sidecar")})
-        finish(tmp, info, all_stats, stage, params or {}, parents or [ds for ds, _ in parts])
+        finish(tmp, info, all_stats, stage, params or {}, parents or [ds for ds, _ in parts], stage_stats)
     return Dataset(out)
 
 
 # ---- new version with extra files (trainer sidecars in other tools' conventions) ----------------------
 def with_files(src: Dataset, files: dict[str, pa.Table], out: Path | str, *, stage: str,
-               params: dict | None = None) -> Dataset:
+               params: dict | None = None, stage_stats: StageStats | None = None) -> Dataset:
     """A new version of ``src`` (every file hard-linked) plus parquet ``files`` at relative paths
     inside the dataset, e.g. ``meta/advantages_tacodata.parquet``."""
     import pyarrow.parquet as pq
@@ -269,5 +271,5 @@ def with_files(src: Dataset, files: dict[str, pa.Table], out: Path | str, *, sta
         for rel, table in files.items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(table, tmp / rel)
-        finish_lineage(tmp, stage, params or {}, [src])
+        finish_lineage(tmp, stage, params or {}, [src], stage_stats)
     return Dataset(out)

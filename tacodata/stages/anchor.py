@@ -19,6 +19,7 @@ import numpy as np
 
 import tacodata.dataset as td
 from tacodata.errors import BadParameter, TacoError
+from tacodata.stats import Skip, Stats
 
 
 # ---- kernels ---------------------------------------------------------------------------------------
@@ -77,6 +78,7 @@ def anchor(src, *, out: Path, column: str = "progress_pred", window: int = 5, ep
     for r in side:
         r["estimated_onset"] = -1
     iterator = episodes if progress is None else progress(episodes)
+    no_stall = 0
     for e in iterator:
         p = p_all[src.episode_slice(e)]
         if not np.isfinite(p).all():
@@ -84,6 +86,7 @@ def anchor(src, *, out: Path, column: str = "progress_pred", window: int = 5, ep
                             f"{int(np.argmax(~np.isfinite(p)))}")
         a = candidate_set(p, window, eps)
         if len(a) == 0:
+            no_stall += 1
             continue
         kept = select_anchors(a, max_anchors)
         side[e]["estimated_onset"] = int(a[0])
@@ -102,8 +105,12 @@ def anchor(src, *, out: Path, column: str = "progress_pred", window: int = 5, ep
         "column": pa.array([column] * n, pa.string()),
     })
     params = {"column": column, "window": int(window), "eps": float(eps), "max_anchors": int(max_anchors)}
+    stats = Stats({"anchors": n, "failed rollouts with anchors": len(episodes) - no_stall},
+                  {Skip.DEMO: sum(r["source"] == "demo" for r in side),
+                   Skip.SUCCESSFUL: sum(r["source"] == "rollout" and r["outcome"] == "success" for r in side),
+                   Skip.NO_STALL: no_stall})
     return td.with_columns(src, {}, out, stage="anchor", params=params,
-                           sidecars={"anchors": table, "episodes": rows_to_table(side)})
+                           sidecars={"anchors": table, "episodes": rows_to_table(side)}, stage_stats=stats)
 
 
 def onsets(ds) -> dict[int, int]:

@@ -16,6 +16,7 @@ import numpy as np
 
 import tacodata.dataset as td
 from tacodata.errors import TacoError
+from tacodata.stats import Stats
 
 
 @dataclass(frozen=True)
@@ -195,9 +196,15 @@ def annotate(src, keyframes: Keyframes | None = None, *, out: Path, subtasks: in
                        keyframes=list(ek.frames), keyframe_values=list(ek.values))
         if ek.source:
             side[e]["source"] = ek.source
+    stats = Stats({"episodes": src.num_episodes, **_outcome_counts(side), "frames": src.num_frames})
     return td.with_columns(src, {"progress": target}, out, stage="annotate",
                            params={"subtasks": keyframes.subtasks, "source": where},
-                           sidecars={"episodes": rows_to_table(side)})
+                           sidecars={"episodes": rows_to_table(side)}, stage_stats=stats)
+
+
+def _outcome_counts(side: list[dict]) -> dict[str, int]:
+    return {"successes": sum(r["outcome"] == "success" for r in side),
+            "failures": sum(r["outcome"] == "failure" for r in side)}
 
 
 # ---- outcome-only rollouts ------------------------------------------------------------------------
@@ -237,4 +244,5 @@ def outcomes(src, doc: dict[int, str], *, out: Path, where: str = "outcomes"):
         r.update(source="rollout", outcome=doc[r["episode_index"]], failure_onset=-1, keyframes=[])
         r.pop("keyframe_values", None)  # nothing of an annotation stays in an outcome-only row
     return td.with_columns(src, {}, out, stage="outcomes", params={"source": str(where)},
-                           sidecars={"episodes": rows_to_table(side)})
+                           sidecars={"episodes": rows_to_table(side)},
+                           stage_stats=Stats({"rollouts": len(side), **_outcome_counts(side)}))

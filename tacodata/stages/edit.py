@@ -13,6 +13,7 @@ import numpy as np
 
 import tacodata.dataset as td
 from tacodata.errors import BadInput
+from tacodata.stats import Skip, Stats
 
 INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
@@ -72,7 +73,8 @@ def split_indices(side: list[dict], val: float, seed: int) -> tuple[list[int], l
 # ---- stages -------------------------------------------------------------------------------------------
 def select(src, episodes: list[int], *, out: Path):
     src.require_sidecar("select")
-    return td.select_episodes(src, episodes, out, stage="select", params={"episodes": episodes})
+    stats = Stats({"episodes": len(episodes)}, {Skip.NOT_SELECTED: src.num_episodes - len(episodes)})
+    return td.select_episodes(src, episodes, out, stage="select", params={"episodes": episodes}, stage_stats=stats)
 
 
 def split(src, *, out: Path, val: float, seed: int = 0):
@@ -82,10 +84,12 @@ def split(src, *, out: Path, val: float, seed: int = 0):
     out = Path(out)
     td.check_target(out, [src])
     with td.staged_dir(out) as tmp:
-        a = td.select_episodes(src, first, tmp / "train", stage="split", params={"part": "train", "val": val,
-                                                                                 "seed": seed, "episodes": first})
-        b = td.select_episodes(src, second, tmp / "val", stage="split", params={"part": "val", "val": val,
-                                                                               "seed": seed, "episodes": second})
+        parts = []
+        for part, (mine, other) in {"train": (first, second), "val": (second, first)}.items():
+            parts.append(td.select_episodes(
+                src, mine, tmp / part, stage="split", params={"part": part, "val": val, "seed": seed, "episodes": mine},
+                stage_stats=Stats({"episodes": len(mine)}, {Skip.OTHER_PART: len(other)})))
+        a, b = parts
     return td.open(out / a.root.name), td.open(out / b.root.name)
 
 
@@ -100,5 +104,8 @@ def merge(parts: list, *, out: Path):
             and all(k in p.features for p in parts[1:])]
     dropped = sorted({k for p in parts for k in p.features if k not in keep and k not in INDEX_COLUMNS
                       and p.features[k]["dtype"] != "video"})
+    stats = Stats({"inputs": len(parts), "episodes": sum(p.num_episodes for p in parts),
+                   "frames": sum(p.num_frames for p in parts), "columns not carried": len(dropped)})
     return td.concatenate([(p, {}) for p in parts], out, stage="merge", keep=keep,
-                          params={"inputs": [str(p.root) for p in parts], "dropped_columns": dropped})
+                          params={"inputs": [str(p.root) for p in parts], "dropped_columns": dropped},
+                          stage_stats=stats)

@@ -20,6 +20,7 @@ import numpy as np
 
 import tacodata.dataset as td
 from tacodata.errors import BadParameter, TacoError
+from tacodata.stats import Skip, Stats
 
 # Columns tacodata derives per version; they are not carried into an aggregate unless every part has them.
 DERIVED = ("progress", "progress_pred", "advantage", "action_pred")
@@ -109,7 +110,9 @@ def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed:
     if corrections is None:
         if ratio is not None:
             raise BadParameter("ratio", "applies only with corrections (--corrections)")
-        return td.with_columns(src, {"advantage": y}, out, stage="label", params={"onsets": onsets})
+        stats = Stats({"episodes": src.num_episodes, "frames": src.num_frames, "frames with y=1": int(y.sum())})
+        return td.with_columns(src, {"advantage": y}, out, stage="label", params={"onsets": onsets},
+                               stage_stats=stats)
 
     sources = set(corrections.episodes_sidecar["source"].to_pylist())
     if sources - {"imagined"}:
@@ -140,8 +143,12 @@ def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed:
             corr = td.select_episodes(corrections, chosen.tolist(), Path(tmp) / "subset", stage="ratio")
         else:
             corr = None
+        n_corr = corr.num_frames if corr is not None else 0
         if corr is not None:
-            parts.append((corr, {"advantage": np.ones(corr.num_frames, dtype=np.int64)}))
+            parts.append((corr, {"advantage": np.ones(n_corr, dtype=np.int64)}))
+        stats = Stats({"episodes": src.num_episodes + len(chosen), "frames": src.num_frames + n_corr,
+                       "frames with y=1": int(y.sum()) + n_corr, "corrections": len(chosen)},
+                      {Skip.OVER_RATIO: corrections.num_episodes - len(chosen)})
         result = td.concatenate(parts, out, stage="label", keep=keep, params=params,
-                                parents=[src, corrections])
+                                parents=[src, corrections], stage_stats=stats)
     return result

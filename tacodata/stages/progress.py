@@ -9,6 +9,7 @@ import numpy as np
 
 import tacodata.dataset as td
 from tacodata.errors import TacoError
+from tacodata.stats import Stats
 
 
 def progress(src, model, *, out: Path, spec: str | None = None, progress=None):
@@ -35,4 +36,5 @@ def progress(src, model, *, out: Path, spec: str | None = None, progress=None):
     cols = {"progress_pred": pred}
     if actions is not None:
         cols["action_pred"] = actions
-    return td.with_columns(src, cols, out, stage="progress", params={"model": spec or model.name})
+    stats = Stats({"episodes": src.num_episodes, "frames": src.num_frames})
+    return td.with_columns(src, cols, out, stage="progress", params={"model": spec or model.name}, stage_stats=stats)
