@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from tacodata.commands._ui import bar, print_table
+from tacodata.commands._ui import bar, print_stats, print_table
 
 
 def imagine(
@@ -60,6 +60,7 @@ def imagine(
     print_table("imagine", [("output", str(res.root)), ("anchors", str(len(per_anchor))),
                             ("candidates", f"{res.num_episodes} × {horizon + 1} frames")] + per_anchor[:20]
                 + ([("  …", f"{len(per_anchor) - 20} more anchors")] if len(per_anchor) > 20 else []))
+    print_stats("imagine", res.stats)
 
 
 def register(app: typer.Typer) -> None:

@@ -1,6 +1,6 @@
 """The Ray runner: work items through Ray Data, ``map_batches`` with an actor pool.
 
-Each actor builds the worker once (the generator and the labelling model), with the resources
+Each actor sets the worker up once (the generator and the labelling model), with the resources
 the backend declares (``resources = {"num_cpus": …, "num_gpus": …}``); items are mapped one per
 batch, and the driver receives their small result records, in input order.
 """
@@ -8,14 +8,18 @@ batch, and the driver receives their small result records, in input order.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 from tacodata.errors import TacoError
+from tacodata.runners import as_worker
 
 
 class _Actor:
-    def __init__(self, factory):
-        self.worker = factory()
+    """One Ray actor: the worker is set up once here, then maps its batches."""
+
+    def __init__(self, worker):
+        self.worker = as_worker(worker)
+        self.worker.setup()
 
     def __call__(self, batch: dict) -> dict:
         import json
@@ -48,8 +52,8 @@ class RayRunner:
                 raise TacoError(f"cannot reach the Ray cluster at {address}: {exc}") from None
             self._started = True
 
-    def map(self, factory: Callable[[], Callable[[dict], dict]], items: Iterable[dict], *,
-            resources: dict | None = None) -> Iterator[dict]:
+    def map(self, worker, items: Iterable[dict], *, resources: dict | None = None) -> Iterator[dict]:
+        """``worker`` (a :class:`~tacodata.runners.Worker`, pickled to each actor) over ``items``."""
         import json
         import logging
 
@@ -65,7 +69,7 @@ class RayRunner:
         ctx.execution_options.preserve_order = True
         ds = ray.data.from_items([{"item": it} for it in items], override_num_blocks=len(items))
         n_actors = max(1, min(len(items), int(ray.available_resources().get("CPU", 1) // max(res["num_cpus"], 1))))
-        out = ds.map_batches(_Actor, fn_constructor_args=(factory,), batch_size=1, concurrency=n_actors,
+        out = ds.map_batches(_Actor, fn_constructor_args=(worker,), batch_size=1, concurrency=n_actors,
                              num_cpus=res["num_cpus"], num_gpus=res["num_gpus"] or None)
         for row in out.iter_rows():
             yield json.loads(row["result"])

@@ -16,9 +16,6 @@ work directory is removed afterwards.
 
 from __future__ import annotations
 
-import hashlib
-import json
-import os
 import shutil
 from pathlib import Path
 
@@ -26,6 +23,8 @@ import numpy as np
 
 import tacodata.dataset as td
 from tacodata.errors import BadParameter, TacoError
+from tacodata.runners import LocalRunner, run_units
+from tacodata.stats import Stats
 
 LABEL_CHANNELS = ("action", "progress_pred")
 
@@ -74,19 +73,6 @@ class SegmentInput:
 
     def column(self, name: str) -> np.ndarray:
         return self.dataset.column(name)
-
-
-def unit_key(config: dict, episode: int, frame: int) -> str:
-    blob = json.dumps({**config, "episode": episode, "frame": frame}, sort_keys=True).encode()
-    return hashlib.blake2b(blob, digest_size=10).hexdigest()
-
-
-def _save_unit(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write a unit atomically: a killed process leaves no half-written unit."""
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
 
 
 def run_anchor(src, generator, labeler, anchor_row: dict, *, k1: int, horizon: int, seed: int,
@@ -146,35 +132,35 @@ def run_anchor(src, generator, labeler, anchor_row: dict, *, k1: int, horizon: i
     return arrays
 
 
-class _Worker:
-    """Runs anchors and writes their unit files (in this process or in a Ray actor)."""
+class AnchorWorker:
+    """One anchor's candidates (arrays) per item, for :func:`tacodata.runners.run_units`.
 
-    def __init__(self, src, generator, labeler, *, k1: int, horizon: int, seed: int, camera: str, work: str,
-                 config: dict):
-        self.src, self.generator, self.labeler = src, generator, labeler
+    Built from specs, so it pickles to a Ray actor, whose ``setup()`` opens the dataset and
+    resolves the generator and the labelling model once; a local run passes the objects it has.
+    """
+
+    def __init__(self, root: str, generator_spec: str, model_spec: str, *, k1: int, horizon: int, seed: int,
+                 camera: str, src=None, generator=None, labeler=None):
+        self.root, self.generator_spec, self.model_spec = root, generator_spec, model_spec
         self.k1, self.horizon, self.seed, self.camera = k1, horizon, seed, camera
-        self.work, self.config = Path(work), config
+        self.src, self.generator, self.labeler = src, generator, labeler
 
-    def __call__(self, row: dict) -> dict:
-        path = self.work / f"{unit_key(self.config, row['episode_index'], row['frame_index'])}.npz"
-        reused = path.is_file()
-        if not reused:
-            _save_unit(path, run_anchor(self.src, self.generator, self.labeler, row, k1=self.k1, horizon=self.horizon,
-                                        seed=self.seed, camera=self.camera))
-        return {**row, "path": str(path), "reused": reused}
+    def __getstate__(self) -> dict:  # what travels to an actor: the specs, never a built backend
+        return {**self.__dict__, "src": None, "generator": None, "labeler": None}
 
-
-class _RemoteFactory:
-    """Builds a worker from specs inside a Ray actor (backends are set up once per actor)."""
-
-    def __init__(self, root: str, generator_spec: str, model_spec: str, **kwargs):
-        self.root, self.generator_spec, self.model_spec, self.kwargs = root, generator_spec, model_spec, kwargs
-
-    def __call__(self) -> _Worker:
+    def setup(self) -> None:
         from tacodata.backends import Generator, ProgressModel, resolve
 
-        return _Worker(td.open(self.root), resolve(self.generator_spec, Generator),
-                       resolve(self.model_spec, ProgressModel), **self.kwargs)
+        if self.src is None:
+            self.src = td.open(self.root)
+        if self.generator is None:
+            self.generator = resolve(self.generator_spec, Generator)
+        if self.labeler is None:
+            self.labeler = resolve(self.model_spec, ProgressModel)
+
+    def __call__(self, row: dict) -> dict[str, np.ndarray]:
+        return run_anchor(self.src, self.generator, self.labeler, row, k1=self.k1, horizon=self.horizon,
+                          seed=self.seed, camera=self.camera)
 
 
 def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 48, seed: int = 0,
@@ -185,10 +171,7 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
     A Ray runner builds the generator and the model from ``generator_spec``/``model_spec`` in
     each actor.
     """
-    from tacodata.dataset.write import check_target
-    from tacodata.runners import LocalRunner
-
-    out = check_target(Path(out), [src])
+    out = td.check_target(Path(out), [src])
     for name, value in (("k1", k1), ("horizon", horizon)):
         if value < 1:
             raise BadParameter(name, f"must be at least 1, got {value}")
@@ -207,21 +190,19 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
               "generator": generator_spec or generator.name, "model": model_spec or labeler.name,
               "k1": k1, "horizon": horizon, "seed": seed}
     work = out.parent / f".{out.name}.work"
-    work.mkdir(parents=True, exist_ok=True)
-    (work / "config.json").write_text(json.dumps(config, indent=2))
     runner = runner or LocalRunner()
-    opts = {"k1": k1, "horizon": horizon, "seed": seed, "camera": camera, "work": str(work), "config": config}
-    if isinstance(runner, LocalRunner):
-        def factory():
-            return _Worker(src, generator, labeler, **opts)
-    else:
-        if not generator_spec or not model_spec:
-            raise TacoError("a distributed runner needs the generator and model specs")
-        factory = _RemoteFactory(str(Path(src.root).resolve()), generator_spec, model_spec, **opts)
-    results = runner.map(factory, rows, resources=getattr(generator, "resources", None))
-    done = {}
+    local = isinstance(runner, LocalRunner)
+    if not local and (not generator_spec or not model_spec):
+        raise TacoError("a distributed runner needs the generator and model specs")
+    worker = AnchorWorker(str(Path(src.root).resolve()), generator_spec, model_spec, k1=k1, horizon=horizon,
+                          seed=seed, camera=camera, **({"src": src, "generator": generator, "labeler": labeler}
+                                                       if local else {}))
+    results = run_units(runner, worker, rows, work=work, config=config,
+                        resources=getattr(generator, "resources", None))
+    done, reused = {}, 0
     for rec in (results if progress is None else progress(results, total=len(rows))):
         done[(rec["episode_index"], rec["frame_index"])] = Path(rec["path"])
+        reused += bool(rec["reused"])
         if on_unit is not None:
             on_unit(rec, Path(rec["path"]))
     units = [done[(r["episode_index"], r["frame_index"])] for r in rows]
@@ -231,7 +212,9 @@ def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 
     result = td.append_episodes(None, episodes, out, stage="imagine", params=params, fps=src.fps, features=feats,
                                 robot_type=src.info.get("robot_type"), allow_nonfinite=True,
                                 video_info=src.features[camera].get("info"),
-                                sidecars={"robot.json": src.robot} if src.robot else None, parents=[src])
+                                sidecars={"robot.json": src.robot} if src.robot else None, parents=[src],
+                                stage_stats=Stats({"anchors": len(rows), "candidates": len(episodes),
+                                                   "anchors reused from an interrupted run": reused}))
     shutil.rmtree(work, ignore_errors=True)
     return result
 
