@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import tacodata.dataset as td
 from tacodata.dataset import check_target
 
 
@@ -49,7 +50,6 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, policy: bool = Fa
              progress=None) -> dict:
     """Run the demo's loop into ``out`` and save the recording; returns what the summary shows.
     The printing is the command's (tacodata/commands/demo.py)."""
-    import tacodata.dataset as td
     from tacodata.loop import Loop
 
     out = Path(out)

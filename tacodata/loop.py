@@ -29,6 +29,8 @@ import json
 import time
 from pathlib import Path
 
+import tacodata.dataset as td
+from tacodata.dataset import atomic_write_text
 from tacodata.errors import TacoError
 from tacodata.recipe import (  # noqa: F401 - the loop's public names
     DEFAULTS,
@@ -91,7 +93,6 @@ class Loop:
     def _step(self, name: str, path: Path, make, section: str | None = None):
         """Reuse ``path`` if it exists, else make it. A bad parameter is reported as the recipe key
         it came from (``section.key``), not as a CLI option."""
-        import tacodata.dataset as td
         from tacodata.errors import BadParameter
 
         if path.exists():
@@ -124,7 +125,6 @@ class Loop:
 
     def _concat(self, parts: list, path: Path, stage: str, extra: list[dict] | None = None, carry=()):
         """The non-video features every part shares (derived columns dropped unless given or in ``carry``)."""
-        import tacodata.dataset as td
 
         extra = extra or [{} for _ in parts]
         given = set().union(*(e.keys() for e in extra), carry)
@@ -136,7 +136,6 @@ class Loop:
 
     # ---- data -----------------------------------------------------------------------------------
     def _annotated_source(self):
-        import tacodata.dataset as td
 
         data = self.r["data"]
         if "path" in data:
@@ -159,7 +158,6 @@ class Loop:
         """Iteration k's policy rollouts, outcome-only (source = rollout, success/failure): in
         simulation, π_{k−1} deployed on training scenes (the scripted base policy without a
         ``policy`` section)."""
-        import tacodata.dataset as td
         from tacodata.stages.annotate import load_outcomes, outcomes
 
         data = self.r["data"]
@@ -250,8 +248,6 @@ class Loop:
         :func:`pseudo_progress` target; failures without an estimated onset are left out."""
         import numpy as np
 
-        import tacodata.dataset as td
-
         parts, extra = [annotated], [{"progress": annotated.column("progress")}]
         for j, anc in enumerate(anchored, start=1):
             side = anc.episodes_sidecar.to_pylist()
@@ -293,7 +289,6 @@ class Loop:
         bounds_path = base / "bounds.json"
 
         def make_bounds(p):
-            from tacodata.dataset import atomic_write_text
 
             doc = calibrate(ann, sources=tuple(c["sources"]), quantile=c["quantile"], margin=c["margin"],
                             floor=c["floor"])
@@ -385,7 +380,6 @@ class Loop:
             self._runner.close()
 
     def _run(self, iterations: int | None) -> list[dict]:
-        from tacodata.dataset import atomic_write_text
 
         total = iterations or self.r["iterations"]
         for line in plan(self.r, self.out, iterations):  # every path, column and backend, before any work
@@ -434,7 +428,6 @@ class Loop:
 
     def _replay(self, kept, path: Path) -> dict:
         """Replay Pass of (a seeded sample of) the kept corrections in MuJoCo (docs/replay.md)."""
-        from tacodata.dataset import atomic_write_text
 
         if not path.exists():
             from tacodata.stages.replay import replay_pass
@@ -459,7 +452,6 @@ class Loop:
         """Success rate, Wilson 95 % interval and task score of ``policy`` on held-out seeds."""
         if "sim" not in self.r["data"]:
             return None
-        from tacodata.dataset import atomic_write_text
 
         if not path.exists():
             from tacodata.policy import load_sim_policy
@@ -479,7 +471,6 @@ class Loop:
 
     def _warm_start(self, labelled) -> Path:
         """π₀ on the demonstrations (y = 1), Algorithm 1's warm start."""
-        import tacodata.dataset as td
 
         demos = [r["episode_index"] for r in labelled.episodes_sidecar.to_pylist() if r["source"] == "demo"]
         if not demos:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import tacodata.dataset as td
 from tacodata.errors import TacoError
 
 
@@ -168,7 +169,6 @@ def check_rollouts(ds, where: str) -> None:
 
 def check_same_source(prog, src, k: int) -> None:
     """A reused iteration was computed from the same rollouts the recipe names now."""
-    import tacodata.dataset as td
 
     parent = td.lineage_parent(prog)
     if parent is not None and src.lineage and prog.lineage:
@@ -244,7 +244,6 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
 
 
 def _open(path: str, where: str):
-    import tacodata.dataset as td
 
     p = Path(path)
     if not p.exists():

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
+from tacodata.dataset.lineage import stored_parent
 from tacodata.errors import TacoError
 from viewer.blueprint import AnchorView, EpisodeView, blueprint
 from viewer.log import KEPT_COLOR, PRED_COLOR, REJECTED_COLOR, TACTILE, VideoAssets, camera_name, log_episode
@@ -84,8 +86,6 @@ def _value(row: dict, key: str, kind):
 def _lineage_parent(ds):
     """The dataset ``ds`` was made from (see :func:`tacodata.dataset.lineage_parent`), or None
     when its lineage names no parent; a parent named but not found is an error."""
-    import tacodata.dataset as td
-    from tacodata.dataset.lineage import stored_parent
 
     found = td.lineage_parent(ds)
     if found is not None:
@@ -107,7 +107,6 @@ def resolve_parent(ds, parent: Path | str | None):
     The chain is followed through ``parents[0].path`` past versions that hold only imagined
     episodes (a filter output's parent is the candidates dataset, whose parent is the real one).
     """
-    import tacodata.dataset as td
 
     if parent is not None:
         return td.open(parent)
@@ -128,7 +127,6 @@ def resolve_parent(ds, parent: Path | str | None):
 
 def verdict_rows(verdicts: Path | str, num_episodes: int, where) -> dict[int, dict]:
     """A filter output's ``meta/tacodata/verdicts.parquet`` as {candidate_index: row}."""
-    import tacodata.dataset as td
 
     vds = td.open(verdicts)
     table = vds.sidecar("verdicts")
@@ -218,7 +216,6 @@ def _episode_name(ds, e: int) -> str:
 def write_recording(path: Path | str, out: Path | str, *, episodes: list[int] | None = None,
                     parent: Path | str | None = None, verdicts: Path | str | None = None) -> Summary:
     """Write ``out`` (.rrd) for the dataset at ``path``; refuses to overwrite an existing file."""
-    import tacodata.dataset as td
 
     out = Path(out)
     if out.suffix != ".rrd":

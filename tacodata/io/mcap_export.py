@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import TacoError
 from tacodata.io.resample import NS, frame_times
 
@@ -66,8 +67,6 @@ def export_mcap(src, out: Path | str, *, jpeg_quality: int = 90,
     import cv2
     from foxglove.messages import CompressedImage, Timestamp
     from mcap.writer import CompressionType, Writer
-
-    import tacodata.dataset as td
 
     ds = td.open(src) if not isinstance(src, td.Dataset) else src
     out = Path(out)

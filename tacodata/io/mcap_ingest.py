@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
+from tacodata.dataset.write import check_target
 from tacodata.errors import TacoError
 from tacodata.io import mcap_read as mr
 from tacodata.io import resample as rs
@@ -227,7 +229,6 @@ def _stream_report(s: Series) -> dict:
 
 def read_episodes(path: Path, mapping: Mapping, *, salvage: bool = False, task: str | None = None):
     """(episodes, file report) of one MCAP file; nothing is written."""
-    import tacodata.dataset as td
 
     default_time = mapping.raw.get("time", "log")
     topics: dict[str, str] = {}
@@ -266,8 +267,6 @@ def ingest(files: list[Path | str], mapping: Mapping, out: Path | str, *, salvag
     Returns (Dataset, report). The report (per-stream rates, dropped frames, out-of-order counts)
     is also stored as ``meta/tacodata/ingest.json``.
     """
-    import tacodata.dataset as td
-    from tacodata.dataset.write import check_target
 
     out = check_target(Path(out))
     paths = [Path(f) for f in files] or list(mapping.files)

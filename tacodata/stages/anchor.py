@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 import tacodata.dataset as td
+from tacodata.dataset.sidecar import rows_to_table
 from tacodata.errors import BadParameter, TacoError
 from tacodata.stats import Skip, Stats
 
@@ -57,8 +58,6 @@ def anchor(src, *, out: Path, column: str = "progress_pred", window: int = 5, ep
     """A new version with ``meta/tacodata/anchors.parquet`` and, in the episodes sidecar, each
     episode's ``estimated_onset`` (t*, or −1). Only failed rollouts get anchors."""
     import pyarrow as pa
-
-    from tacodata.dataset.sidecar import rows_to_table
 
     if column not in src.features:
         hint = " (run `tacodata progress` first, or pass --column progress)" if column == "progress_pred" else ""

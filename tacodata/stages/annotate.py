@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import tacodata.dataset as td
+from tacodata.dataset.sidecar import rows_to_table
 from tacodata.errors import TacoError
 from tacodata.stats import Stats
 
@@ -168,7 +169,6 @@ def annotate(src, keyframes: Keyframes | None = None, *, out: Path, subtasks: in
     onset, keyframes and their values) updated. Annotate runs on demos and rollouts: an
     imagined episode in the input is an error, and so is an episode without annotation.
     """
-    from tacodata.dataset.sidecar import rows_to_table
 
     if keyframes is None:
         keyframes = from_sidecar(src, subtasks)
@@ -226,7 +226,6 @@ def load_outcomes(path: Path) -> dict[int, str]:
 def outcomes(src, doc: dict[int, str], *, out: Path, where: str = "outcomes"):
     """A new version whose episodes sidecar marks every episode a rollout with the given outcome,
     and nothing else: no keyframes, no onset (what a policy's rollouts carry, Algorithm 1)."""
-    from tacodata.dataset.sidecar import rows_to_table
 
     extra = sorted(set(doc) - set(range(src.num_episodes)))
     if extra:
