@@ -48,7 +48,7 @@ class WanGenerator:
     def sample(self, anchor: Anchor, seeds: list[int], horizon: int) -> list[Segment]:
         import torch
 
-        from tacodata.models.wan_train import resize_frames
+        from tacodata.models.generator_data import resize_frames
 
         image, f0 = check_anchor(anchor, horizon, "wan")
         if not seeds:

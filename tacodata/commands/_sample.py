@@ -4,6 +4,17 @@ real anchor as a PNG strip under the real continuation."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
+
+import typer
+
+# The options both sample commands take.
+Src = Annotated[Path, typer.Argument(help="Dataset version to take the anchor from.", show_default=False)]
+StripOut = Annotated[Path, typer.Option("-o", "--out", help="PNG contact strip to write.", show_default=False)]
+Episode = Annotated[int, typer.Option(help="Episode of the anchor.")]
+Frame = Annotated[int, typer.Option(help="Anchor frame t within the episode.")]
+Seeds = Annotated[str, typer.Option(help="Comma-separated candidate seeds.")]
+Cell = Annotated[int, typer.Option(help="Cell size in px of the strip.")]
 
 
 def sample_strip(src: Path, make_generator, *, out: Path, episode: int, frame: int, seeds: str, horizon: int,

@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from tacodata.commands._sample import Cell, Episode, Frame, Seeds, Src, StripOut
 from tacodata.commands._ui import print_table
 
 vtdit_app = typer.Typer(help="The joint visuo-tactile generator (vtdit): train a checkpoint for "
@@ -43,10 +44,8 @@ def train(
 
     Example: [bold]tacodata vtdit train demo/sim -o ckpt/vtdit --horizon 8 --steps 400[/bold]
     """
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     import tacodata.dataset as td
+    from tacodata.commands._ui import losses, train_progress, trained_generator_rows
     from tacodata.errors import TacoError
     from tacodata.models.vtdit import VTDiTConfig
     from tacodata.models.vtdit_train import TrainOptions
@@ -59,9 +58,7 @@ def train(
                       lambda_f=lambda_f, sample_steps=sample_steps, camera=camera)
     opts = TrainOptions(steps=steps, ae_steps=ae_steps, batch_size=batch_size, lr=lr, seed=seed,
                         val_fraction=val_fraction, device=device, threads=threads)
-    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-            TimeElapsedColumn())
-    with Progress(*cols, console=Console(stderr=True), transient=True) as prog:
+    with train_progress() as prog:
         bars = {"load": prog.add_task("decoding episodes", total=None, info="")}
 
         def on_step(phase: str, step: int, total: int, info: dict) -> None:
@@ -70,35 +67,27 @@ def train(
                 return
             if phase not in bars:
                 bars[phase] = prog.add_task(phase, total=total, info="")
-            text = "  ".join(f"{k} {v:.4f}" for k, v in info.items())
-            prog.update(bars[phase], completed=step, info=text)
+            prog.update(bars[phase], completed=step, info=losses(info))
 
         path, rec, _ = run(ds, out, cfg, opts, on_step=on_step)
-    first, last = rec["loss_first_last"]
-    rows = [("checkpoint", str(path)), ("dataset", f"{rec['dataset']} ({rec['dataset_id']})"),
-            ("episodes train / held out", f"{len(rec['train_episodes'])} / {len(rec['val_episodes'])}"),
-            ("windows train / held out", f"{rec['train_windows']} / {rec['val_windows']} of T = {horizon + 1} frames"),
-            ("steps", f"{ae_steps} autoencoder + {steps} DiT on {rec['device']}, {rec['seconds']:.0f} s"),
-            ("autoencoder PSNR", f"{rec['ae_psnr_db']:.1f} dB"),
-            ("flow loss first → last 10%", f"{first:.4f} → {last:.4f}")]
-    if rec["heldout"]:
-        h = rec["heldout"]
-        rows.append(("held-out tactile NRMSE", f"{h['nrmse']:.3f} (F_0 held constant: {h['nrmse_hold_f0']:.3f}; "
-                                               f"{h['windows']} windows)"))
+    rows = trained_generator_rows(path, rec, [], [
+        ("windows train / held out", f"{rec['train_windows']} / {rec['val_windows']} of T = {horizon + 1} frames"),
+        ("steps", f"{ae_steps} autoencoder + {steps} DiT on {rec['device']}, {rec['seconds']:.0f} s"),
+        ("autoencoder PSNR", f"{rec['ae_psnr_db']:.1f} dB")])
     print_table("vtdit train", rows)
 
 
 @vtdit_app.command()
 def sample(
-    src: Annotated[Path, typer.Argument(help="Dataset version to take the anchor from.", show_default=False)],
+    src: Src,
     model: Annotated[Path, typer.Option("--model", help="Checkpoint directory (from `tacodata vtdit train`).",
                                         show_default=False)],
-    out: Annotated[Path, typer.Option("-o", "--out", help="PNG contact strip to write.", show_default=False)],
-    episode: Annotated[int, typer.Option(help="Episode of the anchor.")] = 0,
-    frame: Annotated[int, typer.Option(help="Anchor frame t within the episode.")] = 0,
-    seeds: Annotated[str, typer.Option(help="Comma-separated candidate seeds.")] = "0,1,2",
+    out: StripOut,
+    episode: Episode = 0,
+    frame: Frame = 0,
+    seeds: Seeds = "0,1,2",
     horizon: Annotated[int, typer.Option(help="Frames after the anchor.")] = 8,
-    cell: Annotated[int, typer.Option(help="Cell size in px of the strip.")] = 64,
+    cell: Cell = 64,
 ) -> None:
     """Sample candidates from one anchor and write them as a PNG strip under the real continuation.
 

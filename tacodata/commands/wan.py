@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from tacodata.commands._sample import Cell, Episode, Frame, Seeds, Src, StripOut
 from tacodata.commands._ui import print_table
 
 wan_app = typer.Typer(help="The Wan2.2-TI2V-5B visuo-tactile generator (wan): LoRA-train a checkpoint for "
@@ -51,10 +52,8 @@ def train(
 
     Example: [bold]tacodata wan train data/wipe -o ckpt/wan --base weights/Wan2.2-TI2V-5B-Diffusers[/bold]
     """
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     import tacodata.dataset as td
+    from tacodata.commands._ui import losses, train_progress, trained_generator_rows
     from tacodata.models.wan import WanConfig, check_base
     from tacodata.models.wan_train import TrainOptions
     from tacodata.models.wan_train import train as run
@@ -67,43 +66,34 @@ def train(
     opts = TrainOptions(steps=steps, batch_size=batch_size, grad_accum=grad_accum, lr=lr, seed=seed,
                         val_fraction=val_fraction, save_every=save_every,
                         gradient_checkpointing=not no_checkpointing, mixed_precision=mixed_precision, device=device)
-    cols = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-            TimeElapsedColumn())
-    with Progress(*cols, console=Console(stderr=True), transient=True) as prog:
+    with train_progress() as prog:
         bar = prog.add_task("wan train", total=steps, info="")
 
         def on_step(step: int, total: int, info: dict) -> None:
-            prog.update(bar, completed=step, info="  ".join(f"{k} {v:.4f}" for k, v in info.items()))
+            prog.update(bar, completed=step, info=losses(info))
 
         path, rec, _ = run(ds, out, cfg, opts, on_step=on_step)
-    first, last = rec["loss_first_last"]
-    rows = [("checkpoint", str(path)), ("base", cfg.base), ("dataset", f"{rec['dataset']} ({rec['dataset_id']})"),
-            ("episodes train / held out", f"{len(rec['train_episodes'])} / {len(rec['val_episodes'])}"),
-            ("windows", f"{rec['train_windows']} of T = {horizon + 1} frames at {height}×{width}"),
-            ("steps", f"{steps} on {rec['device']} ({rec['mixed_precision']}), {rec['seconds']:.0f} s"
-                      + (f", resumed at {rec['resumed_from_step']}" if rec["resumed_from_step"] else "")),
-            ("flow loss first → last 10%", f"{first:.4f} → {last:.4f}")]
-    if rec["heldout"]:
-        h = rec["heldout"]
-        rows.append(("held-out tactile NRMSE", f"{h['nrmse']:.3f} (F_0 held constant: {h['nrmse_hold_f0']:.3f}; "
-                                               f"{h['windows']} windows)"))
+    rows = trained_generator_rows(path, rec, [("base", cfg.base)], [
+        ("windows", f"{rec['train_windows']} of T = {horizon + 1} frames at {height}×{width}"),
+        ("steps", f"{steps} on {rec['device']} ({rec['mixed_precision']}), {rec['seconds']:.0f} s"
+                  + (f", resumed at {rec['resumed_from_step']}" if rec["resumed_from_step"] else ""))])
     print_table("wan train", rows)
 
 
 @wan_app.command()
 def sample(
-    src: Annotated[Path, typer.Argument(help="Dataset version to take the anchor from.", show_default=False)],
+    src: Src,
     model: Annotated[Path, typer.Option("--model", help="Checkpoint directory (from `tacodata wan train`).",
                                         show_default=False)],
-    out: Annotated[Path, typer.Option("-o", "--out", help="PNG contact strip to write.", show_default=False)],
-    episode: Annotated[int, typer.Option(help="Episode of the anchor.")] = 0,
-    frame: Annotated[int, typer.Option(help="Anchor frame t within the episode.")] = 0,
-    seeds: Annotated[str, typer.Option(help="Comma-separated candidate seeds.")] = "0,1,2",
+    out: StripOut,
+    episode: Episode = 0,
+    frame: Frame = 0,
+    seeds: Seeds = "0,1,2",
     horizon: Annotated[int, typer.Option(help="Frames after the anchor.")] = 48,
     steps: Annotated[int | None, typer.Option(help="Euler steps (default: the checkpoint's).")] = None,
     guidance: Annotated[float | None, typer.Option(help="Classifier-free guidance (default: the checkpoint's; "
                                                    "1 = off).")] = None,
-    cell: Annotated[int, typer.Option(help="Cell size in px of the strip.")] = 64,
+    cell: Cell = 64,
 ) -> None:
     """Sample candidates from one anchor; a PNG strip under the real continuation (as `vtdit sample`).
 

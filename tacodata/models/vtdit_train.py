@@ -18,6 +18,8 @@ import numpy as np
 import torch
 
 from tacodata.errors import TacoError
+from tacodata.models import generator_data as gd
+from tacodata.models.generator_data import windows
 from tacodata.models.vtdit import VTDiT, VTDiTConfig, save_checkpoint
 
 
@@ -37,41 +39,7 @@ class TrainOptions:
 
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
     """(L, H, W, 3) uint8 → (L, size, size, 3) uint8 (area filter when shrinking)."""
-    import cv2
-
-    if frames.shape[1:3] == (size, size):
-        return frames
-    interp = cv2.INTER_AREA if frames.shape[1] > size else cv2.INTER_LINEAR
-    return np.stack([cv2.resize(f, (size, size), interpolation=interp) for f in frames])
-
-
-def demo_episodes(ds) -> list[int]:
-    side = ds.episodes_sidecar
-    eps = [int(e) for e, s in zip(side["episode_index"].to_pylist(), side["source"].to_pylist(), strict=True)
-           if s == "demo"]
-    if not eps:
-        raise TacoError(f"{ds.root}: no demonstration episodes (source 'demo' in the episodes sidecar) to train on")
-    return eps
-
-
-def load_episodes(ds, episodes: list[int], size: int, camera: str | None, progress=None) -> list[dict]:
-    """Frames (resized) and tactile readings of each episode, with its task."""
-    if "observation.tactile" not in ds.features:
-        raise TacoError(f"{ds.root}: no 'observation.tactile' feature")
-    tactile = ds.column("observation.tactile").astype(np.float32)
-    out = []
-    for ep in episodes:
-        frames = resize_frames(ds.frames(ep, camera), size)
-        out.append({"episode": ep, "frames": frames, "tactile": tactile[ds.episode_slice(ep)],
-                    "task": ds.episode_task(ep)})
-        if progress:
-            progress()
-    return out
-
-
-def windows(episodes: list[dict], length: int, stride: int = 1) -> list[tuple[int, int]]:
-    """(episode position, start) of every window of ``length`` frames."""
-    return [(i, s) for i, e in enumerate(episodes) for s in range(0, len(e["frames"]) - length + 1, stride)]
+    return gd.resize_frames(frames, size, size)
 
 
 def batch(episodes: list[dict], wins: list[tuple[int, int]], length: int, device) -> tuple:
@@ -108,51 +76,32 @@ def tactile_nrmse(model: VTDiT, episodes: list[dict], wins: list[tuple[int, int]
 def train(ds, out: Path, cfg: VTDiTConfig, opts: TrainOptions,
           on_step: Callable[[str, int, int, dict], None] | None = None) -> tuple[Path, dict, VTDiT]:
     """Train on ``ds``'s demonstrations and write a checkpoint to ``out``: (path, record, model in eval mode)."""
-    before = torch.get_num_threads()
-    if opts.threads:
-        torch.set_num_threads(opts.threads)
-    try:
+    with gd.torch_threads(opts.threads):
         return _train(ds, out, cfg, opts, on_step)
-    finally:
-        torch.set_num_threads(before)
 
 
 def _train(ds, out, cfg, opts, on_step):
     out = Path(out)
-    if out.exists():
-        raise TacoError(f"{out}: already exists (choose a new checkpoint path)")
+    gd.check_run("vtdit", out, opts.val_fraction)
     if opts.steps < 1 or opts.ae_steps < 0 or opts.batch_size < 1 or opts.stride < 1:
         raise TacoError("vtdit train: steps and batch size must be positive, ae-steps not negative, stride >= 1")
-    if not 0 <= opts.val_fraction < 1:
-        raise TacoError(f"vtdit train: val fraction must be in [0, 1), got {opts.val_fraction}")
-    camera = cfg.camera or (ds.camera_keys[0] if ds.camera_keys else None)
-    if camera is None or camera not in ds.camera_keys:
-        raise TacoError(f"{ds.root}: camera {camera!r} not in the dataset (cameras: {ds.camera_keys})")
-    cfg.camera = camera
+    camera = gd.resolve_camera(ds, cfg)
     device = torch.device(opts.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     length = cfg.horizon + 1
-    demos = demo_episodes(ds)
-    rng = np.random.default_rng(opts.seed)
-    n_val = int(round(len(demos) * opts.val_fraction)) if len(demos) > 1 else 0
-    val_eps = sorted(int(e) for e in rng.choice(demos, n_val, replace=False)) if n_val else []
-    train_eps = [e for e in demos if e not in val_eps]
+    rng, train_eps, val_eps = gd.split_demos(ds, opts.val_fraction, opts.seed)
 
     t0 = time.perf_counter()
     tick = (lambda: on_step("load", 0, 0, {})) if on_step else None
-    train_data = load_episodes(ds, train_eps, cfg.image_size, camera, tick)
-    val_data = load_episodes(ds, val_eps, cfg.image_size, camera, tick)
-    train_wins = windows(train_data, length, opts.stride)
-    if not train_wins:
-        longest = max(len(e["frames"]) for e in train_data)
-        raise TacoError(f"{ds.root}: no training window of T = {length} frames (longest demo episode has {longest}); "
-                        f"use a shorter --horizon")
+    size = cfg.image_size
+    train_data = gd.load_episodes(ds, train_eps, size, size, camera, tick)
+    val_data = gd.load_episodes(ds, val_eps, size, size, camera, tick)
+    train_wins = gd.train_windows(ds, train_data, length, opts.stride)
     val_wins = windows(val_data, length, max(1, cfg.horizon))
 
     torch.manual_seed(opts.seed)
     gen = torch.Generator(device=device).manual_seed(opts.seed)
     model = VTDiT(cfg).to(device)
-    all_tac = np.concatenate([e["tactile"] for e in train_data])
-    t_mean, t_std = all_tac.mean(axis=0), np.maximum(all_tac.std(axis=0), 1e-2)
+    t_mean, t_std = gd.tactile_norm(train_data)
     model.tactile_mean.copy_(torch.as_tensor(t_mean))
     model.tactile_std.copy_(torch.as_tensor(t_std))
 

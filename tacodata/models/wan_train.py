@@ -22,6 +22,8 @@ import numpy as np
 import torch
 
 from tacodata.errors import TacoError
+from tacodata.models import generator_data as gd
+from tacodata.models.generator_data import windows
 from tacodata.models.wan import WanConfig, WanGeneratorModel, build, config_doc, save_checkpoint
 
 STATE = "state.safetensors"
@@ -44,24 +46,6 @@ class TrainOptions:
     mixed_precision: str | None = None  # "bf16", "fp16", "no"; None: bf16 on a CUDA card that has it
     device: str | None = None
     threads: int | None = None
-
-
-def resize_frames(frames: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(L, H, W, 3) uint8 → (L, height, width, 3) uint8."""
-    import cv2
-
-    if frames.shape[1:3] == (height, width):
-        return frames
-    interp = cv2.INTER_AREA if frames.shape[1] > height else cv2.INTER_LINEAR
-    return np.stack([cv2.resize(f, (width, height), interpolation=interp) for f in frames])
-
-
-def load_episodes(ds, episodes: list[int], cfg: WanConfig, camera: str) -> list[dict]:
-    if "observation.tactile" not in ds.features:
-        raise TacoError(f"{ds.root}: no 'observation.tactile' feature")
-    tactile = ds.column("observation.tactile").astype(np.float32)
-    return [{"episode": ep, "frames": resize_frames(ds.frames(ep, camera), cfg.height, cfg.width),
-             "tactile": tactile[ds.episode_slice(ep)], "task": ds.episode_task(ep)} for ep in episodes]
 
 
 def _lr(step: int, total: int, peak: float, warm: int) -> float:
@@ -121,13 +105,8 @@ def _load_state(where: Path, model: WanGeneratorModel, opt, meta: dict) -> tuple
 def train(ds, out: Path, cfg: WanConfig, opts: TrainOptions,
           on_step: Callable[[int, int, dict], None] | None = None) -> tuple[Path, dict, WanGeneratorModel]:
     """Train on ``ds``'s demonstrations, write ``out``: (path, training record, model)."""
-    before = torch.get_num_threads()
-    if opts.threads:
-        torch.set_num_threads(opts.threads)
-    try:
+    with gd.torch_threads(opts.threads):
         return _train(ds, Path(out), cfg, opts, on_step)
-    finally:
-        torch.set_num_threads(before)
 
 
 def _train(ds, out: Path, cfg: WanConfig, opts: TrainOptions, on_step):
@@ -136,20 +115,12 @@ def _train(ds, out: Path, cfg: WanConfig, opts: TrainOptions, on_step):
     except ImportError:
         raise TacoError("wan train: needs accelerate (install the extra: pip install 'tacodata[wan]')") from None
 
-    from tacodata.models.vtdit_train import demo_episodes, windows
-
-    if out.exists():
-        raise TacoError(f"{out}: already exists (choose a new checkpoint path)")
+    gd.check_run("wan", out, opts.val_fraction)
     if opts.steps < 1 or opts.batch_size < 1 or opts.grad_accum < 1 or opts.stride < 1 or opts.save_every < 0:
         raise TacoError("wan train: steps, batch size, grad-accum and stride must be positive, save-every >= 0")
-    if not 0 <= opts.val_fraction < 1:
-        raise TacoError(f"wan train: val fraction must be in [0, 1), got {opts.val_fraction}")
     if opts.mixed_precision not in (None, "no", "bf16", "fp16"):
         raise TacoError(f"wan train: mixed precision is 'no', 'bf16' or 'fp16', got {opts.mixed_precision!r}")
-    camera = cfg.camera or (ds.camera_keys[0] if ds.camera_keys else None)
-    if camera is None or camera not in ds.camera_keys:
-        raise TacoError(f"{ds.root}: camera {camera!r} not in the dataset (cameras: {ds.camera_keys})")
-    cfg.camera = camera
+    camera = gd.resolve_camera(ds, cfg)
     device = torch.device(opts.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     precision = opts.mixed_precision or ("bf16" if device.type == "cuda" and torch.cuda.is_bf16_supported()
                                          else "no")
@@ -157,24 +128,15 @@ def _train(ds, out: Path, cfg: WanConfig, opts: TrainOptions, on_step):
                         gradient_accumulation_steps=opts.grad_accum)
     device = accel.device
     length = cfg.horizon + 1
-    demos = demo_episodes(ds)
-    rng = np.random.default_rng(opts.seed)
-    n_val = int(round(len(demos) * opts.val_fraction)) if len(demos) > 1 else 0
-    val_eps = sorted(int(e) for e in rng.choice(demos, n_val, replace=False)) if n_val else []
-    train_eps = [e for e in demos if e not in val_eps]
+    _, train_eps, val_eps = gd.split_demos(ds, opts.val_fraction, opts.seed)
     torch.manual_seed(opts.seed)  # LoRA and tactile-head initialization
     model = build(cfg, device, torch.bfloat16 if precision == "bf16" else torch.float32)
 
     t0 = time.perf_counter()
-    train_data = load_episodes(ds, train_eps, cfg, camera)
-    val_data = load_episodes(ds, val_eps, cfg, camera)
-    train_wins = windows(train_data, length, opts.stride)
-    if not train_wins:
-        longest = max(len(e["frames"]) for e in train_data)
-        raise TacoError(f"{ds.root}: no training window of T = {length} frames (longest demo episode has {longest}); "
-                        "use a shorter --horizon")
-    all_tac = np.concatenate([e["tactile"] for e in train_data])
-    t_mean, t_std = all_tac.mean(axis=0), np.maximum(all_tac.std(axis=0), 1e-2)
+    train_data = gd.load_episodes(ds, train_eps, cfg.height, cfg.width, camera)
+    val_data = gd.load_episodes(ds, val_eps, cfg.height, cfg.width, camera)
+    train_wins = gd.train_windows(ds, train_data, length, opts.stride)
+    t_mean, t_std = gd.tactile_norm(train_data)
     model.net.heads.tactile_mean.copy_(torch.as_tensor(t_mean))
     model.net.heads.tactile_std.copy_(torch.as_tensor(t_std))
     model.net.gradient_checkpointing = opts.gradient_checkpointing
