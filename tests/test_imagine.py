@@ -106,6 +106,11 @@ def test_imagine_resumes_after_kill(anchored, tmp_path):
     # command's own count is the evidence)
     assert f"imagine: reused {len(stamp)} finished anchors" in res.stderr, res.stderr
     a, b = td.open(tmp_path / "full"), td.open(tmp_path / "killed")
+    n_anchors = anc.sidecar("anchors").num_rows
+    assert b.stats.counts == {"anchors": n_anchors, "candidates": K1 * n_anchors,
+                              "anchors reused from an interrupted run": len(stamp)}
+    assert a.stats.counts["anchors reused from an interrupted run"] == 0
+    assert "imagine: " in res.stdout and f"{len(stamp)} anchors reused" in res.stdout  # the CLI's stats line
     for col in ("observation.tactile", "observation.state", "action", "progress_pred", "action.commanded"):
         np.testing.assert_array_equal(a.column(col), b.column(col))
     assert a.episodes_sidecar.to_pylist() == b.episodes_sidecar.to_pylist()

@@ -1,8 +1,9 @@
 """The stages of the TACO loop, each declared once: what it reads, what it adds, its parameters
 and its resources (CONTRACT §4; docs/architecture.md).
 
-A stage is one module with one function (``annotate(src, ..., *, out)``); its keyword defaults
-are the only place a default lives. :data:`STAGES` registers it: the recipe defaults of
+A stage is one module with one function (``annotate(src, ..., *, out)``) that returns its new
+version, and the version carries what the stage did (``version.stats``, :mod:`tacodata.stats`);
+its keyword defaults are the only place a default lives. :data:`STAGES` registers it: the recipe defaults of
 ``tacodata run`` are read from the signatures (:func:`defaults`), ``run --check`` checks the
 declared inputs, and a test proves the CLI options and the recipe schema agree with them.
 Adding a stage is one module and one entry here.
