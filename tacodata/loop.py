@@ -111,14 +111,10 @@ class Loop:
         return result
 
     def _fit(self, name: str, path: Path, fit, data, section: str | None = None):
-        """Train a model into ``path`` through a temporary directory renamed when complete."""
-        import shutil
-
+        """Train a model into ``path`` through a staged path renamed when complete (td.staged_path)."""
         def make(p):
-            tmp = p.with_name(f".{p.name}.tmp")
-            shutil.rmtree(tmp, ignore_errors=True)
-            fit(data() if callable(data) else data, tmp)
-            tmp.rename(p)
+            with td.staged_path(p) as tmp:
+                fit(data() if callable(data) else data, tmp)
             return p
 
         return self._step(name, path, make, section)
@@ -338,10 +334,17 @@ class Loop:
             def ws():
                 return Workspace.parse(",".join(map(str, f["workspace"]))) if f["workspace"] else None
 
+            fresh = {}
+
+            def make_kept(p):
+                res, fresh["stats"] = filter_candidates(cands, out=p, bounds=bounds, k2=f["k2"], tau_p=f["tau_p"],
+                                                        workspace=ws(), runner=self._runner)
+                return res
+
             try:
-                kept = self._step("filter", d / "kept", lambda p: filter_candidates(
-                    cands, out=p, bounds=bounds, k2=f["k2"], tau_p=f["tau_p"], workspace=ws(), runner=self._runner)[0],
-                    "filter")
+                kept = self._step("filter", d / "kept", make_kept, "filter")
+                if "stats" in fresh and kept.stats is None:  # a version that does not record its stats
+                    self.log(stats_line("filter", fresh["stats"]))
             except NothingKept as exc:
                 self.log(f"filter: {exc}")
                 summary["rejections"] = dict(exc.reasons)

@@ -332,6 +332,19 @@ def test_staged_file_and_atomic_write(tmp_path):
     assert (tmp_path / "ckpt" / "weights").read_text() == "whole"
     with pytest.raises(OutputExists), td.staged_dir(tmp_path / "ckpt"):
         pass
+    # staged_path: a trainer that makes its own output directory (or file) at a fresh path
+    with pytest.raises(RuntimeError), td.staged_path(tmp_path / "model") as tmp:
+        assert not tmp.exists()
+        tmp.mkdir()
+        (tmp / "weights").write_text("half")
+        raise RuntimeError("interrupted")
+    assert not (tmp_path / "model").exists()
+    with td.staged_path(tmp_path / "model") as tmp:
+        tmp.mkdir()
+        (tmp / "weights").write_text("whole")
+    assert (tmp_path / "model" / "weights").read_text() == "whole"
+    with pytest.raises(OutputExists), td.staged_path(tmp_path / "model"):
+        pass
     assert not [p for p in tmp_path.iterdir() if STAGING_MARK in p.name]
 
 

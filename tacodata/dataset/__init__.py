@@ -7,7 +7,7 @@
 
 Everything else asks this package where things are: :func:`is_dataset`,
 :func:`lineage_parent`, :meth:`Dataset.sidecar_path` / :func:`sidecar_path`,
-:meth:`Dataset.video_file`, and writes atomically through :func:`staged_dir`,
+:meth:`Dataset.video_file`, and writes atomically through :func:`staged_dir`, :func:`staged_path`,
 :func:`staged_file` and :func:`atomic_write_text`.
 """
 
@@ -20,6 +20,7 @@ from tacodata.dataset.staging import (
     check_target,
     staged_dir,
     staged_file,
+    staged_path,
 )
 from tacodata.dataset.write import (
     Episode,
@@ -32,4 +33,4 @@ from tacodata.dataset.write import (
 
 __all__ = ["Dataset", "Episode", "append_episodes", "atomic_write_json", "atomic_write_text", "check_target",
            "concatenate", "is_dataset", "lineage_parent", "meta_rel", "open", "select_episodes", "sidecar_path",
-           "staged_dir", "staged_file", "with_columns", "with_files"]
+           "staged_dir", "staged_file", "staged_path", "with_columns", "with_files"]

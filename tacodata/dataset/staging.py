@@ -82,6 +82,27 @@ def staged_file(target: Path | str, *, overwrite: bool = True) -> Iterator[Path]
         raise
 
 
+@contextlib.contextmanager
+def staged_path(target: Path | str) -> Iterator[Path]:
+    """A fresh sibling path that does not exist yet, for a writer that makes its output itself (a
+    trainer writing a checkpoint directory); renamed to ``target`` on success, removed (file or
+    directory) on failure. ``target`` must not exist, before or after (OutputExists)."""
+    target = check_target(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = staging_name(target)
+    try:
+        yield tmp
+        check_target(target)
+        os.rename(tmp, target)
+    except BaseException:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+        raise
+
+
 def atomic_write_text(path: Path | str, text: str, *, overwrite: bool = True) -> Path:
     """Write ``text`` to ``path`` so that readers see the old file or the whole new one."""
     with staged_file(path, overwrite=overwrite) as tmp:

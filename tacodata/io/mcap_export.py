@@ -14,8 +14,6 @@ Channels (times: episode after episode, one second apart, frames at exactly 1/fp
 from __future__ import annotations
 
 import json
-import os
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -89,71 +87,62 @@ def export_mcap(src, out: Path | str, *, jpeg_quality: int = 90,
     action_names = feats.get("action", {}).get("names") or [f"a{i}" for i in range(7)]
     image_schema = CompressedImage.get_schema()
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
-        with tmp.open("wb") as fh:
-            w = Writer(fh, compression=CompressionType.ZSTD)
-            w.start(profile="", library="tacodata")
-            sids = {k: w.register_schema(name, "jsonschema", _schema(name, props))
-                    for k, (name, props) in SCHEMAS.items()}
-            img_sid = w.register_schema(image_schema.name, image_schema.encoding, bytes(image_schema.data))
+    with td.staged_file(out, overwrite=False) as tmp, tmp.open("wb") as fh:  # renamed into place when complete
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        w.start(profile="", library="tacodata")
+        sids = {k: w.register_schema(name, "jsonschema", _schema(name, props))
+                for k, (name, props) in SCHEMAS.items()}
+        img_sid = w.register_schema(image_schema.name, image_schema.encoding, bytes(image_schema.data))
 
-            def chan(topic, sid, enc="json"):
-                return w.register_channel(topic, enc, sid)
+        def chan(topic, sid, enc="json"):
+            return w.register_channel(topic, enc, sid)
 
-            cams = {cam: chan(f"/camera/{cam.removeprefix('observation.images.')}", img_sid, "protobuf")
-                    for cam in ds.camera_keys}
-            ch_marker, ch_frame = chan("/tacodata/episode", sids["marker"]), chan("/tacodata/frame", sids["frame"])
-            ch_tac = ({s: chan(f"/tactile/{s}", sids["wrench"]) for s in ("left", "right")}
-                      if tactile is not None else {})
-            ch_state = chan("/joint_states", sids["joints"]) if state is not None else None
-            ch_action = chan("/action", sids["action"]) if action is not None else None
-            w.add_metadata("tacodata", {"fps": str(ds.fps), "robot": json.dumps(ds.robot or {}),
-                                        "source_dataset": str(ds.root),
-                                        "lineage_id": str((ds.lineage or {}).get("id", ""))})
-            t_ep = 0
-            for ep in range(ds.num_episodes):
-                sl = ds.episode_slice(ep)
-                n = sl.stop - sl.start
-                times = frame_times(t_ep, n, ds.fps)
-                meta = {"episode_index": ep, "task": ds.episode_task(ep), "source": side[ep]["source"],
-                        "outcome": side[ep]["outcome"]}
-                w.add_message(ch_marker, int(times[0]), json.dumps({"event": "start", **meta}).encode(),
-                              int(times[0]))
-                frames = {cam: ds.frames(ep, cam) for cam in ds.camera_keys}
-                for k, t in enumerate(times):
-                    t = int(t)
-                    g = sl.start + k
-                    for cam, cid in cams.items():
-                        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(frames[cam][k][..., ::-1]),
-                                               [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-                        msg = CompressedImage(timestamp=Timestamp(sec=t // NS, nsec=t % NS),
-                                              frame_id=cam.removeprefix("observation.images."),
-                                              data=buf.tobytes(), format="jpeg")
-                        w.add_message(cid, t, msg.encode(), t)
-                    for i, s in enumerate(ch_tac):
-                        w.add_message(ch_tac[s], t, _wrench(t, s, tactile[g, 6 * i:6 * i + 6]), t)
-                    if ch_state is not None:
-                        w.add_message(ch_state, t, json.dumps({"timestamp": _stamp(t), "name": state_names,
-                                                               "position": state[g].tolist()}).encode(), t)
-                    if ch_action is not None:
-                        w.add_message(ch_action, t, json.dumps({"timestamp": _stamp(t), "action": action[g].tolist(),
-                                                                "names": action_names}).encode(), t)
-                    row = {"timestamp": _stamp(t), "episode_index": ep, "frame_index": k}
-                    row.update({name: col[g].tolist() for name, col in extra_cols.items()})
-                    w.add_message(ch_frame, t, json.dumps(row).encode(), t)
-                w.add_message(ch_marker, int(times[-1]), json.dumps({"event": "end", **meta}).encode(), int(times[-1]))
-                t_ep = int(times[-1]) + GAP_NS
-                if on_episode:
-                    on_episode(ep)
-            w.finish()
-        if out.exists():
-            raise TacoError(f"{out}: appeared while exporting; not overwritten")
-        os.rename(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        cams = {cam: chan(f"/camera/{cam.removeprefix('observation.images.')}", img_sid, "protobuf")
+                for cam in ds.camera_keys}
+        ch_marker, ch_frame = chan("/tacodata/episode", sids["marker"]), chan("/tacodata/frame", sids["frame"])
+        ch_tac = ({s: chan(f"/tactile/{s}", sids["wrench"]) for s in ("left", "right")}
+                  if tactile is not None else {})
+        ch_state = chan("/joint_states", sids["joints"]) if state is not None else None
+        ch_action = chan("/action", sids["action"]) if action is not None else None
+        w.add_metadata("tacodata", {"fps": str(ds.fps), "robot": json.dumps(ds.robot or {}),
+                                    "source_dataset": str(ds.root),
+                                    "lineage_id": str((ds.lineage or {}).get("id", ""))})
+        t_ep = 0
+        for ep in range(ds.num_episodes):
+            sl = ds.episode_slice(ep)
+            n = sl.stop - sl.start
+            times = frame_times(t_ep, n, ds.fps)
+            meta = {"episode_index": ep, "task": ds.episode_task(ep), "source": side[ep]["source"],
+                    "outcome": side[ep]["outcome"]}
+            w.add_message(ch_marker, int(times[0]), json.dumps({"event": "start", **meta}).encode(),
+                          int(times[0]))
+            frames = {cam: ds.frames(ep, cam) for cam in ds.camera_keys}
+            for k, t in enumerate(times):
+                t = int(t)
+                g = sl.start + k
+                for cam, cid in cams.items():
+                    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(frames[cam][k][..., ::-1]),
+                                           [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+                    msg = CompressedImage(timestamp=Timestamp(sec=t // NS, nsec=t % NS),
+                                          frame_id=cam.removeprefix("observation.images."),
+                                          data=buf.tobytes(), format="jpeg")
+                    w.add_message(cid, t, msg.encode(), t)
+                for i, s in enumerate(ch_tac):
+                    w.add_message(ch_tac[s], t, _wrench(t, s, tactile[g, 6 * i:6 * i + 6]), t)
+                if ch_state is not None:
+                    w.add_message(ch_state, t, json.dumps({"timestamp": _stamp(t), "name": state_names,
+                                                           "position": state[g].tolist()}).encode(), t)
+                if ch_action is not None:
+                    w.add_message(ch_action, t, json.dumps({"timestamp": _stamp(t), "action": action[g].tolist(),
+                                                            "names": action_names}).encode(), t)
+                row = {"timestamp": _stamp(t), "episode_index": ep, "frame_index": k}
+                row.update({name: col[g].tolist() for name, col in extra_cols.items()})
+                w.add_message(ch_frame, t, json.dumps(row).encode(), t)
+            w.add_message(ch_marker, int(times[-1]), json.dumps({"event": "end", **meta}).encode(), int(times[-1]))
+            t_ep = int(times[-1]) + GAP_NS
+            if on_episode:
+                on_episode(ep)
+        w.finish()
     return out
 
 
