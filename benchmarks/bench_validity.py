@@ -25,7 +25,11 @@ calibrated bounds), ``kinematic`` (the filter's workspace, IK and joint-limit ch
 ``replay`` (the MuJoCo replay in the anchor's restored scene), ``filter`` (tactile or kinematic)
 and ``any``. Calibration variants are compared on the tactile checks.
 
-    uv run python benchmarks/bench_validity.py --out /tmp/validity [--markdown benchmarks/RESULTS-validity.md]
+    uv run python benchmarks/bench_validity.py --out /tmp/validity --tasks insert --results benchmarks
+    uv run python benchmarks/bench_validity.py --out /tmp/validity --tasks wipe_whiteboard --results benchmarks \
+        --markdown benchmarks/RESULTS-validity.md
+
+(datasets and sim segments are cached in --out; ``--only-markdown`` rebuilds the tables.)
 """
 
 from __future__ import annotations
@@ -111,7 +115,7 @@ def sim_segments(ds, *, horizon: int, per_anchor: int, seed: int) -> list[dict]:
                     x[0] = tac[row]  # imagine puts the real anchor frame first
                     out.append({"kind": "sim segments", "task": ds.episode_task(e), "tactile": x,
                                 "action": seg.extra["action.commanded"], "q0": state[row].astype(np.float64),
-                                "sim_state": sim[row]})
+                                "state": seg.state.astype(np.float64), "sim_state": sim[row]})
     finally:
         gen.close()
     return out
@@ -130,7 +134,8 @@ def real_windows(ds, *, horizon: int) -> list[dict]:
         for t in range(0, end - horizon, 3):
             sl = slice(ds.from_index[e] + t, ds.from_index[e] + t + horizon + 1)
             out.append({"kind": "rollouts before onset", "task": ds.episode_task(e), "tactile": tac[sl],
-                        "action": act[sl], "q0": state[sl][0].astype(np.float64), "sim_state": sim[sl][0]})
+                        "action": act[sl], "q0": state[sl][0].astype(np.float64),
+                        "state": state[sl].astype(np.float64), "sim_state": sim[sl][0]})
     return out
 
 
@@ -142,7 +147,8 @@ def demos(ds) -> list[dict]:
         if r["source"] == "demo":
             sl = ds.episode_slice(r["episode_index"])
             out.append({"kind": "demos", "task": ds.episode_task(r["episode_index"]), "tactile": tac[sl],
-                        "action": act[sl], "q0": state[sl][0].astype(np.float64), "sim_state": sim[sl][0]})
+                        "action": act[sl], "q0": state[sl][0].astype(np.float64),
+                        "state": state[sl].astype(np.float64), "sim_state": sim[sl][0]})
     return out
 
 
@@ -150,11 +156,17 @@ def demos(ds) -> list[dict]:
 class Checks:
     """The filter's tactile and kinematic checks and the replay, on single items."""
 
-    def __init__(self, task: str, bounds: dict, workspace):
-        from tacodata.stages.filter import KinematicCheck, Workspace
+    def __init__(self, task: str, bounds: dict, workspace, command_margin: float | None = None,
+                 use_state: bool = True):
+        from tacodata.stages.filter import COMMAND_MARGIN, KinematicCheck, Workspace
 
-        self.task, self.bounds = task, bounds
-        self.kin = KinematicCheck(fps=10, workspace=Workspace(tuple(workspace[0]), tuple(workspace[1])))
+        self.task, self.bounds, self.use_state = task, bounds, use_state
+        box = Workspace(tuple(workspace[0]), tuple(workspace[1]))
+        margin = COMMAND_MARGIN if command_margin is None else command_margin
+        self.kin = KinematicCheck(fps=10, workspace=box, command_margin=margin)
+        # the replay's own IK (no box, no Cartesian limits: it executes what the IK solves)
+        self.ik = KinematicCheck(fps=10, workspace=Workspace.parse("-10,10,-10,10,-10,10"), command_margin=0.0,
+                                 cartesian=False)
         self._replayer = None
 
     def tactile(self, item, bounds=None):
@@ -163,8 +175,8 @@ class Checks:
         return tactile_reason(item["tactile"], bounds or self.bounds)
 
     def kinematic(self, item):
-        reason, qs = self.kin.check(item["q0"][:7], item["action"])
-        item["_qs"] = qs
+        state = item.get("state") if self.use_state else None
+        reason, _ = self.kin.check(item["q0"][:7], item["action"], state=state)
         return reason
 
     def replay(self, item):
@@ -173,10 +185,10 @@ class Checks:
 
         if self._replayer is None:
             self._replayer = Replayer(self.task, fps=10, sim_state=item["sim_state"])
-        reason, qs = self.kin.check(item["q0"][:7], item["action"])
+        reason, qs = self.ik.check(item["q0"][:7], item["action"])
         if reason is not None and not reason.code.value.startswith("joint"):
             return f"no joint trajectory ({reason})"
-        tcp = commanded_poses(self.kin.tcp(item["q0"][:7]), item["action"])[:, :3, 3]
+        tcp = commanded_poses(self.ik.tcp(item["q0"][:7]), item["action"])[:, :3, 3]
         res = self._replayer.run(qs, tcp, np.asarray(item["action"])[:, 6], sim_state=item["sim_state"])
         return None if res.passed else res.reason
 
@@ -199,19 +211,28 @@ def evaluate(items: list[dict], checks: Checks, which: tuple[str, ...]) -> dict:
                        for w, c in rows.items()}}
 
 
+def _cached(path: Path, make):
+    """``make()``, pickled at ``path`` and read back on the next run (segments take minutes on 2 cores)."""
+    import pickle
+
+    if path.exists():
+        return pickle.loads(path.read_bytes())
+    value = make()
+    path.write_bytes(pickle.dumps(value))
+    return value
+
+
 def run_task(task: str, args) -> dict:
+    import tacodata.dataset as td
     from tacodata.sim import generate
     from tacodata.sim.record import ROBOT_JSON
     from tacodata.stages.calibrate import calibrate
 
     out = Path(args.out)
     t0 = time.perf_counter()
-    cal = generate(task, out / f"{task}-cal-{args.seed_cal}", demos=args.demos, rollouts=args.rollouts,
-                   seed=args.seed_cal, size=32, progress=False) if not (out / f"{task}-cal-{args.seed_cal}").exists() \
-        else __import__("tacodata.dataset", fromlist=["open"]).open(out / f"{task}-cal-{args.seed_cal}")
-    ev_path = out / f"{task}-eval-{args.seed_eval}"
-    import tacodata.dataset as td
-
+    cal_path, ev_path = out / f"{task}-cal-{args.seed_cal}", out / f"{task}-eval-{args.seed_eval}"
+    cal = td.open(cal_path) if cal_path.exists() else generate(
+        task, cal_path, demos=args.demos, rollouts=args.rollouts, seed=args.seed_cal, size=32, progress=False)
     ev = td.open(ev_path) if ev_path.exists() else generate(
         task, ev_path, demos=args.eval_demos, rollouts=args.eval_rollouts, seed=args.seed_eval, size=32, progress=False)
     variants = {"demos only (old default)": calibrate(cal, sources=("demo",), failures="exclude", margin=0.25),
@@ -221,12 +242,14 @@ def run_task(task: str, args) -> dict:
     x = cal.column("observation.tactile").astype(np.float64)
     scale = np.quantile(x, 0.999, axis=0) - np.quantile(x, 0.001, axis=0)
     ws = ROBOT_JSON["workspace"]
-    checks = Checks(task, bounds, (ws["min"], ws["max"]))
-    segs = sim_segments(ev, horizon=args.horizon, per_anchor=args.per_anchor, seed=args.seed_eval)
+    box = (ws["min"], ws["max"])
+    checks = Checks(task, bounds, box)
+    segs = _cached(out / f"{task}-segs-{args.seed_eval}-h{args.horizon}-k{args.per_anchor}.pkl",
+                   lambda: sim_segments(ev, horizon=args.horizon, per_anchor=args.per_anchor, seed=args.seed_eval))
     truth = {"sim segments": segs, "rollouts before onset": real_windows(ev, horizon=args.horizon),
              "demos": demos(ev)}
     t_data = time.perf_counter() - t0
-    res = {"task": task, "ground truth": {}, "corruptions": {}, "calibration variants": {}}
+    res = {"task": task, "ground truth": {}, "corruptions": {}, "calibration variants": {}, "workspace variants": {}}
     try:
         for name, items in truth.items():
             res["ground truth"][name] = evaluate(items, checks, ("tactile", "kinematic", "replay"))
@@ -250,27 +273,46 @@ def run_task(task: str, args) -> dict:
             for vname, b in variants.items():
                 res["calibration variants"][vname][kind] = (
                     sum(checks.tactile(it, b) is not None for it in items) / max(1, len(items)))
+        corrupted = {}
         for kind in KINEMATIC_CORRUPTIONS:
-            items = [{**s, "action": corrupt_actions(s["action"], kind, rng)} for s in segs]
+            items = corrupted[kind] = [{**s, "action": corrupt_actions(s["action"], kind, rng)} for s in segs]
             r = evaluate(items, checks, ("kinematic", "replay"))
             r["any"] = {"rejected": sum(1 for it in items if checks.kinematic(it) is not None
                                         or checks.replay(it) is not None)}
             res["corruptions"][kind] = r
+        # the workspace check: the commanded TCP with and without the contact margin, and FK of the state
+        for wname, margin, use_state in (("commanded TCP, no margin (old)", 0.0, False),
+                                         ("commanded TCP + 4 cm margin", None, False),
+                                         ("state FK + commanded TCP + 4 cm margin (default)", None, True)):
+            chk = Checks(task, bounds, box, command_margin=margin, use_state=use_state)
+            row = {}
+            for name, items in [*truth.items(), *((k, corrupted[k]) for k in ("into the table", "3x speed"))]:
+                n_ws = sum(1 for it in items if (r := chk.kinematic(it)) is not None and r.code.value == "workspace")
+                row[name] = {"rejected": n_ws, "n": len(items)}
+            res["workspace variants"][wname] = row
     finally:
         checks.close()
     res["seconds"] = {"data": round(t_data, 1), "total": round(time.perf_counter() - t0, 1)}
-    res["bounds"] = {k: bounds[k] for k in ("source", "params")}
+    res["bounds"] = {k: bounds[k] for k in ("source", "params", "version")}
     return res
 
 
-def markdown(results: list[dict], args) -> str:
+def command(a: dict) -> str:
+    return (f"uv run python benchmarks/bench_validity.py --out DIR --tasks {a['task']} --seed-cal {a['seed_cal']} "
+            f"--seed-eval {a['seed_eval']} --demos {a['demos']} --rollouts {a['rollouts']} --eval-demos "
+            f"{a['eval_demos']} --eval-rollouts {a['eval_rollouts']} --horizon {a['horizon']} "
+            f"--per-anchor {a['per_anchor']} --margin {a['margin']} --results benchmarks")
+
+
+def markdown(results: list[dict]) -> str:
     def pct(k, n):
         return f"{k}/{n} ({k / max(1, n):.1%})"
 
-    lines = [f"Command: `uv run python benchmarks/bench_validity.py --out DIR --seed-cal {args.seed_cal} "
-             f"--seed-eval {args.seed_eval} --demos {args.demos} --rollouts {args.rollouts} --eval-demos "
-             f"{args.eval_demos} --eval-rollouts {args.eval_rollouts} --horizon {args.horizon} "
-             f"--per-anchor {args.per_anchor} --margin {args.margin}`", "",
+    lines = ["Commands (one per task; each writes `benchmarks/RESULTS-validity-TASK.json`, and `--markdown` "
+             "rebuilds this file from every task's JSON there):", ""]
+    lines += [f"- `{command(r['args'])}` ({r['seconds']['total']:.0f} s; bounds version "
+              f"{r['bounds'].get('version')})" for r in results]
+    lines += ["",
              "**False rejects on ground truth** (rejected / items):", "",
              "| task | ground truth | tactile | kinematic | filter (either) | replay | replay reasons |",
              "|---|---|---|---|---|---|---|"]
@@ -303,6 +345,14 @@ def markdown(results: list[dict], args) -> str:
         for vname, v in r["calibration variants"].items():
             lines.append(f"| {r['task']} | {vname} | " + " | ".join(f"{v[k]:.1%}" for k in (
                 "sim segments", "rollouts before onset", "demos", *TACTILE_CORRUPTIONS)) + " |")
+    lines += ["", "**The workspace check** (items rejected for `workspace`):", "",
+              "| task | workspace check | sim segments | rollouts before onset | demos | into the table | 3x speed |",
+              "|---|---|---|---|---|---|---|"]
+    for r in results:
+        for wname, row in r.get("workspace variants", {}).items():
+            lines.append(f"| {r['task']} | {wname} | " + " | ".join(
+                pct(row[k]["rejected"], row[k]["n"]) for k in ("sim segments", "rollouts before onset", "demos",
+                                                               "into the table", "3x speed")) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -312,7 +362,7 @@ def _reasons(c: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, help="Work directory (simulated datasets are kept and reused).")
+    ap.add_argument("--out", required=True, help="Work directory (datasets and segments are kept, reused).")
     ap.add_argument("--tasks", default="wipe_whiteboard,insert")
     ap.add_argument("--seed-cal", type=int, default=11)
     ap.add_argument("--seed-eval", type=int, default=12)
@@ -323,15 +373,31 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=12)
     ap.add_argument("--per-anchor", type=int, default=4)
     ap.add_argument("--margin", type=float, default=1.5, help="calibrate's --margin for the bounds under test")
-    ap.add_argument("--markdown", help="Also write the tables here.")
+    ap.add_argument("--results", help="Write each task's result here as RESULTS-validity-TASK.json.")
+    ap.add_argument("--markdown", help="Write the tables here, from every task's JSON in --results (else this run's).")
+    ap.add_argument("--only-markdown", action="store_true", help="Run nothing: rebuild --markdown from --results.")
     args = ap.parse_args()
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    results = [run_task(t, args) for t in args.tasks.split(",")]
-    (Path(args.out) / "validity.json").write_text(json.dumps(results, indent=2, default=str))
-    text = markdown(results, args)
-    print(text)
+    results = []
+    if not args.only_markdown:
+        for t in args.tasks.split(","):
+            r = run_task(t, args)
+            r["args"] = {**{k: v for k, v in vars(args).items() if k not in ("markdown", "results", "only_markdown")},
+                         "task": t}
+            results.append(r)
+            text = json.dumps(r, indent=1, default=str)
+            (Path(args.out) / f"validity-{t}.json").write_text(text)
+            if args.results:
+                (Path(args.results) / f"RESULTS-validity-{t}.json").write_text(text)
+            print(markdown([r]), flush=True)
     if args.markdown:
-        Path(args.markdown).write_text("# Validity checks as classifiers\n\n" + text)
+        if args.results:
+            found = {p.stem.removeprefix("RESULTS-validity-"): p
+                     for p in Path(args.results).glob("RESULTS-validity-*.json")}
+            order = ["wipe_whiteboard", "insert"]
+            results = [json.loads(found[t].read_text()) for t in sorted(found, key=lambda t: (
+                order.index(t) if t in order else len(order), t))]
+        Path(args.markdown).write_text("# Validity checks as classifiers\n\n" + markdown(results))
 
 
 if __name__ == "__main__":

@@ -86,17 +86,48 @@ def test_ik_tracks_a_gentle_trajectory_to_tolerance():
 
 @pytest.mark.parametrize(("make", "expected"), [
     (lambda a: a.__setitem__((slice(0, 2), 1), 0.2), "joint velocity"),         # 2 m/s sideways
-    (lambda a: a.__setitem__((slice(None), 2), -0.05), "workspace: z"),         # down through z_min
+    (lambda a: a.__setitem__((slice(None), 2), -0.05), "workspace: commanded TCP z"),  # down through z_min
     (lambda a: a.__setitem__((slice(None), 0), 0.08), "unreachable"),           # out of reach
     (lambda a: a.__setitem__((slice(6, 7), 1), 0.08), "joint acceleration"),    # one jolt
+    (lambda a: a.__setitem__((slice(0, 2), 1), 0.2), "tcp acceleration"),       # 0 → 2 m/s in 0.1 s: 20 m/s²
+    (lambda a: a.__setitem__((slice(None), 5), 0.3), "tcp velocity: rotation 3.00 rad/s"),  # > 2.5 rad/s
 ])
 def test_kinematic_failures_name_the_check(make, expected):
     a = np.zeros((T, 7))
     make(a)
-    ws = Workspace.parse("-5,5,-5,5,0.3,5") if expected == "workspace: z" else Workspace.parse("-5,5,-5,5,-5,5")
-    reason, _ = KinematicCheck(fps=10, workspace=ws).check(FR3_HOME, a)
+    ws = (Workspace.parse("-5,5,-5,5,0.3,5") if expected.startswith("workspace") else
+          Workspace.parse("-5,5,-5,5,-5,5"))
+    # the joint checks behind the Cartesian ones (the same motions exceed both)
+    cartesian = expected.startswith(("tcp", "workspace"))
+    reason, _ = KinematicCheck(fps=10, workspace=ws, cartesian=cartesian).check(FR3_HOME, a)
     assert reason is not None and reason.startswith(expected), reason
     assert "at frame" in reason
+
+
+def test_workspace_reads_the_state_and_lets_a_command_lead_into_contact():
+    """A command may press up to COMMAND_MARGIN past the box (the arm stops at the surface); the
+    real TCP (FK of observation.state) may not leave it at all."""
+    from tacodata.stages.filter import COMMAND_MARGIN
+
+    z0 = fk(FR3_HOME)[2, 3]
+    ws = Workspace.parse(f"-5,5,-5,5,{z0 - 0.01},5")
+    a = np.zeros((T, 7))
+    a[:3, 2] = -0.01  # the command goes 2 cm below the box's floor: a press
+    chk = KinematicCheck(fps=10, workspace=ws)
+    state = np.tile(FR3_HOME, (T, 1))  # the arm stays where it was
+    assert chk.check(FR3_HOME, a, state=state)[0] is None
+    assert KinematicCheck(fps=10, workspace=ws, command_margin=0.0).check(FR3_HOME, a)[0].code is Code.WORKSPACE
+    deep = a.copy()
+    deep[:8, 2] = -0.01  # 7 cm below: more than a press
+    r = chk.check(FR3_HOME, deep, state=state)[0]
+    assert r.code is Code.WORKSPACE and r.startswith("workspace: commanded TCP z") and COMMAND_MARGIN < 0.07
+    sunk = state.copy()
+    low = np.array(FR3_HOME, dtype=float)
+    low[3] -= 0.3  # the elbow bends: the real TCP drops below the box
+    assert fk(low)[2, 3] < z0 - 0.01
+    sunk[5:] = low
+    r = chk.check(FR3_HOME, np.zeros((T, 7)), state=sunk)[0]
+    assert r.code is Code.WORKSPACE and r.startswith("workspace: TCP (observation.state) z") and r.frame == 5
 
 
 def test_joint_position_limit():
@@ -160,7 +191,7 @@ def test_filter_end_to_end(tmp_path):
                 candidate(gentle(rng), progress_end=0.5, seed=1),    # kept (gain 0.2)
                 candidate(gentle(rng), progress_end=0.35, seed=2),   # valid, gain 0.05 < τ_p
                 candidate(gentle(rng), tactile=spike, seed=3),       # force spike
-                candidate(fast, seed=4),                             # joint velocity
+                candidate(fast, seed=4),                             # 0 → 2 m/s in one frame
                 candidate(gentle(rng), progress_end=0.7, seed=5, frame=9)]  # another anchor: kept
     episodes.append(candidate(gentle(rng), tactile=nan, seed=6))    # NaN
     cands = write(tmp_path, episodes)
@@ -168,7 +199,7 @@ def test_filter_end_to_end(tmp_path):
     bounds.write_text(json.dumps(BOUNDS))
     res = run("filter", cands.root, "--bounds", bounds, "--tau-p", "0.1", "--k2", "2", "-o", tmp_path / "kept")
     assert res.returncode == 0, res.stderr
-    assert "joint velocity" in res.stdout and "ranked out" in res.stdout
+    assert "tcp acceleration" in res.stdout and "ranked out" in res.stdout
     kept = td.open(tmp_path / "kept")
     assert kept.num_episodes == 3
     side = kept.episodes_sidecar.to_pylist()
@@ -181,7 +212,7 @@ def test_filter_end_to_end(tmp_path):
     assert by_seed[3]["reason"] == "tactile: left.fz = 500.000 at frame 7 outside [-5.000, 20.000]"
     assert by_seed[6]["reason"] == "non-finite: observation.tactile at frame 4"
     assert by_seed[2]["valid"] and not by_seed[2]["kept"] and by_seed[2]["reason"].startswith("ranked out")
-    assert by_seed[4]["reason"].startswith("joint velocity") and not by_seed[4]["valid"]
+    assert by_seed[4]["reason"].startswith("tcp acceleration") and not by_seed[4]["valid"]
     assert kept.lineage["params"]["kept"] == 3 and kept.lineage["stage"] == "filter"
 
 
@@ -203,7 +234,8 @@ def test_calibrate_cli_and_bad_inputs(lerobot_ds, tmp_path):
     doc = json.loads((tmp_path / "b.json").read_text())
     assert len(doc["min"]) == 12 and all(lo < hi for lo, hi in zip(doc["min"], doc["max"], strict=True))
     assert_user_error(run("calibrate", lerobot_ds, "-o", tmp_path / "b.json"), "already exists")
-    assert doc["version"] == 2 and doc["source"]["failures"] == "whole" and "quantiles" in doc
+    assert doc["version"] == 3 and doc["source"]["failures"] == "whole" and "quantiles" in doc
+    assert np.shape(doc["cross_channel"]) == (12, 12)
     ds = td.open(lerobot_ds)
     assert doc["source"]["episodes"] == ds.num_episodes  # all real episodes, failed ones included
     assert_user_error(run("calibrate", lerobot_ds, "--sources", "imagined", "-o", tmp_path / "c.json"),
@@ -235,7 +267,7 @@ def test_reasons_are_typed_and_render_as_text():
     a = np.zeros((T, 7))
     a[:2, 1] = 0.2
     reason, _ = KinematicCheck(fps=10, workspace=Workspace.parse("-5,5,-5,5,-5,5")).check(FR3_HOME, a)
-    assert reason.code is Code.JOINT_VELOCITY and reason.frame is not None
+    assert reason.code is Code.TCP_ACCELERATION and reason.frame is not None
 
 
 def test_anchor_frame_values_are_never_rejected():
@@ -246,24 +278,76 @@ def test_anchor_frame_values_are_never_rejected():
     assert tactile_reason(x, BOUNDS).code is Code.TACTILE
 
 
-def test_v2_checks_spike_noise_frozen():
+def test_v3_checks_spike_noise_frozen():
+    """Version 3: spikes and noise on the residual the other channels do not explain."""
     rng = np.random.default_rng(0)
     smooth = np.cumsum(rng.normal(0, 0.05, (200, 12)), axis=0) + 0.001 * rng.normal(size=(200, 12))
-    b = {"channels": synthetic.TACTILE_NAMES,
-         **bounds_kernel(smooth, np.array([100, 100]), quantile=0.0, margin=0.5, floor=0.01)}
+    b = {"channels": synthetic.TACTILE_NAMES, "version": 3,
+         **bounds_kernel(smooth, np.array([100, 100]), quantile=0.0, margin=0.5, floor=0.01, spike_share=0.0)}
+    assert np.shape(b["cross_channel"]) == (12, 12) and np.all(np.diag(b["cross_channel"]) == 0)
     seg = smooth[20:33].copy()
     assert tactile_reason(seg, b) is None
     spike = seg.copy()
-    spike[6, 4] += 0.9 * b["max_change"][4]  # within the change bound, but up and back
-    assert tactile_reason(spike, b).code is Code.TACTILE_SPIKE
+    spike[6, 4] += 0.9 * b["max_change"][4]  # within the change bound, but up and back, on one channel
+    r = tactile_reason(spike, b)
+    assert r.code is Code.TACTILE_SPIKE and r.frame == 6
     frozen = seg.copy()
     frozen[5:] = frozen[5]
     r = tactile_reason(frozen, b)
     assert r.code is Code.TACTILE_FROZEN and r.frame == 5
-    noisy = seg + rng.normal(0, 1, seg.shape) * np.asarray(b["max_roughness"]) * 1.5
+    noisy = seg + rng.normal(0, 1, seg.shape) * np.asarray(b["max_roughness"]) * 3
     wide = {**b, "min": [-100.0] * 12, "max": [100.0] * 12, "max_change": [100.0] * 12, "max_spike": [100.0] * 12}
     assert tactile_reason(noisy, wide).code is Code.TACTILE_NOISE  # in range, small steps, but rough
     assert b["max_repeat"] == [0] * 12 and b["roughness_window"] == 9
+
+
+def test_cross_channel_model_explains_a_pad_moving_together():
+    """A transient on a pad's force and its torque together (a contact) is explained; the same
+    excursion on the force alone (a sensor spike) is not."""
+    from tacodata.stages.calibrate import cross_channel_weights, median_residual, unexplained
+
+    rng = np.random.default_rng(1)
+    x = 0.01 * rng.normal(size=(400, 12))
+    events = rng.choice(np.arange(2, 398), 40, replace=False)
+    amp = rng.uniform(-5, 5, 40)
+    x[events, 2] += amp          # left.fz
+    x[events, 3] += 0.1 * amp    # left.tx moves with it
+    w = cross_channel_weights(median_residual(x))
+    assert abs(w[3, 2] - 10) < 1.0  # fz's residual is predicted from tx's
+    seg = 0.01 * rng.normal(size=(13, 12))
+    contact, fault = seg.copy(), seg.copy()
+    contact[6, 2] += 4.0
+    contact[6, 3] += 0.4
+    fault[6, 2] += 4.0
+    assert np.abs(unexplained(contact, w)[5, 2]) < 0.5 < 3.5 < np.abs(unexplained(fault, w)[5, 2])
+
+
+def test_v2_bounds_keep_their_meaning():
+    """A version-2 document (no cross_channel) checks one-frame excursions and second differences."""
+    b = {"channels": synthetic.TACTILE_NAMES, "version": 2, "min": [-100.0] * 12, "max": [100.0] * 12,
+         "max_change": [100.0] * 12, "max_spike": [1.0] * 12, "max_roughness": [0.5] * 12, "roughness_window": 9,
+         "max_repeat": [20] * 12}
+    x = np.linspace(0, 1, 13)[:, None] * np.ones((1, 12))
+    assert tactile_reason(x, b) is None
+    y = x.copy()
+    y[6, 4] += 2.0
+    assert tactile_reason(y, b).code is Code.TACTILE_SPIKE
+    z = x + np.where(np.arange(13) % 2, 0.4, -0.4)[:, None]  # zig-zag: up-and-back on every frame
+    assert tactile_reason(z, {**b, "max_spike": [100.0] * 12}).code is Code.TACTILE_NOISE
+
+
+def test_version_3_bounds_without_the_model_are_refused(tmp_path):
+    from tacodata.errors import TacoError
+    from tacodata.stages.calibrate import load_bounds
+
+    doc = {"version": 3, "channels": synthetic.TACTILE_NAMES, "min": [-1.0] * 12, "max": [1.0] * 12,
+           "max_change": [1.0] * 12, "max_spike": [1.0] * 12}
+    path = tmp_path / "b.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(TacoError, match="cross_channel"):
+        load_bounds(path)
+    path.write_text(json.dumps({**doc, "version": 2}))
+    assert load_bounds(path)["version"] == 2
 
 
 def test_filter_stats_and_nothing_kept(tmp_path):
@@ -277,9 +361,9 @@ def test_filter_stats_and_nothing_kept(tmp_path):
     res, stats = filter_candidates(cands, out=tmp_path / "kept", bounds=BOUNDS)
     assert isinstance(stats, FilterStats)
     assert (stats.candidates, stats.valid, stats.kept) == (4, 2, 1)
-    assert stats.rejected == {Code.TACTILE: 1, Code.JOINT_VELOCITY: 1, Code.RANKED_OUT: 1}
+    assert stats.rejected == {Code.TACTILE: 1, Code.TCP_ACCELERATION: 1, Code.RANKED_OUT: 1}
     assert stats.shares()["kept"] == 0.25 and stats.as_dict()["tactile"] == 1
-    assert res.lineage["params"]["rejected"] == {"tactile": 1, "joint velocity": 1, "ranked out": 1}
+    assert res.lineage["params"]["rejected"] == {"tactile": 1, "tcp acceleration": 1, "ranked out": 1}
     bad = write(tmp_path, [candidate(gentle(rng), tactile=spike, seed=1)], name="bad")
     with pytest.raises(NothingKept) as err:
         filter_candidates(bad, out=tmp_path / "none", bounds=BOUNDS)

@@ -107,10 +107,11 @@ def test_a_spike_is_caught_as_a_spike(insert):
 
 
 KINEMATIC_EXPECTED = {
-    "teleport": {Code.JOINT_VELOCITY, Code.JOINT_ACCELERATION},
-    "joint-limit excursion": {Code.JOINT_POSITION, Code.JOINT_VELOCITY, Code.JOINT_ACCELERATION},
+    "teleport": {Code.TCP_ACCELERATION},                 # 0.15 m in one frame: 15 m/s² > 9
+    "joint-limit excursion": {Code.TCP_VELOCITY},        # 0.35 rad per frame: 3.5 rad/s > 2.5
     "into the table": {Code.WORKSPACE},
-    "3x speed": {Code.WORKSPACE, Code.UNREACHABLE, Code.JOINT_VELOCITY, Code.JOINT_ACCELERATION},
+    "3x speed": {Code.WORKSPACE, Code.UNREACHABLE, Code.TCP_VELOCITY, Code.TCP_ACCELERATION, Code.JOINT_VELOCITY,
+                 Code.JOINT_ACCELERATION},
     "unreachable pose": {Code.WORKSPACE},
 }
 
@@ -122,7 +123,7 @@ def test_kinematic_corruptions_are_caught_for_their_reason(insert, kind):
     caught, n = _first_caught(segs, lambda s: {**s, "action": bench.corrupt_actions(s["action"], kind, rng)},
                               checks.kinematic)
     assert caught and {r.code for r in caught} <= KINEMATIC_EXPECTED[kind]
-    if kind in ("teleport", "into the table", "unreachable pose"):
+    if kind in ("teleport", "joint-limit excursion", "into the table", "unreachable pose"):
         assert len(caught) == n
 
 
@@ -130,7 +131,8 @@ def test_out_of_reach_inside_the_box_is_unreachable(insert):
     segs, _, _ = insert
     s = segs[0]
     a = np.array(s["action"], dtype=np.float64)
-    chk = KinematicCheck(fps=10, workspace=Workspace.parse(None))
+    # the IK's verdict (the jump is also faster than the FR3's 3 m/s: the Cartesian check, off here, says so first)
+    chk = KinematicCheck(fps=10, workspace=Workspace.parse(None), cartesian=False)
     a[0, :3] = np.array([0.7, 0.7, 0.5]) - chk.tcp(s["q0"][:7])[:3, 3]  # inside the reach box, 1 m from the shoulder
     reason, _ = chk.check(s["q0"][:7], a)
     assert reason.code is Code.UNREACHABLE

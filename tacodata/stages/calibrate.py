@@ -14,14 +14,23 @@ Per channel c of ``observation.tactile`` (left fx … right tz), from the robust
   quantiles. The margin scales with the bound's own magnitude, not the range, so a channel that
   never changes sign (a pad's normal force only pushes) keeps its sign;
 - ``max_change``: the 1 − q quantile of |F[t+1] − F[t]| within episodes × (1 + margin) + floor;
-- ``max_spike``: the 1 − q quantile of one-frame excursions that come back (the smaller of the
-  two changes around a frame whose neighbours are both on the same side of it) × (1 + margin)
-  + floor: contact steps go up and stay, sensor spikes come back;
-- ``max_roughness``: the largest median |F[t+1] − 2F[t] + F[t−1]| over any window of
-  ``roughness_window`` frames × (1 + margin) + floor/10: contact events are sparse, so they do not
-  move a window's median; white noise does;
+- ``cross_channel`` (version 3): a 12 × 12 linear model that predicts each channel's
+  median-filter residual (F[t] − median(F[t−1], F[t], F[t+1])) from the other eleven channels'
+  residuals, fitted by least squares on the real frames. A real contact transient moves the
+  force and the torques of a pad together (the model explains it); a sensor spike or white noise
+  moves one channel alone (the model does not). The *unexplained* residual is what the spike and
+  noise checks read;
+- ``max_spike``: the 1 − q quantile of the unexplained residual's magnitude × (1 + margin)
+  + floor/10, at least ``SPIKE_SHARE`` (a quarter) of the channel's range hi − lo (version 2: of
+  one-frame excursions that come back, + floor);
+- ``max_roughness``: the largest median unexplained |residual| over any window of
+  ``roughness_window`` frames × (1 + margin) + floor/10 (version 2: of |second differences|):
+  contact events are sparse, so they do not move a window's median; white noise does;
 - ``max_repeat``: the longest run of exactly repeated consecutive values in the real data (a
   frozen sensor repeats; a live one, even at rest, does not).
+
+docs/filter.md has the measurements behind the version-3 statistics (detection of spikes and
+noise against false rejects of MuJoCo-made segments).
 """
 
 from __future__ import annotations
@@ -33,9 +42,13 @@ import numpy as np
 from tacodata.errors import BadParameter, TacoError
 
 CHANNELS = [f"{s}.{a}" for s in ("left", "right") for a in ("fx", "fy", "fz", "tx", "ty", "tz")]
-VERSION = 2
+VERSION = 3
 FAILURES = ("whole", "before-onset", "exclude")
 ROUGHNESS_WINDOW = 9
+# A one-frame excursion under this share of a channel's real range (its q … 1 − q quantiles) is not
+# called a fault: MuJoCo's perturbed contacts (a slipping eraser) make unexplained dips that large
+# on channels the calibration data explains well (docs/filter.md has the measurement).
+SPIKE_SHARE = 0.25
 
 
 def _episodes(x: np.ndarray, lengths: np.ndarray):
@@ -65,6 +78,48 @@ def roughness(x: np.ndarray, window: int) -> np.ndarray:
     return np.median(sliding_window_view(d2, w, axis=0), axis=-1).max(axis=0)
 
 
+def median_residual(x: np.ndarray) -> np.ndarray:
+    """(T − 2, C): each interior frame minus the median of it and its two neighbours (0 where
+    the frame is between them): what a one-frame excursion adds to a smooth signal."""
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) < 3:
+        return np.zeros((0, x.shape[1]))
+    med = np.median(np.stack([x[:-2], x[1:-1], x[2:]]), axis=0)
+    return x[1:-1] - med
+
+
+def cross_channel_weights(residuals: np.ndarray) -> np.ndarray:
+    """(C, C) W with a zero diagonal: column c predicts channel c's residual from the others'
+    (ridge least squares; a tiny ridge keeps all-zero channels, a pad that never touches, finite)."""
+    r = np.asarray(residuals, dtype=np.float64)
+    n_c = r.shape[1]
+    w = np.zeros((n_c, n_c))
+    for c in range(n_c):
+        o = [k for k in range(n_c) if k != c]
+        a = r[:, o]
+        g = a.T @ a
+        ridge = 1e-6 * (np.trace(g) / len(o) + 1e-12)
+        w[o, c] = np.linalg.solve(g + ridge * np.eye(len(o)), a.T @ r[:, c])
+    return w
+
+
+def unexplained(x: np.ndarray, weights) -> np.ndarray:
+    """(T − 2, C): the median-filter residual minus what the other channels' residuals predict."""
+    r = median_residual(x)
+    return r - r @ np.asarray(weights, dtype=np.float64)
+
+
+def window_median(e: np.ndarray, window: int) -> np.ndarray:
+    """(C,): the largest median |e| over windows of ``window`` rows (all rows when fewer)."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    e = np.abs(np.asarray(e, dtype=np.float64))
+    if len(e) == 0:
+        return np.zeros(e.shape[1])
+    w = max(1, min(window - 2, len(e)))
+    return np.median(sliding_window_view(e, w, axis=0), axis=-1).max(axis=0)
+
+
 def repeat_run(x: np.ndarray) -> np.ndarray:
     """(C,): the longest run of frames whose value exactly equals the previous frame's."""
     same = np.diff(x, axis=0) == 0
@@ -77,8 +132,9 @@ def repeat_run(x: np.ndarray) -> np.ndarray:
 
 
 def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: float, margin: float,
-                  floor: float, window: int = ROUGHNESS_WINDOW) -> dict:
-    """Bounds from (N, 12) tactile values of whole episodes (consecutive, of the given lengths)."""
+                  floor: float, window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE) -> dict:
+    """Bounds (version 3 fields) from (N, 12) tactile values of whole episodes (consecutive, of the
+    given lengths)."""
     x = np.asarray(values, dtype=np.float64)
     lengths = np.asarray(episode_lengths, dtype=int)
     lo = np.quantile(x, quantile, axis=0)
@@ -86,15 +142,20 @@ def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: 
     eps = list(_episodes(x, lengths))
     zero = np.zeros((0, x.shape[1]))
     diffs = np.concatenate([np.abs(np.diff(e, axis=0)) for e in eps if len(e) > 1] or [zero])
-    spk = np.concatenate([spikes(e) for e in eps] or [zero])
     change = np.quantile(diffs, 1 - quantile, axis=0) if len(diffs) else np.zeros(x.shape[1])
-    spike = np.quantile(spk, 1 - quantile, axis=0) if len(spk) else np.zeros(x.shape[1])
-    rough = np.max([roughness(e[i:i + window], window) for e in eps for i in range(max(1, len(e) - window + 1))],
-                   axis=0)
+    res = np.concatenate([median_residual(e) for e in eps] or [zero])
+    weights = cross_channel_weights(res) if len(res) else np.zeros((x.shape[1], x.shape[1]))
+    unexp = [median_residual(e) - median_residual(e) @ weights for e in eps]
+    flat = np.abs(np.concatenate(unexp or [zero]))
+    spike = np.quantile(flat, 1 - quantile, axis=0) if len(flat) else np.zeros(x.shape[1])
+    # windows of `window` frames: window − 2 residual rows each (the segment a candidate is)
+    rough = np.max([window_median(u[i:i + window - 2], window) for u in unexp if len(u)
+                    for i in range(max(1, len(u) - window + 3))] or [np.zeros(x.shape[1])], axis=0)
     repeat = np.max([repeat_run(e) for e in eps if len(e) > 1] or [np.zeros(x.shape[1], int)], axis=0)
     return {"min": (lo - margin * np.abs(lo) - floor).tolist(), "max": (hi + margin * np.abs(hi) + floor).tolist(),
             "max_change": (change * (1 + margin) + floor).tolist(),
-            "max_spike": (spike * (1 + margin) + floor).tolist(),
+            "cross_channel": weights.tolist(),
+            "max_spike": np.maximum(spike * (1 + margin) + floor / 10, spike_share * (hi - lo)).tolist(),
             "max_roughness": (rough * (1 + margin) + floor / 10).tolist(), "roughness_window": int(window),
             "max_repeat": repeat.astype(int).tolist(),
             "quantiles": {"q": quantile, "lo": lo.tolist(), "hi": hi.tolist(), "change": change.tolist(),
@@ -125,8 +186,8 @@ def calibration_slices(ds, *, sources: tuple[str, ...], failures: str) -> list[t
 
 def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: str = "whole",
               quantile: float = 0.001, margin: float = 1.5, floor: float = 0.05,
-              window: int = ROUGHNESS_WINDOW) -> dict:
-    """The bounds document (schemas/bounds.schema.json, version 2) for a dataset."""
+              window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE) -> dict:
+    """The bounds document (schemas/bounds.schema.json, version 3) for a dataset."""
     ds.require("observation.tactile")
     if not 0 <= quantile < 0.5:
         raise BadParameter("quantile", f"must be in [0, 0.5), got {quantile}")
@@ -135,6 +196,8 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
             raise BadParameter(name, f"must be ≥ 0, got {value}")
     if window < 3:
         raise BadParameter("window", f"must be at least 3 frames, got {window}")
+    if not 0 <= spike_share < 1:
+        raise BadParameter("spike_share", f"must be in [0, 1), got {spike_share}")
     bad = [s for s in sources if s not in ("demo", "rollout")]
     if bad:
         raise BadParameter("sources", f"{bad[0]!r} is not real data (demo or rollout)")
@@ -148,7 +211,8 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
     if not np.isfinite(x).all():
         raise TacoError(f"{ds.root}: observation.tactile has non-finite values in the calibration episodes")
     lengths = np.array([n for _, n in chosen])
-    b = bounds_kernel(x, lengths, quantile=quantile, margin=margin, floor=floor, window=window)
+    b = bounds_kernel(x, lengths, quantile=quantile, margin=margin, floor=floor, window=window,
+                      spike_share=spike_share)
     names = ds.features["observation.tactile"].get("names")
     side = {r["episode_index"]: r for r in ds.episodes_sidecar.to_pylist()}
     by_kind: dict[str, int] = {}
@@ -160,7 +224,8 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
             "source": {"dataset": str(Path(ds.root).resolve()), "lineage_id": (ds.lineage or {}).get("id"),
                        "episodes": len(chosen), "frames": int(lengths.sum()), "sources": list(sources),
                        "failures": failures, "by_kind": by_kind},
-            "params": {"quantile": quantile, "margin": margin, "floor": floor, "window": window}}
+            "params": {"quantile": quantile, "margin": margin, "floor": floor, "window": window,
+                       "spike_share": spike_share}}
 
 
 def load_bounds(path: Path) -> dict:
@@ -169,6 +234,9 @@ def load_bounds(path: Path) -> dict:
 
     doc = read_json(Path(path))
     validate(doc, "bounds", str(path))
+    if doc.get("version", 1) >= 3 and "cross_channel" not in doc and ("max_spike" in doc or "max_roughness" in doc):
+        raise TacoError(f"{path}: a version-3 bounds document with max_spike or max_roughness needs cross_channel "
+                        "(its spike and noise bounds are on the cross-channel residual); re-run tacodata calibrate")
     lo, hi = np.asarray(doc["min"]), np.asarray(doc["max"])
     if (lo > hi).any():
         i = int(np.argmax(lo > hi))

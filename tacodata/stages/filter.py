@@ -60,13 +60,15 @@ class Code(StrEnum):
     JOINT_POSITION = "joint position"
     JOINT_VELOCITY = "joint velocity"
     JOINT_ACCELERATION = "joint acceleration"
+    TCP_VELOCITY = "tcp velocity"
+    TCP_ACCELERATION = "tcp acceleration"
     RANKED_OUT = "ranked out"
 
 
 TACTILE_CODES = frozenset({Code.TACTILE, Code.TACTILE_CHANGE, Code.TACTILE_SPIKE, Code.TACTILE_NOISE,
                            Code.TACTILE_FROZEN})
-KINEMATIC_CODES = frozenset({Code.WORKSPACE, Code.UNREACHABLE, Code.JOINT_POSITION, Code.JOINT_VELOCITY,
-                             Code.JOINT_ACCELERATION})
+KINEMATIC_CODES = frozenset({Code.WORKSPACE, Code.TCP_VELOCITY, Code.TCP_ACCELERATION, Code.UNREACHABLE,
+                             Code.JOINT_POSITION, Code.JOINT_VELOCITY, Code.JOINT_ACCELERATION})
 
 
 class Reason(str):
@@ -139,6 +141,10 @@ class FilterStats:
 
 # FR3 reach (m) around the base: a default workspace that only excludes what the arm cannot reach.
 DEFAULT_WORKSPACE = ((-0.855, -0.855, -0.36), (0.855, 0.855, 1.19))
+# How far (m) a commanded TCP may leave the box: under position control a command leads the arm
+# into what it touches (a wipe presses below the board, a jammed peg stops the hand). The replay's
+# contact tolerance (replay.TOL_CONTACT) is the same 4 cm.
+COMMAND_MARGIN = 0.04
 
 
 @dataclass(frozen=True)
@@ -206,6 +212,8 @@ class KinematicCheck:
     max_iters: int = 20
     damping: float = 1e-4
     frame: str = "tcp"
+    command_margin: float = COMMAND_MARGIN
+    cartesian: bool = True  # the replay turns it off: it executes what the IK solves
 
     def __post_init__(self):
         import pinocchio as pin
@@ -233,15 +241,58 @@ class KinematicCheck:
             pos[i] = m.translation
             rot[i] = m.rotation
 
-    def check(self, q0: np.ndarray, actions: np.ndarray, action_space: str = "delta_ee"
-              ) -> tuple[Reason | None, np.ndarray]:
+    def check(self, q0: np.ndarray, actions: np.ndarray, action_space: str = "delta_ee",
+              state: np.ndarray | None = None) -> tuple[Reason | None, np.ndarray]:
         """One candidate: (reason or None, joint trajectory (T, 7))."""
-        reasons, qs = self.check_batch(np.asarray(q0)[None], np.asarray(actions)[None], action_space)
+        reasons, qs = self.check_batch(np.asarray(q0)[None], np.asarray(actions)[None], action_space,
+                                       None if state is None else np.asarray(state)[None])
         return reasons[0], qs[0]
 
-    def check_batch(self, q0: np.ndarray, actions: np.ndarray, action_space: str = "delta_ee"
-                    ) -> tuple[list[Reason | None], np.ndarray]:
-        """Candidates (J, T, 7) from anchor configurations (J, 7): (reasons, joint trajectories (J, T, 7))."""
+    @staticmethod
+    def _outside(reasons: list, p: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str, note: str = "") -> None:
+        """Set the workspace reason of every candidate not rejected yet whose points p (J, T, 3) leave [lo, hi]."""
+        out = (p < lo) | (p > hi)
+        for j in np.flatnonzero(out.any(axis=(1, 2))):
+            if reasons[j] is not None:
+                continue
+            s, k = np.argwhere(out[j])[0]
+            side, bound = ("below", lo[k]) if p[j, s, k] < lo[k] else ("above", hi[k])
+            reasons[j] = Reason(Code.WORKSPACE, f"{what} {'xyz'[k]} = {p[j, s, k]:.3f} m at frame {s} is {side} "
+                                f"{bound:.3f}{note}", int(s), float(p[j, s, k]))
+
+    def _cartesian(self, reasons: list, poses: np.ndarray) -> None:
+        """The FR3's published Cartesian limits on the commanded TCP (translation 3 m/s, 9 m/s²;
+        rotation 2.5 rad/s, 17 rad/s²), by differences at the dataset's fps."""
+        from scipy.spatial.transform import Rotation
+
+        from tacodata.robot import CARTESIAN_LIMITS as lim
+
+        n_j, n_t = poses.shape[:2]
+        if n_t < 2:
+            return
+        v = np.diff(poses[:, :, :3, 3], axis=1) * self.fps
+        rel = poses[:, 1:, :3, :3] @ np.swapaxes(poses[:, :-1, :3, :3], -1, -2)
+        w = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_rotvec().reshape(n_j, n_t - 1, 3) * self.fps
+        series = [("velocity", "translation", np.linalg.norm(v, axis=-1), lim["translation_velocity"], "m/s", 0),
+                  ("velocity", "rotation", np.linalg.norm(w, axis=-1), lim["rotation_velocity"], "rad/s", 0)]
+        if n_t > 2:
+            series += [("acceleration", "translation", np.linalg.norm(np.diff(v, axis=1), axis=-1) * self.fps,
+                        lim["translation_acceleration"], "m/s²", 1),
+                       ("acceleration", "rotation", np.linalg.norm(np.diff(w, axis=1), axis=-1) * self.fps,
+                        lim["rotation_acceleration"], "rad/s²", 1)]
+        for kind, part, values, limit, unit, offset in series:
+            bad = values > limit
+            for j in np.flatnonzero(bad.any(axis=1)):
+                if reasons[j] is not None:
+                    continue
+                s = int(np.argmax(bad[j]))
+                reasons[j] = Reason(Code(f"tcp {kind}"), f"{part} {values[j, s]:.2f} {unit} at frame {s + offset} "
+                                    f"exceeds {limit:.2f}", s + offset, float(values[j, s]))
+
+    def check_batch(self, q0: np.ndarray, actions: np.ndarray, action_space: str = "delta_ee",
+                    states: np.ndarray | None = None) -> tuple[list[Reason | None], np.ndarray]:
+        """Candidates (J, T, 7) from anchor configurations (J, 7): (reasons, joint trajectories (J, T, 7)).
+        ``states`` (J, T, ≥ 7): the candidates' own observation.state, when they have one."""
         from scipy.spatial.transform import Rotation
 
         q0 = np.asarray(q0, dtype=np.float64)[:, :7]
@@ -250,13 +301,14 @@ class KinematicCheck:
         poses = commanded_poses(start, actions, action_space)
         reasons: list[Reason | None] = [None] * n_j
         lo, hi = np.asarray(self.workspace.lo), np.asarray(self.workspace.hi)
-        p = poses[:, :, :3, 3]
-        out = (p < lo) | (p > hi)
-        for j in np.flatnonzero(out.any(axis=(1, 2))):
-            s, k = np.argwhere(out[j])[0]
-            side, bound = ("below", lo[k]) if p[j, s, k] < lo[k] else ("above", hi[k])
-            reasons[j] = Reason(Code.WORKSPACE, f"{'xyz'[k]} = {p[j, s, k]:.3f} m at frame {s} is {side} {bound:.3f}",
-                                int(s), float(p[j, s, k]))
+        if states is not None:  # the real kinematic state: FK of observation.state, in the box itself
+            st = np.asarray(states, dtype=np.float64)[:, :, :7]
+            tcp = np.stack([[self.tcp(q)[:3, 3] for q in traj] for traj in st])
+            self._outside(reasons, tcp, lo, hi, "TCP (observation.state)")
+        self._outside(reasons, poses[:, :, :3, 3], lo - self.command_margin, hi + self.command_margin,
+                      "commanded TCP", f" (the box widened by {self.command_margin:.3f} m)")
+        if self.cartesian:
+            self._cartesian(reasons, poses)
         active = np.array([r is None for r in reasons])
         qs = np.repeat(q0[:, None], n_t, axis=1)
         q = q0.copy()
@@ -316,7 +368,7 @@ class KinematicCheck:
 def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
     """The first tactile check a candidate (T, 12) fails, or None. Frame 0 is the real anchor
     frame: the value bounds are widened to include it."""
-    from tacodata.stages.calibrate import repeat_run, roughness, spikes
+    from tacodata.stages.calibrate import repeat_run, roughness, spikes, unexplained, window_median
 
     x = np.asarray(tactile, dtype=np.float64)
     names = bounds["channels"]
@@ -335,21 +387,39 @@ def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
             s, c = np.argwhere(bad)[0]
             return Reason(Code.TACTILE_CHANGE, f"{names[c]} changes {d[s, c]:.3f} at frame {s + 1} "
                           f"(max {dmax[c]:.3f})", int(s + 1), float(d[s, c]))
-    if "max_spike" in bounds and len(x) > 2:
-        sp, smax = spikes(x), np.asarray(bounds["max_spike"], dtype=np.float64)
-        bad = sp > smax
-        if bad.any():
-            s, c = np.argwhere(bad)[0]
-            return Reason(Code.TACTILE_SPIKE, f"{names[c]} jumps {sp[s, c]:.3f} and back at frame {s + 1} "
-                          f"(max {smax[c]:.3f})", int(s + 1), float(sp[s, c]))
-    if "max_roughness" in bounds and len(x) > 2:
-        window = int(bounds.get("roughness_window", 9))
-        rough, rmax = roughness(x, window), np.asarray(bounds["max_roughness"], dtype=np.float64)
-        bad = rough > rmax
-        if bad.any():
-            c = int(np.argmax(bad))
-            return Reason(Code.TACTILE_NOISE, f"{names[c]} median |second difference| {rough[c]:.4f} over "
-                          f"{window} frames (max {rmax[c]:.4f})", None, float(rough[c]))
+    if "cross_channel" in bounds and len(x) > 2:  # version 3: what the other channels do not explain
+        e = unexplained(x, bounds["cross_channel"])
+        if "max_spike" in bounds:
+            smax = np.asarray(bounds["max_spike"], dtype=np.float64)
+            bad = np.abs(e) > smax
+            if bad.any():
+                s, c = np.argwhere(bad)[0]
+                return Reason(Code.TACTILE_SPIKE, f"{names[c]} jumps {e[s, c]:+.3f} at frame {s + 1} that the other "
+                              f"channels do not explain (max {smax[c]:.3f})", int(s + 1), float(e[s, c]))
+        if "max_roughness" in bounds:
+            window = int(bounds.get("roughness_window", 9))
+            rough, rmax = window_median(e, window), np.asarray(bounds["max_roughness"], dtype=np.float64)
+            bad = rough > rmax
+            if bad.any():
+                c = int(np.argmax(bad))
+                return Reason(Code.TACTILE_NOISE, f"{names[c]} median unexplained |residual| {rough[c]:.4f} over "
+                              f"{window} frames (max {rmax[c]:.4f})", None, float(rough[c]))
+    else:  # version 2 documents: one-frame excursions and second differences per channel
+        if "max_spike" in bounds and len(x) > 2:
+            sp, smax = spikes(x), np.asarray(bounds["max_spike"], dtype=np.float64)
+            bad = sp > smax
+            if bad.any():
+                s, c = np.argwhere(bad)[0]
+                return Reason(Code.TACTILE_SPIKE, f"{names[c]} jumps {sp[s, c]:.3f} and back at frame {s + 1} "
+                              f"(max {smax[c]:.3f})", int(s + 1), float(sp[s, c]))
+        if "max_roughness" in bounds and len(x) > 2:
+            window = int(bounds.get("roughness_window", 9))
+            rough, rmax = roughness(x, window), np.asarray(bounds["max_roughness"], dtype=np.float64)
+            bad = rough > rmax
+            if bad.any():
+                c = int(np.argmax(bad))
+                return Reason(Code.TACTILE_NOISE, f"{names[c]} median |second difference| {rough[c]:.4f} over "
+                              f"{window} frames (max {rmax[c]:.4f})", None, float(rough[c]))
     if "max_repeat" in bounds and len(x) > 1:
         runs, allowed = repeat_run(x), np.asarray(bounds["max_repeat"]) + 1
         bad = runs > allowed
@@ -480,11 +550,18 @@ class _KinematicWorker:
     def __init__(self, cands, q0: np.ndarray, checker: KinematicCheck, action_space: str):
         self.cands, self.q0, self.checker, self.action_space = cands, np.asarray(q0), checker, action_space
         self.actions = cands.column("action")
+        # the candidates' own kinematic state (the sim generator records one; vtdit makes none)
+        self.states = cands.column("observation.state") if "observation.state" in cands.features else None
 
     def __call__(self, item: dict) -> dict:
         batch = item["episodes"]
         acts = np.stack([self.actions[self.cands.episode_slice(e)] for e in batch])
-        found, qs = self.checker.check_batch(self.q0[batch], acts, self.action_space)
+        states = None
+        if self.states is not None and self.states.shape[1] >= 7:
+            states = np.stack([self.states[self.cands.episode_slice(e)] for e in batch])
+            if not np.isfinite(states[..., :7]).all():
+                states = None
+        found, qs = self.checker.check_batch(self.q0[batch], acts, self.action_space, states)
         # plain JSON values: a distributed runner sends the record back as JSON
         return {"episodes": batch, "qs": qs.astype(np.float32).tolist(),
                 "reasons": [None if r is None else [r.code.value, r.detail, None if r.frame is None else int(r.frame),
@@ -494,17 +571,20 @@ class _KinematicWorker:
 class _KinematicFactory:
     """Builds a kinematic worker inside a Ray actor (Pinocchio model set up once per actor)."""
 
-    def __init__(self, root: str, q0: list, fps: float, workspace: tuple, action_space: str):
+    def __init__(self, root: str, q0: list, fps: float, workspace: tuple, action_space: str,
+                 command_margin: float = COMMAND_MARGIN):
         self.root, self.q0, self.fps, self.workspace, self.action_space = root, q0, fps, workspace, action_space
+        self.command_margin = command_margin
 
     def __call__(self) -> _KinematicWorker:
-        chk = KinematicCheck(fps=self.fps, workspace=Workspace(tuple(self.workspace[0]), tuple(self.workspace[1])))
+        chk = KinematicCheck(fps=self.fps, workspace=Workspace(tuple(self.workspace[0]), tuple(self.workspace[1])),
+                             command_margin=self.command_margin)
         return _KinematicWorker(td.open(self.root), np.asarray(self.q0), chk, self.action_space)
 
 
 def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: float = 0.0,
-                      workspace: Workspace | None = None, parent=None, progress=None, runner=None
-                      ) -> tuple[object, FilterStats]:
+                      workspace: Workspace | None = None, parent=None, progress=None, runner=None,
+                      command_margin: float = COMMAND_MARGIN) -> tuple[object, FilterStats]:
     """Verdicts for every candidate; a new version with the retained ones (CONTRACT §4) and the
     :class:`FilterStats`. Nothing kept raises :class:`~tacodata.errors.NothingKept` (its
     ``reasons`` counts the rejections per code) and writes nothing."""
@@ -522,7 +602,9 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
         ws = robot.get("workspace")
         workspace = Workspace.parse(None, (ws["min"], ws["max"]) if isinstance(ws, dict) else None)
     q0, p0 = anchor_context(cands, parent)
-    checker = KinematicCheck(fps=cands.fps, workspace=workspace)
+    if not (np.isfinite(command_margin) and command_margin >= 0):
+        raise BadParameter("command_margin", f"must be a distance ≥ 0 m, got {command_margin}")
+    checker = KinematicCheck(fps=cands.fps, workspace=workspace, command_margin=command_margin)
     tactile, actions, pred = (cands.column(c) for c in ("observation.tactile", "action", "progress_pred"))
     n = cands.num_episodes
     reasons: list[Reason | None] = [None] * n
@@ -545,7 +627,7 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
             return _KinematicWorker(cands, q0, checker, action_space)
     else:
         factory = _KinematicFactory(str(Path(cands.root).resolve()), q0.tolist(), checker.fps,
-                                    (checker.workspace.lo, checker.workspace.hi), action_space)
+                                    (checker.workspace.lo, checker.workspace.hi), action_space, command_margin)
     results = runner.map(factory, [{"episodes": [int(e) for e in b]} for b in batches])
     joints: dict[int, np.ndarray] = {}
     for rec in (results if progress is None else progress(results, total=len(batches))):
@@ -569,7 +651,8 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
                               for i, r in enumerate(side)]).drop_columns(["episode_index"])
     kept_idx = np.flatnonzero(kept)
     kept_rows = [{**side[i], "episode_index": j} for j, i in enumerate(kept_idx)]
-    params = {"k2": k2, "tau_p": tau_p, "workspace": [workspace.lo, workspace.hi], "bounds": bounds.get("source"),
+    params = {"k2": k2, "tau_p": tau_p, "workspace": [workspace.lo, workspace.hi], "command_margin": command_margin,
+              "bounds": bounds.get("source"),
               "bounds_version": bounds.get("version", 1), "candidates": n, "kept": int(kept.sum()),
               "rejected": {c.value: v for c, v in stats.rejected.items()}}
     sidecars = {"episodes": rows_to_table(kept_rows), "verdicts": verdicts}

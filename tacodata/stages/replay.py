@@ -322,7 +322,8 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
     q0, _ = anchor_context(cands, parent)
     states = anchor_sim_states(cands, parent) if any(s != TABLE for s in scenes_of.values()) else None
     action_space = (cands.robot or {}).get("action_space", "delta_ee")
-    chk = KinematicCheck(fps=cands.fps, workspace=Workspace.parse("-10,10,-10,10,-10,10"))
+    chk = KinematicCheck(fps=cands.fps, workspace=Workspace.parse("-10,10,-10,10,-10,10"), command_margin=0.0,
+                         cartesian=False)
     actions = cands.column("action")
     replayers: dict[str, Replayer] = {}
     size = 128 if render_dir else 0
