@@ -103,6 +103,9 @@ def test_the_cli_prints_the_stats_line(annotated, tmp_path):
     res = run("select", annotated.root, "--episodes", "0,1", "-o", tmp_path / "s")
     assert res.returncode == 0, res.stderr
     assert f"select: 2 episodes; skipped: {annotated.num_episodes - 2} not selected" in res.stdout
+    log = run("log", tmp_path / "s")  # every version in the chain with what its stage did
+    assert f"2 episodes; skipped: {annotated.num_episodes - 2} not selected" in log.stdout
+    assert f"{annotated.num_episodes} episodes, {annotated.stats.counts['successes']} successes" in log.stdout
 
 
 def test_stats_round_trip_and_filter_conforms():

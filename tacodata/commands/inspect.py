@@ -34,6 +34,7 @@ def info(path: DirArg, as_json: Annotated[bool, typer.Option("--json", help="Pri
         "path": str(ds.root), "fps": ds.fps, "episodes": ds.num_episodes, "frames": ds.num_frames,
         "tasks": ds.tasks, "sources": dict(sources), "outcomes": dict(outcomes),
         "robot": ds.robot, "lineage_id": lineage.get("id"), "stage": lineage.get("stage"),
+        "stage_stats": lineage.get("stats"),
         "features": {k: {"dtype": f["dtype"], "shape": f["shape"]} for k, f in ds.features.items()},
         "warnings": [problem] if problem else [],
     }
@@ -46,6 +47,8 @@ def info(path: DirArg, as_json: Annotated[bool, typer.Option("--json", help="Pri
         con.print(f"[bold yellow]warning:[/bold yellow] {problem}", highlight=False, soft_wrap=True)
     con.print(f"lineage id: {lineage.get('id', '(none: not written by tacodata)')}"
               + (f"  stage: {lineage['stage']}" if lineage.get("stage") else ""))
+    if ds.stats is not None:
+        con.print(f"stage stats: {ds.stats.text()}", highlight=False, soft_wrap=True)
     con.print("sources: " + (", ".join(f"{k} {v}" for k, v in sorted(sources.items())) or "-"))
     con.print("outcomes: " + (", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())) or "-"))
     con.print("tasks: " + "; ".join(ds.tasks))
@@ -66,6 +69,7 @@ def log(path: DirArg) -> None:
 
     import tacodata.dataset as td
     from tacodata.dataset.lineage import chain
+    from tacodata.stats import Stats
 
     td.open(path)  # a clear error if this is not a dataset
     con = Console()
@@ -78,6 +82,8 @@ def log(path: DirArg) -> None:
         con.print(f"{'  ' * i}[bold]{record['id']}[/bold]  {record['stage']}  {record['created']}  {root}")
         if params:
             con.print(f"{'  ' * i}  {params}")
+        if record.get("stats"):
+            con.print(f"{'  ' * i}  {Stats.from_dict(record['stats']).text()}", highlight=False)
 
 
 def register(app: typer.Typer) -> None:
