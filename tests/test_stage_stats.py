@@ -119,6 +119,14 @@ def test_stats_round_trip_and_filter_conforms():
         assert isinstance(FilterStats(4, 3, 2, {}), StageStats)
 
 
+def test_every_stage_runs_to_version_and_stats(annotated, tmp_path):
+    """Stage.run gives (version, stats) for each stage alike."""
+    from tacodata.stages import STAGES
+
+    version, stats = STAGES["label"].run(annotated, out=tmp_path / "l", onsets="annotated")
+    assert isinstance(stats, StageStats) and stats == td.open(version.root).stats
+
+
 # ---- the worked example: a new stage is one module and one registration ------------------------------
 def smooth(src, *, out, window: int = 5):
     """Savitzky-Golay smoothing of the tactile channels, per episode (a new version)."""
@@ -150,7 +158,8 @@ def test_a_new_stage_fits(annotated, tmp_path, monkeypatch):
                                                     "task_index")])
     with pytest.raises(MissingColumn, match="smooth needs observation.tactile"):
         entry.check_input(no_tactile)
-    res = entry.load()(annotated, out=tmp_path / "smoothed", **stages.defaults()["smooth"])
+    res, stats = entry.run(annotated, out=tmp_path / "smoothed", **stages.defaults()["smooth"])
+    assert stats == res.stats
     assert res.stats.counts == {"episodes": annotated.num_episodes, "frames": annotated.num_frames}
     assert res.lineage["parents"][0]["id"] == annotated.lineage["id"]
     x, y = annotated.column("observation.tactile"), res.column("observation.tactile")

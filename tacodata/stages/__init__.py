@@ -16,6 +16,7 @@ import inspect
 from dataclasses import dataclass, field
 
 from tacodata.errors import MissingColumn
+from tacodata.stats import StageStats
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,14 @@ class Stage:
     def load(self):
         module, _, attr = self.function.partition(":")
         return getattr(importlib.import_module(module), attr)
+
+    def run(self, *args, **kwargs) -> tuple[object, StageStats | None]:
+        """(the new version, its stats), alike for every stage: filter returns both, the others'
+        version carries its stats (``version.stats``); a file output (calibrate) has none."""
+        result = self.load()(*args, **kwargs)
+        if isinstance(result, tuple) and len(result) == 2 and hasattr(result[1], "as_dict"):  # filter
+            return result
+        return result, getattr(result, "stats", None)
 
     def defaults(self) -> dict:
         """{recipe key: default} from the function's signature, the one place defaults live."""
