@@ -39,7 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
+from tacodata.dataset.layout import read_json
 from tacodata.errors import BadParameter, TacoError
+from tacodata.schemas import validate
 
 CHANNELS = [f"{s}.{a}" for s in ("left", "right") for a in ("fx", "fy", "fz", "tx", "ty", "tz")]
 VERSION = 3
@@ -229,9 +231,6 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
 
 
 def load_bounds(path: Path) -> dict:
-    from tacodata.dataset.layout import read_json
-    from tacodata.schemas import validate
-
     doc = read_json(Path(path))
     validate(doc, "bounds", str(path))
     if doc.get("version", 1) >= 3 and "cross_channel" not in doc and ("max_spike" in doc or "max_roughness" in doc):

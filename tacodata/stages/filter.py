@@ -43,7 +43,10 @@ from pathlib import Path
 import numpy as np
 
 import tacodata.dataset as td
+from tacodata.dataset.sidecar import rows_to_table
 from tacodata.errors import BadParameter, NothingKept, TacoError
+from tacodata.runners import LocalRunner
+from tacodata.stages.calibrate import repeat_run, roughness, spikes, unexplained, window_median
 
 
 class Code(StrEnum):
@@ -125,6 +128,14 @@ class FilterStats:
                 counts[r.code] = counts.get(r.code, 0) + 1
         return cls(len(reasons), int(np.sum(valid)), int(np.sum(kept)),
                    dict(sorted(counts.items(), key=lambda kv: -kv[1])))
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {"candidates": self.candidates, "valid": self.valid, "kept": self.kept}
+
+    @property
+    def dropped(self) -> dict[Code, int]:
+        return self.rejected
 
     def shares(self) -> dict[str, float]:
         """Share of all candidates rejected per reason code (``kept`` included)."""
@@ -368,8 +379,6 @@ class KinematicCheck:
 def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
     """The first tactile check a candidate (T, 12) fails, or None. Frame 0 is the real anchor
     frame: the value bounds are widened to include it."""
-    from tacodata.stages.calibrate import repeat_run, roughness, spikes, unexplained, window_median
-
     x = np.asarray(tactile, dtype=np.float64)
     names = bounds["channels"]
     lo, hi, dmax = (np.asarray(bounds[k], dtype=np.float64) for k in ("min", "max", "max_change"))
@@ -546,12 +555,32 @@ def anchor_context(cands, parent=None) -> tuple[np.ndarray, np.ndarray]:
     return q0, p0
 
 
-class _KinematicWorker:
-    def __init__(self, cands, q0: np.ndarray, checker: KinematicCheck, action_space: str):
-        self.cands, self.q0, self.checker, self.action_space = cands, np.asarray(q0), checker, action_space
-        self.actions = cands.column("action")
+class KinematicWorker:
+    """The kinematic check of batches of equal-length candidates, for a runner.
+
+    Built from specs (the candidates' path, the anchors' configurations, fps, the box), so it
+    pickles to a Ray actor, whose ``setup()`` opens the dataset and builds the Pinocchio model
+    once; a local run passes the dataset it has open.
+    """
+
+    def __init__(self, root: str, q0: list, fps: float, workspace: tuple, action_space: str, *,
+                 command_margin: float = COMMAND_MARGIN, cands=None):
+        self.root, self.q0, self.fps, self.workspace, self.action_space = root, q0, fps, workspace, action_space
+        self.command_margin, self.cands = command_margin, cands
+        self.checker = self.actions = self.states = None
+
+    def __getstate__(self) -> dict:  # what travels to an actor: the specs, never the open dataset
+        return {**self.__dict__, "cands": None, "checker": None, "actions": None, "states": None}
+
+    def setup(self) -> None:
+        if self.cands is None:
+            self.cands = td.open(self.root)
+        self.checker = KinematicCheck(fps=self.fps, workspace=Workspace(*map(tuple, self.workspace)),
+                                      command_margin=self.command_margin)
+        self.q0 = np.asarray(self.q0, dtype=np.float64)
+        self.actions = self.cands.column("action")
         # the candidates' own kinematic state (the sim generator records one; vtdit makes none)
-        self.states = cands.column("observation.state") if "observation.state" in cands.features else None
+        self.states = self.cands.column("observation.state") if "observation.state" in self.cands.features else None
 
     def __call__(self, item: dict) -> dict:
         batch = item["episodes"]
@@ -568,28 +597,12 @@ class _KinematicWorker:
                                                     None if r.value is None else float(r.value)] for r in found]}
 
 
-class _KinematicFactory:
-    """Builds a kinematic worker inside a Ray actor (Pinocchio model set up once per actor)."""
-
-    def __init__(self, root: str, q0: list, fps: float, workspace: tuple, action_space: str,
-                 command_margin: float = COMMAND_MARGIN):
-        self.root, self.q0, self.fps, self.workspace, self.action_space = root, q0, fps, workspace, action_space
-        self.command_margin = command_margin
-
-    def __call__(self) -> _KinematicWorker:
-        chk = KinematicCheck(fps=self.fps, workspace=Workspace(tuple(self.workspace[0]), tuple(self.workspace[1])),
-                             command_margin=self.command_margin)
-        return _KinematicWorker(td.open(self.root), np.asarray(self.q0), chk, self.action_space)
-
-
 def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: float = 0.0,
                       workspace: Workspace | None = None, parent=None, progress=None, runner=None,
                       command_margin: float = COMMAND_MARGIN) -> tuple[object, FilterStats]:
     """Verdicts for every candidate; a new version with the retained ones (CONTRACT §4) and the
     :class:`FilterStats`. Nothing kept raises :class:`~tacodata.errors.NothingKept` (its
     ``reasons`` counts the rejections per code) and writes nothing."""
-    from tacodata.dataset.sidecar import rows_to_table
-
     cands.require("observation.tactile", "action", "progress_pred")
     side = cands.episodes_sidecar.to_pylist()
     if any(r["source"] != "imagined" for r in side):
@@ -619,16 +632,11 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
     pending = [e for e in range(n) if reasons[e] is None]
     batches = [[e for e in pending if cands.lengths[e] == length] for length in np.unique(cands.lengths[pending])]
     batches = [b[i:i + 256] for b in batches for i in range(0, len(b), 256)]
-    from tacodata.runners import LocalRunner
-
     runner = runner or LocalRunner()
-    if isinstance(runner, LocalRunner):
-        def factory():
-            return _KinematicWorker(cands, q0, checker, action_space)
-    else:
-        factory = _KinematicFactory(str(Path(cands.root).resolve()), q0.tolist(), checker.fps,
-                                    (checker.workspace.lo, checker.workspace.hi), action_space, command_margin)
-    results = runner.map(factory, [{"episodes": [int(e) for e in b]} for b in batches])
+    worker = KinematicWorker(str(Path(cands.root).resolve()), q0.tolist(), checker.fps,
+                             (checker.workspace.lo, checker.workspace.hi), action_space,
+                             command_margin=command_margin, cands=cands if isinstance(runner, LocalRunner) else None)
+    results = runner.map(worker, [{"episodes": [int(e) for e in b]} for b in batches])
     joints: dict[int, np.ndarray] = {}
     for rec in (results if progress is None else progress(results, total=len(batches))):
         for e, r, q in zip(rec["episodes"], rec["reasons"], rec["qs"], strict=True):
@@ -665,11 +673,12 @@ def filter_candidates(cands, *, out: Path, bounds: dict, k2: int = 8, tau_p: flo
             "7 joints: the continuous IK solution (Pinocchio, FR3) of the commanded TCP trajectory from the anchor's "
             "state; index 7 (when the anchor has it): the anchor's gripper opening shifted by the change of the "
             "commanded opening 2*0.04*(1-g), clipped to [0, 0.08] m")}
-    res = _write(cands, kept_idx, out, params, sidecars, columns)
+    res = _write(cands, kept_idx, out, params, sidecars, columns, stats)
     return res, stats
 
 
-def _write(cands, kept_idx: np.ndarray, out: Path, params: dict, sidecars: dict, columns: dict | None):
+def _write(cands, kept_idx: np.ndarray, out: Path, params: dict, sidecars: dict, columns: dict | None,
+           stats: FilterStats | None = None):
     """The kept subset as one new version, with the derived columns when there are any."""
     names = None
     if columns is not None:
@@ -677,4 +686,4 @@ def _write(cands, kept_idx: np.ndarray, out: Path, params: dict, sidecars: dict,
         names = {"observation.state": [f"fr3_joint{i}" for i in range(1, 8)] + (
             ["gripper_opening"] if width > 7 else []) + [f"state_{i}" for i in range(8, width)]}
     return td.select_episodes(cands, kept_idx.tolist(), out, stage="filter", params=params, sidecars=sidecars,
-                              columns=columns, names=names)
+                              columns=columns, names=names, stage_stats=stats)

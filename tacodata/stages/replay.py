@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 import tacodata.dataset as td
+from tacodata.dataset.video import VideoWriter
 from tacodata.errors import TacoError
 
 SUBSTEPS_PER_SECOND = 500  # the scene's 2 ms timestep
@@ -386,8 +387,6 @@ def replay_pass(kept, sample: int | None = None, *, seed: int = 0, scene: str | 
 
 
 def _write_mp4(path: Path, frames: np.ndarray, fps: int) -> None:
-    from tacodata.dataset.video import VideoWriter
-
     w = VideoWriter(path, fps, frames.shape[2], frames.shape[1], None)
     try:
         w.write(frames)
