@@ -84,3 +84,69 @@ w = "metadata/"
 def test_no_module_outside_the_dataset_layer_knows_layouts():
     found = all_offenders()
     assert not found, "layout knowledge outside tacodata/dataset/:\n" + "\n".join(found)
+
+
+# ---- imports run one way (issue 14, item 5) -------------------------------------------------------------
+# The command modules import the dataset layer when a command runs: the CLI imports every one of
+# them to build --help, and numpy + pyarrow would add about 0.25 s to it.
+LAZY_OK = {"tacodata/commands"}
+# Modules still to move (their owners were asked; each entry names why it is here).
+PENDING = {
+    "tacodata/policy/modeling_taco.py": "policy (issue 16) owns it",
+    "tacodata/policy/training.py": "policy (issue 16) owns it",
+    "tacodata/sim/record.py": "policy (issue 16) owns it",
+    "tacodata/sim/env.py": "policy (issue 16) owns it",
+    "tacodata/synthetic.py": "test-data helper, not yet moved",
+}
+# What the dataset layer may import of tacodata: the layers below it.
+BELOW_DATASET = {"tacodata", "tacodata.errors", "tacodata.stats", "tacodata._quiet"}
+
+
+def _imports(tree: ast.AST):
+    """(module imported, inside a function?) for every import statement."""
+    found = []
+
+    def visit(node, nested):
+        for child in ast.iter_child_nodes(node):
+            inner = nested or isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef)
+            if isinstance(child, ast.Import):
+                found.extend((a.name, inner) for a in child.names)
+            elif isinstance(child, ast.ImportFrom) and child.module and not child.level:
+                found.append((child.module, inner))
+            visit(child, inner)
+
+    visit(tree, False)
+    return found
+
+
+def lazy_dataset_imports(rel: str, source: str) -> list[str]:
+    return [f"{rel}: imports {m} inside a function" for m, nested in _imports(ast.parse(source))
+            if nested and (m == "tacodata.dataset" or m.startswith("tacodata.dataset."))]
+
+
+def test_the_import_checks_can_fail():
+    code = "import tacodata.dataset as td\n\ndef f():\n    from tacodata.dataset.sidecar import rows_to_table\n"
+    assert lazy_dataset_imports("tacodata/x.py", code) == ["tacodata/x.py: imports tacodata.dataset.sidecar "
+                                                           "inside a function"]
+    assert lazy_dataset_imports("tacodata/x.py", "import tacodata.dataset as td\n") == []
+
+
+def test_modules_import_the_dataset_layer_at_the_top():
+    found = []
+    for base in SCANNED:
+        for path in sorted(base.rglob("*.py")):
+            rel = path.relative_to(ROOT).as_posix()
+            if LAYER in path.parents or rel in PENDING or any(rel.startswith(p + "/") for p in LAZY_OK):
+                continue
+            found += lazy_dataset_imports(rel, path.read_text())
+    assert not found, "\n".join(found)
+
+
+def test_the_dataset_layer_imports_nothing_above_it():
+    found = []
+    for path in sorted(LAYER.rglob("*.py")):
+        for module, _ in _imports(ast.parse(path.read_text())):
+            if module.startswith("tacodata") and not module.startswith("tacodata.dataset") \
+                    and module not in BELOW_DATASET:
+                found.append(f"{path.relative_to(ROOT)}: imports {module}")
+    assert not found, "\n".join(found)
