@@ -338,3 +338,42 @@ def test_previews_show_each_episode(sim_ds, tmp_path):
     assert files == [f"episode_{i:03d}_{r['source']}_{r['outcome']}.png" for i, r in enumerate(rows)]
     im = np.asarray(Image.open(tmp_path / "prev" / files[0]))
     assert im.shape[1] == 6 * 160 and im[:160].std() > 10       # six frames on top, not blank
+
+
+def _demo_joint_acceleration(task, seed, schedule):
+    """Peak |second difference| of the recorded joint angles (rad/s^2 at 10 fps) of one demo."""
+    import tacodata.sim.env as env_mod
+    from tacodata.sim.episodes import record_episode
+
+    with env_mod.SimEnv(task, render=False) as env:
+        env.reset(seed, None, schedule=schedule)
+        cols, side, _ = record_episode(env, lambda obs: env.expert_action(), source="demo", render=False)
+    q = cols["observation.state"][:, :7].astype(float)
+    return float(np.abs(np.diff(q, 2, axis=0)).max() * env_mod.FPS ** 2), side["outcome"]
+
+
+@pytest.mark.parametrize("task", ["wipe_whiteboard", "insert"])
+def test_smooth_schedule_keeps_the_fr3_joint_acceleration_limit(task):
+    """The default (smooth) expert stays below the FR3's 10 rad/s^2 with margin and still succeeds;
+    the linear schedule of earlier datasets, still reachable, does not (its waypoint corners)."""
+    seed = episode_seeds(0, 1)[0][0]
+    smooth, ok_smooth = _demo_joint_acceleration(task, seed, "smooth")
+    linear, ok_linear = _demo_joint_acceleration(task, seed, "linear")
+    assert ok_smooth == ok_linear == "success"
+    assert smooth < 7.5 < 10.0 < linear
+
+
+def test_a_restored_state_keeps_its_schedule():
+    """A state recorded under the linear schedule continues under it (earlier datasets reproduce)."""
+    import tacodata.sim.env as env_mod
+
+    with env_mod.SimEnv("insert", render=False) as env:
+        env.reset(3, None, schedule="linear")
+        for _ in range(10):
+            env.step(env.expert_action())
+        state, nxt = env.get_state(), env.expert_action()
+    again = restore("insert", state, render=False)
+    assert again.ud[env_mod.U_PARAMS][env_mod.P_SCHEDULE] == env_mod.SCHEDULES["linear"]
+    np.testing.assert_array_equal(again.expert_action(), nxt)
+    with pytest.raises(TacoError, match="schedule"):
+        again.reset(3, None, schedule="cubic")

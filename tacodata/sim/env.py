@@ -29,6 +29,14 @@ START_POS = np.array([0.42, -0.02, 0.25])
 
 # userdata layout
 U_T, U_POS, U_QUAT, U_GRIP, U_PARAMS, U_MEM = 0, slice(1, 4), slice(4, 8), 8, slice(10, 30), slice(30, 50)
+# The expert's schedule, plan-parameter slot P_SCHEDULE: 0 = piecewise-linear between waypoints
+# (every dataset written before 2026-12-15 13:00 UTC; restored states keep it), 1 = that path
+# averaged over a sliding window (:func:`schedule_target`), so no waypoint corner is a velocity
+# step and the FR3's joint acceleration stays below its 10 rad/s^2 limit (the linear corners
+# reached 10.2-13.6 rad/s^2 at 10 fps).
+P_SCHEDULE = 19
+SCHEDULES = {"linear": 0, "smooth": 1}
+SMOOTH_WIDTH = 3.0
 
 from tacodata.sim.tasks import TASKS, get  # noqa: E402, F401  (TASKS: older imports)
 from tacodata.sim.tasks.wipe_whiteboard import WIPE_DEPTH, WIPE_THRESHOLD  # noqa: E402, F401
@@ -73,6 +81,19 @@ def plan(task: str, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     frames = np.round(pts[:, 0] * (length - 1) / 44.0)
     frames = np.maximum.accumulate(frames + np.arange(len(frames)) * 1e-3)   # keep them increasing
     return frames, pts[:, 1:4], pts[:, 4]
+
+
+def schedule_target(frames: np.ndarray, pts: np.ndarray, t: float, smooth: bool) -> np.ndarray:
+    """The expert's TCP target at (fractional) frame ``t``: piecewise-linear between waypoints, or
+    (``smooth``) that path averaged over [t - w/2, t + w/2], which spreads each corner's velocity
+    change over w frames: w = SMOOTH_WIDTH at the 45-frame schedule, times the cube of the stretch
+    for other lengths (a compressed schedule's corners are closer: with a 2-frame window insert's
+    30-frame expert descends before it is over the hole and jams; 0.9 frames keeps it)."""
+    if not smooth:
+        return np.array([np.interp(t, frames, pts[:, k]) for k in range(3)])
+    w = SMOOTH_WIDTH * ((frames[-1] - frames[0]) / 44.0) ** 3
+    s = np.clip(t + np.linspace(-w / 2, w / 2, 17), frames[0], frames[-1])
+    return np.array([np.interp(s, frames, pts[:, k]).mean() for k in range(3)])
 
 
 def phase_frames(task: str, length: int) -> dict:
@@ -179,8 +200,10 @@ class SimEnv:
             self._params = self.ud[U_PARAMS].copy()
             self._plan = plan(self.task, self._params)
 
-    def reset(self, seed: int, length: int | None = None) -> None:
-        """Objects placed at seeded random positions, arm at the start pose, frame 0."""
+    def reset(self, seed: int, length: int | None = None, schedule: str = "smooth") -> None:
+        """Objects placed at seeded random positions, arm at the start pose, frame 0.
+        ``schedule``: the expert's, ``smooth`` (default) or ``linear`` (datasets written before
+        the smooth schedule; the scene of a seed is the same under both)."""
         import mujoco
 
         from tacodata.robot import ik
@@ -188,12 +211,15 @@ class SimEnv:
         length = DEFAULT_LENGTH if length is None else int(length)
         if length < 20:
             raise TacoError(f"sim: episode length must be at least 20 frames, got {length}")
+        if schedule not in SCHEDULES:
+            raise TacoError(f"sim: schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
         rng = np.random.default_rng(seed)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         params = np.zeros(20)
         params[0] = length
         self.spec.place(self, rng, params)
+        params[P_SCHEDULE] = SCHEDULES[schedule]
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = R_DOWN, START_POS
         q, ok = ik(pose)
@@ -280,7 +306,7 @@ class SimEnv:
         the perturbed policy uses), upright gripper, scheduled gripper command."""
         frames, pts, grips = self._plan
         t1 = min(self.t + 1, frames[-1])
-        target = np.array([np.interp(t1, frames, pts[:, k]) for k in range(3)])
+        target = schedule_target(frames, pts, t1, smooth=self._params[P_SCHEDULE] == SCHEDULES["smooth"])
         if offset is not None:
             target = target + offset
         grip = grips[np.searchsorted(frames, t1, side="right") - 1] if t1 < frames[-1] else grips[-1]

@@ -6,7 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from tacodata.errors import TacoError
-from tacodata.sim.env import U_PARAMS, SimEnv, phase_frames
+from tacodata.sim.env import P_SCHEDULE, SCHEDULES, U_PARAMS, SimEnv, phase_frames
+
+OFFSET_RAMP = 4   # frames over which the smooth schedule's perturbed policy eases its offset in
 from tacodata.sim.tasks import get
 from tacodata.sim.tasks.base import SUBTASK_VALUES
 from tacodata.sim.tasks.insert import INSERT_DEPTH, INSERT_TOL  # noqa: F401  (older imports)
@@ -18,6 +20,10 @@ class BasePolicy:
     ``wipe_whiteboard`` it often presses too lightly from some frame of the wipe on; on ``insert``
     it carries a lateral bias to the hole, so the peg lands on the chamfer or the rim and jams."""
 
+    # the smooth schedule's wrist noise (rad per frame, times 0.004): the linear schedule's alone
+    # reached the FR3's 10 rad/s^2 on the wrist joints now and then
+    ROT_NOISE_SMOOTH = 0.5
+
     def __init__(self, env: SimEnv, seed: int):
         self.env = env
         rng = np.random.default_rng(seed)
@@ -27,10 +33,14 @@ class BasePolicy:
 
     def __call__(self) -> np.ndarray:
         env = self.env
-        off = self.offset if env.t + 1 >= self.offset_from else None
+        k = env.t + 1 - self.offset_from
+        off = self.offset if k >= 0 else None
+        smooth = env.ud[U_PARAMS][P_SCHEDULE] == SCHEDULES["smooth"]
+        if off is not None and smooth:
+            off = off * min(1.0, (k + 1) / OFFSET_RAMP)   # no step in the command (FR3 acceleration)
         a = env.expert_action(off)
         a[:3] += self.rng.normal(0, 0.0015, 3)
-        a[3:6] += self.rng.normal(0, 0.004, 3)
+        a[3:6] += self.rng.normal(0, 0.004, 3) * (self.ROT_NOISE_SMOOTH if smooth else 1.0)
         return a
 
 
