@@ -287,3 +287,56 @@ def test_lerobot_train_warm_start_freezes_the_trunk(sim_train, tmp_path):
     w1 = load_file(tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors")
     assert all(torch.equal(w0[k], w1[k]) for k in w0 if k.startswith("model.trunk."))
     assert any(not torch.equal(w0[k], w1[k]) for k in w0 if k.startswith("model.expert."))
+
+
+def test_a_correction_continues_its_parents_frame_fraction(tmp_path):
+    """An imagined correction anchored at frame 10 of a 20-frame episode: its frames sit at
+    10/20, 11/20, ... of the task, in the CPU data path and in the lerobot-train lookup alike,
+    while a real episode runs 0/20 .. 19/20."""
+    import tacodata.dataset as td
+    from tacodata import synthetic
+    from tacodata.policy.configuration_taco import TacoConfig
+    from tacodata.policy.modeling_taco import TacoPolicy, episode_clock
+    from tacodata.policy.training import FrameBank, _metadata
+
+    eps = []
+    for i, (cols, task, side) in enumerate(synthetic.episodes(2, 1, length=20, size=32, seed=0)):
+        if i < 2:
+            eps.append(td.Episode(cols, task, {**side, "source": "demo", "outcome": "success", "failure_onset": -1}))
+        else:   # the third becomes an 8-frame correction of episode 0 from its frame 10
+            short = {k: v[:8] for k, v in cols.items()}
+            eps.append(td.Episode(short, task, {"source": "imagined", "outcome": "unknown", "parent_episode": 0,
+                                                "anchor_frame": 10}))
+    ds = td.append_episodes(None, eps, tmp_path / "d", stage="synthetic", fps=10, features=synthetic.features(32),
+                            robot_type="fr3", sidecars={"robot.json": synthetic.ROBOT_JSON})
+    first, denom = episode_clock(ds)
+    assert first.tolist() == [0, 0, 10] and denom.tolist() == [20, 20, 20]
+    bank = FrameBank(ds, 32, 4, 2, use_advantage=False)
+    frac = bank.fraction.numpy()
+    np.testing.assert_allclose(frac[:20], np.arange(20) / 20)
+    np.testing.assert_allclose(frac[40:], (10 + np.arange(8)) / 20)
+
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    cfg = TacoConfig(device="cpu", push_to_hub=False, use_advantage=False)
+    feats = dataset_to_policy_features(_metadata(ds.root).features)
+    cfg.output_features = {k: f for k, f in feats.items() if k == "action"}
+    cfg.input_features = {k: f for k, f in feats.items() if k != "action"}
+    policy = TacoPolicy(cfg, dataset_meta=_metadata(ds.root))
+    batch = {"episode_index": torch.tensor([0, 2, 2]), "timestamp": torch.tensor([0.5, 0.0, 0.7])}
+    np.testing.assert_allclose(policy._fraction(batch, training=True).numpy(), [5 / 20, 10 / 20, 17 / 20], rtol=1e-6)
+
+
+def test_tactile_regularisation_options_are_checked_and_applied(label_ds, tmp_path):
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+
+    with pytest.raises(TacoError, match="tactile_dropout"):
+        train_policy(label_ds, tmp_path / "bad", steps=1, options={"tactile_dropout": 1.5})
+    with pytest.raises(TacoError, match="unknown policy option"):
+        train_policy(label_ds, tmp_path / "bad2", steps=1, options={"no_such": 1})
+    out = train_policy(label_ds, tmp_path / "pi", steps=2, batch_size=8, threads=1,
+                       options={"tactile_dropout": 1.0, "tactile_noise": 0.0})
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["tactile_dropout"] == 1.0 and cfg["tactile_noise"] == 0.0
+    assert not (tmp_path / "bad").exists()

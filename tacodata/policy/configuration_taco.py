@@ -42,6 +42,13 @@ class TacoConfig(PreTrainedConfig):
     guidance: float = 1.5               # w in u = u_null + w (u_1 - u_null)
     label_dropout: float = 0.1          # p_drop: y is replaced by the learned null label
     lambda_f: float = 1.0
+    # Tactile regularisation (training only). With a few near-identical demos the 96-number tactile
+    # history is a perfect phase code, and a policy that reads it as one fails once deployment
+    # forces differ a little from the demos' (measured: docs/policy.md). ``tactile_dropout``: the
+    # probability that a sample's c_f is left out; ``tactile_noise``: the std of Gaussian noise on
+    # the normalised tactile history.
+    tactile_dropout: float = 0.5
+    tactile_noise: float = 0.3
     lambda_y: float = 1.0
     flow_steps: int = 10                # Euler steps from sigma = 1 to 0
 
@@ -77,6 +84,10 @@ class TacoConfig(PreTrainedConfig):
             raise ValueError(f"tactile_history must be >= 1, got {self.tactile_history}")
         if self.flow_steps < 1:
             raise ValueError(f"flow_steps must be >= 1, got {self.flow_steps}")
+        if not 0 <= self.tactile_dropout <= 1:
+            raise ValueError(f"tactile_dropout must be in [0, 1], got {self.tactile_dropout}")
+        if self.tactile_noise < 0:
+            raise ValueError(f"tactile_noise must be >= 0, got {self.tactile_noise}")
         if not 0 <= self.label_dropout < 1:
             raise ValueError(f"label_dropout must be in [0, 1), got {self.label_dropout}")
         if len(self.cnn_channels) != 4:

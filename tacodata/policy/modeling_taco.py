@@ -31,6 +31,31 @@ NULL_LABEL = 2  # index of the learned null label in the label embedding (0: y =
 FRACTION_KEY = "frame_fraction"  # optional batch key: frame index / episode length, shape (B,)
 
 
+def episode_clock(ds) -> tuple[np.ndarray, np.ndarray]:
+    """(first frame, length) of every episode of ``ds`` on its task's clock, for the frame fraction
+    (frame index + first frame) / length. A real episode starts at 0 of its own length; an
+    imagined correction (sidecar ``anchor_frame`` >= 0) continues its parent episode from the
+    anchor, so its frame j is the parent's frame anchor + j of the parent's length (sidecar
+    ``parent_length``, else the median length of the dataset's other episodes)."""
+    n = int(ds.num_episodes)
+    lengths = np.asarray(ds.lengths, dtype=np.int64).reshape(-1)
+    first, denom = np.zeros(n, np.int64), lengths.copy()
+    side = ds.episodes_sidecar
+    cols = side.column_names if side is not None else []
+    if n and "anchor_frame" in cols:
+        anchor = np.array([-1 if a is None else int(a) for a in side["anchor_frame"].to_pylist()], np.int64)
+        imagined = anchor >= 0
+        if imagined.any():
+            plen = (np.array([-1 if v is None else int(v) for v in side["parent_length"].to_pylist()], np.int64)
+                    if "parent_length" in cols else np.full(n, -1, np.int64))
+            real = lengths[~imagined]
+            fallback = int(np.median(real)) if len(real) else int(np.max(anchor[imagined] + lengths[imagined]))
+            first[imagined] = anchor[imagined]
+            denom[imagined] = np.where(plen[imagined] > 0, plen[imagined], fallback)
+            denom[imagined] = np.maximum(denom[imagined], first[imagined] + 1)
+    return first, np.maximum(denom, 1)
+
+
 class SpatialSoftmax(nn.Module):
     """Feature map (B, C, H, W) → expected (x, y) of each channel's softmax, (B, 2C)."""
 
@@ -136,17 +161,23 @@ class TacoModel(nn.Module):
         self.label_embed = nn.Embedding(3, cfg.cond_dim)
         self.expert = ActionExpert(cfg, action_dim)
 
-    def condition(self, sigma: Tensor, tactile: Tensor | None, label: Tensor | None) -> Tensor:
-        """c = c_sigma + lambda_f c_f + lambda_y c_y(y~); a term is left out when its input is off."""
+    def condition(self, sigma: Tensor, tactile: Tensor | None, label: Tensor | None,
+                  tactile_keep: Tensor | None = None) -> Tensor:
+        """c = c_sigma + lambda_f c_f + lambda_y c_y(y~); a term is left out when its input is off
+        (``tactile_keep``: a (B,) 0/1 mask, c_f of the zeros left out: tactile dropout)."""
         c = self.sigma_embed(sinusoidal(sigma, 64))
         if tactile is not None:
-            c = c + self.cfg.lambda_f * self.tactile_encoder(tactile.flatten(1))
+            cf = self.tactile_encoder(tactile.flatten(1))
+            if tactile_keep is not None:
+                cf = cf * tactile_keep[:, None]
+            c = c + self.cfg.lambda_f * cf
         if label is not None:
             c = c + self.cfg.lambda_y * self.label_embed(label)
         return c
 
-    def velocity(self, x: Tensor, sigma: Tensor, z: Tensor, tactile: Tensor | None, label: Tensor | None) -> Tensor:
-        return self.expert(x, z, self.condition(sigma, tactile, label))
+    def velocity(self, x: Tensor, sigma: Tensor, z: Tensor, tactile: Tensor | None, label: Tensor | None,
+                 tactile_keep: Tensor | None = None) -> Tensor:
+        return self.expert(x, z, self.condition(sigma, tactile, label, tactile_keep))
 
 
 class TacoPolicy(PreTrainedPolicy):
@@ -179,6 +210,7 @@ class TacoPolicy(PreTrainedPolicy):
         episode lengths once from the dataset it is built for, and looks them up by those keys."""
         self._label_by_index = None
         self._length_by_episode = None
+        self._first_by_episode = None
         self._fps = None
         if meta is None or getattr(meta, "root", None) is None:
             return
@@ -187,8 +219,10 @@ class TacoPolicy(PreTrainedPolicy):
         ds = td.open(meta.root)
         self._fps = float(ds.fps)
         lengths = np.zeros(int(ds.episode_index.max()) + 1 if ds.num_episodes else 0, dtype=np.int64)
-        lengths[ds.episode_index] = ds.lengths
+        firsts = np.zeros_like(lengths)
+        firsts[ds.episode_index], lengths[ds.episode_index] = episode_clock(ds)
         self._length_by_episode = torch.as_tensor(lengths)
+        self._first_by_episode = torch.as_tensor(firsts)
         if "advantage" in ds.features:
             idx = ds.column("index").astype(np.int64).reshape(-1)
             y = ds.column("advantage").astype(np.int64).reshape(-1)
@@ -224,6 +258,7 @@ class TacoPolicy(PreTrainedPolicy):
                                  "dataset's metadata with episode_index and timestamp)")
             ep = torch.as_tensor(batch["episode_index"]).long().reshape(-1).cpu()
             frame = torch.round(torch.as_tensor(batch["timestamp"]).double().reshape(-1).cpu() * self._fps)
+            frame = frame + self._first_by_episode[ep].double()
             return (frame / self._length_by_episode[ep].double()).float().to(self._device())
         b = self._batch_size(batch)
         return torch.full((b,), self._step / max(self.config.episode_length, 1), device=self._device())
@@ -294,6 +329,12 @@ class TacoPolicy(PreTrainedPolicy):
         dev = actions.device
         z = self._prefix(batch, training=True)
         tactile = self._tactile(batch)
+        keep = None
+        if tactile is not None:
+            if cfg.tactile_noise > 0:
+                tactile = tactile + cfg.tactile_noise * torch.randn_like(tactile)
+            if cfg.tactile_dropout > 0:
+                keep = (torch.rand(b, device=dev) >= cfg.tactile_dropout).float()
         label = None
         if cfg.use_advantage:
             label = self._labels(batch)
@@ -302,7 +343,7 @@ class TacoPolicy(PreTrainedPolicy):
         eps = torch.randn_like(actions)
         sigma = torch.rand(b, device=dev)
         x = sigma[:, None, None] * eps + (1 - sigma[:, None, None]) * actions
-        u = self.model.velocity(x, sigma, z, tactile, label)
+        u = self.model.velocity(x, sigma, z, tactile, label, keep)
         err = (u - (eps - actions)).pow(2).mean(-1)           # (B, chunk)
         if "action_is_pad" in batch:
             valid = (~batch["action_is_pad"].bool()).float()

@@ -84,8 +84,15 @@ class FrameBank:
             sl = ds.episode_slice(e)
             start[sl], stop[sl] = sl.start, sl.stop
         self.start, self.stop = torch.as_tensor(start), torch.as_tensor(stop)
-        pos = torch.arange(n) - self.start
-        self.fraction = pos.float() / (self.stop - self.start).float()
+        from tacodata.policy.modeling_taco import episode_clock
+
+        first, denom = episode_clock(ds)          # a correction continues its parent's clock
+        ep_first, ep_denom = np.zeros(n, np.int64), np.ones(n, np.int64)
+        for e in range(ds.num_episodes):
+            sl = ds.episode_slice(e)
+            ep_first[sl], ep_denom[sl] = first[e], denom[e]
+        pos = torch.arange(n) - self.start + torch.as_tensor(ep_first)
+        self.fraction = pos.float() / torch.as_tensor(ep_denom).float()
         self.n, self.chunk, self.history = n, chunk, history
 
     def batch(self, idx):
@@ -117,13 +124,15 @@ def _metadata(root: Path):
 def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_advantage: bool = True,
                  use_tactile: bool = True, init=None, seed: int = 0, batch_size: int = 64,
                  chunk_size: int | None = None, n_action_steps: int | None = None, flow_steps: int | None = None,
-                 lr: float | None = None, threads: int | None = None, progress=None) -> Path:
+                 lr: float | None = None, threads: int | None = None, options: dict | None = None,
+                 progress=None) -> Path:
     """Train the ``taco`` policy on ``dataset`` (a path or an opened tacodata Dataset) into the
     new directory ``out``; returns ``out``.
 
     ``init``: a trained ``taco`` policy directory to warm-start from; its weights, architecture
     and normalisation statistics are kept and its image trunk is frozen (knowledge insulation),
     so only the tactile encoder, the adaptation layers and the action expert are updated.
+    ``options``: other ``TacoConfig`` fields to set (e.g. ``tactile_dropout``), warm start included.
     ``progress``: an optional callback ``progress(step, steps, loss)``.
     """
     import tacodata.dataset as td
@@ -167,7 +176,14 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
             if init is not None and name == "chunk_size" and value != cfg.chunk_size:
                 raise TacoError(f"{init}: chunk_size {cfg.chunk_size} is fixed by the warm start")
             setattr(cfg, name, value)
-    cfg.__post_init__()
+    for name, value in (options or {}).items():
+        if name not in TacoConfig.__dataclass_fields__ or name in ("input_features", "output_features"):
+            raise TacoError(f"policy train: unknown policy option {name!r}")
+        setattr(cfg, name, value)
+    try:
+        cfg.__post_init__()
+    except ValueError as exc:
+        raise TacoError(f"policy train: {exc}") from None
     _check_features(cfg, ds)
 
     policy = TacoPolicy(cfg)
