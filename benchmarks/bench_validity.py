@@ -211,6 +211,65 @@ def evaluate(items: list[dict], checks: Checks, which: tuple[str, ...]) -> dict:
                        for w, c in rows.items()}}
 
 
+# ---- tactile–motion consistency models that were tried and not adopted (docs/filter.md) -------------------
+def consistency_study(cal, truth: dict, segs: list[dict], horizon: int) -> dict:
+    """Three models of the tactile signal fitted on the calibration data, each with a threshold at
+    1.5 × its largest score over the calibration data's own windows: share of ground truth rejected
+    and of swapped-finger / time-reversed copies caught.
+
+    - ``dynamics``: F[t] from F[t−1] and the action a[t−1] (ridge least squares); score: a segment's
+      mean squared residual (per channel over its 90th-percentile residual) from frame 2 on;
+    - ``left-right``: the right pad's six channels from the left pad's (least squares); score: the
+      median over frames of the squared residual over the residual's standard deviation;
+    - ``anchor seam``: the Mahalanobis distance of F[1] − F[0] among the real one-frame changes.
+    """
+    x_all, a_all = cal.column("observation.tactile").astype(np.float64), cal.column("action").astype(np.float64)
+    eps = [(x_all[cal.episode_slice(e)], a_all[cal.episode_slice(e)]) for e in range(cal.num_episodes)]
+    wins = [(x[i:i + horizon + 1], a[i:i + horizon + 1]) for x, a in eps for i in range(0, len(x) - horizon, 2)]
+
+    def dyn_feats(x, a):
+        return np.concatenate([x[:-1], a[:-1], np.ones((len(x) - 1, 1))], 1), x[1:]
+
+    f = np.concatenate([dyn_feats(x, a)[0] for x, a in eps])
+    y = np.concatenate([dyn_feats(x, a)[1] for x, a in eps])
+    mu, sd = f.mean(0), f.std(0) + 1e-9
+    mu[-1], sd[-1] = 0.0, 1.0
+    fn = (f - mu) / sd
+    w = np.linalg.solve(fn.T @ fn + 1e-3 * len(f) * np.eye(f.shape[1]), fn.T @ y)
+    s_dyn = np.quantile(np.abs(y - fn @ w), 0.9, axis=0) + 1e-6
+
+    def dyn(x, a):
+        fx, yx = dyn_feats(np.asarray(x, np.float64), np.asarray(a, np.float64))
+        return float(((((yx - ((fx - mu) / sd) @ w) / s_dyn)[1:]) ** 2).mean())
+
+    left = np.c_[x_all[:, :6], np.ones(len(x_all))]
+    lr_w = np.linalg.lstsq(left, x_all[:, 6:], rcond=None)[0]
+    lr_s = (x_all[:, 6:] - left @ lr_w).std(0) + 1e-6
+
+    def lr(x, a):
+        x = np.asarray(x, np.float64)
+        return float(np.median((((x[:, 6:] - np.c_[x[:, :6], np.ones(len(x))] @ lr_w) / lr_s) ** 2).sum(1)))
+
+    d = np.concatenate([np.diff(x, axis=0) for x, _ in eps])
+    d_s = np.quantile(np.abs(d), 0.99, axis=0) + 1e-3
+    d_ci = np.linalg.inv(np.cov((d / d_s).T) + 1e-3 * np.eye(12))
+
+    def seam(x, a):
+        v = (np.asarray(x[1], np.float64) - np.asarray(x[0], np.float64)) / d_s
+        return float(v @ d_ci @ v)
+
+    copies = {k: [{**it, "tactile": corrupt_tactile(it["tactile"], k, np.random.default_rng(0), None)} for it in segs]
+              for k in ("swapped fingers", "time reversal")}
+    out = {}
+    for name, score in (("dynamics", dyn), ("left-right", lr), ("anchor seam", seam)):
+        thr = 1.5 * max(score(x, a) for x, a in wins)
+        row = {}
+        for k, items in [*truth.items(), *copies.items()]:
+            row[k] = sum(score(it["tactile"], it["action"]) > thr for it in items) / max(1, len(items))
+        out[name] = row
+    return out
+
+
 def _cached(path: Path, make):
     """``make()``, pickled at ``path`` and read back on the next run (segments take minutes on 2 cores)."""
     import pickle
@@ -290,6 +349,7 @@ def run_task(task: str, args) -> dict:
                 n_ws = sum(1 for it in items if (r := chk.kinematic(it)) is not None and r.code.value == "workspace")
                 row[name] = {"rejected": n_ws, "n": len(items)}
             res["workspace variants"][wname] = row
+        res["consistency models (not adopted)"] = consistency_study(cal, truth, segs, args.horizon)
     finally:
         checks.close()
     res["seconds"] = {"data": round(t_data, 1), "total": round(time.perf_counter() - t0, 1)}
@@ -353,6 +413,14 @@ def markdown(results: list[dict]) -> str:
             lines.append(f"| {r['task']} | {wname} | " + " | ".join(
                 pct(row[k]["rejected"], row[k]["n"]) for k in ("sim segments", "rollouts before onset", "demos",
                                                                "into the table", "3x speed")) + " |")
+    lines += ["", "**Tactile–motion consistency models tried, not adopted** (share rejected; threshold 1.5 × the "
+              "largest score on the calibration data's own windows; `consistency_study`):", "",
+              "| task | model | sim segments | rollouts before onset | demos | swapped fingers | time reversal |",
+              "|---|---|---|---|---|---|---|"]
+    for r in results:
+        for mname, row in r.get("consistency models (not adopted)", {}).items():
+            lines.append(f"| {r['task']} | {mname} | " + " | ".join(f"{row[k]:.1%}" for k in (
+                "sim segments", "rollouts before onset", "demos", "swapped fingers", "time reversal")) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -8,17 +8,28 @@ candidate's ``reason`` (a :class:`Reason`: a :class:`Code`, the frame and the va
 2. ``tactile``: a channel outside its calibrated [min, max], each widened to the candidate's own
    frame 0 (the real anchor frame: a candidate is never rejected for a value its anchor has);
 3. ``tactile change``: a frame-to-frame change above the channel's ``max_change``;
-4. ``tactile spike``: a one-frame excursion that comes back, above ``max_spike``;
-5. ``tactile noise``: a window's median |second difference| above ``max_roughness``;
+4. ``tactile spike``: (bounds version 3) a frame whose median-filter residual, less what the
+   other channels' residuals predict (the calibrated cross-channel model), exceeds ``max_spike``:
+   a contact moves a pad's force and torques together, a sensor spike one channel alone;
+5. ``tactile noise``: the median of that unexplained residual over a window above
+   ``max_roughness`` (white noise is everywhere; contact events are sparse);
 6. ``tactile frozen``: a value repeated exactly on more frames than any real recording did;
-7. ``workspace``: the commanded TCP position leaves the workspace box;
-8. ``unreachable``: no IK solution continuing from the previous frame's (damped least squares
+7. ``workspace``: the TCP of the candidate's own ``observation.state`` (FK; when it has one)
+   leaves the workspace box, or the commanded TCP leaves it by more than ``command_margin``
+   (4 cm: under position control a command leads the arm into what it presses on);
+8. ``tcp velocity``, ``tcp acceleration``: the commanded TCP exceeds the FR3's published
+   Cartesian limits (3 m/s, 2.5 rad/s; 9 m/s², 17 rad/s²);
+9. ``unreachable``: no IK solution continuing from the previous frame's (damped least squares
    with Pinocchio, warm-started, at most ``max_iters`` steps, to 1 mm and 0.01 rad);
-9. ``joint position``, ``joint velocity``, ``joint acceleration``: the FR3's published limits,
-   with finite differences at the dataset's fps (acceleration over the candidate's own frames;
-   the arm's motion before the anchor is not known).
+10. ``joint position``, ``joint velocity``, ``joint acceleration``: the FR3's published limits,
+    with finite differences at the dataset's fps (acceleration over the candidate's own frames;
+    the arm's motion before the anchor is not known). A second difference at 10 fps is a
+    triangle-weighted mean of the acceleration over ±0.1 s, so it never exceeds the true peak:
+    the check is a necessary condition, and the IK's tolerance moves it by < 0.5 rad/s²
+    (measured, docs/filter.md), so it runs on the plain estimate without a tolerance.
 
-Checks 4–6 run only when the bounds document has their fields (version 2, ``tacodata calibrate``).
+Version-2 bounds documents (no ``cross_channel``) check spikes as one-frame excursions that come
+back and noise as the median |second difference|; version 1 skips checks 4–6.
 
 The commanded trajectory starts at the TCP pose of the anchor's recorded joint configuration and
 integrates the candidate's actions (``delta_ee``: p ← p + Δp, R ← R(Δθ) R, with R(Δθ) the
