@@ -7,12 +7,12 @@ import numpy as np
 
 from tacodata.errors import TacoError
 from tacodata.sim.env import P_SCHEDULE, SCHEDULES, U_PARAMS, SimEnv, phase_frames
-
-OFFSET_RAMP = 4   # frames over which the smooth schedule's perturbed policy eases its offset in
 from tacodata.sim.tasks import get
 from tacodata.sim.tasks.base import SUBTASK_VALUES
 from tacodata.sim.tasks.insert import INSERT_DEPTH, INSERT_TOL  # noqa: F401  (older imports)
 from tacodata.sim.tasks.wipe_whiteboard import SUCCESS_ERASED  # noqa: F401
+
+OFFSET_RAMP = 4   # frames over which the smooth schedule's perturbed policy eases its offset in
 
 
 class BasePolicy:
