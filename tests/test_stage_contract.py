@@ -47,6 +47,18 @@ def test_defaults_agree_everywhere(name):
             assert _norm(cli[kw]) == _norm(want[key]), (name, key, cli[kw], want[key])
 
 
+@pytest.mark.parametrize("name", sorted(CLI))
+def test_every_shared_option_has_the_functions_default(name):
+    """An option the command passes to the stage under the same name (not only the recipe's
+    tunables, e.g. filter's --command-margin) has the stage function's default."""
+    fn = inspect.signature(STAGES[name].load()).parameters
+    shared = {kw: d for kw, d in _cli_defaults(CLI[name]).items()
+              if kw in fn and fn[kw].default is not inspect.Parameter.empty and d is not None}
+    assert shared, name
+    for kw, d in shared.items():
+        assert _norm(d) == _norm(fn[kw].default), (name, kw, d, fn[kw].default)
+
+
 def test_every_stage_loads_and_declares_its_io():
     for name, stage in STAGES.items():
         assert callable(stage.load()), name

@@ -53,6 +53,8 @@ def filter(  # noqa: A001 - the command's name
                                                        "(default: robot.json's, else the FR3's reach).")] = None,
     parent: Annotated[Path | None, typer.Option(help="The dataset the anchors came from (default: from lineage), "
                                                      "when the candidates' sidecar lacks anchor states.")] = None,
+    command_margin: Annotated[float, typer.Option(help="How far (m) the commanded TCP may leave the workspace box "
+                                                       "(a press into contact).")] = 0.04,
 ) -> None:
     """Kinematic and tactile validity, then the top-K2 candidates by progress gain per anchor.
 
@@ -66,7 +68,8 @@ def filter(  # noqa: A001 - the command's name
     doc = load_bounds(bounds)
     ws = Workspace.parse(workspace) if workspace else None
     res, stats = filter_candidates(ds, out=out, bounds=doc, k2=k2, tau_p=tau_p, workspace=ws,
-                                   parent=td.open(parent) if parent else None, progress=bar("filter"))
+                                   command_margin=command_margin, parent=td.open(parent) if parent else None,
+                                   progress=bar("filter"))
     verdicts = res.sidecar("verdicts")
     gains = [g for g, k in zip(verdicts["gain"].to_pylist(), verdicts["kept"].to_pylist(), strict=True) if k]
     rows = [("output", str(res.root)), ("candidates", str(stats.candidates)),
