@@ -79,5 +79,8 @@ def record(stats: StageStats | None) -> dict | None:
 
 
 def line(stage: str, stats: StageStats | None) -> str:
-    """The one line the CLI prints for a stage: ``"anchor: 12 anchors, …"``."""
-    return f"{stage}: {stats.text() if stats is not None else 'no stats recorded'}"
+    """The one line the CLI prints for a stage, alike for every :class:`StageStats`:
+    ``"anchor: 12 anchors, …; skipped: …"``."""
+    if stats is None:
+        return f"{stage}: no stats recorded"
+    return f"{stage}: {Stats(dict(stats.counts), dict(stats.dropped)).text()}"

@@ -113,10 +113,11 @@ def test_stats_round_trip_and_filter_conforms():
     assert s.as_dict() == {"counts": {"anchors": 3}, "dropped": {"no stall": 2}}
     assert Stats.from_dict(s.as_dict()).dropped == {Skip.NO_STALL: 2}
     assert s.text() == "3 anchors; skipped: 2 no stall"
-    from tacodata.stages.filter import FilterStats
+    from tacodata.stages.filter import Code, FilterStats
 
-    if hasattr(FilterStats, "counts"):  # the filter's stats are the same protocol
-        assert isinstance(FilterStats(4, 3, 2, {}), StageStats)
+    fs = FilterStats(4, 3, 2, {Code.TACTILE: 1, Code.RANKED_OUT: 1})
+    assert isinstance(fs, StageStats)  # the filter's stats are the same protocol, printed alike
+    assert line("filter", fs) == "filter: 4 candidates, 3 valid, 2 kept; skipped: 1 tactile, 1 ranked out"
 
 
 def test_every_stage_runs_to_version_and_stats(annotated, tmp_path):
