@@ -270,6 +270,31 @@ def consistency_study(cal, truth: dict, segs: list[dict], horizon: int) -> dict:
     return out
 
 
+def acceleration_study(truth: dict, box) -> dict:
+    """How much of the joint-acceleration estimate is the IK's tolerance: per ground-truth kind, the
+    95th percentile and the maximum over items of the peak |second difference| × fps² of the IK
+    solution (default tolerance 1 mm / 0.01 rad, and tenfold tighter) and of the recorded
+    ``observation.state``; and the largest change of an item's peak between the two tolerances."""
+    from tacodata.stages.filter import KinematicCheck, Workspace
+
+    ws = Workspace(tuple(box[0]), tuple(box[1]))
+    chk = {"default": KinematicCheck(fps=10, workspace=ws, cartesian=False),
+           "tight": KinematicCheck(fps=10, workspace=ws, cartesian=False, tol_pos=1e-4, tol_rot=1e-3)}
+
+    def peak(q):
+        return float(np.abs(np.diff(np.asarray(q)[:, :7], n=2, axis=0)).max() * 100) if len(q) > 2 else 0.0
+
+    out = {}
+    for name, items in truth.items():
+        peaks = {k: np.array([peak(c.check(it["q0"][:7], it["action"])[1]) for it in items]) for k, c in chk.items()}
+        peaks["recorded state"] = np.array([peak(it["state"]) for it in items])
+        out[name] = {**{k: {"p95": float(np.percentile(v, 95)), "max": float(v.max()),
+                            "over 10": int((v > 10).sum())} for k, v in peaks.items()},
+                     "largest change with the tolerance": float(np.abs(peaks["default"] - peaks["tight"]).max()),
+                     "n": len(items)}
+    return out
+
+
 def _cached(path: Path, make):
     """``make()``, pickled at ``path`` and read back on the next run (segments take minutes on 2 cores)."""
     import pickle
@@ -296,6 +321,7 @@ def run_task(task: str, args) -> dict:
         task, ev_path, demos=args.eval_demos, rollouts=args.eval_rollouts, seed=args.seed_eval, size=32, progress=False)
     variants = {"demos only (old default)": calibrate(cal, sources=("demo",), failures="exclude", margin=0.25),
                 "demos + rollouts before onset": calibrate(cal, failures="before-onset", margin=args.margin),
+                "all real episodes, no spike floor": calibrate(cal, margin=args.margin, spike_share=0.0),
                 "all real episodes (default)": calibrate(cal, margin=args.margin)}
     bounds = variants["all real episodes (default)"]
     x = cal.column("observation.tactile").astype(np.float64)
@@ -350,6 +376,7 @@ def run_task(task: str, args) -> dict:
                 row[name] = {"rejected": n_ws, "n": len(items)}
             res["workspace variants"][wname] = row
         res["consistency models (not adopted)"] = consistency_study(cal, truth, segs, args.horizon)
+        res["joint acceleration estimate"] = acceleration_study(truth, box)
     finally:
         checks.close()
     res["seconds"] = {"data": round(t_data, 1), "total": round(time.perf_counter() - t0, 1)}
@@ -421,6 +448,16 @@ def markdown(results: list[dict]) -> str:
         for mname, row in r.get("consistency models (not adopted)", {}).items():
             lines.append(f"| {r['task']} | {mname} | " + " | ".join(f"{row[k]:.1%}" for k in (
                 "sim segments", "rollouts before onset", "demos", "swapped fingers", "time reversal")) + " |")
+    lines += ["", "**The joint-acceleration estimate** (peak |second difference| × fps² per item, rad/s²: 95th "
+              "percentile / maximum / items over 10; `acceleration_study`):", "",
+              "| task | ground truth | IK, 1 mm / 0.01 rad | IK, 0.1 mm / 0.001 rad | recorded observation.state | "
+              "largest change with the tolerance |", "|---|---|---|---|---|---|"]
+    for r in results:
+        for name, row in r.get("joint acceleration estimate", {}).items():
+            cells = [f"{row[k]['p95']:.1f} / {row[k]['max']:.1f} / {row[k]['over 10']}" for k in
+                     ("default", "tight", "recorded state")]
+            lines.append(f"| {r['task']} | {name} | " + " | ".join(cells) +
+                         f" | {row['largest change with the tolerance']:.2f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -25,8 +25,9 @@ def insert(tmp_path_factory):
     from tacodata.sim.record import ROBOT_JSON
 
     root = tmp_path_factory.mktemp("validity")
-    cal = generate("insert", root / "cal", demos=3, rollouts=9, seed=21, size=32, progress=False)
-    ev = generate("insert", root / "eval", demos=0, rollouts=4, seed=22, size=32, progress=False)
+    cal = generate("insert", root / "cal", demos=4, rollouts=16, seed=21, size=32, progress=False)
+    # seed 27: two of its four rollouts fail (the anchors are in failures)
+    ev = generate("insert", root / "eval", demos=0, rollouts=4, seed=27, size=32, progress=False)
     segs = bench.sim_segments(ev, horizon=8, per_anchor=2, seed=0)
     x = cal.column("observation.tactile").astype(np.float64)
     scale = np.quantile(x, 0.999, axis=0) - np.quantile(x, 0.001, axis=0)
@@ -63,6 +64,7 @@ TACTILE_EXPECTED = {
 @pytest.mark.parametrize("kind", list(TACTILE_EXPECTED))
 def test_tactile_corruptions_are_caught_for_their_reason(insert, kind):
     segs, checks, scale = insert
+    segs = [s for s in segs if checks.tactile(s) is None]  # copies of segments the checks pass
     rng = np.random.default_rng(1)
     if kind == "noise":  # σ = 30% of each channel's range here; the benchmark's 10% is caught less often
         scale = 3 * scale
@@ -119,6 +121,7 @@ KINEMATIC_EXPECTED = {
 @pytest.mark.parametrize("kind", list(KINEMATIC_EXPECTED))
 def test_kinematic_corruptions_are_caught_for_their_reason(insert, kind):
     segs, checks, _ = insert
+    segs = [s for s in segs if checks.kinematic(s) is None]
     rng = np.random.default_rng(2)
     caught, n = _first_caught(segs, lambda s: {**s, "action": bench.corrupt_actions(s["action"], kind, rng)},
                               checks.kinematic)
@@ -144,3 +147,19 @@ def test_table_corruption_fails_replay(insert):
     a = np.array(s["action"], dtype=np.float64)
     a[:-1, 2] -= 0.02
     assert checks.replay({**s, "action": a}) is not None
+
+
+def test_a_slow_wrist_rotation_past_the_limit_is_a_joint_position_fault(insert):
+    """Below the FR3's 2.5 rad/s Cartesian limit, a rotation about the approach axis that goes on
+    past joint 7's range is caught by the joint limits (the corruption of the benchmark, at
+    3.5 rad/s, is caught by the Cartesian limit first)."""
+    segs, _, _ = insert
+    s = segs[0]
+    chk = KinematicCheck(fps=10, workspace=Workspace.parse(None))
+    q7 = float(s["q0"][6])
+    sign = 1.0 if 3.0159 - q7 < q7 + 3.0159 else -1.0  # towards the nearer end of joint 7's range
+    a = np.zeros((40, 7))
+    a[:-1, 5] = sign * 0.2  # 2 rad/s about base z (the downward TCP's approach axis), 7.8 rad in all
+    reason, _ = chk.check(s["q0"][:7], a)
+    assert reason is not None and reason.code in {Code.JOINT_POSITION, Code.UNREACHABLE}, reason
+    assert KinematicCheck(fps=10, workspace=Workspace.parse(None)).check(s["q0"][:7], a[:3])[0] is None
