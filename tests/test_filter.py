@@ -415,3 +415,15 @@ def _bounds_file(tmp_path):
     path = tmp_path / "bounds.json"
     path.write_text(json.dumps(BOUNDS))
     return path
+
+
+def test_bad_margins_are_refused_and_nothing_is_written(tmp_path, lerobot_ds):
+    from tacodata.errors import BadParameter
+
+    rng = np.random.default_rng(0)
+    cands = write(tmp_path, [candidate(gentle(rng), seed=0)])
+    with pytest.raises(BadParameter, match="command-margin"):
+        filter_candidates(cands, out=tmp_path / "kept", bounds=BOUNDS, command_margin=-0.01)
+    assert not (tmp_path / "kept").exists()
+    with pytest.raises(BadParameter, match="spike.share"):
+        calibrate(td.open(lerobot_ds), spike_share=1.5)
