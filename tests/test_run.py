@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -98,7 +99,13 @@ def test_rerun_resumes_without_redoing(two_iterations):
     before = {p: td.open(p).lineage["id"] for p in sorted((base / "out").glob("*/*")) if td.is_dataset(p)}
     res = run("run", base / "tiny.yaml", "-o", base / "out")
     assert res.returncode == 0, res.stderr
-    assert res.stderr.count("reusing") >= 4 + 2 * 8
+    # nothing is made again: every step reports its reused output, none a new one ("name: 1.2 s → path")
+    made = [line for line in res.stderr.splitlines() if re.search(r": \d+\.\d s →", line)]
+    assert not made, made
+    # base (source, annotate, label, calibrate, idvm) and per iteration at least rollouts, progress, anchor,
+    # label, aggregate (imagine and filter too where there were anchors), the refit between the two
+    n_anchored = sum(td.open(base / "out" / f"iter-{k}" / "anchored").sidecar("anchors").num_rows > 0 for k in (1, 2))
+    assert res.stderr.count("reusing") >= 5 + 2 * 5 + 1 + 2 * n_anchored
     after = {p: td.open(p).lineage["id"] for p in before}
     assert after == before
 
