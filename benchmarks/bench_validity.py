@@ -322,6 +322,8 @@ def run_task(task: str, args) -> dict:
     variants = {"demos only (old default)": calibrate(cal, sources=("demo",), failures="exclude", margin=0.25),
                 "demos + rollouts before onset": calibrate(cal, failures="before-onset", margin=args.margin),
                 "all real episodes, no spike floor": calibrate(cal, margin=args.margin, spike_share=0.0),
+                "all real episodes, residual margin 1.5": calibrate(cal, margin=args.margin, residual_margin=1.5),
+                "all real episodes, residual margin 2.5": calibrate(cal, margin=args.margin, residual_margin=2.5),
                 "all real episodes (default)": calibrate(cal, margin=args.margin)}
     bounds = variants["all real episodes (default)"]
     x = cal.column("observation.tactile").astype(np.float64)

@@ -20,12 +20,13 @@ Per channel c of ``observation.tactile`` (left fx … right tz), from the robust
   force and the torques of a pad together (the model explains it); a sensor spike or white noise
   moves one channel alone (the model does not). The *unexplained* residual is what the spike and
   noise checks read;
-- ``max_spike``: the 1 − q quantile of the unexplained residual's magnitude × (1 + margin)
-  + floor/10, at least ``SPIKE_SHARE`` (a quarter) of the channel's range hi − lo (version 2: of
-  one-frame excursions that come back, + floor);
+- ``max_spike``: the 1 − q quantile of the unexplained residual's magnitude × (1 +
+  residual_margin) + floor/10, at least ``SPIKE_SHARE`` (a quarter) of the channel's range
+  hi − lo (version 2: of one-frame excursions that come back, × (1 + margin) + floor);
 - ``max_roughness``: the largest median unexplained |residual| over any window of
-  ``roughness_window`` frames × (1 + margin) + floor/10 (version 2: of |second differences|):
-  contact events are sparse, so they do not move a window's median; white noise does;
+  ``roughness_window`` frames × (1 + residual_margin) + floor/10 (version 2: of |second
+  differences|): contact events are sparse, so they do not move a window's median; white noise
+  does;
 - ``max_repeat``: the longest run of exactly repeated consecutive values in the real data (a
   frozen sensor repeats; a live one, even at rest, does not).
 
@@ -51,6 +52,10 @@ ROUGHNESS_WINDOW = 9
 # called a fault: MuJoCo's perturbed contacts (a slipping eraser) make unexplained dips that large
 # on channels the calibration data explains well (docs/filter.md has the measurement).
 SPIKE_SHARE = 0.25
+# The margin of the spike and noise bounds (on the cross-channel residual), apart from the value
+# bounds' ``margin``: the smallest of 1.5, 2.0, 2.5 that keeps MuJoCo-made candidates' false
+# rejects at or under 5 % on both simulated tasks (docs/filter.md).
+RESIDUAL_MARGIN = 2.0
 
 
 def _episodes(x: np.ndarray, lengths: np.ndarray):
@@ -134,11 +139,13 @@ def repeat_run(x: np.ndarray) -> np.ndarray:
 
 
 def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: float, margin: float,
-                  floor: float, window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE) -> dict:
+                  floor: float, window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE,
+                  residual_margin: float | None = None) -> dict:
     """Bounds (version 3 fields) from (N, 12) tactile values of whole episodes (consecutive, of the
     given lengths)."""
     x = np.asarray(values, dtype=np.float64)
     lengths = np.asarray(episode_lengths, dtype=int)
+    rm = margin if residual_margin is None else residual_margin
     lo = np.quantile(x, quantile, axis=0)
     hi = np.quantile(x, 1 - quantile, axis=0)
     eps = list(_episodes(x, lengths))
@@ -157,8 +164,8 @@ def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: 
     return {"min": (lo - margin * np.abs(lo) - floor).tolist(), "max": (hi + margin * np.abs(hi) + floor).tolist(),
             "max_change": (change * (1 + margin) + floor).tolist(),
             "cross_channel": weights.tolist(),
-            "max_spike": np.maximum(spike * (1 + margin) + floor / 10, spike_share * (hi - lo)).tolist(),
-            "max_roughness": (rough * (1 + margin) + floor / 10).tolist(), "roughness_window": int(window),
+            "max_spike": np.maximum(spike * (1 + rm) + floor / 10, spike_share * (hi - lo)).tolist(),
+            "max_roughness": (rough * (1 + rm) + floor / 10).tolist(), "roughness_window": int(window),
             "max_repeat": repeat.astype(int).tolist(),
             "quantiles": {"q": quantile, "lo": lo.tolist(), "hi": hi.tolist(), "change": change.tolist(),
                           "spike": spike.tolist(), "roughness": rough.tolist()}}
@@ -188,12 +195,13 @@ def calibration_slices(ds, *, sources: tuple[str, ...], failures: str) -> list[t
 
 def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: str = "whole",
               quantile: float = 0.001, margin: float = 1.5, floor: float = 0.05,
-              window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE) -> dict:
+              window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE,
+              residual_margin: float = RESIDUAL_MARGIN) -> dict:
     """The bounds document (schemas/bounds.schema.json, version 3) for a dataset."""
     ds.require("observation.tactile")
     if not 0 <= quantile < 0.5:
         raise BadParameter("quantile", f"must be in [0, 0.5), got {quantile}")
-    for name, value in (("margin", margin), ("floor", floor)):
+    for name, value in (("margin", margin), ("floor", floor), ("residual_margin", residual_margin)):
         if value < 0:
             raise BadParameter(name, f"must be ≥ 0, got {value}")
     if window < 3:
@@ -214,7 +222,7 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
         raise TacoError(f"{ds.root}: observation.tactile has non-finite values in the calibration episodes")
     lengths = np.array([n for _, n in chosen])
     b = bounds_kernel(x, lengths, quantile=quantile, margin=margin, floor=floor, window=window,
-                      spike_share=spike_share)
+                      spike_share=spike_share, residual_margin=residual_margin)
     names = ds.features["observation.tactile"].get("names")
     side = {r["episode_index"]: r for r in ds.episodes_sidecar.to_pylist()}
     by_kind: dict[str, int] = {}
@@ -227,7 +235,7 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
                        "episodes": len(chosen), "frames": int(lengths.sum()), "sources": list(sources),
                        "failures": failures, "by_kind": by_kind},
             "params": {"quantile": quantile, "margin": margin, "floor": floor, "window": window,
-                       "spike_share": spike_share}}
+                       "spike_share": spike_share, "residual_margin": residual_margin}}
 
 
 def load_bounds(path: Path) -> dict:

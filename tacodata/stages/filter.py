@@ -409,6 +409,9 @@ def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
                           f"(max {dmax[c]:.3f})", int(s + 1), float(d[s, c]))
     if "cross_channel" in bounds and len(x) > 2:  # version 3: what the other channels do not explain
         e = unexplained(x, bounds["cross_channel"])
+        # frame 1's residual is measured against the real anchor frame: the step from the real
+        # motion into the generated one is a change (bounded by max_change), not a sensor spike
+        e[0] = 0.0
         if "max_spike" in bounds:
             smax = np.asarray(bounds["max_spike"], dtype=np.float64)
             bad = np.abs(e) > smax
