@@ -186,7 +186,7 @@ def failure_class(task: str, mets: list[dict], ok: bool) -> str:
         return "no grasp"
     if not mets[-1]["grasped"]:
         return "dropped"
-    if task == "wipe_whiteboard":
+    if task.startswith("wipe_whiteboard"):
         return "under-erased (contact)" if any(m["contact"] for m in mets) else "missed the board"
     from tacodata.sim.tasks import get
 
@@ -218,7 +218,7 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
             "length": len(mets),
             "class": failure_class(task, mets, ok),
         }
-        if task == "wipe_whiteboard":
+        if task.startswith("wipe_whiteboard"):
             f = [m["normal_force"] for m in mets if m["contact"]]
             row["contact_frames"], row["mean_contact_force"] = len(f), float(np.mean(f)) if f else 0.0
             # frames pressing hard enough to erase (the task's WIPE_THRESHOLD); few of them = pressure,

@@ -340,3 +340,36 @@ def test_tactile_regularisation_options_are_checked_and_applied(label_ds, tmp_pa
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["tactile_dropout"] == 1.0 and cfg["tactile_noise"] == 0.0
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_channel_constant_in_the_warm_start_stays_bounded(label_ds, tmp_path):
+    """The expert's rotation actions are exactly 0, so their std is 0; lerobot divides by
+    std + 1e-8, and a later 0.002 rad of noise became a 2e5 target that wrecked post-training.
+    The statistics are floored (STD_FLOOR) when π₀ is built and again on a warm start."""
+    import tacodata.dataset as td
+    from tacodata.policy import train_policy
+    from tacodata.policy.training import STD_FLOOR, floor_stats
+
+    floored = floor_stats({"action": {"mean": np.zeros(3), "std": np.array([0.0, 1e-9, 0.5])},
+                           "observation.images.front": {"std": np.zeros(3)}})
+    assert floored["action"]["std"].tolist() == pytest.approx([STD_FLOOR, STD_FLOOR, 0.5])
+    assert floored["observation.images.front"]["std"].tolist() == [0, 0, 0]
+
+    # π₀ on data whose 4th action channel is constant 0, then post-training on data where it is not
+    ds = td.open(label_ds.root)
+    const = {"action": ds.column("action").copy()}
+    const["action"][:, 3] = 0.0
+    zero = td.with_columns(ds, const, tmp_path / "const", stage="test")
+    pi0 = train_policy(zero, tmp_path / "pi0", steps=30, batch_size=16, threads=1)
+    pi1 = train_policy(label_ds, tmp_path / "pi1", steps=30, batch_size=16, threads=1, init=pi0)
+    policy, pre, post = _load(pi1)
+    from tacodata.policy.training import FrameBank, _processor_stats
+
+    assert _processor_stats(pre)["action"]["std"][3] >= STD_FLOOR
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, extra = bank.batch(torch.arange(0, 40))
+    batch = pre({k: v for k, v in obs.items() if k not in ("action", "action_is_pad")})
+    batch["frame_fraction"] = extra["frame_fraction"]
+    a = post(policy.predict_action_chunk(batch))
+    assert float(a.abs().max()) < 5.0      # unfloored: the post-trained outputs ran into the hundreds

@@ -24,6 +24,32 @@ import numpy as np
 from tacodata.errors import TacoError
 
 REQUIRED = ("observation.state", "action")
+# Normalisation floor for the mean/std statistics (units of the feature: m, rad, N, N·m). A channel
+# that is constant in the warm-start data (the expert's rotation actions are exactly 0) has std 0;
+# lerobot divides by std + 1e-8, so the 0.002 rad wrist noise of a scripted episode or an IDVM
+# label became a 2e5 target and post-training diverged (the "collapse to no grasp", RESULTS-policy).
+STD_FLOOR = 1e-3
+
+
+def floor_stats(stats: dict) -> dict:
+    """``stats`` with every ``std`` raised to at least :data:`STD_FLOOR` (images untouched)."""
+    out = {}
+    for key, sub in stats.items():
+        sub = dict(sub)
+        if "std" in sub and not key.startswith("observation.image"):
+            std = np.asarray(sub["std"].cpu() if hasattr(sub["std"], "cpu") else sub["std"], dtype=np.float64)
+            sub["std"] = np.maximum(std, STD_FLOOR).astype(np.float32)
+        out[key] = sub
+    return out
+
+
+def _processor_stats(pre) -> dict:
+    """The normalisation statistics a loaded preprocessor holds."""
+    for step in getattr(pre, "steps", []):
+        if getattr(step, "stats", None):
+            return {k: {n: np.asarray(v.cpu() if hasattr(v, "cpu") else v) for n, v in sub.items()}
+                    for k, sub in step.stats.items()}
+    raise TacoError("policy train: the warm-start policy's preprocessor holds no normalisation statistics")
 
 
 def _check_inputs(dataset, out: Path, *, steps: int, guidance: float, use_advantage: bool, use_tactile: bool,
@@ -190,9 +216,11 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
     if init is not None:
         load_model(policy, str(Path(init) / "model.safetensors"), strict=True)
         policy.freeze_trunk()
-        pre, post = make_pre_post_processors(cfg, pretrained_path=str(init))
+        pre, _ = make_pre_post_processors(cfg, pretrained_path=str(init))
+        stats = _processor_stats(pre)       # the warm start's statistics, kept (its weights expect them)
     else:
-        pre, post = make_pre_post_processors(cfg, dataset_stats=_metadata(ds.root).stats)
+        stats = _metadata(ds.root).stats
+    pre, post = make_pre_post_processors(cfg, dataset_stats=floor_stats(stats))
     policy.train()
 
     bank = FrameBank(ds, cfg.image_size, cfg.chunk_size, cfg.tactile_history, cfg.use_advantage)
