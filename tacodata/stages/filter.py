@@ -25,8 +25,8 @@ candidate's ``reason`` (a :class:`Reason`: a :class:`Code`, the frame and the va
     with finite differences at the dataset's fps (acceleration over the candidate's own frames;
     the arm's motion before the anchor is not known). A second difference at 10 fps is a
     triangle-weighted mean of the acceleration over ±0.1 s, so it never exceeds the true peak:
-    the check is a necessary condition, and the IK's tolerance moves it by < 0.5 rad/s²
-    (measured, docs/filter.md), so it runs on the plain estimate without a tolerance.
+    the check is a necessary condition, and the IK's tolerance moves an item's peak by at most
+    1.2 rad/s² (measured, docs/filter.md), so it runs on the plain estimate without a tolerance.
 
 Version-2 bounds documents (no ``cross_channel``) check spikes as one-frame excursions that come
 back and noise as the median |second difference|; version 1 skips checks 4–6.
