@@ -23,10 +23,14 @@ Per channel c of ``observation.tactile`` (left fx … right tz), from the robust
 - ``max_spike``: the 1 − q quantile of the unexplained residual's magnitude × (1 +
   residual_margin) + floor/10, at least ``SPIKE_SHARE`` (a quarter) of the channel's range
   hi − lo (version 2: of one-frame excursions that come back, × (1 + margin) + floor);
-- ``max_roughness``: the largest median unexplained |residual| over any window of
-  ``roughness_window`` frames × (1 + residual_margin) + floor/10 (version 2: of |second
-  differences|): contact events are sparse, so they do not move a window's median; white noise
-  does;
+- ``max_roughness`` (with ``noise_window``): per channel, the scale s_c (the 0.9 quantile of
+  the channel's |unexplained residual|) × the noise bound. The statistic: over windows of
+  ``noise_window`` (13) frames, the median over frames of the mean over channels of
+  |unexplained residual| / s_c; the bound is ``NOISE_FACTOR`` (1.5) × its largest value on the
+  real data's windows, so a candidate fails when its statistic over max_roughness exceeds 1.
+  White noise raises every channel on every frame; a jam or a chattering eraser a few channels on
+  a few frames (version 2: the largest median |second difference| over ``roughness_window``
+  frames × (1 + margin) + floor/10, per channel);
 - ``max_repeat``: the longest run of exactly repeated consecutive values in the real data (a
   frozen sensor repeats; a live one, even at rest, does not).
 
@@ -56,6 +60,13 @@ SPIKE_SHARE = 0.25
 # bounds' ``margin``: the smallest of 1.5, 2.0, 2.5 that keeps MuJoCo-made candidates' false
 # rejects at or under 5 % on both simulated tasks (docs/filter.md).
 RESIDUAL_MARGIN = 2.0
+# Version 3's noise statistic: over windows of NOISE_WINDOW frames, the median over frames of the
+# mean over channels of |unexplained residual| / scale (scale: the channel's 0.9 quantile of it
+# in the real data). White noise raises every channel on every frame; a jam or a chattering
+# eraser raises a few channels on a few frames. The bound is NOISE_FACTOR × the largest value on
+# the real data's own windows (docs/filter.md has the measurement).
+NOISE_WINDOW = 13
+NOISE_FACTOR = 1.5
 
 
 def _episodes(x: np.ndarray, lengths: np.ndarray):
@@ -116,6 +127,19 @@ def unexplained(x: np.ndarray, weights) -> np.ndarray:
     return r - r @ np.asarray(weights, dtype=np.float64)
 
 
+def noise_statistic(e: np.ndarray, scale, window: int) -> float:
+    """Version 3's noise statistic of an unexplained residual (T − 2, C): the largest median,
+    over windows of ``window`` frames, of the frame's mean over channels of |e| / scale. Row 0
+    (frame 1, measured against the real anchor frame) is left out."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    z = (np.abs(np.asarray(e, dtype=np.float64)) / np.asarray(scale, dtype=np.float64)).mean(axis=1)[1:]
+    if len(z) == 0:
+        return 0.0
+    w = max(1, min(window - 3, len(z)))
+    return float(np.median(sliding_window_view(z, w), axis=-1).max())
+
+
 def window_median(e: np.ndarray, window: int) -> np.ndarray:
     """(C,): the largest median |e| over windows of ``window`` rows (all rows when fewer)."""
     from numpy.lib.stride_tricks import sliding_window_view
@@ -140,7 +164,7 @@ def repeat_run(x: np.ndarray) -> np.ndarray:
 
 def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: float, margin: float,
                   floor: float, window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE,
-                  residual_margin: float | None = None) -> dict:
+                  residual_margin: float | None = None, noise_window: int = NOISE_WINDOW) -> dict:
     """Bounds (version 3 fields) from (N, 12) tactile values of whole episodes (consecutive, of the
     given lengths)."""
     x = np.asarray(values, dtype=np.float64)
@@ -157,18 +181,23 @@ def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: 
     unexp = [median_residual(e) - median_residual(e) @ weights for e in eps]
     flat = np.abs(np.concatenate(unexp or [zero]))
     spike = np.quantile(flat, 1 - quantile, axis=0) if len(flat) else np.zeros(x.shape[1])
-    # windows of `window` frames: window − 2 residual rows each (the segment a candidate is)
-    rough = np.max([window_median(u[i:i + window - 2], window) for u in unexp if len(u)
-                    for i in range(max(1, len(u) - window + 3))] or [np.zeros(x.shape[1])], axis=0)
+    # + floor/100: a channel the real data never moves must not divide by zero
+    scale = (np.quantile(flat, 0.9, axis=0) if len(flat) else np.zeros(x.shape[1])) + floor / 100 + 1e-9
+    noise = max([noise_statistic(u[i:i + noise_window - 2], scale, noise_window) for u in unexp if len(u) > 1
+                 for i in range(max(1, len(u) - noise_window + 3))] or [0.0])
+    noise_bound = NOISE_FACTOR * noise + 1e-9
     repeat = np.max([repeat_run(e) for e in eps if len(e) > 1] or [np.zeros(x.shape[1], int)], axis=0)
     return {"min": (lo - margin * np.abs(lo) - floor).tolist(), "max": (hi + margin * np.abs(hi) + floor).tolist(),
             "max_change": (change * (1 + margin) + floor).tolist(),
             "cross_channel": weights.tolist(),
             "max_spike": np.maximum(spike * (1 + rm) + floor / 10, spike_share * (hi - lo)).tolist(),
-            "max_roughness": (rough * (1 + rm) + floor / 10).tolist(), "roughness_window": int(window),
+            # the noise bound per channel: scale × bound, so |e| / max_roughness averaged over the
+            # channels has its windowed median ≤ 1 on real data
+            "max_roughness": (scale * noise_bound).tolist(), "noise_window": int(noise_window),
+            "roughness_window": int(window),
             "max_repeat": repeat.astype(int).tolist(),
             "quantiles": {"q": quantile, "lo": lo.tolist(), "hi": hi.tolist(), "change": change.tolist(),
-                          "spike": spike.tolist(), "roughness": rough.tolist()}}
+                          "spike": spike.tolist(), "noise_scale": scale.tolist(), "noise": noise}}
 
 
 def calibration_slices(ds, *, sources: tuple[str, ...], failures: str) -> list[tuple[int, int]]:
@@ -196,7 +225,7 @@ def calibration_slices(ds, *, sources: tuple[str, ...], failures: str) -> list[t
 def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: str = "whole",
               quantile: float = 0.001, margin: float = 1.5, floor: float = 0.05,
               window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE,
-              residual_margin: float = RESIDUAL_MARGIN) -> dict:
+              residual_margin: float = RESIDUAL_MARGIN, noise_window: int = NOISE_WINDOW) -> dict:
     """The bounds document (schemas/bounds.schema.json, version 3) for a dataset."""
     ds.require("observation.tactile")
     if not 0 <= quantile < 0.5:
@@ -206,6 +235,8 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
             raise BadParameter(name, f"must be ≥ 0, got {value}")
     if window < 3:
         raise BadParameter("window", f"must be at least 3 frames, got {window}")
+    if noise_window < 4:
+        raise BadParameter("noise_window", f"must be at least 4 frames, got {noise_window}")
     if not 0 <= spike_share < 1:
         raise BadParameter("spike_share", f"must be in [0, 1), got {spike_share}")
     bad = [s for s in sources if s not in ("demo", "rollout")]
@@ -222,7 +253,7 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
         raise TacoError(f"{ds.root}: observation.tactile has non-finite values in the calibration episodes")
     lengths = np.array([n for _, n in chosen])
     b = bounds_kernel(x, lengths, quantile=quantile, margin=margin, floor=floor, window=window,
-                      spike_share=spike_share, residual_margin=residual_margin)
+                      spike_share=spike_share, residual_margin=residual_margin, noise_window=noise_window)
     names = ds.features["observation.tactile"].get("names")
     side = {r["episode_index"]: r for r in ds.episodes_sidecar.to_pylist()}
     by_kind: dict[str, int] = {}
@@ -235,7 +266,8 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
                        "episodes": len(chosen), "frames": int(lengths.sum()), "sources": list(sources),
                        "failures": failures, "by_kind": by_kind},
             "params": {"quantile": quantile, "margin": margin, "floor": floor, "window": window,
-                       "spike_share": spike_share, "residual_margin": residual_margin}}
+                       "spike_share": spike_share, "residual_margin": residual_margin,
+                       "noise_window": noise_window}}
 
 
 def load_bounds(path: Path) -> dict:

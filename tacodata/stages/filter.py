@@ -57,7 +57,7 @@ import tacodata.dataset as td
 from tacodata.dataset.sidecar import rows_to_table
 from tacodata.errors import BadParameter, NothingKept, TacoError
 from tacodata.runners import LocalRunner
-from tacodata.stages.calibrate import repeat_run, roughness, spikes, unexplained, window_median
+from tacodata.stages.calibrate import noise_statistic, repeat_run, roughness, spikes, unexplained, window_median
 
 
 class Code(StrEnum):
@@ -419,7 +419,13 @@ def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
                 s, c = np.argwhere(bad)[0]
                 return Reason(Code.TACTILE_SPIKE, f"{names[c]} jumps {e[s, c]:+.3f} at frame {s + 1} that the other "
                               f"channels do not explain (max {smax[c]:.3f})", int(s + 1), float(e[s, c]))
-        if "max_roughness" in bounds:
+        if "max_roughness" in bounds and "noise_window" in bounds:
+            window = int(bounds["noise_window"])
+            stat = noise_statistic(e, bounds["max_roughness"], window)
+            if stat > 1:
+                return Reason(Code.TACTILE_NOISE, f"the channels' mean unexplained |residual| over {window} frames is "
+                              f"{stat:.2f} × its bound (median over the frames)", None, float(stat))
+        elif "max_roughness" in bounds:  # the first version-3 documents: a window median per channel
             window = int(bounds.get("roughness_window", 9))
             rough, rmax = window_median(e, window), np.asarray(bounds["max_roughness"], dtype=np.float64)
             bad = rough > rmax
