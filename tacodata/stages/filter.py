@@ -11,8 +11,9 @@ candidate's ``reason`` (a :class:`Reason`: a :class:`Code`, the frame and the va
 4. ``tactile spike``: (bounds version 3) a frame whose median-filter residual, less what the
    other channels' residuals predict (the calibrated cross-channel model), exceeds ``max_spike``:
    a contact moves a pad's force and torques together, a sensor spike one channel alone;
-5. ``tactile noise``: the median of that unexplained residual over a window above
-   ``max_roughness`` (white noise is everywhere; contact events are sparse);
+5. ``tactile noise``: over a window of ``noise_window`` frames, the median over frames of the
+   channels' mean unexplained |residual| / ``max_roughness`` above 1 (white noise is on every
+   channel and every frame; contact events on a few);
 6. ``tactile frozen``: a value repeated exactly on more frames than any real recording did;
 7. ``workspace``: the TCP of the candidate's own ``observation.state`` (FK; when it has one)
    leaves the workspace box, or the commanded TCP leaves it by more than ``command_margin``
