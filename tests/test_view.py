@@ -376,7 +376,7 @@ def test_cli_bad_input_one_error_line(annotated, tmp_path, case):
     if case == "exists":
         assert out.read_bytes() == b"keep me"
     else:
-        assert not out.exists() and not list(tmp_path.glob(".*.partial"))
+        assert not out.exists() and not list(tmp_path.glob(".*"))  # no staged leftover either
 
 
 def _free_port() -> int:
@@ -451,4 +451,4 @@ def test_missing_mp4_is_a_clear_error(annotated, tmp_path):
     mp4.unlink()
     with pytest.raises(TacoError, match="video file missing"):
         write_recording(copy, tmp_path / "x.rrd")
-    assert not (tmp_path / "x.rrd").exists() and not list(tmp_path.glob(".*.partial"))
+    assert not (tmp_path / "x.rrd").exists() and not list(tmp_path.glob(".x.rrd*"))  # no staged leftover

@@ -246,48 +246,45 @@ def write_recording(path: Path | str, out: Path | str, *, episodes: list[int] | 
     import rerun as rr
 
     rec = rr.RecordingStream(APP_ID, recording_id=str(uuid.uuid4()))
-    tmp = out.with_name(f".{out.name}.partial")
-    try:
-        rec.save(tmp, default_blueprint=blueprint(ep_views, anchor_views, fps=ds.fps))
-        rec.send_recording_name(f"{ds.root.name}")
-        shown: dict[Path, set[int]] = {ds.root.resolve(): set(p.episodes)}
-        shown[ds.root.resolve()] |= {c.episode for a in p.anchors for c in a.candidates}
-        if p.parent is not None:
-            shown.setdefault(p.parent.root.resolve(), set()).update(a.parent_episode for a in p.anchors)
-        assets = VideoAssets(rec, shown)
-        frames = 0
-        for e in p.episodes:
-            logged = log_episode(rec, ds, e, f"/episode_{e}", assets, anchors=anchors_table,
-                                 title=_episode_name(ds, e))
-            frames += logged["frames"]
-        for a, view in zip(p.anchors, anchor_views, strict=True):
-            root = f"/anchor_{a.parent_episode}_{a.anchor_frame}"
-            logged = log_episode(rec, p.parent, a.parent_episode, f"{root}/real", assets, anchors=parent_anchors,
-                                 title=f"real context: episode {a.parent_episode}, anchor at frame {a.anchor_frame}")
-            rec.log(f"{root}/real/progress/anchor", rr.SeriesPoints(names="this anchor", colors=(0, 0, 0),
-                                                                     markers="asterisk", marker_sizes=10.0),
-                    static=True)
-            _mark_anchor(rec, p.parent, a, root)
-            frames += logged["frames"]
-            for c, cview in zip(a.candidates, view.candidates, strict=True):
-                facts = (f"* **verdict**: {c.verdict}\n* **reason**: {c.reason or '-'}\n"
-                         f"* **gain**: {'-' if c.gain is None else f'{c.gain:+.4f}'}\n* **seed**: {c.seed}\n"
-                         f"* **anchor**: parent episode {a.parent_episode}, frame {a.anchor_frame} "
-                         f"(candidate frame 0 is the real anchor frame)")
-                logged = log_episode(rec, ds, c.episode, cview.prefix, assets, offset=a.anchor_frame,
-                                     extra_info=facts, title=f"candidate {c.episode}: {c.verdict}")
-                color = KEPT_COLOR if c.kept else REJECTED_COLOR if c.valid is False else PRED_COLOR
-                if logged["progress"]:
-                    rec.log(f"{cview.prefix}/progress/pred",
-                            rr.SeriesLines(names=c.label(), colors=color, widths=3.0 if c.kept else 1.0), static=True)
+    with td.staged_path(out) as tmp:  # renamed into place when complete
+        try:
+            rec.save(tmp, default_blueprint=blueprint(ep_views, anchor_views, fps=ds.fps))
+            rec.send_recording_name(f"{ds.root.name}")
+            shown: dict[Path, set[int]] = {ds.root.resolve(): set(p.episodes)}
+            shown[ds.root.resolve()] |= {c.episode for a in p.anchors for c in a.candidates}
+            if p.parent is not None:
+                shown.setdefault(p.parent.root.resolve(), set()).update(a.parent_episode for a in p.anchors)
+            assets = VideoAssets(rec, shown)
+            frames = 0
+            for e in p.episodes:
+                logged = log_episode(rec, ds, e, f"/episode_{e}", assets, anchors=anchors_table,
+                                     title=_episode_name(ds, e))
                 frames += logged["frames"]
-        rec.flush()
-        rec.disconnect()
-    except BaseException:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
-        raise
-    tmp.rename(out)
+            for a, view in zip(p.anchors, anchor_views, strict=True):
+                root = f"/anchor_{a.parent_episode}_{a.anchor_frame}"
+                logged = log_episode(
+                    rec, p.parent, a.parent_episode, f"{root}/real", assets, anchors=parent_anchors,
+                    title=f"real context: episode {a.parent_episode}, anchor at frame {a.anchor_frame}")
+                rec.log(f"{root}/real/progress/anchor", rr.SeriesPoints(names="this anchor", colors=(0, 0, 0),
+                                                                         markers="asterisk", marker_sizes=10.0),
+                        static=True)
+                _mark_anchor(rec, p.parent, a, root)
+                frames += logged["frames"]
+                for c, cview in zip(a.candidates, view.candidates, strict=True):
+                    facts = (f"* **verdict**: {c.verdict}\n* **reason**: {c.reason or '-'}\n"
+                             f"* **gain**: {'-' if c.gain is None else f'{c.gain:+.4f}'}\n* **seed**: {c.seed}\n"
+                             f"* **anchor**: parent episode {a.parent_episode}, frame {a.anchor_frame} "
+                             f"(candidate frame 0 is the real anchor frame)")
+                    logged = log_episode(rec, ds, c.episode, cview.prefix, assets, offset=a.anchor_frame,
+                                         extra_info=facts, title=f"candidate {c.episode}: {c.verdict}")
+                    color = KEPT_COLOR if c.kept else REJECTED_COLOR if c.valid is False else PRED_COLOR
+                    if logged["progress"]:
+                        rec.log(f"{cview.prefix}/progress/pred", rr.SeriesLines(
+                            names=c.label(), colors=color, widths=3.0 if c.kept else 1.0), static=True)
+                    frames += logged["frames"]
+            rec.flush()
+        finally:
+            rec.disconnect()
     entities = [v.prefix for v in ep_views] + [f"/anchor_{a.parent_episode}_{a.anchor_frame}" for a in p.anchors]
     return Summary(out, p.episodes, len(p.anchors), sum(len(a.candidates) for a in p.anchors), frames,
                    len(assets.logged), assets.bytes, entities)

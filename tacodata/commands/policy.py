@@ -114,9 +114,9 @@ def evaluate(
            else None, **_jsonable(result)}
     text = json.dumps(doc, indent=2, allow_nan=False)
     if out is not None:
-        tmp = out.with_name(f".{out.name}.partial")
-        tmp.write_text(text + "\n")
-        tmp.rename(out)
+        import tacodata.dataset as td
+
+        td.atomic_write_text(out, text + "\n", overwrite=False)
     print(text)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from tacodata.dataset import staged_dir
 from tacodata.errors import TacoError
 
 WEIGHTS = "model.safetensors"
@@ -19,15 +20,11 @@ def save(model, config: dict, path: Path, *, fmt: str, version: int, training: d
     path = Path(path)
     if path.exists():
         raise TacoError(f"{path}: already exists (choose a new checkpoint path)")
-    staging = path.with_name(f".{path.name}.staging")
-    if staging.exists():
-        raise TacoError(f"{staging}: a staging directory from an interrupted run is in the way; remove it")
-    staging.mkdir(parents=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(staging / WEIGHTS), metadata={"format": fmt})
     doc = {"format": fmt, "version": version, "config": config, "training": training or {}}
-    (staging / CONFIG).write_text(json.dumps(doc, indent=2) + "\n")
-    staging.rename(path)
+    with staged_dir(path) as staging:
+        save_file(state, str(staging / WEIGHTS), metadata={"format": fmt})
+        (staging / CONFIG).write_text(json.dumps(doc, indent=2) + "\n")
     return path
 
 
