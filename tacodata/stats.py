@@ -83,4 +83,6 @@ def line(stage: str, stats: StageStats | None) -> str:
     ``"anchor: 12 anchors, …; skipped: …"``."""
     if stats is None:
         return f"{stage}: no stats recorded"
+    if not hasattr(stats, "counts"):  # an object with text() only
+        return f"{stage}: {stats.text()}"
     return f"{stage}: {Stats(dict(stats.counts), dict(stats.dropped)).text()}"
