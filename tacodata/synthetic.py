@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+import tacodata.dataset as td
+
 TACTILE_NAMES = [f"{side}.{axis}" for side in ("left", "right")
                  for axis in ("fx", "fy", "fz", "tx", "ty", "tz")]
 CAMERA = "observation.images.front"
@@ -88,7 +90,6 @@ def episodes(n_demos: int, n_rollouts: int, *, length: int = 40, size: int = 48,
 
 def write(out, n_demos: int = 4, n_rollouts: int = 6, *, length: int = 40, size: int = 48, seed: int = 0):
     """A synthetic dataset written through tacodata's own writer."""
-    import tacodata.dataset as td
 
     eps = [td.Episode(cols, task, side) for cols, task, side in
            episodes(n_demos, n_rollouts, length=length, size=size, seed=seed)]

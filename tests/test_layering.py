@@ -96,7 +96,6 @@ PENDING = {
     "tacodata/policy/training.py": "policy (issue 16) owns it",
     "tacodata/sim/record.py": "policy (issue 16) owns it",
     "tacodata/sim/env.py": "policy (issue 16) owns it",
-    "tacodata/synthetic.py": "test-data helper, not yet moved",
 }
 # What the dataset layer may import of tacodata: the layers below it.
 BELOW_DATASET = {"tacodata", "tacodata.errors", "tacodata.stats", "tacodata._quiet"}
