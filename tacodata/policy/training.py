@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tacodata.dataset as td
 from tacodata.errors import TacoError
 
 REQUIRED = ("observation.state", "action")
@@ -28,7 +29,9 @@ REQUIRED = ("observation.state", "action")
 # that is constant in the warm-start data (the expert's rotation actions are exactly 0) has std 0;
 # lerobot divides by std + 1e-8, so the 0.002 rad wrist noise of a scripted episode or an IDVM
 # label became a 2e5 target and post-training diverged (the "collapse to no grasp", RESULTS-policy).
-STD_FLOOR = 1e-3
+# 1e-3 was not enough (BC from π₀ on demos + scripted episodes: 0/30 at 1e-3, 22/30 at 1e-2): the
+# 0.002-0.01 rad wrist noise still made targets of up to 10 standard deviations.
+STD_FLOOR = 1e-2
 
 
 def floor_stats(stats: dict) -> dict:
@@ -161,8 +164,6 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
     ``options``: other ``TacoConfig`` fields to set (e.g. ``tactile_dropout``), warm start included.
     ``progress``: an optional callback ``progress(step, steps, loss)``.
     """
-    import tacodata.dataset as td
-
     ds = dataset if isinstance(dataset, td.Dataset) else _open(dataset)
     out = Path(out)
     _check_inputs(ds, out, steps=steps, guidance=guidance, use_advantage=use_advantage,
@@ -267,8 +268,6 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
 
 
 def _open(path):
-    import tacodata.dataset as td
-
     p = Path(path)
     if not td.is_dataset(p):
         raise TacoError(f"{p}: not a LeRobot v3.0 dataset")
