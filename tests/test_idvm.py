@@ -141,8 +141,8 @@ def test_short_training_ranks_held_out_episodes_above_chance(wipe, ckpt):
     assert out["split"] == "val" and out["episodes"] == len(rec["val_episodes"])
     assert out["successes"] >= 2 and out["failures"] >= 2
     # chance: SA 0.5, VOC 0. Measured here: SA 0.94, VOC 0.78 (8 held-out episodes) with the linear
-    # expert schedule; VOC 0.49 (SA still >= 0.75) since the smooth schedule (134d174), whose eased
-    # waypoints hold the image nearly still for a few frames, so ties in frame order cost rank correlation
+    # expert schedule; VOC 0.49 (SA still >= 0.75) since the smooth schedule (134d174) changed the data
+    # (cause not measured; the eased waypoints move the image little for a few frames)
     assert out["sa"] >= 0.75, out
     assert out["voc"] >= 0.35, out
     assert out["action_loss"] is not None and out["action_loss"] < 0.5   # standardized: predicting 0 gives ~0.5
