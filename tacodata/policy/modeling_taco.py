@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
+import tacodata.dataset as td
 from tacodata.policy.configuration_taco import LABEL_KEY, STATE_KEY, TACTILE_KEY, TacoConfig
 
 NULL_LABEL = 2  # index of the learned null label in the label embedding (0: y = 0, 1: y = 1)
@@ -214,8 +215,6 @@ class TacoPolicy(PreTrainedPolicy):
         self._fps = None
         if meta is None or getattr(meta, "root", None) is None:
             return
-        import tacodata.dataset as td
-
         ds = td.open(meta.root)
         self._fps = float(ds.fps)
         lengths = np.zeros(int(ds.episode_index.max()) + 1 if ds.num_episodes else 0, dtype=np.int64)

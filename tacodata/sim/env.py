@@ -15,6 +15,7 @@ import os
 
 import numpy as np
 
+from tacodata.dataset.layout import read_json
 from tacodata.errors import TacoError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -322,8 +323,6 @@ def restore_frame(ds, index: int, *, size: int | None = None, render: bool = Tru
     """:func:`restore` at global frame ``index`` of a dataset written by ``tacodata sim`` (or
     derived from one): the task comes from its ``sim.json`` sidecar, the image size from the
     dataset unless ``size`` is given."""
-    from tacodata.dataset.layout import read_json
-
     path = ds.sidecar_path("sim.json")
     if not path.is_file() or "observation.sim_state" not in ds.features:
         raise TacoError(f"{ds.root}: not a simulator dataset (no {path.relative_to(ds.root)} or observation.sim_state)")

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+import tacodata.dataset as td
+from tacodata.dataset.sidecar import rows_to_table, validate_episodes
 from tacodata.errors import TacoError
 from tacodata.sim.env import FPS, WORKSPACE
 
@@ -112,8 +114,6 @@ def generate(task: str, out: Path | str, *, demos: int, rollouts: int, seed: int
 
 
 def check_target(out: Path) -> Path:
-    import tacodata.dataset as td
-
     return td.check_target(out)
 
 
@@ -123,8 +123,6 @@ def write_dataset(task: str, out: Path, results: list[tuple[dict, dict]], *, par
     sidecars (robot.json, sim.json)."""
     import mujoco
 
-    import tacodata.dataset as td
-    from tacodata.dataset.sidecar import rows_to_table, validate_episodes
     from tacodata.sim.env import TASKS
 
     episodes = [td.Episode(cols, TASKS[task], side) for cols, side in results]
