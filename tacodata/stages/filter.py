@@ -388,6 +388,16 @@ class KinematicCheck:
 
 
 # ---- tactile plausibility --------------------------------------------------------------------------
+def _channel_noise(rough: np.ndarray, bound, names, what: str) -> Reason | None:
+    """TACTILE_NOISE for the first channel whose per-channel noise statistic passes its bound."""
+    rmax = np.asarray(bound, dtype=np.float64)
+    bad = rough > rmax
+    if not bad.any():
+        return None
+    c = int(np.argmax(bad))
+    return Reason(Code.TACTILE_NOISE, f"{names[c]} {what}: {rough[c]:.4f} (max {rmax[c]:.4f})", None, float(rough[c]))
+
+
 def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
     """The first tactile check a candidate (T, 12) fails, or None. Frame 0 is the real anchor
     frame: the value bounds are widened to include it."""
@@ -428,12 +438,10 @@ def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
                               f"{stat:.2f} × its bound (median over the frames)", None, float(stat))
         elif "max_roughness" in bounds:  # the first version-3 documents: a window median per channel
             window = int(bounds.get("roughness_window", 9))
-            rough, rmax = window_median(e, window), np.asarray(bounds["max_roughness"], dtype=np.float64)
-            bad = rough > rmax
-            if bad.any():
-                c = int(np.argmax(bad))
-                return Reason(Code.TACTILE_NOISE, f"{names[c]} median unexplained |residual| {rough[c]:.4f} over "
-                              f"{window} frames (max {rmax[c]:.4f})", None, float(rough[c]))
+            reason = _channel_noise(window_median(e, window), bounds["max_roughness"], names,
+                                    f"median unexplained |residual| over {window} frames")
+            if reason is not None:
+                return reason
     else:  # version 2 documents: one-frame excursions and second differences per channel
         if "max_spike" in bounds and len(x) > 2:
             sp, smax = spikes(x), np.asarray(bounds["max_spike"], dtype=np.float64)
@@ -444,12 +452,10 @@ def tactile_reason(tactile: np.ndarray, bounds: dict) -> Reason | None:
                               f"(max {smax[c]:.3f})", int(s + 1), float(sp[s, c]))
         if "max_roughness" in bounds and len(x) > 2:
             window = int(bounds.get("roughness_window", 9))
-            rough, rmax = roughness(x, window), np.asarray(bounds["max_roughness"], dtype=np.float64)
-            bad = rough > rmax
-            if bad.any():
-                c = int(np.argmax(bad))
-                return Reason(Code.TACTILE_NOISE, f"{names[c]} median |second difference| {rough[c]:.4f} over "
-                              f"{window} frames (max {rmax[c]:.4f})", None, float(rough[c]))
+            reason = _channel_noise(roughness(x, window), bounds["max_roughness"], names,
+                                    f"median |second difference| over {window} frames")
+            if reason is not None:
+                return reason
     if "max_repeat" in bounds and len(x) > 1:
         runs, allowed = repeat_run(x), np.asarray(bounds["max_repeat"]) + 1
         bad = runs > allowed
