@@ -46,6 +46,7 @@ from tacodata.recipe import (  # noqa: F401 - the loop's public names
     merge_recipe,
     plan,
 )
+from tacodata.stages import STAGES
 from tacodata.stats import line as stats_line
 from tacodata.stats import record
 
@@ -286,8 +287,9 @@ class Loop:
 
         def make_bounds(p):
 
-            doc = calibrate(ann, sources=tuple(c["sources"]), quantile=c["quantile"], margin=c["margin"],
-                            floor=c["floor"])
+            kw = {kw: c[key] for key, kw in STAGES["calibrate"].params.items()}
+            kw["sources"] = tuple(kw["sources"])
+            doc = calibrate(ann, **kw)
             atomic_write_text(p, json.dumps(doc, indent=2))
             return p
 

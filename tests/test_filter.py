@@ -178,6 +178,23 @@ def test_calibrate_on_demos(lerobot_ds):
     assert doc["channels"] == synthetic.TACTILE_NAMES and doc["source"]["episodes"] == len(demos)
 
 
+def test_residual_margin_and_noise_factor_widen_the_residual_checks(lerobot_ds, tmp_path):
+    ds = td.open(lerobot_ds)
+    base = calibrate(ds)
+    wide = calibrate(ds, residual_margin=8.0, noise_factor=3.0)
+    assert wide["params"]["noise_factor"] == 3.0 and wide["params"]["residual_margin"] == 8.0
+    np.testing.assert_allclose(np.asarray(wide["max_roughness"]) / np.asarray(base["max_roughness"]), 2.0,
+                               rtol=1e-6)  # noise bound = noise_factor x the real data's largest statistic
+    assert (np.asarray(wide["max_spike"]) >= np.asarray(base["max_spike"])).all()
+    assert wide["min"] == base["min"] and wide["max"] == base["max"]  # the value bounds are margin's
+    res = run("calibrate", lerobot_ds, "--noise-factor", "3", "--residual-margin", "8", "-o", tmp_path / "w.json")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "w.json").read_text())["max_roughness"] == wide["max_roughness"]
+    assert_user_error(run("calibrate", lerobot_ds, "--noise-factor", "0", "-o", tmp_path / "z.json"),
+                      "--noise-factor")
+    assert not (tmp_path / "z.json").exists()
+
+
 # ---- the stage, through the CLI ------------------------------------------------------------------------
 def test_filter_end_to_end(tmp_path):
     rng = np.random.default_rng(0)

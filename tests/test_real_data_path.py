@@ -62,7 +62,8 @@ data:
 {rollouts}
 anchor: {{window: 2, eps: 0.05, max_anchors: 2}}
 imagine: {{k1: 4, horizon: 4}}
-calibrate: {{sources: [demo, rollout], quantile: 0.0, margin: 2.0, floor: 30.0}}  # wide: tiny G
+calibrate: {{sources: [demo, rollout], quantile: 0.0, margin: 2.0, floor: 30.0, residual_margin: 100.0,
+             noise_factor: 100.0}}  # wide: tiny G
 filter: {{k2: 2, tau_p: -10}}
 backends:
   value: {{type: idvm, train: {{steps: 20, batch_size: 16, image_size: 32, val_fraction: 0.0}}}}

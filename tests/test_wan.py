@@ -388,7 +388,8 @@ def test_imagine_filter_label_with_wan_and_dinov2_local_and_remote(anchored, ckp
     np.testing.assert_array_equal(local.column("observation.tactile")[0], anc.column("observation.tactile")[row])
     assert not np.array_equal(local.column("observation.tactile")[1], local.column("observation.tactile")[0])
 
-    bounds = calibrate(anchored["annotated"], margin=100.0, floor=100.0)  # wide: the tiny model's forces are noise
+    bounds = calibrate(anchored["annotated"], margin=100.0, floor=100.0, residual_margin=100.0,
+                       noise_factor=100.0)  # wide: the tiny model's forces are noise
     kept, _ = filter_candidates(local, out=tmp_path / "kept", bounds=bounds, k2=1, tau_p=-1e9)
     assert 1 <= kept.num_episodes <= n // 2  # at most K2 = 1 per anchor
     labelled = label(anc, out=tmp_path / "labelled", corrections=kept)
@@ -407,7 +408,7 @@ data:
   sim: {task: wipe_whiteboard, demos: 1, rollouts: 3, size: 32, length: 30, seed: 3}
 anchor: {window: 2, eps: 10.0, max_anchors: 1}
 imagine: {k1: 2, horizon: 4}
-calibrate: {margin: 100.0, floor: 100.0}
+calibrate: {margin: 100.0, floor: 100.0, residual_margin: 100.0, noise_factor: 100.0}
 filter: {k2: 1, tau_p: -1000000000}
 backends:
   value: {type: idvm, train: {steps: 6, batch_size: 16, image_size: 28, val_fraction: 0.0, backbone: "dinov2:DINO"}}

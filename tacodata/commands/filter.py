@@ -23,6 +23,10 @@ def calibrate(
     margin: Annotated[float, typer.Option(help="Widen each bound by this share of its magnitude.")] = 1.5,
     floor: Annotated[float, typer.Option(help="Added to every bound (N or N·m).")] = 0.05,
     window: Annotated[int, typer.Option(help="Frames per window of the noise (roughness) statistic.")] = 9,
+    residual_margin: Annotated[float, typer.Option(help="Widen the spike bounds (on the cross-channel residual) "
+                                                   "by this share.")] = 2.0,
+    noise_factor: Annotated[float, typer.Option(help="Noise bound as a multiple of the real data's largest "
+                                                "noise statistic.")] = 1.5,
 ) -> None:
     """Per-channel tactile bounds (value, change, spikes, noise, frozen runs) from valid real trajectories.
 
@@ -33,7 +37,8 @@ def calibrate(
 
     td.check_target(out, [src])
     doc = run(td.open(src), sources=tuple(s.strip() for s in sources.split(",") if s.strip()), failures=failures,
-              quantile=quantile, margin=margin, floor=floor, window=window)
+              quantile=quantile, margin=margin, floor=floor, window=window, residual_margin=residual_margin,
+              noise_factor=noise_factor)
     td.atomic_write_text(out, json.dumps(doc, indent=2) + "\n", overwrite=False)
     rows = [(name, f"[{lo:8.3f}, {hi:8.3f}]  Δ ≤ {d:.3f}  spike ≤ {sp:.3f}") for name, lo, hi, d, sp in
             zip(doc["channels"], doc["min"], doc["max"], doc["max_change"], doc["max_spike"], strict=True)]

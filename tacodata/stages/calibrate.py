@@ -164,7 +164,8 @@ def repeat_run(x: np.ndarray) -> np.ndarray:
 
 def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: float, margin: float,
                   floor: float, window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE,
-                  residual_margin: float | None = None, noise_window: int = NOISE_WINDOW) -> dict:
+                  residual_margin: float | None = None, noise_window: int = NOISE_WINDOW,
+                  noise_factor: float = NOISE_FACTOR) -> dict:
     """Bounds (version 3 fields) from (N, 12) tactile values of whole episodes (consecutive, of the
     given lengths)."""
     x = np.asarray(values, dtype=np.float64)
@@ -185,7 +186,7 @@ def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: 
     scale = (np.quantile(flat, 0.9, axis=0) if len(flat) else np.zeros(x.shape[1])) + floor / 100 + 1e-9
     noise = max([noise_statistic(u[i:i + noise_window - 2], scale, noise_window) for u in unexp if len(u) > 1
                  for i in range(max(1, len(u) - noise_window + 3))] or [0.0])
-    noise_bound = NOISE_FACTOR * noise + 1e-9
+    noise_bound = noise_factor * noise + 1e-9
     repeat = np.max([repeat_run(e) for e in eps if len(e) > 1] or [np.zeros(x.shape[1], int)], axis=0)
     return {"min": (lo - margin * np.abs(lo) - floor).tolist(), "max": (hi + margin * np.abs(hi) + floor).tolist(),
             "max_change": (change * (1 + margin) + floor).tolist(),
@@ -225,14 +226,20 @@ def calibration_slices(ds, *, sources: tuple[str, ...], failures: str) -> list[t
 def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: str = "whole",
               quantile: float = 0.001, margin: float = 1.5, floor: float = 0.05,
               window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE,
-              residual_margin: float = RESIDUAL_MARGIN, noise_window: int = NOISE_WINDOW) -> dict:
-    """The bounds document (schemas/bounds.schema.json, version 3) for a dataset."""
+              residual_margin: float = RESIDUAL_MARGIN, noise_window: int = NOISE_WINDOW,
+              noise_factor: float = NOISE_FACTOR) -> dict:
+    """The bounds document (schemas/bounds.schema.json, version 3) for a dataset.
+
+    ``residual_margin`` widens the spike bounds and ``noise_factor`` (× the real data's largest
+    noise statistic) sets the noise bound: the two checks on the cross-channel residual."""
     ds.require("observation.tactile")
     if not 0 <= quantile < 0.5:
         raise BadParameter("quantile", f"must be in [0, 0.5), got {quantile}")
     for name, value in (("margin", margin), ("floor", floor), ("residual_margin", residual_margin)):
         if value < 0:
             raise BadParameter(name, f"must be ≥ 0, got {value}")
+    if not (np.isfinite(noise_factor) and noise_factor > 0):
+        raise BadParameter("noise_factor", f"must be > 0, got {noise_factor}")
     if window < 3:
         raise BadParameter("window", f"must be at least 3 frames, got {window}")
     if noise_window < 4:
@@ -253,7 +260,8 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
         raise TacoError(f"{ds.root}: observation.tactile has non-finite values in the calibration episodes")
     lengths = np.array([n for _, n in chosen])
     b = bounds_kernel(x, lengths, quantile=quantile, margin=margin, floor=floor, window=window,
-                      spike_share=spike_share, residual_margin=residual_margin, noise_window=noise_window)
+                      spike_share=spike_share, residual_margin=residual_margin, noise_window=noise_window,
+                      noise_factor=noise_factor)
     names = ds.features["observation.tactile"].get("names")
     side = {r["episode_index"]: r for r in ds.episodes_sidecar.to_pylist()}
     by_kind: dict[str, int] = {}
@@ -267,7 +275,7 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
                        "failures": failures, "by_kind": by_kind},
             "params": {"quantile": quantile, "margin": margin, "floor": floor, "window": window,
                        "spike_share": spike_share, "residual_margin": residual_margin,
-                       "noise_window": noise_window}}
+                       "noise_window": noise_window, "noise_factor": noise_factor}}
 
 
 def load_bounds(path: Path) -> dict:
