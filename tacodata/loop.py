@@ -133,7 +133,6 @@ class Loop:
 
     # ---- data -----------------------------------------------------------------------------------
     def _annotated_source(self):
-
         data = self.r["data"]
         if "path" in data:
             return td.open(data["path"])
@@ -286,7 +285,6 @@ class Loop:
         bounds_path = base / "bounds.json"
 
         def make_bounds(p):
-
             kw = {kw: c[key] for key, kw in STAGES["calibrate"].params.items()}
             kw["sources"] = tuple(kw["sources"])
             doc = calibrate(ann, **kw)
@@ -385,7 +383,6 @@ class Loop:
             self._runner.close()
 
     def _run(self, iterations: int | None) -> list[dict]:
-
         total = iterations or self.r["iterations"]
         for line in plan(self.r, self.out, iterations):  # every path, column and backend, before any work
             self.log(line)

@@ -244,7 +244,6 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
 
 
 def _open(path: str, where: str):
-
     p = Path(path)
     if not p.exists():
         raise TacoError(f"{where}: {p} does not exist")
