@@ -31,7 +31,7 @@ from pathlib import Path
 
 import tacodata.dataset as td
 from tacodata.dataset import atomic_write_text
-from tacodata.errors import TacoError
+from tacodata.errors import BadParameter, TacoError
 from tacodata.recipe import (  # noqa: F401 - the loop's public names
     DEFAULTS,
     DERIVED,
@@ -42,6 +42,7 @@ from tacodata.recipe import (  # noqa: F401 - the loop's public names
     build_backend,
     check_rollouts,
     check_same_source,
+    complete,
     load_recipe,
     merge_recipe,
     plan,
@@ -78,8 +79,6 @@ class Loop:
     """Runs a recipe's iterations under ``out``; every step is skipped when its output exists."""
 
     def __init__(self, recipe: dict, out: Path, *, runner: str | None = None, log=None, progress=None):
-        from tacodata.recipe import complete
-
         self.r = complete(recipe)  # a recipe built in code gets the same defaults as a file's
         self.out = Path(out)
         self.runner = runner or recipe.get("runner", "local")
@@ -94,7 +93,6 @@ class Loop:
     def _step(self, name: str, path: Path, make, section: str | None = None):
         """Reuse ``path`` if it exists, else make it. A bad parameter is reported as the recipe key
         it came from (``section.key``), not as a CLI option."""
-        from tacodata.errors import BadParameter
 
         if path.exists():
             self.log(f"{name}: reusing {path}")
@@ -331,20 +329,13 @@ class Loop:
             summary["candidates"] = cands.num_episodes
             summary["generator"] = gspec
             f = r["filter"]
-            def ws():
-                return Workspace.parse(",".join(map(str, f["workspace"]))) if f["workspace"] else None
+            def make_kept(p):  # parsed here, so a bad workspace is reported as the recipe's filter.workspace
+                ws = Workspace.parse(",".join(map(str, f["workspace"]))) if f["workspace"] else None
+                return filter_candidates(cands, out=p, bounds=bounds, k2=f["k2"], tau_p=f["tau_p"], workspace=ws,
+                                         runner=self._runner)[0]
 
-            fresh = {}
-
-            def make_kept(p):
-                res, fresh["stats"] = filter_candidates(cands, out=p, bounds=bounds, k2=f["k2"], tau_p=f["tau_p"],
-                                                        workspace=ws(), runner=self._runner)
-                return res
-
-            try:
+            try:  # the kept version records its stats; _step logs them
                 kept = self._step("filter", d / "kept", make_kept, "filter")
-                if "stats" in fresh and kept.stats is None:  # a version that does not record its stats
-                    self.log(stats_line("filter", fresh["stats"]))
             except NothingKept as exc:
                 self.log(f"filter: {exc}")
                 summary["rejections"] = dict(exc.reasons)

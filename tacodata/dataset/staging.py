@@ -48,17 +48,9 @@ def staged_dir(target: Path | str) -> Iterator[Path]:
 
     ``target`` must not exist, before or after (OutputExists).
     """
-    target = check_target(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = staging_name(target)
-    tmp.mkdir()
-    try:
+    with staged_path(target) as tmp:
+        tmp.mkdir()
         yield tmp
-        check_target(target)
-        os.rename(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 @contextlib.contextmanager

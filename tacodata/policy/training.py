@@ -107,19 +107,17 @@ class FrameBank:
         self.action = torch.as_tensor(ds.column("action").astype(np.float32))
         self.label = (torch.as_tensor(ds.column("advantage").astype(np.int64).reshape(-1))
                       if use_advantage else None)
-        n = ds.num_frames
-        start, stop = np.zeros(n, np.int64), np.zeros(n, np.int64)
-        for e in range(ds.num_episodes):
-            sl = ds.episode_slice(e)
-            start[sl], stop[sl] = sl.start, sl.stop
-        self.start, self.stop = torch.as_tensor(start), torch.as_tensor(stop)
         from tacodata.policy.modeling_taco import episode_clock
 
+        n = ds.num_frames
         first, denom = episode_clock(ds)          # a correction continues its parent's clock
+        start, stop = np.zeros(n, np.int64), np.zeros(n, np.int64)
         ep_first, ep_denom = np.zeros(n, np.int64), np.ones(n, np.int64)
         for e in range(ds.num_episodes):
             sl = ds.episode_slice(e)
+            start[sl], stop[sl] = sl.start, sl.stop
             ep_first[sl], ep_denom[sl] = first[e], denom[e]
+        self.start, self.stop = torch.as_tensor(start), torch.as_tensor(stop)
         pos = torch.arange(n) - self.start + torch.as_tensor(ep_first)
         self.fraction = pos.float() / torch.as_tensor(ep_denom).float()
         self.n, self.chunk, self.history = n, chunk, history

@@ -177,15 +177,17 @@ def bounds_kernel(values: np.ndarray, episode_lengths: np.ndarray, *, quantile: 
     zero = np.zeros((0, x.shape[1]))
     diffs = np.concatenate([np.abs(np.diff(e, axis=0)) for e in eps if len(e) > 1] or [zero])
     change = np.quantile(diffs, 1 - quantile, axis=0) if len(diffs) else np.zeros(x.shape[1])
-    res = np.concatenate([median_residual(e) for e in eps] or [zero])
+    per_episode = [median_residual(e) for e in eps]
+    res = np.concatenate(per_episode or [zero])
     weights = cross_channel_weights(res) if len(res) else np.zeros((x.shape[1], x.shape[1]))
-    unexp = [median_residual(e) - median_residual(e) @ weights for e in eps]
+    unexp = [r - r @ weights for r in per_episode]
     flat = np.abs(np.concatenate(unexp or [zero]))
     spike = np.quantile(flat, 1 - quantile, axis=0) if len(flat) else np.zeros(x.shape[1])
     # + floor/100: a channel the real data never moves must not divide by zero
     scale = (np.quantile(flat, 0.9, axis=0) if len(flat) else np.zeros(x.shape[1])) + floor / 100 + 1e-9
-    noise = max([noise_statistic(u[i:i + noise_window - 2], scale, noise_window) for u in unexp if len(u) > 1
-                 for i in range(max(1, len(u) - noise_window + 3))] or [0.0])
+    # noise_statistic slides its own window: over a whole episode it sees the same windows as over
+    # every candidate-length slice of it
+    noise = max([noise_statistic(u, scale, noise_window) for u in unexp if len(u) > 1] or [0.0])
     noise_bound = noise_factor * noise + 1e-9
     repeat = np.max([repeat_run(e) for e in eps if len(e) > 1] or [np.zeros(x.shape[1], int)], axis=0)
     return {"min": (lo - margin * np.abs(lo) - floor).tolist(), "max": (hi + margin * np.abs(hi) + floor).tolist(),
