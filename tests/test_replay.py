@@ -59,8 +59,9 @@ def sim_demo(tmp_path_factory):
                     size=32, length=30, workers=1, progress=False)
 
 
-def _candidates(sim, out, frames, *, down=False):
-    """Windows of the demo as imagined candidates (their recorded actions), with lineage to ``sim``."""
+def _candidates(sim, out, frames, *, down=False, tactile=None):
+    """Windows of the demo as imagined candidates (their recorded actions), with lineage to ``sim``;
+    ``tactile`` corrupts each window's tactile."""
     state, act, tac = (sim.column(c) for c in ("observation.state", "action", "observation.tactile"))
     eps = []
     for f in frames:
@@ -68,7 +69,8 @@ def _candidates(sim, out, frames, *, down=False):
         a = act[sl].copy()
         if down:
             a[:, 2] -= 0.03
-        eps.append(td.Episode({"observation.state": state[sl], "action": a, "observation.tactile": tac[sl]},
+        x = tac[sl] if tactile is None else tactile(tac[sl].copy())
+        eps.append(td.Episode({"observation.state": state[sl], "action": a, "observation.tactile": x},
                               sim.episode_task(0),
                               {"source": "imagined", "parent_episode": 0, "anchor_frame": f, "seed": f,
                                "anchor_state": state[f].tolist(), "anchor_progress": 0.0}))
@@ -90,6 +92,51 @@ def test_replay_restores_the_anchor_scene_with_the_held_object(sim_demo, tmp_pat
     assert bad["passed"] == 0 and set(bad["failures"]) <= {"collision", "tracking", "no joint trajectory"}
     summary = replay_pass(cands)
     assert summary == {"rate": 1.0, "n": 2, "passed": 2, "failures": {}, "scene": doc["scene"]}
+    # the tactile check ran on both and found the recorded physics
+    assert doc["tactile_check"]["checked"] == 2 and doc["tactile_check"]["mismatched"] == 0
+    assert all(r["tactile"] == "consistent" and r["tactile_max_error"] < 1e-4 for r in doc["candidates"])
+
+
+def _swap(x):
+    x[1:] = np.concatenate([x[1:, 6:], x[1:, :6]], axis=1)
+    return x
+
+
+def _reverse(x):
+    x[1:] = x[1:][::-1]
+    return x
+
+
+def _spike(x):
+    x[4, 2] += 0.5 * 30.0  # left.fz, half its range (about 30 N in wipe data) at frame 4
+    return x
+
+
+@pytest.mark.parametrize("corrupt", [_swap, _reverse, _spike], ids=["swapped fingers", "time reversal", "spike"])
+def test_tactile_that_the_physics_does_not_make_fails_replay(sim_demo, tmp_path, corrupt):
+    """The pads' wrench, replayed from the anchor's state with the candidate's actions, disagrees
+    with a swapped, reversed or spiked tactile stream while the eraser is held."""
+    closed = np.flatnonzero(sim_demo.column("action")[:, 6] > 0.5)
+    frames = [int(closed[2]), int(closed[6])]
+    doc = replay(_candidates(sim_demo, tmp_path / "c", frames, tactile=corrupt))
+    assert doc["passed"] == 0 and doc["failures"] == {"tactile mismatch": 2}, doc["candidates"]
+    assert doc["tactile_check"]["mismatched"] == 2
+    for r in doc["candidates"]:
+        assert r["code"] == "tactile mismatch" and r["tactile"] == "mismatch" and r["tactile_max_error"] > 0.05
+        frame = int(r["reason"].split(" at frame ")[1].split()[0])
+        assert frame >= 1  # frame 0, the real anchor frame, is never judged
+        if corrupt is _spike:
+            assert frame == 4 and r["reason"].startswith("tactile mismatch: left.fz at frame 4")
+
+
+def test_calibrate_tactile_on_real_episodes(sim_demo):
+    from tacodata.stages.replay import TACTILE_TOL, calibrate_tactile
+
+    doc = calibrate_tactile(sim_demo, horizon=8)
+    assert doc["schema"] == "tacodata.replay.tactile-consistency" and doc["version"] == 1
+    assert doc["source"]["windows"] == {"demo": len(range(0, 30 - 8, 3))}
+    assert doc["max_error"] < 1e-4 < TACTILE_TOL == doc["tolerance"]  # the simulator reproduces its episodes
+    assert len(doc["quantiles"]["max"]) == 12 and len(doc["scale"]) == 12
 
 
 def test_replay_cli_report_and_unknown_instruction(tmp_path):
@@ -105,9 +152,16 @@ def test_replay_cli_report_and_unknown_instruction(tmp_path):
     doc = json.loads((tmp_path / "r.json").read_text())
     assert doc["replayed"] == 2 and doc["passed"] == 1 and doc["replay_pass_rate"] == 0.5
     assert doc["scene"].startswith("the arm and the table alone")
+    # no restored scene: the tactile check says it did not run, for every candidate
+    assert doc["tactile_check"]["checked"] == 0 and doc["tactile_check"]["note"].startswith("did not run")
+    assert all(r["tactile"] == "not checked" and r["tactile_note"] == "no restored scene" for r in doc["candidates"])
+    assert "did not run" in res.stdout
     assert doc["candidates"][0]["passed"] and doc["candidates"][1]["code"] == "collision"
     assert doc["failures"] == {"collision": 1}
     assert_user_error(run("replay", cands.root, "--scene", "table", "--report", tmp_path / "r.json"),
                       "already exists")
     assert_user_error(run("replay", cands.root, "--scene", "kitchen"), "--scene 'kitchen'")
     assert_user_error(run("replay", cands.root, "--scene", "table", "--sample", "0"), "--sample")
+    assert_user_error(run("replay", cands.root, "--scene", "table", "--tactile-tol", "0", "--report",
+                          tmp_path / "t.json"), "tactile tolerance")
+    assert not (tmp_path / "t.json").exists()

@@ -96,6 +96,8 @@ def replay(
                                                      "anchor states, and observation.sim_state for the scene.")] = None,
     scene: Annotated[str | None, typer.Option(help="Scene to replay in: a simulated task, or 'table' (the arm and "
                                                    "table alone). Default: the episode's task.")] = None,
+    tactile_tol: Annotated[float, typer.Option(help="Tactile consistency: largest difference from the replayed "
+                                                    "physics, as a share of each channel's range.")] = 0.05,
 ) -> None:
     """Replay candidates' joint trajectories on the MuJoCo FR3; the Replay Pass rate.
 
@@ -108,11 +110,15 @@ def replay(
         td.check_target(report, [cands])
     ds = td.open(cands)
     doc = run(ds, sample=sample, seed=seed, render_dir=render, tol_tracking=tol,
-              parent=td.open(parent) if parent else None, scene=scene, progress=bar("replay"))
+              parent=td.open(parent) if parent else None, scene=scene, progress=bar("replay"),
+              tactile_tol=tactile_tol)
     if report is not None:
         td.atomic_write_text(report, json.dumps(doc, indent=2) + "\n", overwrite=False)
     rows = [("scene", doc["scene"]), ("replayed", str(doc["replayed"])),
             ("Replay Pass", f"{doc['passed']} ({doc['replay_pass_rate']:.0%})")]
+    tc = doc["tactile_check"]
+    rows.append(("tactile check", f"{tc['checked']} checked, {tc['mismatched']} mismatched ({tc['note']})"
+                 if tc["checked"] else tc["note"]))
     rows += [(f"  {code}", str(v)) for code, v in doc["failures"].items()]
     rows += [(f"  episode {r['episode_index']}", r["reason"]) for r in doc["candidates"] if not r["passed"]][:20]
     print_table("replay", rows)

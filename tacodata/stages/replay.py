@@ -26,11 +26,24 @@ A candidate passes when
 
 The replay scene enables collisions for the arm's links, which the data-collection scene leaves
 visual-only.
+
+**Tactile consistency** (when the scene is restored): the candidate's actions
+(``action.commanded`` where the generator recorded the commands it executed, else ``action``)
+are executed from the anchor's state by the simulator's own controller (:meth:`SimEnv.step`,
+in a scene of its own, without the replay's extra collisions), and the pads' 12-D wrench it
+produces each frame is compared with the candidate's ``observation.tactile``: a frame ≥ 1 with a
+channel further than ``tactile_tol`` of that channel's real range (0.1–99.9 % quantiles of the
+anchors' dataset) from the physics is a ``tactile mismatch``. Frame 0 is the real anchor frame
+and is not judged. Contact physics is chaotic (0.1 mm of command moves the wrench by up to 0.8
+of a channel's range, measured in benchmarks/RESULTS-validity.md), so the check holds only
+through the same controller from the same state; it cannot run without a restored scene, and
+the report says so for every candidate it did not check.
 """
 
 from __future__ import annotations
 
 import os
+from collections import Counter
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
@@ -45,6 +58,13 @@ SUBSTEPS_PER_SECOND = 500  # the scene's 2 ms timestep
 TABLE = "table"
 GRIP_CLOSED = 0.5
 TOL_CONTACT = 0.04  # m the command may lead the TCP while the gripper or its load touches the scene
+# The tactile consistency check, version 1: a channel may differ from the replayed physics by this
+# share of its real range. Reproduction error on real episodes is ~1e-7 of the range (calibrate_tactile,
+# benchmarks/RESULTS-validity.md); float32 storage of the sim generator's commands makes 2 of 288 wipe
+# segments diverge by 0.12 and 0.88; the corruptions differ by >= 0.27 (time reversal, 5th percentile).
+TACTILE_CHECK_VERSION = 1
+TACTILE_TOL = 0.05
+CHANNELS = [f"{s}.{a}" for s in ("left", "right") for a in ("fx", "fy", "fz", "tx", "ty", "tz")]
 
 
 class ReplayCode(StrEnum):
@@ -52,6 +72,7 @@ class ReplayCode(StrEnum):
     SELF_COLLISION = "self-collision"
     TRACKING = "tracking"
     NO_TRAJECTORY = "no joint trajectory"
+    TACTILE_MISMATCH = "tactile mismatch"
 
 
 @dataclass
@@ -61,6 +82,7 @@ class ReplayResult:
     max_tracking_error: float
     frames: np.ndarray | None = None
     code: ReplayCode | None = None
+    tactile: np.ndarray | None = None  # (frames replayed, 12) the pads' wrench, when the scene is restored
 
 
 def arm_table_xml(size: int = 64) -> str:
@@ -216,6 +238,7 @@ class Replayer:
         grip = np.zeros(len(qs)) if grip is None else np.clip(np.asarray(grip, float), 0, 1)
         self._reset(qs[0], float(grip[0]), sim_state)
         frames = [] if render and self.renderer is not None else None
+        tactile = [] if self.env is not None else None
         worst = 0.0
         for s in range(len(qs)):
             constrained = False
@@ -231,9 +254,12 @@ class Replayer:
                     if hit:
                         code, what = hit
                         return ReplayResult(False, f"{code.value}: {what} at frame {s}", worst, self._stack(frames),
-                                            code)
+                                            code, self._stack(tactile))
             else:
                 _, constrained = self._step_check(grip[0] >= GRIP_CLOSED)
+            if tactile is not None:
+                mj.mj_forward(m, d)  # sensors of the frame's final state (mj_step leaves them one step behind)
+                tactile.append(self.env.tactile())
             if frames is not None:
                 self.renderer.update_scene(d, camera="front")
                 frames.append(self.renderer.render().copy())
@@ -244,8 +270,8 @@ class Replayer:
             if err > limit:
                 where = " in contact" if constrained else ""
                 return ReplayResult(False, f"tracking: TCP {err * 1000:.1f} mm from its command{where} at frame {s}",
-                                    worst, self._stack(frames), ReplayCode.TRACKING)
-        return ReplayResult(True, "", worst, self._stack(frames))
+                                    worst, self._stack(frames), ReplayCode.TRACKING, self._stack(tactile))
+        return ReplayResult(True, "", worst, self._stack(frames), tactile=self._stack(tactile))
 
     @staticmethod
     def _stack(frames):
@@ -283,36 +309,144 @@ def scene_of(instruction: str, scene: str | None) -> str:
                     f"--scene ({', '.join(known)})")
 
 
+def anchor_source(cands, parent=None):
+    """The dataset the candidates' anchors are frames of: ``parent``, else the dataset imagine
+    read (through the lineage: kept → candidates → it); None when the lineage does not lead there."""
+    if parent is not None:
+        return parent
+    current = cands
+    for _ in range(16):
+        lin = current.lineage or {}
+        up = td.lineage_parent(current)
+        if up is None:
+            return None
+        up_ds = td.open(up)
+        if lin.get("stage") == "imagine":
+            return up_ds
+        current = up_ds
+    return None
+
+
 def anchor_sim_states(cands, parent=None) -> np.ndarray | None:
     """(E, S) ``observation.sim_state`` of every candidate's anchor frame, or None when the
     anchors' dataset (``parent``, else the dataset imagine read, through the lineage) has none."""
     from tacodata.stages.filter import _parent_rows
 
-    source = parent
-    if source is None:
-        current = cands
-        for _ in range(16):  # kept → candidates → the dataset imagine read
-            lin = current.lineage or {}
-            up = td.lineage_parent(current)
-            if up is None:
-                return None
-            up_ds = td.open(up)
-            if lin.get("stage") == "imagine":
-                source = up_ds
-                break
-            current = up_ds
+    source = anchor_source(cands, parent)
     if source is None or "observation.sim_state" not in source.features:
         return None
     return source.column("observation.sim_state")[_parent_rows(cands, source)]
 
 
+# ---- tactile consistency: the candidate's tactile against the physics of its actions ----------------
+def tactile_scale(ds) -> np.ndarray:
+    """(12,) each channel's real range: the 0.1–99.9 % quantiles of ``observation.tactile`` (at
+    least 1e-3, so a channel that never moved still has a unit)."""
+    x = ds.column("observation.tactile").astype(np.float64)
+    return np.maximum(np.quantile(x, 0.999, axis=0) - np.quantile(x, 0.001, axis=0), 1e-3)
+
+
+class TactilePhysics:
+    """The pads' wrench the simulator's own controller produces for a candidate's actions from its
+    anchor's state (a scene of its own: the replay's extra collisions change contacts)."""
+
+    def __init__(self, task: str):
+        self.task, self.env = task, None
+
+    def run(self, sim_state: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """(T, 12): frame 0 the anchor's wrench, frame s after actions 0 … s − 1."""
+        from tacodata.sim import restore
+
+        if self.env is None:
+            self.env = restore(self.task, sim_state, render=False)
+        else:
+            self.env.set_state(sim_state)
+        out = [self.env.tactile()]
+        for a in np.asarray(actions, dtype=np.float64)[:-1]:
+            self.env.step(a)
+            out.append(self.env.tactile())
+        return np.array(out)
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+
+def tactile_mismatch(tactile: np.ndarray, physics: np.ndarray, scale: np.ndarray,
+                     tol: float = TACTILE_TOL) -> tuple[tuple[int, int, float] | None, float]:
+    """((frame, channel, error) of the first frame ≥ 1 with a channel more than ``tol`` of its
+    range from the physics, or None; the largest error), errors as shares of ``scale``. Frame 0
+    is the real anchor frame; a non-finite value is an infinite error."""
+    x, p = np.asarray(tactile, dtype=np.float64), np.asarray(physics, dtype=np.float64)
+    if x.shape != p.shape:
+        raise TacoError(f"replay: tactile {x.shape} and replayed physics {p.shape} differ in shape")
+    err = np.abs(x[1:] - p[1:]) / scale
+    err = np.where(np.isfinite(err), err, np.inf)
+    worst = float(err.max()) if err.size else 0.0
+    bad = np.flatnonzero((err > tol).any(axis=1))
+    if bad.size == 0:
+        return None, worst
+    f = int(bad[0])
+    c = int(np.argmax(err[f]))
+    return (f + 1, c, float(err[f, c])), worst
+
+
+def calibrate_tactile(ds, *, horizon: int = 12, step: int = 3, tol: float = TACTILE_TOL) -> dict:
+    """The tactile check's reproduction error on real episodes of a simulator dataset: windows of
+    ``horizon`` + 1 frames of its demos and of its rollouts before their onset, executed from
+    each window's first state with the recorded actions. The document (versioned) has each
+    channel's largest error and 99th percentile (shares of its range) and the tolerance in use."""
+    from tacodata.sim.env import TASKS
+
+    ds.require("observation.tactile", "observation.sim_state", "action")
+    by_text = {v: k for k, v in TASKS.items()}
+    scale = tactile_scale(ds)
+    tac, act, sim = (ds.column(c) for c in ("observation.tactile", "action", "observation.sim_state"))
+    side = ds.episodes_sidecar.to_pylist() if ds.episodes_sidecar is not None else []
+    rows = {r["episode_index"]: r for r in side}
+    physics: dict[str, TactilePhysics] = {}
+    errs, used = [], Counter()
+    try:
+        for e in range(ds.num_episodes):
+            r = rows.get(e, {})
+            n = int(ds.lengths[e])
+            end = r.get("failure_onset") if r.get("outcome") == "failure" else n
+            end = n if end is None else int(end)
+            task = by_text.get(ds.episode_task(e))
+            if task is None:
+                raise TacoError(f"{ds.root}: episode {e}'s instruction is not a simulated task's")
+            for t in range(0, end - horizon, step):
+                sl = slice(ds.from_index[e] + t, ds.from_index[e] + t + horizon + 1)
+                ph = physics.get(task) or physics.setdefault(task, TactilePhysics(task))
+                p = ph.run(sim[sl][0], act[sl])
+                errs.append(np.abs(tac[sl][1:].astype(np.float64) - p[1:]) / scale)
+                used[r.get("source", "episode")] += 1
+    finally:
+        for ph in physics.values():
+            ph.close()
+    if not errs:
+        raise TacoError(f"{ds.root}: no window of {horizon + 1} frames before a failure onset to calibrate on")
+    err = np.concatenate(errs)
+    return {"schema": "tacodata.replay.tactile-consistency", "version": TACTILE_CHECK_VERSION,
+            "source": {"dataset": str(Path(ds.root).resolve()), "windows": dict(used), "horizon": horizon,
+                       "step": step},
+            "channels": CHANNELS, "scale": scale.tolist(),
+            "quantiles": {"0.99": np.quantile(err, 0.99, axis=0).tolist(), "max": err.max(axis=0).tolist()},
+            "max_error": float(err.max()), "tolerance": tol}
+
+
 # ---- the stage ----------------------------------------------------------------------------------------
 def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path | None = None,
-           tol_tracking: float = 0.02, parent=None, scene: str | None = None, progress=None) -> dict:
-    """Replay a sample of candidates; the report of CONTRACT's Replay Pass rate."""
+           tol_tracking: float = 0.02, parent=None, scene: str | None = None, progress=None,
+           tactile_tol: float = TACTILE_TOL) -> dict:
+    """Replay a sample of candidates; the report of CONTRACT's Replay Pass rate, with the tactile
+    consistency check where the anchor's scene is restored."""
     from tacodata.stages.filter import KinematicCheck, Workspace, anchor_context, commanded_poses
 
     cands.require("action")
+    if not (np.isfinite(tactile_tol) and 0 < tactile_tol):
+        raise TacoError(f"replay: the tactile tolerance is a positive share of a channel's range, got {tactile_tol}")
     n = cands.num_episodes
     order = np.arange(n)
     if sample is not None:
@@ -321,15 +455,27 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
         order = np.sort(np.random.default_rng(seed).permutation(n)[:sample])
     scenes_of = {int(e): scene_of(cands.episode_task(int(e)), scene) for e in order}  # errors before any work
     q0, _ = anchor_context(cands, parent)
-    states = anchor_sim_states(cands, parent) if any(s != TABLE for s in scenes_of.values()) else None
+    states, source = None, None
+    if any(s != TABLE for s in scenes_of.values()):
+        source = anchor_source(cands, parent)
+        states = anchor_sim_states(cands, source) if source is not None else None
     action_space = (cands.robot or {}).get("action_space", "delta_ee")
     chk = KinematicCheck(fps=cands.fps, workspace=Workspace.parse("-10,10,-10,10,-10,10"), command_margin=0.0,
                          cartesian=False)
     actions = cands.column("action")
+    # the tactile check: the commands that made the candidate when the generator recorded them
+    tac_actions = "action.commanded" if "action.commanded" in cands.features else "action"
+    has_tactile = "observation.tactile" in cands.features
+    check_tactile = states is not None and has_tactile and "observation.tactile" in source.features
+    tactile = cands.column("observation.tactile") if check_tactile else None
+    commanded = cands.column(tac_actions) if check_tactile else None
+    scale = tactile_scale(source) if check_tactile else None
     replayers: dict[str, Replayer] = {}
+    physics: dict[str, TactilePhysics] = {}
     size = 128 if render_dir else 0
     results = []
     used = {"restored": 0, "table": 0}
+    tac_count = Counter()
     if render_dir:
         Path(render_dir).mkdir(parents=True, exist_ok=True)
     try:
@@ -342,7 +488,8 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
                 rep = replayers[name] = Replayer(name, fps=cands.fps, tol_tracking=tol_tracking, render_size=size,
                                                  sim_state=state)
             used["restored" if state is not None else "table"] += 1
-            act = actions[cands.episode_slice(e)]
+            sl = cands.episode_slice(e)
+            act = actions[sl]
             reason, qs = chk.check(q0[e], act, action_space)
             row = {"episode_index": e, "task": scenes_of[e], "scene": "restored" if state is not None else TABLE}
             if reason is not None and not reason.code.value.startswith("joint"):
@@ -355,10 +502,15 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
                            max_tracking_error_m=round(res.max_tracking_error, 5))
                 if render_dir and res.frames is not None:
                     _write_mp4(Path(render_dir) / f"candidate-{e:05d}.mp4", res.frames, cands.fps)
+            row.update(_tactile_verdict(row, state, name, physics, tactile, commanded, scale, sl, tactile_tol,
+                                        tac_actions, has_tactile))
+            tac_count[row["tactile"]] += 1
             results.append(row)
     finally:
         for rep in replayers.values():
             rep.close()
+        for ph in physics.values():
+            ph.close()
     passed = sum(r["passed"] for r in results)
     failures: dict[str, int] = {}
     for r in results:
@@ -368,9 +520,47 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
             "the arm and the table alone (no observation.sim_state for the anchors: objects are not replayed)"
             if used["restored"] == 0 else
             f"{used['restored']} restored from observation.sim_state, {used['table']} on the arm and table alone")
+    checked = tac_count["consistent"] + tac_count["mismatch"]
+    tac_doc = {"version": TACTILE_CHECK_VERSION, "tolerance": tactile_tol, "actions": tac_actions,
+               "checked": checked, "mismatched": tac_count["mismatch"], "not_checked": tac_count["not checked"],
+               "note": ("every replayed candidate checked against the physics of its restored scene"
+                        if checked == len(results) else
+                        "did not run: " + _not_checked_why(has_tactile, states, source) if checked == 0 else
+                        f"{tac_count['not checked']} of {len(results)} not checked (no restored scene)")}
     return {"dataset": str(Path(cands.root).resolve()), "lineage_id": (cands.lineage or {}).get("id"),
             "replayed": len(results), "passed": passed, "replay_pass_rate": passed / max(1, len(results)),
-            "tol_tracking_m": tol_tracking, "scene": note, "failures": failures, "candidates": results}
+            "tol_tracking_m": tol_tracking, "scene": note, "failures": failures, "tactile_check": tac_doc,
+            "candidates": results}
+
+
+def _not_checked_why(has_tactile, states, source) -> str:
+    if not has_tactile:
+        return "the candidates have no observation.tactile"
+    if states is None:
+        return "no restored scene (no observation.sim_state for the anchors: real robot data cannot be re-simulated)"
+    return f"the anchors' dataset {source.root} has no observation.tactile to scale the channels"
+
+
+def _tactile_verdict(row, state, name, physics, tactile, commanded, scale, sl, tol, tac_actions, has_tactile) -> dict:
+    """The candidate's tactile against the physics of its actions (fields for its report row); a
+    mismatch fails the candidate when nothing failed it before."""
+    if state is None or tactile is None:
+        why = "no observation.tactile" if not has_tactile else "no restored scene"
+        return {"tactile": "not checked", "tactile_note": why, "tactile_max_error": None}
+    ph = physics.get(name) or physics.setdefault(name, TactilePhysics(name))
+    cmd = commanded[sl]
+    if not np.isfinite(cmd).all():
+        return {"tactile": "not checked", "tactile_note": f"non-finite {tac_actions}", "tactile_max_error": None}
+    hit, worst = tactile_mismatch(tactile[sl], ph.run(state, cmd), scale, tol)
+    out = {"tactile": "consistent" if hit is None else "mismatch", "tactile_max_error": round(worst, 6)}
+    if hit is not None:
+        f, c, err = hit
+        why = (f"{ReplayCode.TACTILE_MISMATCH.value}: {CHANNELS[c]} at frame {f} is {err:.0%} of its range from "
+               f"the replayed physics (tolerance {tol:.0%})")
+        out["tactile_note"] = why
+        if row["passed"]:
+            row.update(passed=False, reason=why, code=ReplayCode.TACTILE_MISMATCH.value)
+    return out
 
 
 def replay_pass(kept, sample: int | None = None, *, seed: int = 0, scene: str | None = None) -> dict:
