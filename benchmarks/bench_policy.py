@@ -54,6 +54,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 TASKS = ("wipe_whiteboard", "insert")
+# every simulated task name the bench accepts; a variant runs its original's recipe with data.sim.task set
+# (wipe_whiteboard_spring: the board of hidden stiffness, issue 16 item 4; docs/sim.md)
+VARIANTS = ("wipe_whiteboard_spring", "wipe_whiteboard_touch", "wipe_whiteboard_height", "insert_touch")
+KNOWN_TASKS = TASKS + VARIANTS
+
+
+def recipe_task(task: str) -> str:
+    """The task whose ``recipes/<task>_sim.yaml`` a (variant) task runs."""
+    return next(t for t in TASKS if task == t or task.startswith(t + "_"))
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "notac", "w")
@@ -109,12 +118,13 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
     """The task's recipe with the profile's sizes and a policy section; ``row`` sets what differs."""
     from tacodata.recipe import load_recipe, merge_recipe
 
-    r = load_recipe(ROOT / "recipes" / f"{task}_sim.yaml")
+    r = load_recipe(ROOT / "recipes" / f"{recipe_task(task)}_sim.yaml")
     notac = row in ("vision", "notac")
     over = {
         "iterations": 2,
         "data": {
             "sim": {
+                "task": task,
                 "demos": prof["demos"],
                 "annotated": prof["annotated"],
                 "rollouts": prof["rollouts"],
@@ -223,9 +233,9 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
             row["contact_frames"], row["mean_contact_force"] = len(f), float(np.mean(f)) if f else 0.0
             # frames pressing hard enough to erase (the task's WIPE_THRESHOLD); few of them = pressure,
             # many with the mark left = coverage (the stroke off the mark)
-            from tacodata.sim.tasks.wipe_whiteboard import WIPE_THRESHOLD
+            from tacodata.sim.tasks import get
 
-            row["pressing_frames"] = int(sum(x >= WIPE_THRESHOLD for x in f))
+            row["pressing_frames"] = int(sum(x >= get(task).wipe_threshold for x in f))
             row["erased"] = float(mets[-1]["erased"])
         else:
             row["min_hole_error_mm"] = 1000 * float(min(m["hole_error"] for m in mets))
@@ -714,7 +724,7 @@ def collect(out: Path) -> dict:
     """Results from the row directories' eval files alone (``--collect``): an interrupted piece's
     finished evaluations, in the same shape as ``results.json``."""
     res: dict = {}
-    for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and p.name in TASKS):
+    for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and p.name in KNOWN_TASKS):
         for seed_dir in sorted(task_dir.glob("seed-*")):
             seed = seed_dir.name.removeprefix("seed-")
             for row_dir in sorted(p for p in seed_dir.iterdir() if p.is_dir()):

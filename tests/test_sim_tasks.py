@@ -123,3 +123,60 @@ def test_touch_variants_restore_exactly(variants, task):
     for t in range(t0, t0 + 8):
         assert np.array_equal(env.get_state(), cols["observation.sim_state"][t])
         env.step(cols["action"][t])
+
+
+@pytest.fixture(scope="module")
+def spring():
+    from tacodata.sim.record import episode_seeds
+
+    seeds = episode_seeds(7, 12)
+    return {src: [simulate("wipe_whiteboard_spring", s, source=src, render=False, policy_seed=p)
+                  for s, p in seeds[:n]] for src, n in (("demo", 6), ("rollout", 12))}
+
+
+def _stiffness(cols):
+    from tacodata.sim import restore
+    from tacodata.sim.env import U_PARAMS
+    from tacodata.sim.tasks.wipe_whiteboard_spring import P_STIFFNESS
+
+    return float(restore("wipe_whiteboard_spring", cols["observation.sim_state"][0], render=False).ud[U_PARAMS][P_STIFFNESS])
+
+
+def test_spring_board_expert_presses_in_the_window_base_fails_both_ways(spring):
+    """The expert lands in the erasing window on every stiffness; the base policy, planning for a middle
+    stiffness, presses too hard on stiff boards and too lightly on soft ones (both kinds occur)."""
+    from tacodata.sim.tasks.wipe_whiteboard_spring import MAX_FORCE, STIFFNESS_RANGE
+
+    for cols, side, mets in spring["demo"]:
+        assert side["outcome"] == "success"
+        assert STIFFNESS_RANGE[0] <= _stiffness(cols) <= STIFFNESS_RANGE[1]
+        assert max(m["normal_force"] for m in mets) <= MAX_FORCE + 5
+    mid = np.sqrt(np.prod(STIFFNESS_RANGE))
+    fails = [(c, s, m) for c, s, m in spring["rollout"] if s["outcome"] == "failure"]
+    assert 2 <= len(fails) <= 10, len(fails)
+    kinds = set()
+    for cols, side, mets in fails:
+        f = mets[side["failure_onset"]]["normal_force"]
+        assert not 15.0 <= f <= MAX_FORCE             # the onset is a press outside the window
+        kinds.add(("hard" if f > MAX_FORCE else "light", _stiffness(cols) > mid))
+    assert ("hard", True) in kinds                    # too hard on a stiff board
+
+
+def test_spring_board_is_the_same_scene_until_pressed(spring):
+    """Only the spring differs from wipe_whiteboard: the same pixels until the expert starts its press
+    (for a stiffness it alone knows), and no contact with the board before that."""
+    from tacodata.sim.record import episode_seeds
+
+    s, _ = episode_seeds(7, 1)[0]
+    a, _, ma = simulate("wipe_whiteboard_spring", s, source="demo", size=64)
+    b, _, mb = simulate("wipe_whiteboard", s, source="demo", size=64)
+    differ = next(t for t in range(len(ma)) if not np.array_equal(a["action"][t], b["action"][t]))
+    assert differ > 20 and not any(m["contact"] for m in ma[:differ + 1])
+    assert np.array_equal(a["observation.images.front"][:differ + 1], b["observation.images.front"][:differ + 1])
+    # and the restored frame carries the stiffness (what the sim generator needs)
+    from tacodata.sim import restore
+
+    env = restore("wipe_whiteboard_spring", a["observation.sim_state"][30], render=False)
+    for t in range(30, 36):
+        assert np.array_equal(env.get_state(), a["observation.sim_state"][t])
+        env.step(a["action"][t])

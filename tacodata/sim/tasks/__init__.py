@@ -12,7 +12,8 @@ from tacodata.sim.tasks.base import SimTask
 from tacodata.sim.tasks.insert import Insert
 from tacodata.sim.tasks.insert_touch import InsertTouch
 from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
-from tacodata.sim.tasks.wipe_whiteboard_touch import WipeWhiteboardTouch
+from tacodata.sim.tasks.wipe_whiteboard_spring import WipeWhiteboardSpring
+from tacodata.sim.tasks.wipe_whiteboard_touch import WipeWhiteboardHeight, WipeWhiteboardTouch
 
 REGISTRY: dict[str, SimTask] = {}
 TASKS: dict[str, str] = {}       # name -> instruction (the dataset's task string)
@@ -40,5 +41,7 @@ register(Insert())
 # their parameters, so earlier datasets stay reproducible
 register(WipeWhiteboardTouch())
 register(InsertTouch())
+register(WipeWhiteboardHeight())
+register(WipeWhiteboardSpring())
 
 __all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]

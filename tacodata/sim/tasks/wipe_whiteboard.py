@@ -25,19 +25,22 @@ class WipeWhiteboard(SimTask):
     subtasks = ("grasp the eraser", "wipe off the mark")
     object_joint = "eraser"
     phases = {"grasp_closed": 3, "press": 6, "wipe_end": 7}
+    wipe_threshold = WIPE_THRESHOLD   # N; a variant may ask for a firmer press
+    board_half_z = BOARD_HALF[2]      # m; a variant may stand the board higher (room to lower it)
 
     def objects_xml(self) -> str:
         bx, by = BOARD_POS
+        hz = self.board_half_z
         cells = []
         step = 2 * MARK_HALF_LEN / MARK_CELLS
         for i in range(MARK_CELLS):
             y = -MARK_HALF_LEN + step * (i + 0.5)
             cells.append(f'<geom name="mark{i}" type="box" size="0.016 {step / 2:.5f} 0.0003" '
-                         f'pos="{bx} {y:.5f} {2 * BOARD_HALF[2] + 0.0003}" rgba="0.1 0.25 0.85 1" '
+                         f'pos="{bx} {y:.5f} {2 * hz + 0.0003}" rgba="0.1 0.25 0.85 1" '
                          f'contype="0" conaffinity="0"/>')
         return f"""
-<geom name="board" type="box" size="{BOARD_HALF[0]} {BOARD_HALF[1]} {BOARD_HALF[2]}"
-      pos="{bx} {by} {BOARD_HALF[2]}" rgba="0.97 0.97 0.97 1" friction="0.35 0.005 0.0001"/>
+<geom name="board" type="box" size="{BOARD_HALF[0]} {BOARD_HALF[1]} {hz}"
+      pos="{bx} {by} {hz}" rgba="0.97 0.97 0.97 1" friction="0.35 0.005 0.0001"/>
 <geom name="board_frame" type="box" size="{BOARD_HALF[0] + 0.008} {BOARD_HALF[1] + 0.008} 0.003"
       pos="{bx} {by} 0.002" rgba="0.55 0.55 0.6 1" contype="0" conaffinity="0"/>
 {''.join(cells)}
@@ -76,7 +79,7 @@ class WipeWhiteboard(SimTask):
 
     def board_top(self, params) -> float:
         """Height of the board's surface (m)."""
-        return 2 * BOARD_HALF[2]
+        return 2 * self.board_half_z
 
     def waypoints(self, params) -> list[tuple]:
         from tacodata.sim.env import START_POS
@@ -115,9 +118,9 @@ class WipeWhiteboard(SimTask):
         from tacodata.sim.env import U_MEM, U_PARAMS
 
         met = env.metrics()
-        if met["normal_force"] < WIPE_THRESHOLD:
+        if met["normal_force"] < self.wipe_threshold:
             return
-        fade = min(1.0, (met["normal_force"] - WIPE_THRESHOLD) / WIPE_THRESHOLD)
+        fade = min(1.0, (met["normal_force"] - self.wipe_threshold) / self.wipe_threshold)
         d, felt = env.data, env.handles["felt"]
         pos, rot = d.geom_xpos[felt], d.geom_xmat[felt].reshape(3, 3)
         step = 2 * MARK_HALF_LEN / MARK_CELLS
@@ -136,7 +139,7 @@ class WipeWhiteboard(SimTask):
     def failure_onset(self, mets, k1, phases, length) -> int:
         """The first frame of the wipe where the eraser presses below the fading threshold."""
         light = [t for t in range(phases["press"] + 1, min(phases["wipe_end"] + 1, length))
-                 if mets[t]["normal_force"] < WIPE_THRESHOLD]
+                 if mets[t]["normal_force"] < self.wipe_threshold]
         return light[0] if light else phases["press"]
 
     def work_start(self, met0) -> np.ndarray:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tacodata.sim.tasks.wipe_whiteboard import BOARD_HALF, MARK_CELLS, WipeWhiteboard
+from tacodata.sim.tasks.wipe_whiteboard import MARK_CELLS, WipeWhiteboard
 
 HEIGHT_RANGE = (-0.008, 0.0)       # m, board surface offset from nominal (lowered: a raised board costs the expert)
 FRICTION_RANGE = (0.25, 0.5)       # board sliding friction (nominal 0.35)
@@ -18,6 +18,7 @@ P_HEIGHT, P_FRICTION = 4, 5        # plan-parameter slots
 class WipeWhiteboardTouch(WipeWhiteboard):
     name = "wipe_whiteboard_touch"
     instruction = "pick up the eraser and wipe the blue mark off the whiteboard, whatever its height"
+    height_range = HEIGHT_RANGE
 
     def bind(self, env) -> dict:
         h = super().bind(env)
@@ -28,7 +29,7 @@ class WipeWhiteboardTouch(WipeWhiteboard):
 
     def place(self, env, rng, params) -> None:
         super().place(env, rng, params)          # the same object positions as wipe_whiteboard's seed
-        params[P_HEIGHT] = rng.uniform(*HEIGHT_RANGE)
+        params[P_HEIGHT] = rng.uniform(*self.height_range)
         params[P_FRICTION] = rng.uniform(*FRICTION_RANGE)
 
     def sync_model(self, env) -> None:
@@ -42,9 +43,27 @@ class WipeWhiteboardTouch(WipeWhiteboard):
             m.geom_pos[g][2] = h["mark_z"] + p[P_HEIGHT]
 
     def board_top(self, params) -> float:
-        return 2 * BOARD_HALF[2] + float(params[P_HEIGHT])
+        return 2 * self.board_half_z + float(params[P_HEIGHT])
 
     def failure_mode(self, rng, length, phases, params):
         """Plans with the nominal board: its command is off by minus the board's offset from the
         approach to the board on."""
         return phases["press"] - 1, np.array([0.0, 0.0, -float(params[P_HEIGHT])])
+
+
+class WipeWhiteboardHeight(WipeWhiteboardTouch):
+    """``wipe_whiteboard_height``: a thicker board (30 mm, so it can sit up to 20 mm lower without
+    meeting the table) at a hidden height, lowered by 0–20 mm (2–3 px at 64 px). The eraser
+    tolerates a press about 3 mm deeper and 8 mm shallower than the expert's (measured, docs/sim.md):
+    deeper, the eraser is pushed up in the grip and leaves the board; shallower, it skims. A policy
+    that presses at one depth for every board fails both ways; only the force tells which.
+    The scripted base policy plans with the middle of the range."""
+
+    name = "wipe_whiteboard_height"
+    board_half_z = 0.02
+    height_range = (-0.030, 0.0)
+
+    def failure_mode(self, rng, length, phases, params):
+        """Plans with the middle of the height range: too deep on a high board, too light on a low one."""
+        mid = 0.5 * (self.height_range[0] + self.height_range[1])
+        return phases["press"] - 1, np.array([0.0, 0.0, mid - float(params[P_HEIGHT])])
