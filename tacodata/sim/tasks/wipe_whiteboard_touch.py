@@ -52,12 +52,10 @@ class WipeWhiteboardTouch(WipeWhiteboard):
 
 
 class WipeWhiteboardHeight(WipeWhiteboardTouch):
-    """``wipe_whiteboard_height``: a thicker board (30 mm, so it can sit up to 20 mm lower without
-    meeting the table) at a hidden height, lowered by 0–20 mm (2–3 px at 64 px). The eraser
-    tolerates a press about 3 mm deeper and 8 mm shallower than the expert's (measured, docs/sim.md):
-    deeper, the eraser is pushed up in the grip and leaves the board; shallower, it skims. A policy
-    that presses at one depth for every board fails both ways; only the force tells which.
-    The scripted base policy plans with the middle of the range."""
+    """``wipe_whiteboard_height``: a thicker board (40 mm, so it can sit up to 30 mm lower without
+    meeting the table) at a hidden height, lowered by 0–30 mm (3–4 px at 64 px). The scripted base
+    policy plans with the middle of the range and fails on low boards. Kept as a measured negative
+    result (docs/sim.md): a learned policy, with or without tactile, finds the height by sight."""
 
     name = "wipe_whiteboard_height"
     board_half_z = 0.02
