@@ -22,8 +22,11 @@ evaluation dataset with another):
 
 Each row says how many items one check rejects: ``tactile`` (the filter's tactile checks with the
 calibrated bounds), ``kinematic`` (the filter's workspace, IK and joint-limit checks),
-``replay`` (the MuJoCo replay in the anchor's restored scene), ``filter`` (tactile or kinematic)
-and ``any``. Calibration variants are compared on the tactile checks.
+``replay`` (the MuJoCo replay of the joint trajectory in the anchor's restored scene),
+``physics`` (the replay's tactile consistency check: the pads' wrench the simulator's controller
+produces for the item's actions from the anchor's state, against its tactile), ``filter``
+(tactile or kinematic) and ``any``. Calibration variants are compared on the tactile checks; the
+physics check's tolerance is swept, and ``physics_sensitivity`` measures what it is robust to.
 
     uv run python benchmarks/bench_validity.py --out /tmp/validity --tasks insert --results benchmarks
     uv run python benchmarks/bench_validity.py --out /tmp/validity --tasks wipe_whiteboard --results benchmarks \
@@ -168,6 +171,30 @@ class Checks:
         self.ik = KinematicCheck(fps=10, workspace=Workspace.parse("-10,10,-10,10,-10,10"), command_margin=0.0,
                                  cartesian=False)
         self._replayer = None
+        self._physics = None
+        self._phys_cache: dict = {}
+        self.scale = None  # (12,) channel ranges of the anchors' dataset, as the replay takes them
+        self.tactile_tol = None
+
+    def physics_error(self, item) -> float:
+        """The largest difference (share of the channel's range) between the item's tactile and the
+        simulator's wrench for its actions, frames 1 … T − 1."""
+        from tacodata.stages.replay import TactilePhysics, tactile_mismatch
+
+        if self._physics is None:
+            self._physics = TactilePhysics(self.task)
+        key = id(item["action"])
+        hit = self._phys_cache.get(key)
+        if hit is None or hit[0] is not item["action"]:
+            hit = self._phys_cache[key] = (item["action"], self._physics.run(item["sim_state"], item["action"]))
+        return tactile_mismatch(item["tactile"], hit[1], self.scale, 1.0)[1]
+
+    def physics(self, item):
+        from tacodata.stages.replay import TACTILE_TOL
+
+        err = self.physics_error(item)
+        tol = TACTILE_TOL if self.tactile_tol is None else self.tactile_tol
+        return None if err <= tol else f"tactile mismatch ({err:.0%} of a range)"
 
     def tactile(self, item, bounds=None):
         from tacodata.stages.filter import tactile_reason
@@ -195,6 +222,8 @@ class Checks:
     def close(self):
         if self._replayer is not None:
             self._replayer.close()
+        if self._physics is not None:
+            self._physics.close()
 
 
 def head(reason) -> str | None:
@@ -270,6 +299,64 @@ def consistency_study(cal, truth: dict, segs: list[dict], horizon: int) -> dict:
     return out
 
 
+def physics_sensitivity(task: str, cal, checks: Checks, horizon: int, every: int = 6) -> dict:
+    """What the physics check holds against: on every ``every``-th window of the calibration data's
+    real episodes (demos and rollouts before onset), the largest difference (share of range)
+    between the recorded tactile and the wrench of (a) the same actions through the simulator's
+    controller (the check), (b) the same commands with N(0, σ) per frame added to the position
+    increments, σ = 0.1 and 1 mm, (c) the replay's joint trajectory (the filter's IK, tracked by
+    the joints: another executor of the same commanded motion)."""
+    from tacodata.stages.filter import commanded_poses
+    from tacodata.stages.replay import Replayer, TactilePhysics, tactile_mismatch
+
+    items = [it for it in real_windows(cal, horizon=horizon) + demo_windows(cal, horizon=horizon)][::every]
+    ph, rep = TactilePhysics(task), None
+    rng = np.random.default_rng(0)
+    errs: dict[str, list] = {"controller (the check)": [], "commands + 0.1 mm noise": [],
+                             "commands + 1 mm noise": [], "joint-trajectory replay": []}
+    try:
+        for it in items:
+            a = np.asarray(it["action"], np.float64)
+            for name, sig in (("controller (the check)", 0.0), ("commands + 0.1 mm noise", 1e-4),
+                              ("commands + 1 mm noise", 1e-3)):
+                b = a.copy()
+                b[:, :3] += rng.normal(0, sig, (len(b), 3)) if sig else 0.0
+                errs[name].append(tactile_mismatch(it["tactile"], ph.run(it["sim_state"], b), checks.scale, 1.0)[1])
+            rep = rep or Replayer(task, fps=10, sim_state=it["sim_state"])
+            reason, qs = checks.ik.check(it["q0"][:7], it["action"])
+            if reason is None or reason.code.value.startswith("joint"):
+                tcp = commanded_poses(checks.ik.tcp(it["q0"][:7]), it["action"])[:, :3, 3]
+                res = rep.run(qs, tcp, a[:, 6], sim_state=it["sim_state"], tactile=True)
+                if res.passed:
+                    errs["joint-trajectory replay"].append(
+                        tactile_mismatch(it["tactile"], res.tactile, checks.scale, 1.0)[1])
+    finally:
+        ph.close()
+        if rep is not None:
+            rep.close()
+    return {k: {"n": len(v), "p50": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(max(v))}
+            for k, v in errs.items() if v}
+
+
+def demo_windows(ds, *, horizon: int, step: int = 3) -> list[dict]:
+    """Windows of T = horizon + 1 frames of the demos of ``ds``."""
+    tac, state, act, sim = (ds.column(c) for c in ("observation.tactile", "observation.state", "action",
+                                                    "observation.sim_state"))
+    out = []
+    for r in ds.episodes_sidecar.to_pylist():
+        if r["source"] != "demo":
+            continue
+        e, n = r["episode_index"], int(ds.lengths[r["episode_index"]])
+        for t in range(0, n - horizon, step):
+            sl = slice(ds.from_index[e] + t, ds.from_index[e] + t + horizon + 1)
+            out.append({"kind": "demos", "task": ds.episode_task(e), "tactile": tac[sl], "action": act[sl],
+                        "q0": state[sl][0].astype(np.float64), "sim_state": sim[sl][0]})
+    return out
+
+
+TOLERANCES = (0.001, 0.01, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7)
+
+
 def acceleration_study(truth: dict, box) -> dict:
     """How much of the joint-acceleration estimate is the IK's tolerance: per ground-truth kind, the
     95th percentile and the maximum over items of the peak |second difference| × fps² of the IK
@@ -331,6 +418,9 @@ def run_task(task: str, args) -> dict:
     ws = ROBOT_JSON["workspace"]
     box = (ws["min"], ws["max"])
     checks = Checks(task, bounds, box)
+    from tacodata.stages.replay import TACTILE_TOL, calibrate_tactile, tactile_scale
+
+    checks.scale = tactile_scale(ev)  # the replay scales by the anchors' dataset
     segs = _cached(out / f"{task}-segs-{args.seed_eval}-h{args.horizon}-k{args.per_anchor}.pkl",
                    lambda: sim_segments(ev, horizon=args.horizon, per_anchor=args.per_anchor, seed=args.seed_eval))
     truth = {"sim segments": segs, "rollouts before onset": real_windows(ev, horizon=args.horizon),
@@ -338,10 +428,16 @@ def run_task(task: str, args) -> dict:
     t_data = time.perf_counter() - t0
     res = {"task": task, "ground truth": {}, "corruptions": {}, "calibration variants": {}, "workspace variants": {}}
     try:
+        sweep = res["physics tolerance sweep"] = {}
         for name, items in truth.items():
-            res["ground truth"][name] = evaluate(items, checks, ("tactile", "kinematic", "replay"))
+            res["ground truth"][name] = evaluate(items, checks, ("tactile", "kinematic", "replay", "physics"))
             filt = sum(1 for it in items if checks.tactile(it) is not None or checks.kinematic(it) is not None)
             res["ground truth"][name]["filter"] = {"rejected": filt}
+            res["ground truth"][name]["replay with physics"] = {
+                "rejected": sum(1 for it in items if checks.replay(it) is not None or checks.physics(it) is not None)}
+            errs = np.array([checks.physics_error(it) for it in items])
+            sweep[name] = {str(t): float((errs > t).mean()) for t in TOLERANCES}
+            sweep[name]["largest error"] = float(errs.max())
         for vname, b in variants.items():
             res["calibration variants"][vname] = {
                 name: sum(checks.tactile(it, b) is not None for it in items) / max(1, len(items))
@@ -356,14 +452,19 @@ def run_task(task: str, args) -> dict:
                     noop += 1
                     continue
                 items.append({**s, "tactile": c})
-            res["corruptions"][kind] = {**evaluate(items, checks, ("tactile",)), "unchanged": noop}
+            res["corruptions"][kind] = {**evaluate(items, checks, ("tactile", "physics")), "unchanged": noop}
+            res["corruptions"][kind]["tactile or physics"] = {
+                "rejected": sum(1 for it in items if checks.tactile(it) is not None or checks.physics(it) is not None)}
+            errs = np.array([checks.physics_error(it) for it in items])
+            sweep[kind] = {str(t): float((errs > t).mean()) for t in TOLERANCES}
+            sweep[kind]["smallest error"] = float(errs.min())
             for vname, b in variants.items():
                 res["calibration variants"][vname][kind] = (
                     sum(checks.tactile(it, b) is not None for it in items) / max(1, len(items)))
         corrupted = {}
         for kind in KINEMATIC_CORRUPTIONS:
             items = corrupted[kind] = [{**s, "action": corrupt_actions(s["action"], kind, rng)} for s in segs]
-            r = evaluate(items, checks, ("kinematic", "replay"))
+            r = evaluate(items, checks, ("kinematic", "replay", "physics"))
             r["any"] = {"rejected": sum(1 for it in items if checks.kinematic(it) is not None
                                         or checks.replay(it) is not None)}
             res["corruptions"][kind] = r
@@ -378,6 +479,8 @@ def run_task(task: str, args) -> dict:
                 row[name] = {"rejected": n_ws, "n": len(items)}
             res["workspace variants"][wname] = row
         res["consistency models (not adopted)"] = consistency_study(cal, truth, segs, args.horizon)
+        res["physics sensitivity"] = physics_sensitivity(task, cal, checks, args.horizon)
+        res["physics calibration"] = calibrate_tactile(cal, horizon=args.horizon, tol=TACTILE_TOL)
         res["joint acceleration estimate"] = acceleration_study(truth, box)
     finally:
         checks.close()
@@ -394,6 +497,8 @@ def command(a: dict) -> str:
 
 
 def markdown(results: list[dict]) -> str:
+    from tacodata.stages.replay import TACTILE_TOL
+
     def pct(k, n):
         return f"{k}/{n} ({k / max(1, n):.1%})"
 
@@ -403,16 +508,20 @@ def markdown(results: list[dict]) -> str:
               f"{r['bounds'].get('version')})" for r in results]
     lines += ["",
              "**False rejects on ground truth** (rejected / items):", "",
-             "| task | ground truth | tactile | kinematic | filter (either) | replay | replay reasons |",
-             "|---|---|---|---|---|---|---|"]
+             "| task | ground truth | tactile | kinematic | filter (either) | replay | replay reasons | "
+             "physics (tactile mismatch) | replay with physics |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for name, g in r["ground truth"].items():
             n = g["n"]
+            phys = (f" {pct(g['physics']['rejected'], n)} | {pct(g['replay with physics']['rejected'], n)} |"
+                    if "physics" in g else " | |")
             lines.append(f"| {r['task']} | {name} | {pct(g['tactile']['rejected'], n)} | "
                          f"{pct(g['kinematic']['rejected'], n)} | {pct(g['filter']['rejected'], n)} | "
-                         f"{pct(g['replay']['rejected'], n)} | {_reasons(g['replay']['reasons'])} |")
+                         f"{pct(g['replay']['rejected'], n)} | {_reasons(g['replay']['reasons'])} |" + phys)
     lines += ["", "**Detection of corrupted sim segments** (rejected / copies; tactile corruptions by the "
-              "tactile checks, kinematic ones by the filter's kinematic checks and by the replay):", "",
+              "filter's tactile checks and by the replay's physics check, kinematic ones by the filter's kinematic "
+              "checks and by the replay; `either` is kinematic or replay):", "",
               "| task | corruption | check | detected | reasons |", "|---|---|---|---|---|"]
     for r in results:
         for kind, c in r["corruptions"].items():
@@ -421,8 +530,15 @@ def markdown(results: list[dict]) -> str:
                 extra = f" (+{c['unchanged']} copies unchanged by it, left out)" if c["unchanged"] else ""
                 lines.append(f"| {r['task']} | {kind}{extra} | tactile | {pct(c['tactile']['rejected'], n)} | "
                              f"{_reasons(c['tactile']['reasons'])} |")
+                if "physics" in c:
+                    lines.append(f"| {r['task']} | {kind} | physics | {pct(c['physics']['rejected'], n)} | "
+                                 f"{_reasons(c['physics']['reasons'])} |")
+                    lines.append(f"| {r['task']} | {kind} | tactile or physics | "
+                                 f"{pct(c['tactile or physics']['rejected'], n)} | |")
             else:
-                for w in ("kinematic", "replay"):
+                for w in ("kinematic", "replay", "physics"):
+                    if w not in c:
+                        continue
                     lines.append(f"| {r['task']} | {kind} | {w} | {pct(c[w]['rejected'], n)} | "
                                  f"{_reasons(c[w]['reasons'])} |")
                 lines.append(f"| {r['task']} | {kind} | either | {pct(c['any']['rejected'], n)} | |")
@@ -450,6 +566,35 @@ def markdown(results: list[dict]) -> str:
         for mname, row in r.get("consistency models (not adopted)", {}).items():
             lines.append(f"| {r['task']} | {mname} | " + " | ".join(f"{row[k]:.1%}" for k in (
                 "sim segments", "rollouts before onset", "demos", "swapped fingers", "time reversal")) + " |")
+    lines += ["", "**The physics check's tolerance** (share of items whose tactile differs from the replayed "
+              "physics by more than the tolerance, as a share of a channel's range; the default is marked):", "",
+              "| task | items | " + " | ".join(f"{t:g}" + (" (default)" if t == TACTILE_TOL else "")
+                                              for t in TOLERANCES) + " | extreme error |",
+              "|---|---|" + "---|" * (len(TOLERANCES) + 1)]
+    for r in results:
+        for name, row in r.get("physics tolerance sweep", {}).items():
+            ext = row.get("largest error", row.get("smallest error"))
+            which = "largest" if "largest error" in row else "smallest"
+            lines.append(f"| {r['task']} | {name} | " + " | ".join(f"{row[str(t)]:.1%}" for t in TOLERANCES) +
+                         f" | {which} {ext:.3g} |")
+    lines += ["", "**What the physics check holds against** (largest difference per window, share of a channel's "
+              "range: median / 95th percentile / maximum; every 6th window of the calibration seed's demos and "
+              "rollouts before onset; `physics_sensitivity`):", "",
+              "| task | executed by | windows | median | p95 | max |", "|---|---|---|---|---|---|"]
+    for r in results:
+        for name, row in r.get("physics sensitivity", {}).items():
+            lines.append(f"| {r['task']} | {name} | {row['n']} | {row['p50']:.3g} | {row['p95']:.3g} | "
+                         f"{row['max']:.3g} |")
+    lines += ["", "**The physics check's calibration** (`calibrate_tactile` on the calibration seed: reproduction "
+              "error of the real windows through the simulator's controller, share of a channel's range):", "",
+              "| task | version | windows | largest error | largest channel p99 | tolerance |",
+              "|---|---|---|---|---|---|"]
+    for r in results:
+        c = r.get("physics calibration")
+        if c:
+            lines.append(f"| {r['task']} | {c['version']} | {sum(c['source']['windows'].values())} "
+                         f"({', '.join(f'{k} {v}' for k, v in c['source']['windows'].items())}) | "
+                         f"{c['max_error']:.2g} | {max(c['quantiles']['0.99']):.2g} | {c['tolerance']} |")
     lines += ["", "**The joint-acceleration estimate** (peak |second difference| × fps² per item, rad/s²: 95th "
               "percentile / maximum / items over 10; `acceleration_study`):", "",
               "| task | ground truth | IK, 1 mm / 0.01 rad | IK, 0.1 mm / 0.001 rad | recorded observation.state | "

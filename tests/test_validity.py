@@ -33,6 +33,9 @@ def insert(tmp_path_factory):
     scale = np.quantile(x, 0.999, axis=0) - np.quantile(x, 0.001, axis=0)
     ws = ROBOT_JSON["workspace"]
     checks = bench.Checks("insert", calibrate(cal), (ws["min"], ws["max"]))
+    from tacodata.stages.replay import tactile_scale
+
+    checks.scale = tactile_scale(ev)
     yield segs, checks, scale
     checks.close()
 
@@ -74,6 +77,19 @@ def test_tactile_corruptions_are_caught_for_their_reason(insert, kind):
     assert {r.code for r in caught} <= TACTILE_EXPECTED[kind]
     if kind in ("frozen", "sign flip"):
         assert len(caught) == n  # every copy
+
+
+@pytest.mark.parametrize("kind", ["spike", "swapped fingers", "time reversal"])
+def test_the_replayed_physics_catches_what_the_tactile_bounds_miss(insert, kind):
+    """The corruptions made of real values (docs/filter.md: the bounds catch 3-40 % of them) differ
+    from the wrench the simulator's controller produces for the segment's commands; the
+    MuJoCo-made segments themselves agree with it."""
+    segs, checks, scale = insert
+    assert all(checks.physics(s) is None for s in segs)
+    rng = np.random.default_rng(3)
+    copies = [{**s, "tactile": bench.corrupt_tactile(s["tactile"], kind, rng, scale)} for s in segs]
+    found = [checks.physics(c) for c in copies]
+    assert all(r is not None and r.startswith("tactile mismatch") for r in found), found
 
 
 def test_time_reversal_is_caught_at_the_anchor_seam_only(insert):

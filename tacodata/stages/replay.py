@@ -82,7 +82,7 @@ class ReplayResult:
     max_tracking_error: float
     frames: np.ndarray | None = None
     code: ReplayCode | None = None
-    tactile: np.ndarray | None = None  # (frames replayed, 12) the pads' wrench, when the scene is restored
+    tactile: np.ndarray | None = None  # (frames replayed, 12) the pads' wrench, when asked and restored
 
 
 def arm_table_xml(size: int = 64) -> str:
@@ -231,14 +231,16 @@ class Replayer:
         return None, constrained
 
     def run(self, qs: np.ndarray, commanded_tcp: np.ndarray, grip: np.ndarray | None = None,
-            render: bool = False, sim_state: np.ndarray | None = None) -> ReplayResult:
+            render: bool = False, sim_state: np.ndarray | None = None, tactile: bool = False) -> ReplayResult:
         """Track joint targets ``qs`` (T, 7); ``commanded_tcp`` (T, 3) is what the TCP should reach;
-        ``grip`` (T,) the gripper commands (1 = closed), action s moving frame s to s + 1."""
+        ``grip`` (T,) the gripper commands (1 = closed), action s moving frame s to s + 1.
+        ``tactile``: also record the pads' wrench each frame (restored scenes only; it updates the
+        frame's kinematics, so the tracking error is measured at the frame's end, not 2 ms before)."""
         mj, m, d = self.mj, self.model, self.data
         grip = np.zeros(len(qs)) if grip is None else np.clip(np.asarray(grip, float), 0, 1)
         self._reset(qs[0], float(grip[0]), sim_state)
         frames = [] if render and self.renderer is not None else None
-        tactile = [] if self.env is not None else None
+        tactile = [] if tactile and self.env is not None else None
         worst = 0.0
         for s in range(len(qs)):
             constrained = False
