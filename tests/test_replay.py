@@ -59,9 +59,10 @@ def sim_demo(tmp_path_factory):
                     size=32, length=30, workers=1, progress=False)
 
 
-def _candidates(sim, out, frames, *, down=False, tactile=None):
+def _candidates(sim, out, frames, *, down=False, tactile=None, label_error=None):
     """Windows of the demo as imagined candidates (their recorded actions), with lineage to ``sim``;
-    ``tactile`` corrupts each window's tactile."""
+    ``tactile`` corrupts each window's tactile; ``label_error`` (7,) is added to the actions, and
+    the recorded ones are kept as ``action.commanded`` (what the sim generator writes)."""
     state, act, tac = (sim.column(c) for c in ("observation.state", "action", "observation.tactile"))
     eps = []
     for f in frames:
@@ -70,11 +71,16 @@ def _candidates(sim, out, frames, *, down=False, tactile=None):
         if down:
             a[:, 2] -= 0.03
         x = tac[sl] if tactile is None else tactile(tac[sl].copy())
-        eps.append(td.Episode({"observation.state": state[sl], "action": a, "observation.tactile": x},
+        cols = {"observation.state": state[sl], "action": a, "observation.tactile": x}
+        if label_error is not None:
+            cols["action"], cols["action.commanded"] = (a + label_error).astype(np.float32), a
+        eps.append(td.Episode(cols,
                               sim.episode_task(0),
                               {"source": "imagined", "parent_episode": 0, "anchor_frame": f, "seed": f,
                                "anchor_state": state[f].tolist(), "anchor_progress": 0.0}))
     feats = {k: sim.features[k] for k in ("observation.state", "action", "observation.tactile")}
+    if label_error is not None:
+        feats["action.commanded"] = sim.features["action"]
     return td.append_episodes(None, eps, out, stage="imagine", fps=10, features=feats, robot_type="fr3",
                               sidecars={"robot.json": sim.robot}, parents=[sim])
 
@@ -95,6 +101,16 @@ def test_replay_restores_the_anchor_scene_with_the_held_object(sim_demo, tmp_pat
     # the tactile check ran on both and found the recorded physics
     assert doc["tactile_check"]["checked"] == 2 and doc["tactile_check"]["mismatched"] == 0
     assert all(r["tactile"] == "consistent" and r["tactile_max_error"] < 1e-4 for r in doc["candidates"])
+
+
+def test_tactile_check_replays_the_commands_that_made_the_candidate(sim_demo, tmp_path):
+    """With ``action.commanded`` (the generator's executed commands) the tactile is checked against
+    their physics, not against the labelling model's actions."""
+    closed = np.flatnonzero(sim_demo.column("action")[:, 6] > 0.5)
+    err = np.array([0, 0, 0.002, 0, 0, 0, 0], np.float32)  # labels 2 mm off in z
+    doc = replay(_candidates(sim_demo, tmp_path / "c", [int(closed[2])], label_error=err))
+    assert doc["tactile_check"]["actions"] == "action.commanded" and doc["tactile_check"]["mismatched"] == 0
+    assert doc["candidates"][0]["tactile"] == "consistent"
 
 
 def _swap(x):
@@ -129,8 +145,12 @@ def test_tactile_that_the_physics_does_not_make_fails_replay(sim_demo, tmp_path,
             assert frame == 4 and r["reason"].startswith("tactile mismatch: left.fz at frame 4")
 
 
-def test_calibrate_tactile_on_real_episodes(sim_demo):
+def test_calibrate_tactile_on_real_episodes(sim_demo, tmp_path):
+    from tacodata.errors import TacoError
     from tacodata.stages.replay import TACTILE_TOL, calibrate_tactile
+
+    with pytest.raises(TacoError, match="observation.sim_state"):  # nothing to re-simulate
+        calibrate_tactile(_candidates(sim_demo, tmp_path / "c", [3]))
 
     doc = calibrate_tactile(sim_demo, horizon=8)
     assert doc["schema"] == "tacodata.replay.tactile-consistency" and doc["version"] == 1
