@@ -342,6 +342,22 @@ def test_tactile_regularisation_options_are_checked_and_applied(label_ds, tmp_pa
     assert not (tmp_path / "bad").exists()
 
 
+def test_post_training_sees_the_tactile_channel_whole(label_ds, tmp_path):
+    """π₀ keeps the tactile regularisation; a warm start turns it off unless its options set it."""
+    from tacodata.policy import train_policy
+    from tacodata.policy.training import POST_TACTILE_DROPOUT, POST_TACTILE_NOISE
+
+    pi0 = train_policy(label_ds, tmp_path / "pi0", steps=2, batch_size=8, threads=1)
+    c0 = json.loads((pi0 / "config.json").read_text())
+    assert c0["tactile_dropout"] == 0.5 and c0["tactile_noise"] == 0.3
+    pi1 = train_policy(label_ds, tmp_path / "pi1", steps=2, batch_size=8, threads=1, init=pi0)
+    c1 = json.loads((pi1 / "config.json").read_text())
+    assert (c1["tactile_dropout"], c1["tactile_noise"]) == (POST_TACTILE_DROPOUT, POST_TACTILE_NOISE) == (0.0, 0.0)
+    pi2 = train_policy(label_ds, tmp_path / "pi2", steps=2, batch_size=8, threads=1, init=pi0,
+                       options={"tactile_dropout": 0.25})
+    assert json.loads((pi2 / "config.json").read_text())["tactile_dropout"] == 0.25
+
+
 def test_a_channel_constant_in_the_warm_start_stays_bounded(label_ds, tmp_path):
     """The expert's rotation actions are exactly 0, so their std is 0; lerobot divides by
     std + 1e-8, and a later 0.002 rad of noise became a 2e5 target that wrecked post-training.

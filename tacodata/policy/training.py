@@ -34,6 +34,10 @@ REQUIRED = ("observation.state", "action")
 STD_FLOOR = 1e-2
 
 
+POST_TACTILE_DROPOUT = 0.0   # tactile dropout and noise of a warm-started (post-training) run
+POST_TACTILE_NOISE = 0.0
+
+
 def floor_stats(stats: dict) -> dict:
     """``stats`` with every ``std`` raised to at least :data:`STD_FLOOR` (images untouched)."""
     out = {}
@@ -186,6 +190,11 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
         cfg = PreTrainedConfig.from_pretrained(init)
         cfg.device = "cpu"
         cfg.pretrained_path = None
+        # Post-training sees the tactile channel whole (unless ``options`` say otherwise): the
+        # dropout and noise keep π₀ from reading six demos' force trace as a clock, but the
+        # correction a post-trained policy must learn is a response to force (measured:
+        # RESULTS-policy.md, "Post-training with the tactile channel whole").
+        cfg.tactile_dropout, cfg.tactile_noise = POST_TACTILE_DROPOUT, POST_TACTILE_NOISE
     else:
         cfg = TacoConfig(device="cpu", push_to_hub=False)
         features = dataset_to_policy_features(_metadata(ds.root).features)
