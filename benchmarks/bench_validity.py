@@ -435,6 +435,8 @@ def run_task(task: str, args) -> dict:
             res["ground truth"][name]["filter"] = {"rejected": filt}
             res["ground truth"][name]["replay with physics"] = {
                 "rejected": sum(1 for it in items if checks.replay(it) is not None or checks.physics(it) is not None)}
+            res["ground truth"][name]["any"] = {"rejected": sum(1 for it in items if any(
+                getattr(checks, w)(it) is not None for w in ("tactile", "kinematic", "replay", "physics")))}
             errs = np.array([checks.physics_error(it) for it in items])
             sweep[name] = {str(t): float((errs > t).mean()) for t in TOLERANCES}
             sweep[name]["largest error"] = float(errs.max())
@@ -509,13 +511,13 @@ def markdown(results: list[dict]) -> str:
     lines += ["",
              "**False rejects on ground truth** (rejected / items):", "",
              "| task | ground truth | tactile | kinematic | filter (either) | replay | replay reasons | "
-             "physics (tactile mismatch) | replay with physics |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "physics (tactile mismatch) | replay with physics | any check |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for name, g in r["ground truth"].items():
             n = g["n"]
             phys = (f" {pct(g['physics']['rejected'], n)} | {pct(g['replay with physics']['rejected'], n)} |"
-                    if "physics" in g else " | |")
+                    if "physics" in g else " | |") + (f" {pct(g['any']['rejected'], n)} |" if "any" in g else " |")
             lines.append(f"| {r['task']} | {name} | {pct(g['tactile']['rejected'], n)} | "
                          f"{pct(g['kinematic']['rejected'], n)} | {pct(g['filter']['rejected'], n)} | "
                          f"{pct(g['replay']['rejected'], n)} | {_reasons(g['replay']['reasons'])} |" + phys)
