@@ -508,6 +508,7 @@ def markdown(results: list[dict]) -> str:
              "rebuilds this file from every task's JSON there):", ""]
     lines += [f"- `{command(r['args'])}` ({r['seconds']['total']:.0f} s; bounds version "
               f"{r['bounds'].get('version')})" for r in results]
+    lines += ["", *goal_status(results)]
     lines += ["",
              "**False rejects on ground truth** (rejected / items):", "",
              "| task | ground truth | tactile | kinematic | filter (either) | replay | replay reasons | "
@@ -608,6 +609,34 @@ def markdown(results: list[dict]) -> str:
             lines.append(f"| {r['task']} | {name} | " + " | ".join(cells) +
                          f" | {row['largest change with the tolerance']:.2f} |")
     return "\n".join(lines) + "\n"
+
+
+def goal_status(results: list[dict]) -> list[str]:
+    """Issue 15's goal from the numbers: <= 5 % of every ground truth rejected by any check, >= 95 % of
+    every corruption caught (tactile ones by the bounds or the replay's physics, kinematic ones by
+    the filter or the replay), and the same for the filter alone (what data without a restored
+    scene gets)."""
+    out = ["**Issue 15's goal** (≤ 5 % of each ground truth rejected by any check, ≥ 95 % of each corruption "
+           "caught), from the tables below:", ""]
+    for r in results:
+        g, c = r["ground truth"], r["corruptions"]
+        worst_fr = max((v.get("any", v["filter"])["rejected"] / max(1, v["n"]), k) for k, v in g.items())
+        caught = {k: (v["tactile or physics"]["rejected"] if "tactile or physics" in v else
+                      v["any"]["rejected"] if "any" in v else v["tactile"]["rejected"]) / max(1, v["n"])
+                  for k, v in c.items()}
+        alone = {k: (v["tactile"] if "tactile" in v else v["kinematic"])["rejected"] / max(1, v["n"])
+                 for k, v in c.items()}
+        miss = [f"{k} {x:.1%}" for k, x in caught.items() if x < 0.95]
+        miss_alone = [f"{k} {x:.1%}" for k, x in alone.items() if x < 0.95]
+        ok = worst_fr[0] <= 0.05 and not miss
+        out.append(f"- {r['task']}: **{'met' if ok else 'not met'}** with every check (largest false-reject share "
+                   f"{worst_fr[0]:.1%}, {worst_fr[1]}; "
+                   + (f"below 95 %: {', '.join(miss)}" if miss else "every corruption ≥ 95 %") + "). "
+                   + "The filter alone "
+                   + (f"misses: {', '.join(miss_alone)}" if miss_alone else "catches every corruption ≥ 95 %")
+                   + "; without a restored scene (a real robot's data) the physics check does not run, so the "
+                   "tactile corruptions get the filter's rates.")
+    return out
 
 
 def _reasons(c: dict) -> str:
