@@ -34,8 +34,8 @@ in a scene of its own, without the replay's extra collisions), and the pads' 12-
 produces each frame is compared with the candidate's ``observation.tactile``: a frame ≥ 1 with a
 channel further than ``tactile_tol`` of that channel's real range (0.1–99.9 % quantiles of the
 anchors' dataset) from the physics is a ``tactile mismatch``. Frame 0 is the real anchor frame
-and is not judged. Contact physics is chaotic (0.1 mm of command moves the wrench by up to 0.8
-of a channel's range, measured in benchmarks/RESULTS-validity.md), so the check holds only
+and is not judged. Contact physics is chaotic (0.1 mm of command moves the wrench by up to 0.7
+(insert) and 2.3 (wipe) of a channel's range, benchmarks/RESULTS-validity.md), so the check holds only
 through the same controller from the same state; it cannot run without a restored scene, and
 the report says so for every candidate it did not check.
 """
@@ -61,7 +61,9 @@ TOL_CONTACT = 0.04  # m the command may lead the TCP while the gripper or its lo
 # The tactile consistency check, version 1: a channel may differ from the replayed physics by this
 # share of its real range. Reproduction error on real episodes is ~1e-7 of the range (calibrate_tactile,
 # benchmarks/RESULTS-validity.md); float32 storage of the sim generator's commands makes 2 of 288 wipe
-# segments diverge by 0.12 and 0.88; the corruptions differ by >= 0.27 (time reversal, 5th percentile).
+# segments diverge by 0.12 and 0.88. The smallest spike / swap / reversal copy differs by 0.40 / 0.055 /
+# 0.11 (wipe); 0.05 is the largest tolerance of the benchmark's sweep that catches >= 95 % of every
+# corruption (frozen: 95.1 %).
 TACTILE_CHECK_VERSION = 1
 TACTILE_TOL = 0.05
 CHANNELS = [f"{s}.{a}" for s in ("left", "right") for a in ("fx", "fy", "fz", "tx", "ty", "tz")]
