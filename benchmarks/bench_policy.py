@@ -879,6 +879,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None, help="post-training steps per iteration")
     ap.add_argument("--demos", type=int, default=None, help="demonstrations in the annotated set")
     ap.add_argument("--batch-size", type=int, default=None, help="policy batch size")
+    ap.add_argument("--idvm-steps", type=int, default=None, help="IDVM (value model) training steps")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
@@ -897,7 +898,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     prof = dict(PROFILES["quick" if args.quick else "main"])
-    for key in ("episodes", "warm_steps", "steps", "demos", "batch_size"):
+    for key in ("episodes", "warm_steps", "steps", "demos", "batch_size", "idvm_steps"):
         if getattr(args, key) is not None:
             prof[key] = getattr(args, key)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else prof["seeds"]
