@@ -32,7 +32,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   derives the joint state from it), ``commanded`` (corrections carry the simulator's commanded
   actions ``action.commanded`` instead of the IDVM's), ``notac`` (TACO data, policy without
   tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
-  policies and the rollouts are those of ``taco-sim``, trained at the recipe's w).
+  policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
+  (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
+  evaluation-only ``eval_failure_onset``; it measures what the value model's anchors cost).
 
 Output: ``OUT/results.json`` (every row, seed and iteration, with the base policy's failure
 breakdown and TACO's diagnostics: anchors against the simulator's true onsets, the filter's
@@ -65,7 +67,7 @@ def recipe_task(task: str) -> str:
     return next(t for t in TASKS if task == t or task.startswith(t + "_"))
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
-ABLATION_ROWS = ("nofilter", "commanded", "notac", "w")
+ABLATION_ROWS = ("nofilter", "commanded", "notac", "w", "oracle")
 W_GRID = (1.0, 1.5, 2.0, 3.0)
 
 PROFILES = {
@@ -509,7 +511,36 @@ def _loop_classes():
             spec, model = super()._train_idvm(path, data)
             return f"{spec}+commanded", CommandedLabels(model)
 
-    return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop}
+    class OracleAnchorLoop(BenchLoop):
+        """Diagnostic: TACO (sim) with t* at the simulator's true onset. The progress column the
+        anchor stage reads is replaced by one rising 1/L per frame up to each failure's
+        ``eval_failure_onset`` and flat after it, so the stall rule puts t* exactly there (and the
+        other anchors after it); U's own p̂ still ranks the candidates."""
+
+        def _step(self, name, path, make, section=None):
+            if name != "progress":
+                return super()._step(name, path, make, section)
+
+            def oracle(p):
+                import numpy as np
+
+                model = make(p.parent / "progress-model")
+                col = np.zeros(model.num_frames, dtype=np.float32)
+                for r in model.episodes_sidecar.to_pylist():
+                    sl = model.episode_slice(r["episode_index"])
+                    n = sl.stop - sl.start
+                    onset = r.get("eval_failure_onset", -1) if r["outcome"] == "failure" else -1
+                    t = np.arange(n)
+                    col[sl] = np.minimum(t, onset if onset >= 0 else n) / n
+                src = td.open(td.lineage_parent(model))
+                added = {k: model.column(k) for k in model.features if k not in src.features}
+                added["progress_pred"] = col
+                return td.with_columns(src, added, p, stage="progress-oracle", params={"oracle": "eval_failure_onset"})
+
+            return super()._step(name, path, oracle, section)
+
+    return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
+            "oracle": OracleAnchorLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -630,7 +661,7 @@ def run_task_seed(
     if want == {"base"}:  # π₀ alone: the annotated set, the warm start and its evaluation
         go("taco-sim", iterations=0)
         return res
-    if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac"}:
+    if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac", "oracle"}:
         go("taco-sim")
     if "rft" in want:
         go("rft", "rft", links={**shared_base, **pi0, **it1})
@@ -681,6 +712,8 @@ def run_task_seed(
                 **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")},
             },
         )
+    if "oracle" in want:
+        go("oracle", "oracle", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm"})
     if "notac" in want:
         go(
             "notac",
@@ -792,6 +825,7 @@ def table(results: dict, episodes: int) -> str:
         "taco-vtdit": "TACO (vtdit)",
         "nofilter": "ablation: no filter",
         "commanded": "ablation: commanded actions",
+        "oracle": "diagnostic: anchors at the true onset",
         "notac": "ablation: policy without tactile",
     }
     for task, seeds in results.items():
@@ -830,7 +864,7 @@ def table(results: dict, episodes: int) -> str:
                 c = cell(evs)
                 name = names["base"] if label == "base" else label
                 lines.append(f"| {task} | {name} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
-        for row in ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit", "nofilter", "commanded", "notac"):
+        for row in ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit", "nofilter", "commanded", "notac", "oracle"):
             for it in (1, 2):
                 evs = gather(row, it)
                 if evs:
