@@ -29,26 +29,39 @@ class WipeWhiteboard(SimTask):
     board_half_z = BOARD_HALF[2]      # m; a variant may stand the board higher (room to lower it)
 
     def objects_xml(self) -> str:
+        return f"""
+{self.board_xml()}
+{self.frame_xml()}
+{self.mark_xml()}
+{self.eraser_xml()}"""
+
+    def board_xml(self, collide: str = "") -> str:
+        """The board's surface; ``collide``: extra contype/conaffinity attributes (a variant's)."""
         bx, by = BOARD_POS
         hz = self.board_half_z
-        cells = []
+        return (f'<geom name="board"{collide} type="box" size="{BOARD_HALF[0]} {BOARD_HALF[1]} {hz}"\n'
+                f'      pos="{bx} {by} {hz}" rgba="0.97 0.97 0.97 1" friction="0.35 0.005 0.0001"/>')
+
+    def frame_xml(self) -> str:
+        bx, by = BOARD_POS
+        return (f'<geom name="board_frame" type="box" size="{BOARD_HALF[0] + 0.008} {BOARD_HALF[1] + 0.008} 0.003"\n'
+                f'      pos="{bx} {by} 0.002" rgba="0.55 0.55 0.6 1" contype="0" conaffinity="0"/>')
+
+    def mark_xml(self) -> str:
+        """The mark: a strip of cells on the board's surface (visual only; ``after_step`` fades them)."""
+        bx = BOARD_POS[0]
         step = 2 * MARK_HALF_LEN / MARK_CELLS
-        for i in range(MARK_CELLS):
-            y = -MARK_HALF_LEN + step * (i + 0.5)
-            cells.append(f'<geom name="mark{i}" type="box" size="0.016 {step / 2:.5f} 0.0003" '
-                         f'pos="{bx} {y:.5f} {2 * hz + 0.0003}" rgba="0.1 0.25 0.85 1" '
-                         f'contype="0" conaffinity="0"/>')
-        return f"""
-<geom name="board" type="box" size="{BOARD_HALF[0]} {BOARD_HALF[1]} {hz}"
-      pos="{bx} {by} {hz}" rgba="0.97 0.97 0.97 1" friction="0.35 0.005 0.0001"/>
-<geom name="board_frame" type="box" size="{BOARD_HALF[0] + 0.008} {BOARD_HALF[1] + 0.008} 0.003"
-      pos="{bx} {by} 0.002" rgba="0.55 0.55 0.6 1" contype="0" conaffinity="0"/>
-{''.join(cells)}
-<body name="eraser" pos="0.45 -0.2 {ERASER_HALF[2] + 0.001}">
+        return "".join(f'<geom name="mark{i}" type="box" size="0.016 {step / 2:.5f} 0.0003" '
+                       f'pos="{bx} {-MARK_HALF_LEN + step * (i + 0.5):.5f} {2 * self.board_half_z + 0.0003}" '
+                       f'rgba="0.1 0.25 0.85 1" contype="0" conaffinity="0"/>' for i in range(MARK_CELLS))
+
+    def eraser_xml(self, felt_collide: str = "") -> str:
+        """The eraser: a free body, a hard grip block above a soft felt."""
+        return f"""<body name="eraser" pos="0.45 -0.2 {ERASER_HALF[2] + 0.001}">
   <freejoint name="eraser"/>
   <geom name="eraser" type="box" size="{ERASER_HALF[0]} {ERASER_HALF[1]} {ERASER_HALF[2] * 0.55}"
         pos="0 0 {ERASER_HALF[2] * 0.45}" mass="0.08" rgba="0.8 0.15 0.1 1" friction="1.2 0.02 0.001"/>
-  <geom name="eraser_felt" type="box" size="{ERASER_HALF[0]} {ERASER_HALF[1]} {ERASER_HALF[2] * 0.45}"
+  <geom name="eraser_felt"{felt_collide} type="box" size="{ERASER_HALF[0]} {ERASER_HALF[1]} {ERASER_HALF[2] * 0.45}"
         pos="0 0 {-ERASER_HALF[2] * 0.55}" mass="0.02" rgba="0.8 0.75 0.6 1" friction="0.35 0.005 0.0001"
         solref="0.01 1"/>
 </body>"""
@@ -118,7 +131,7 @@ class WipeWhiteboard(SimTask):
         from tacodata.sim.env import U_MEM, U_PARAMS
 
         met = env.metrics()
-        if met["normal_force"] < self.wipe_threshold:
+        if not self.erases(met["normal_force"]):
             return
         fade = min(1.0, (met["normal_force"] - self.wipe_threshold) / self.wipe_threshold)
         d, felt = env.data, env.handles["felt"]
@@ -136,11 +149,15 @@ class WipeWhiteboard(SimTask):
     def succeeded(self, mets) -> bool:
         return bool(self.done(mets[-1]) and mets[-1]["grasped"])
 
+    def erases(self, force: float) -> bool:
+        """Whether an eraser–board normal force (N) fades the mark."""
+        return force >= self.wipe_threshold
+
     def failure_onset(self, mets, k1, phases, length) -> int:
-        """The first frame of the wipe where the eraser presses below the fading threshold."""
-        light = [t for t in range(phases["press"] + 1, min(phases["wipe_end"] + 1, length))
-                 if mets[t]["normal_force"] < self.wipe_threshold]
-        return light[0] if light else phases["press"]
+        """The first frame of the wipe where the eraser's press does not erase."""
+        bad = [t for t in range(phases["press"] + 1, min(phases["wipe_end"] + 1, length))
+               if not self.erases(mets[t]["normal_force"])]
+        return bad[0] if bad else phases["press"]
 
     def work_start(self, met0) -> np.ndarray:
         return np.array([met0["mark_x"], STROKE_Y[0], met0["board_top"] + ERASER_HALF[2]])

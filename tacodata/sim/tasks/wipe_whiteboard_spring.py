@@ -27,20 +27,13 @@ class WipeWhiteboardSpring(WipeWhiteboardTouch):
     wipe_threshold = 15.0
 
     def objects_xml(self) -> str:
-        """The original scene with the board and its mark moved into a body on a vertical spring.
-        The board collides only with the eraser's felt (it must not rest on the table)."""
-        s = super().objects_xml()
-        board = s[s.index('<geom name="board" '):s.index('<geom name="board_frame"')]
-        s = s.replace(board, "")
-        cells = s[s.index('<geom name="mark0"'):s.index('<body name="eraser"')]
-        s = s.replace(cells, "")
-        board = board.replace('<geom name="board" ', '<geom name="board" contype="2" conaffinity="2" ', 1)
-        s = s.replace('<geom name="eraser_felt" ', '<geom name="eraser_felt" conaffinity="3" ', 1)
+        """The original scene with the board and its mark in a body on a vertical spring. The
+        board collides only with the eraser's felt (it must not rest on the table)."""
         mount = ('<body name="board_mount" gravcomp="1">'
                  f'<joint name="board_spring" type="slide" axis="0 0 1" stiffness="{STIFFNESS_RANGE[1]}" '
                  'damping="60" range="-0.04 0.001" limited="true" armature="0.5"/>'
-                 f"{board}{cells}</body>\n")
-        return mount + s
+                 f'{self.board_xml(' contype="2" conaffinity="2"')}{self.mark_xml()}</body>')
+        return f"{mount}\n{self.frame_xml()}\n{self.eraser_xml(' conaffinity="3"')}"
 
     def bind(self, env) -> dict:
         h = super().bind(env)
@@ -69,23 +62,16 @@ class WipeWhiteboardSpring(WipeWhiteboardTouch):
         """The original plan, the two pressing waypoints deeper (or shallower) by the stiffness's
         extra depth."""
         extra = self.extra_depth(params)
+        press = (self.phases["press"], self.phases["wipe_end"])
         plan = super().waypoints(params)
-        return [(f, x, y, z - extra, g) if i in (6, 7) else (f, x, y, z, g) for i, (f, x, y, z, g) in enumerate(plan)]
+        return [(f, x, y, z - extra, g) if i in press else (f, x, y, z, g) for i, (f, x, y, z, g) in enumerate(plan)]
 
-    def after_step(self, env) -> None:
-        """Above MAX_FORCE the felt streaks: no fading this frame."""
-        if env.metrics()["normal_force"] > MAX_FORCE:
-            return
-        super().after_step(env)
+    def erases(self, force: float) -> bool:
+        """Within the window: above MAX_FORCE the felt streaks instead."""
+        return self.wipe_threshold <= force <= MAX_FORCE
 
     def failure_mode(self, rng, length, phases, params):
         """Plans for a board of middle stiffness: too hard on a stiff board, too light on a soft one."""
         mid = params.copy()
         mid[P_STIFFNESS] = float(np.sqrt(STIFFNESS_RANGE[0] * STIFFNESS_RANGE[1]))
         return phases["press"] - 1, np.array([0.0, 0.0, self.extra_depth(params) - self.extra_depth(mid)])
-
-    def failure_onset(self, mets, k1, phases, length) -> int:
-        """The first frame of the wipe pressing outside the erasing window (too light or too hard)."""
-        bad = [t for t in range(phases["press"] + 1, min(phases["wipe_end"] + 1, length))
-               if not self.wipe_threshold <= mets[t]["normal_force"] <= MAX_FORCE]
-        return bad[0] if bad else phases["press"]
