@@ -401,10 +401,7 @@ def calibrate_tactile(ds, *, horizon: int = 12, step: int = 3, tol: float = TACT
     ``horizon`` + 1 frames of its demos and of its rollouts before their onset, executed from
     each window's first state with the recorded actions. The document (versioned) has each
     channel's largest error and 99th percentile (shares of its range) and the tolerance in use."""
-    from tacodata.sim.env import TASKS
-
     ds.require("observation.tactile", "observation.sim_state", "action")
-    by_text = {v: k for k, v in TASKS.items()}
     scale = tactile_scale(ds)
     tac, act, sim = (ds.column(c) for c in ("observation.tactile", "action", "observation.sim_state"))
     side = ds.episodes_sidecar.to_pylist() if ds.episodes_sidecar is not None else []
@@ -417,12 +414,10 @@ def calibrate_tactile(ds, *, horizon: int = 12, step: int = 3, tol: float = TACT
             n = int(ds.lengths[e])
             end = r.get("failure_onset") if r.get("outcome") == "failure" else n
             end = n if end is None else int(end)
-            task = by_text.get(ds.episode_task(e))
-            if task is None:
-                raise TacoError(f"{ds.root}: episode {e}'s instruction is not a simulated task's")
+            task = scene_of(ds.episode_task(e), None)
             for t in range(0, end - horizon, step):
                 sl = slice(ds.from_index[e] + t, ds.from_index[e] + t + horizon + 1)
-                ph = physics.get(task) or physics.setdefault(task, TactilePhysics(task))
+                ph = physics.setdefault(task, TactilePhysics(task))   # no scene until its first run
                 p = ph.run(sim[sl][0], act[sl])
                 errs.append(np.abs(tac[sl][1:].astype(np.float64) - p[1:]) / scale)
                 used[r.get("source", "episode")] += 1
@@ -551,7 +546,7 @@ def _tactile_verdict(row, state, name, physics, tactile, commanded, scale, sl, t
     if state is None or tactile is None:
         why = "no observation.tactile" if not has_tactile else "no restored scene"
         return {"tactile": "not checked", "tactile_note": why, "tactile_max_error": None}
-    ph = physics.get(name) or physics.setdefault(name, TactilePhysics(name))
+    ph = physics.setdefault(name, TactilePhysics(name))
     cmd = commanded[sl]
     if not np.isfinite(cmd).all():
         return {"tactile": "not checked", "tactile_note": f"non-finite {tac_actions}", "tactile_max_error": None}
