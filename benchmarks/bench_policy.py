@@ -56,15 +56,18 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 TASKS = ("wipe_whiteboard", "insert")
-# every simulated task name the bench accepts; a variant runs its original's recipe with data.sim.task set
-# (wipe_whiteboard_spring: the board of hidden stiffness, issue 16 item 4; docs/sim.md)
-VARIANTS = ("wipe_whiteboard_spring", "wipe_whiteboard_touch", "wipe_whiteboard_height", "insert_touch")
-KNOWN_TASKS = TASKS + VARIANTS
+# A variant task (any other registered simulator task, e.g. wipe_whiteboard_spring: the board of hidden
+# stiffness, issue 16 item 4; docs/sim.md) runs its original's recipe with data.sim.task set.
 
 
-def recipe_task(task: str) -> str:
-    """The task whose ``recipes/<task>_sim.yaml`` a (variant) task runs."""
-    return next(t for t in TASKS if task == t or task.startswith(t + "_"))
+def recipe_task(task: str) -> str | None:
+    """The task whose ``recipes/<task>_sim.yaml`` a (variant) task runs; None for a name that is
+    not a registered simulator task with one."""
+    from tacodata.sim.tasks import REGISTRY
+
+    if task not in REGISTRY:
+        return None
+    return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "notac", "w", "oracle")
@@ -757,7 +760,7 @@ def collect(out: Path) -> dict:
     """Results from the row directories' eval files alone (``--collect``): an interrupted piece's
     finished evaluations, in the same shape as ``results.json``."""
     res: dict = {}
-    for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and p.name in KNOWN_TASKS):
+    for task_dir in sorted(p for p in out.iterdir() if p.is_dir() and recipe_task(p.name)):
         for seed_dir in sorted(task_dir.glob("seed-*")):
             seed = seed_dir.name.removeprefix("seed-")
             for row_dir in sorted(p for p in seed_dir.iterdir() if p.is_dir()):
@@ -943,6 +946,9 @@ def main() -> None:
     if "base" in rows and len(rows) > 1:
         ap.error("--rows base runs π₀ alone; every other row includes it")
     tasks = args.tasks.split(",")
+    bad = [t for t in tasks if recipe_task(t) is None]
+    if bad:
+        ap.error(f"unknown task {bad[0]!r}: a simulator task whose name starts with one of {', '.join(TASKS)}")
     out = args.out or ROOT / "benchmarks" / "out" / ("policy-quick" if args.quick else "policy")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
