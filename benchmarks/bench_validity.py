@@ -124,21 +124,25 @@ def sim_segments(ds, *, horizon: int, per_anchor: int, seed: int) -> list[dict]:
     return out
 
 
-def real_windows(ds, *, horizon: int) -> list[dict]:
-    """Windows of T = horizon + 1 frames of the rollouts of ``ds`` that end before their onset."""
+def real_windows(ds, *, horizon: int, source: str = "rollout", step: int = 3) -> list[dict]:
+    """Windows of T = horizon + 1 frames of the ``source`` episodes of ``ds`` (rollouts: ending before
+    their onset; demos: anywhere)."""
     tac, state, act, sim = (ds.column(c) for c in ("observation.tactile", "observation.state", "action",
                                                     "observation.sim_state"))
+    kind = "rollouts before onset" if source == "rollout" else "demos"
     out = []
     for r in ds.episodes_sidecar.to_pylist():
-        if r["source"] != "rollout":
+        if r["source"] != source:
             continue
         e, n = r["episode_index"], int(ds.lengths[r["episode_index"]])
         end = r["failure_onset"] if r["outcome"] == "failure" else n
-        for t in range(0, end - horizon, 3):
+        for t in range(0, end - horizon, step):
             sl = slice(ds.from_index[e] + t, ds.from_index[e] + t + horizon + 1)
-            out.append({"kind": "rollouts before onset", "task": ds.episode_task(e), "tactile": tac[sl],
-                        "action": act[sl], "q0": state[sl][0].astype(np.float64),
-                        "state": state[sl].astype(np.float64), "sim_state": sim[sl][0]})
+            it = {"kind": kind, "task": ds.episode_task(e), "tactile": tac[sl], "action": act[sl],
+                  "q0": state[sl][0].astype(np.float64), "sim_state": sim[sl][0]}
+            if source == "rollout":
+                it["state"] = state[sl].astype(np.float64)
+            out.append(it)
     return out
 
 
@@ -309,7 +313,7 @@ def physics_sensitivity(task: str, cal, checks: Checks, horizon: int, every: int
     from tacodata.stages.filter import commanded_poses
     from tacodata.stages.replay import Replayer, TactilePhysics, tactile_mismatch
 
-    items = [it for it in real_windows(cal, horizon=horizon) + demo_windows(cal, horizon=horizon)][::every]
+    items = (real_windows(cal, horizon=horizon) + real_windows(cal, horizon=horizon, source="demo"))[::every]
     ph, rep = TactilePhysics(task), None
     rng = np.random.default_rng(0)
     errs: dict[str, list] = {"controller (the check)": [], "commands + 0.1 mm noise": [],
@@ -336,22 +340,6 @@ def physics_sensitivity(task: str, cal, checks: Checks, horizon: int, every: int
             rep.close()
     return {k: {"n": len(v), "p50": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(max(v))}
             for k, v in errs.items() if v}
-
-
-def demo_windows(ds, *, horizon: int, step: int = 3) -> list[dict]:
-    """Windows of T = horizon + 1 frames of the demos of ``ds``."""
-    tac, state, act, sim = (ds.column(c) for c in ("observation.tactile", "observation.state", "action",
-                                                    "observation.sim_state"))
-    out = []
-    for r in ds.episodes_sidecar.to_pylist():
-        if r["source"] != "demo":
-            continue
-        e, n = r["episode_index"], int(ds.lengths[r["episode_index"]])
-        for t in range(0, n - horizon, step):
-            sl = slice(ds.from_index[e] + t, ds.from_index[e] + t + horizon + 1)
-            out.append({"kind": "demos", "task": ds.episode_task(e), "tactile": tac[sl], "action": act[sl],
-                        "q0": state[sl][0].astype(np.float64), "sim_state": sim[sl][0]})
-    return out
 
 
 TOLERANCES = (0.001, 0.01, 0.05, 0.1, 0.2, 0.3, 0.5, 0.7)
