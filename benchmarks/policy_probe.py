@@ -1,0 +1,202 @@
+"""Small policy experiments behind RESULTS-policy.md and docs/sim.md (issue 16), one subcommand each:
+
+    uv run python benchmarks/policy_probe.py sim TASK [--n 12] [--seed 7]
+        the scripted expert and base policy on N seeds: outcome, erased share, mean press force, and
+        the episode's hidden parameter (board height, stiffness), physics only
+    uv run python benchmarks/policy_probe.py base TASK OUT [--demos 6] [--seed 0] [--no-tactile] [--episodes 30]
+        π₀ alone: DEMOS expert demos, label, train_policy (1500 steps, batch 64), held-out breakdown
+    uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND] [--bc] [--option K=V ...]
+        post-train from INIT on DATA (800 steps, the loop's warm start), optionally without one kind of
+        episode (annotated, imagined, policy) or as BC, then the held-out breakdown
+    uv run python benchmarks/policy_probe.py byparam TASK EVAL.json ...
+        an evaluation's successes and mean press force by quartile of the hidden parameter
+    uv run python benchmarks/policy_probe.py anchors PROGRESS ...
+        where the stall rule puts t* against the simulator's onset, for several Δ, ε and median filters
+
+Every evaluation uses ``bench_policy.evaluate_breakdown`` on ``eval_seeds(0, N)``, the benchmark's scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import numpy as np  # noqa: E402
+
+HIDDEN = {"wipe_whiteboard_touch": 4, "wipe_whiteboard_height": 4, "wipe_whiteboard_spring": 6, "insert_touch": 5}
+
+
+def hidden(task: str, seed: int) -> float | None:
+    """The scene's hidden plan parameter (height in m, or stiffness in N/m), None for other tasks."""
+    from tacodata.sim.env import U_PARAMS, SimEnv
+
+    if task not in HIDDEN:
+        return None
+    with SimEnv(task, size=16, render=False) as env:
+        env.reset(seed)
+        return float(env.ud[U_PARAMS][HIDDEN[task]])
+
+
+def cmd_sim(a) -> None:
+    from tacodata.sim.episodes import simulate
+    from tacodata.sim.record import episode_seeds
+
+    for src in ("demo", "rollout"):
+        rows = []
+        for s, p in episode_seeds(a.seed, a.n):
+            _, side, mets = simulate(a.task, s, source=src, size=64, render=False, policy_seed=p)
+            f = [m["normal_force"] for m in mets if m.get("contact")]
+            rows.append((hidden(a.task, s), side["outcome"], round(mets[-1].get("erased", 0.0), 2),
+                         round(float(np.mean(f)), 1) if f else 0.0, round(max(f), 1) if f else 0.0))
+        print(f"{src}: {sum(r[1] == 'success' for r in rows)} / {len(rows)} succeed")
+        for r in sorted(rows, key=lambda r: r[0] if r[0] is not None else 0):
+            print(f"  hidden {r[0]}  {r[1]}  erased {r[2]}  mean force {r[3]} N  peak {r[4]} N")
+
+
+def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path) -> None:
+    from bench_policy import evaluate_breakdown
+
+    from tacodata.policy.sim_adapter import load_sim_policy
+
+    r = evaluate_breakdown(task, load_sim_policy(policy_dir, seed=0), episodes=episodes, seed=0, size=64, length=None)
+    (out / "eval.json").write_text(json.dumps(r))
+    print(json.dumps({k: r[k] for k in ("success_rate", "wilson95", "task_score", "classes")}))
+
+
+def cmd_base(a) -> None:
+    import torch
+
+    from tacodata.policy.training import train_policy
+    from tacodata.sim.record import generate
+    from tacodata.stages.label import label
+
+    torch.set_num_threads(1)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / "lab").exists():
+        ds = generate(a.task, out / "demos", demos=a.demos, rollouts=0, seed=a.seed, size=64, workers=1, progress=False)
+        label(ds, out=out / "lab", onsets="annotated")
+    if not (out / "pol").exists():
+        train_policy(out / "lab", out / "pol", steps=a.steps, batch_size=64, seed=a.seed, threads=1,
+                     use_tactile=not a.no_tactile)
+    _evaluate(a.task, out / "pol", a.episodes, out)
+
+
+def _kind(r: dict) -> str:
+    """demo, annotated (a scripted episode of the annotated set), policy (an outcome-only rollout) or imagined."""
+    if r["source"] == "rollout":
+        return "annotated" if r.get("keyframes") is not None and r.get("estimated_onset") is None else "policy"
+    return r["source"]
+
+
+def cmd_post(a) -> None:
+    import torch
+
+    import tacodata.dataset as td
+    from tacodata.policy.training import train_policy
+
+    torch.set_num_threads(1)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = td.open(a.data)
+    if a.drop:
+        keep = [r["episode_index"] for r in data.episodes_sidecar.to_pylist() if _kind(r) != a.drop]
+        print(f"without {a.drop}: {len(keep)} of {data.num_episodes} episodes")
+        data = td.open(out / "data") if (out / "data").exists() else td.select_episodes(data, keep, out / "data",
+                                                                                         stage="subset")
+    opts = {}
+    for kv in a.option:
+        k, v = kv.split("=", 1)
+        opts[k] = float(v)
+    if not (out / "policy").exists():
+        train_policy(data, out / "policy", steps=a.steps, batch_size=64, seed=a.seed, threads=1, init=a.init,
+                     use_advantage=not a.bc, options=opts)
+    _evaluate(a.task, out / "policy", a.episodes, out)
+
+
+def cmd_byparam(a) -> None:
+    for f in a.evals:
+        pe = json.loads(Path(f).read_text())["per_episode"]
+        k = np.array([hidden(a.task, r["seed"]) for r in pe])
+        edges = np.quantile(k, [0, 0.25, 0.5, 0.75, 1])
+        cells = []
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            sel = [r for r, x in zip(pe, k, strict=True) if lo <= x <= hi]
+            g = [r["mean_contact_force"] for r in sel if r.get("contact_frames")]
+            cells.append(f"{lo:.4g}-{hi:.4g}: {sum(r['outcome'] == 'success' for r in sel)}/{len(sel)}, "
+                         f"{np.mean(g) if g else 0:.0f} N")
+        print(f, " | ".join(cells))
+
+
+def cmd_anchors(a) -> None:
+    from scipy.ndimage import median_filter
+
+    import tacodata.dataset as td
+    from tacodata.stages.anchor import candidate_set
+
+    for path in a.progress:
+        ds = td.open(path)
+        p, ep = ds.column("progress_pred"), ds.column("episode_index")
+        fails = [r for r in ds.episodes_sidecar.to_pylist() if r["outcome"] == "failure"]
+        print(path)
+        for width in (1, 3, 5, 7):
+            for window, eps in ((3, 0.01), (5, 0.01), (5, 0.0), (5, -0.02), (7, 0.0), (7, 0.01)):
+                err = []
+                for r in fails:
+                    pe = p[ep == r["episode_index"]]
+                    pe = median_filter(pe, size=width, mode="nearest") if width > 1 else pe
+                    c = candidate_set(pe, window, eps)
+                    err.append(int(c[0]) - r["eval_failure_onset"] if len(c) else None)
+                got = [e for e in err if e is not None]
+                print(f"  median {width} Δ {window} ε {eps}: mean t* − onset "
+                      f"{np.mean(got) if got else float('nan'):.1f}, within 3 frames "
+                      f"{sum(abs(e) <= 3 for e in got)}/{len(err)}, no anchor {len(err) - len(got)}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("sim")
+    s.add_argument("task")
+    s.add_argument("--n", type=int, default=12)
+    s.add_argument("--seed", type=int, default=7)
+    b = sub.add_parser("base")
+    b.add_argument("task")
+    b.add_argument("out")
+    b.add_argument("--demos", type=int, default=6)
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--steps", type=int, default=1500)
+    b.add_argument("--episodes", type=int, default=30)
+    b.add_argument("--no-tactile", action="store_true")
+    p = sub.add_parser("post")
+    p.add_argument("data")
+    p.add_argument("init")
+    p.add_argument("out")
+    p.add_argument("--task", default="wipe_whiteboard_spring")
+    p.add_argument("--drop", choices=("annotated", "imagined", "policy"))
+    p.add_argument("--bc", action="store_true", help="use_advantage off")
+    p.add_argument("--option", action="append", default=[], help="a TacoConfig field, K=V (a number)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--steps", type=int, default=800)
+    p.add_argument("--episodes", type=int, default=100)
+    q = sub.add_parser("byparam")
+    q.add_argument("task")
+    q.add_argument("evals", nargs="+")
+    n = sub.add_parser("anchors")
+    n.add_argument("progress", nargs="+")
+    a = ap.parse_args()
+    {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "byparam": cmd_byparam, "anchors": cmd_anchors}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    main()
