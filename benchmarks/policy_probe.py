@@ -8,6 +8,10 @@
     uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND] [--bc] [--option K=V ...]
         post-train from INIT on DATA (800 steps, the loop's warm start), optionally without one kind of
         episode (annotated, imagined, policy) or as BC, then the held-out breakdown
+    uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W]
+        a trained policy's held-out breakdown, at its own guidance or at W
+    uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
+        one held-out episode, frame by frame: TCP, object, gripper command, dz
     uv run python benchmarks/policy_probe.py byparam TASK EVAL.json ...
         an evaluation's successes and mean press force by quartile of the hidden parameter
     uv run python benchmarks/policy_probe.py anchors PROGRESS ...
@@ -63,12 +67,14 @@ def cmd_sim(a) -> None:
             print(f"  hidden {r[0]}  {r[1]}  erased {r[2]}  mean force {r[3]} N  peak {r[4]} N")
 
 
-def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path) -> None:
+def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None) -> None:
     from bench_policy import evaluate_breakdown
 
     from tacodata.policy.sim_adapter import load_sim_policy
 
-    r = evaluate_breakdown(task, load_sim_policy(policy_dir, seed=0), episodes=episodes, seed=0, size=64, length=None)
+    out.mkdir(parents=True, exist_ok=True)
+    r = evaluate_breakdown(task, load_sim_policy(policy_dir, seed=0, guidance=guidance), episodes=episodes, seed=0,
+                           size=64, length=None)
     (out / "eval.json").write_text(json.dumps(r))
     print(json.dumps({k: r[k] for k in ("success_rate", "wilson95", "task_score", "classes")}))
 
@@ -122,6 +128,33 @@ def cmd_post(a) -> None:
         train_policy(data, out / "policy", steps=a.steps, batch_size=64, seed=a.seed, threads=1, init=a.init,
                      use_advantage=not a.bc, options=opts)
     _evaluate(a.task, out / "policy", a.episodes, out)
+
+
+def cmd_eval(a) -> None:
+    _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance)
+
+
+def cmd_trace(a) -> None:
+    from tacodata.policy.sim_adapter import load_sim_policy
+    from tacodata.sim.deploy import eval_seeds
+    from tacodata.sim.env import SimEnv
+    from tacodata.sim.episodes import record_episode
+
+    pol = load_sim_policy(a.policy, seed=0)
+    acts = []
+
+    def act(obs):
+        acts.append(pol.act(obs))
+        return acts[-1]
+
+    with SimEnv(a.task, size=64, render=True) as env:
+        env.reset(eval_seeds(0, a.episode + 1)[a.episode])
+        pol.reset()
+        _, side, mets = record_episode(env, act, source="rollout")
+    print(f"outcome {side['outcome']}")
+    for t, (m, x) in enumerate(zip(mets, acts, strict=False)):
+        print(f"{t:3d} tcp {np.round(m['tcp'], 3)} object {np.round(m['object'], 3)} grip {x[6]:.2f} "
+              f"dz {1000 * x[2]:.1f} mm")
 
 
 def cmd_byparam(a) -> None:
@@ -189,13 +222,24 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--episodes", type=int, default=100)
+    e = sub.add_parser("eval")
+    e.add_argument("task")
+    e.add_argument("policy")
+    e.add_argument("out")
+    e.add_argument("--episodes", type=int, default=30)
+    e.add_argument("--guidance", type=float, default=None)
+    t = sub.add_parser("trace")
+    t.add_argument("task")
+    t.add_argument("policy")
+    t.add_argument("--episode", type=int, default=0)
     q = sub.add_parser("byparam")
     q.add_argument("task")
     q.add_argument("evals", nargs="+")
     n = sub.add_parser("anchors")
     n.add_argument("progress", nargs="+")
     a = ap.parse_args()
-    {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "byparam": cmd_byparam, "anchors": cmd_anchors}[a.cmd](a)
+    {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace, "byparam": cmd_byparam,
+     "anchors": cmd_anchors}[a.cmd](a)
 
 
 if __name__ == "__main__":
