@@ -389,3 +389,40 @@ def test_a_channel_constant_in_the_warm_start_stays_bounded(label_ds, tmp_path):
     batch["frame_fraction"] = extra["frame_fraction"]
     a = post(policy.predict_action_chunk(batch))
     assert float(a.abs().max()) < 5.0      # unfloored: the post-trained outputs ran into the hundreds
+
+
+def test_a_label_no_run_has_seen_is_the_null_label(label_ds, tmp_path):
+    """π₀ sees only y = 1 (and the null label), so its y = 0 embedding was never trained: it is saved
+    as the null label's, and the policy asked for y = 0 acts as the unconditional one. A
+    post-training run on y = 0 data then trains that row."""
+    import tacodata.dataset as td
+    from safetensors.torch import load_file
+
+    from tacodata.policy import train_policy
+    from tacodata.policy.training import FrameBank
+
+    ds = td.open(label_ds.root)
+    ones = td.with_columns(ds, {"advantage": np.ones_like(ds.column("advantage"))}, tmp_path / "ones", stage="test")
+    pi0 = train_policy(ones, tmp_path / "pi0", steps=20, batch_size=16, threads=1)
+    emb = load_file(pi0 / "model.safetensors")["model.label_embed.weight"]
+    assert torch.equal(emb[0], emb[2]) and not torch.equal(emb[1], emb[2])
+    doc = json.loads((pi0 / "training.json").read_text())
+    assert doc["labels_trained"] == [1] and doc["labels_set_to_null"] == [0]
+
+    policy, pre, post = _load(pi0)
+    assert policy.config.labels_trained == [1]
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, extra = bank.batch(torch.arange(0, 30))
+    batch = pre({k: v for k, v in obs.items() if k not in ("action", "action_is_pad")})
+    batch["frame_fraction"] = extra["frame_fraction"]
+    noise = torch.randn(30, policy.config.chunk_size, 7, generator=torch.Generator().manual_seed(0))
+    y0 = policy.predict_action_chunk(batch, noise=noise, label=0, guidance=1.0)
+    null = policy.predict_action_chunk(batch, noise=noise, label=None)
+    assert torch.equal(y0, null)
+
+    pi1 = train_policy(label_ds, tmp_path / "pi1", steps=20, batch_size=16, threads=1, init=pi0)
+    emb1 = load_file(pi1 / "model.safetensors")["model.label_embed.weight"]
+    doc1 = json.loads((pi1 / "training.json").read_text())
+    assert doc1["labels_trained"] == [0, 1] and doc1["labels_set_to_null"] == []
+    assert not torch.equal(emb1[0], emb1[2])      # trained from the null label's start

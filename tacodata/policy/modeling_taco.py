@@ -262,6 +262,25 @@ class TacoPolicy(PreTrainedPolicy):
         b = self._batch_size(batch)
         return torch.full((b,), self._step / max(self.config.episode_length, 1), device=self._device())
 
+    # ---- labels no training run has seen --------------------------------------------------------
+    @torch.no_grad()
+    def settle_unseen_labels(self, seen) -> list[int]:
+        """Record the labels in ``seen`` as trained and set the embedding of every label no run has
+        trained to the null label's: with an untrained y, the policy is the unconditional one.
+
+        Why: π₀ is trained on demonstrations (y = 1 and the null label), so c_y(0) would keep its
+        random N(0, 1) initialisation, about 4x the norm of c_sigma. Post-training then met an
+        unknown condition on every y = 0 sample, and the shared adaptation layers it retrained
+        broke the y = 1 policy (RESULTS-policy.md). Returns the labels copied."""
+        trained = sorted({int(v) for v in self.config.labels_trained} | {int(v) for v in seen})
+        self.config.labels_trained = trained
+        if not self.config.use_advantage or self.config.label_dropout <= 0:
+            return []                        # no learned null label to copy
+        copied = [v for v in (0, 1) if v not in trained]
+        for v in copied:
+            self.model.label_embed.weight[v] = self.model.label_embed.weight[NULL_LABEL]
+        return copied
+
     # ---- knowledge insulation -----------------------------------------------------------------
     def freeze_trunk(self) -> None:
         """Knowledge insulation: no gradient, no optimiser state for the image trunk."""

@@ -249,6 +249,8 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
         if progress is not None:
             progress(step + 1, steps, losses[-1])
     seconds = time.perf_counter() - t0
+    seen = torch.unique(bank.label).tolist() if bank.label is not None else []
+    settled = policy.settle_unseen_labels(seen)
 
     stage = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial-"))
     try:
@@ -261,6 +263,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
                "guidance": cfg.guidance, "use_advantage": cfg.use_advantage, "use_tactile": cfg.use_tactile,
                "init": str(Path(init).resolve()) if init is not None else None,
                "frozen": ["model.trunk"] if cfg.freeze_trunk else [],
+               "labels_trained": policy.config.labels_trained, "labels_set_to_null": settled,
                "parameters": sum(p.numel() for p in policy.parameters()),
                "trainable_parameters": sum(p.numel() for p in policy.get_optim_params()),
                "frames": int(ds.num_frames), "episodes": int(ds.num_episodes),
