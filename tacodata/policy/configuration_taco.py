@@ -35,7 +35,11 @@ class TacoConfig(PreTrainedConfig):
     image_size: int = 64                # images are resized to this before the CNN
     use_tactile: bool = True            # False: c_f is left out (lambda_f = 0)
     use_advantage: bool = True          # False: plain BC on the same data (no label, no guidance)
-    use_time: bool = True               # the frame fraction t / episode length as an input
+    # The frame fraction t / episode length as an input. Off by default: with it, π₀ on a few demos
+    # learns to close the gripper on the clock, and post-training data whose approach is slower or
+    # faster than the demos' (rollouts, corrections) made it close in mid-air (measured:
+    # RESULTS-policy.md, "The clock").
+    use_time: bool = False
     episode_length: int = 45            # for the frame fraction when the caller gives none
 
     # CFG-RL.
