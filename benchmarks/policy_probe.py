@@ -4,10 +4,13 @@
         the scripted expert and base policy on N seeds: outcome, erased share, mean press force, and
         the episode's hidden parameter (board height, stiffness), physics only
     uv run python benchmarks/policy_probe.py base TASK OUT [--demos 6] [--seed 0] [--no-tactile] [--episodes 30]
+                                               [--option K=V ...]
         π₀ alone: DEMOS expert demos, label, train_policy (1500 steps, batch 64), held-out breakdown
-    uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND] [--bc] [--option K=V ...]
-        post-train from INIT on DATA (800 steps, the loop's warm start), optionally without one kind of
-        episode (annotated, imagined, policy) or as BC, then the held-out breakdown
+    uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND ...] [--drop-failures KIND ...]
+                                               [--labels-one] [--bc] [--option K=V ...]
+        post-train from INIT on DATA (800 steps, the loop's warm start), optionally without some kinds of
+        episode (annotated, imagined, policy) or their failures, with every label 1, or as BC, then the
+        held-out breakdown
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W]
         a trained policy's held-out breakdown, at its own guidance or at W
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
@@ -94,8 +97,19 @@ def cmd_base(a) -> None:
         label(ds, out=out / "lab", onsets="annotated")
     if not (out / "pol").exists():
         train_policy(out / "lab", out / "pol", steps=a.steps, batch_size=64, seed=a.seed, threads=1,
-                     use_tactile=not a.no_tactile)
+                     use_tactile=not a.no_tactile, options=_options(a.option))
     _evaluate(a.task, out / "pol", a.episodes, out)
+
+
+def _options(pairs: list[str]) -> dict:
+    """``K=V`` policy options: ``true``/``false`` are booleans, anything else a number."""
+    opts = {}
+    for kv in pairs:
+        k, v = kv.split("=", 1)
+        opts[k] = {"true": True, "false": False}.get(v.lower(), None)
+        if opts[k] is None:
+            opts[k] = float(v)
+    return opts
 
 
 def _kind(r: dict) -> str:
@@ -115,18 +129,22 @@ def cmd_post(a) -> None:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     data = td.open(a.data)
-    if a.drop:
-        keep = [r["episode_index"] for r in data.episodes_sidecar.to_pylist() if _kind(r) != a.drop]
-        print(f"without {a.drop}: {len(keep)} of {data.num_episodes} episodes")
+    drop = set(a.drop or [])
+    rows = data.episodes_sidecar.to_pylist()
+    keep = [r["episode_index"] for r in rows if _kind(r) not in drop
+            and not (r["outcome"] == "failure" and _kind(r) in a.drop_failures)]
+    if len(keep) < data.num_episodes:
+        print(f"without {sorted(drop)} and the failures of {a.drop_failures}: {len(keep)} of {data.num_episodes} episodes")
         data = td.open(out / "data") if (out / "data").exists() else td.select_episodes(data, keep, out / "data",
                                                                                          stage="subset")
-    opts = {}
-    for kv in a.option:
-        k, v = kv.split("=", 1)
-        opts[k] = float(v)
+    if a.labels_one:
+        y = data.column("advantage")
+        print(f"every label set to 1 ({int((y == 0).sum())} frames were y = 0)")
+        data = td.open(out / "ones") if (out / "ones").exists() else td.with_columns(
+            data, {"advantage": np.ones_like(y)}, out / "ones", stage="test")
     if not (out / "policy").exists():
         train_policy(data, out / "policy", steps=a.steps, batch_size=64, seed=a.seed, threads=1, init=a.init,
-                     use_advantage=not a.bc, options=opts)
+                     use_advantage=not a.bc, options=_options(a.option))
     _evaluate(a.task, out / "policy", a.episodes, out)
 
 
@@ -211,14 +229,19 @@ def main() -> None:
     b.add_argument("--steps", type=int, default=1500)
     b.add_argument("--episodes", type=int, default=30)
     b.add_argument("--no-tactile", action="store_true")
+    b.add_argument("--option", action="append", default=[], help="a TacoConfig field, K=V (a number, true, false)")
     p = sub.add_parser("post")
     p.add_argument("data")
     p.add_argument("init")
     p.add_argument("out")
     p.add_argument("--task", default="wipe_whiteboard_spring")
-    p.add_argument("--drop", choices=("annotated", "imagined", "policy"))
+    p.add_argument("--drop", action="append", choices=("annotated", "imagined", "policy"),
+                   help="leave out every episode of this kind (repeatable)")
+    p.add_argument("--drop-failures", action="append", default=[], choices=("annotated", "policy"),
+                   help="leave out the failed episodes of this kind (repeatable)")
+    p.add_argument("--labels-one", action="store_true", help="every advantage label set to 1")
     p.add_argument("--bc", action="store_true", help="use_advantage off")
-    p.add_argument("--option", action="append", default=[], help="a TacoConfig field, K=V (a number)")
+    p.add_argument("--option", action="append", default=[], help="a TacoConfig field, K=V (a number, true, false)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--steps", type=int, default=800)
     p.add_argument("--episodes", type=int, default=100)
