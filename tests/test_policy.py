@@ -318,7 +318,7 @@ def test_a_correction_continues_its_parents_frame_fraction(tmp_path):
 
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    cfg = TacoConfig(device="cpu", push_to_hub=False, use_advantage=False)
+    cfg = TacoConfig(device="cpu", push_to_hub=False, use_advantage=False, use_time=True)
     feats = dataset_to_policy_features(_metadata(ds.root).features)
     cfg.output_features = {k: f for k, f in feats.items() if k == "action"}
     cfg.input_features = {k: f for k, f in feats.items() if k != "action"}
