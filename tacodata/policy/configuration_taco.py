@@ -57,7 +57,7 @@ class TacoConfig(PreTrainedConfig):
     # The advantage labels (0, 1) some training run of this policy has seen. A label no run has
     # seen is saved as a copy of the learned null label (``TacoPolicy.settle_unseen_labels``), so
     # the first post-training on y = 0 starts from the unconditional policy instead of a random
-    # embedding that outweighs c_sigma (measured: RESULTS-policy.md, "the y = 0 embedding").
+    # embedding as large as c_sigma (RESULTS-policy.md, session 5).
     labels_trained: list[int] = field(default_factory=list)
     flow_steps: int = 10                # Euler steps from sigma = 1 to 0
 

@@ -269,9 +269,10 @@ class TacoPolicy(PreTrainedPolicy):
         trained to the null label's: with an untrained y, the policy is the unconditional one.
 
         Why: π₀ is trained on demonstrations (y = 1 and the null label), so c_y(0) would keep its
-        random N(0, 1) initialisation, about 4x the norm of c_sigma. Post-training then met an
-        unknown condition on every y = 0 sample, and the shared adaptation layers it retrained
-        broke the y = 1 policy (RESULTS-policy.md). Returns the labels copied."""
+        random N(0, 1) initialisation (norm about 12, as large as c_sigma), and asking π₀ for y = 0,
+        or starting post-training on y = 0, would meet an arbitrary condition. Copying the null
+        label makes that the unconditional policy. (It did not, by itself, prevent the no-grasp
+        collapse of post-training: RESULTS-policy.md, session 5.) Returns the labels copied."""
         trained = sorted({int(v) for v in self.config.labels_trained} | {int(v) for v in seen})
         self.config.labels_trained = trained
         if not self.config.use_advantage or self.config.label_dropout <= 0:
