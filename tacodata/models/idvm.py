@@ -292,17 +292,29 @@ def prepare_images(frames: np.ndarray, size: int) -> torch.Tensor:
 @torch.no_grad()
 def predict_arrays(model: IDVM, frames: np.ndarray, tactile: np.ndarray, *, batch_size: int = 64,
                    device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Actions (N, 7) in the dataset's units and progress (N,), float32, in mini-batches."""
+    """Actions (N, 7) in the dataset's units and progress (N,), float32, in mini-batches.
+
+    On a CPU this runs on one intra-op thread, so the labels do not depend on how many threads
+    the process has: a Ray worker runs one, the local runner as many as the machine has cores,
+    and on an AMD EPYC host the two differed in the last bit of 24 % of the action labels."""
     model.eval()
     n = len(frames)
     actions = np.empty((n, model.config.action_dim), dtype=np.float32)
     progress = np.empty(n, dtype=np.float32)
-    for s in range(0, n, batch_size):
-        img = prepare_images(frames[s:s + batch_size], model.config.image_size).to(device)
-        tac = torch.as_tensor(np.asarray(tactile[s:s + batch_size], dtype=np.float32), device=device)
-        a, p = model(img, tac)
-        actions[s:s + batch_size] = model.denormalize_actions(a).cpu().numpy()
-        progress[s:s + batch_size] = p.cpu().numpy()
+    on_cpu = torch.device(device).type == "cpu"
+    threads = torch.get_num_threads()
+    if on_cpu:
+        torch.set_num_threads(1)
+    try:
+        for s in range(0, n, batch_size):
+            img = prepare_images(frames[s:s + batch_size], model.config.image_size).to(device)
+            tac = torch.as_tensor(np.asarray(tactile[s:s + batch_size], dtype=np.float32), device=device)
+            a, p = model(img, tac)
+            actions[s:s + batch_size] = model.denormalize_actions(a).cpu().numpy()
+            progress[s:s + batch_size] = p.cpu().numpy()
+    finally:
+        if on_cpu:
+            torch.set_num_threads(threads)
     return actions, progress
 
 
