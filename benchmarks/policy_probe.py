@@ -106,9 +106,7 @@ def _options(pairs: list[str]) -> dict:
     opts = {}
     for kv in pairs:
         k, v = kv.split("=", 1)
-        opts[k] = {"true": True, "false": False}.get(v.lower(), None)
-        if opts[k] is None:
-            opts[k] = float(v)
+        opts[k] = v.lower() == "true" if v.lower() in ("true", "false") else float(v)
     return opts
 
 
@@ -129,7 +127,7 @@ def cmd_post(a) -> None:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     data = td.open(a.data)
-    drop = set(a.drop or [])
+    drop = set(a.drop)
     rows = data.episodes_sidecar.to_pylist()
     keep = [r["episode_index"] for r in rows if _kind(r) not in drop
             and not (r["outcome"] == "failure" and _kind(r) in a.drop_failures)]
@@ -235,7 +233,7 @@ def main() -> None:
     p.add_argument("init")
     p.add_argument("out")
     p.add_argument("--task", default="wipe_whiteboard_spring")
-    p.add_argument("--drop", action="append", choices=("annotated", "imagined", "policy"),
+    p.add_argument("--drop", action="append", default=[], choices=("annotated", "imagined", "policy"),
                    help="leave out every episode of this kind (repeatable)")
     p.add_argument("--drop-failures", action="append", default=[], choices=("annotated", "policy"),
                    help="leave out the failed episodes of this kind (repeatable)")
