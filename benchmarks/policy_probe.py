@@ -132,7 +132,8 @@ def cmd_post(a) -> None:
     keep = [r["episode_index"] for r in rows if _kind(r) not in drop
             and not (r["outcome"] == "failure" and _kind(r) in a.drop_failures)]
     if len(keep) < data.num_episodes:
-        print(f"without {sorted(drop)} and the failures of {a.drop_failures}: {len(keep)} of {data.num_episodes} episodes")
+        print(f"without {sorted(drop)} and the failures of {a.drop_failures}: "
+              f"{len(keep)} of {data.num_episodes} episodes")
         data = td.open(out / "data") if (out / "data").exists() else td.select_episodes(data, keep, out / "data",
                                                                                          stage="subset")
     if a.labels_one:

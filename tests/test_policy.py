@@ -395,9 +395,9 @@ def test_a_label_no_run_has_seen_is_the_null_label(label_ds, tmp_path):
     """π₀ sees only y = 1 (and the null label), so its y = 0 embedding was never trained: it is saved
     as the null label's, and the policy asked for y = 0 acts as the unconditional one. A
     post-training run on y = 0 data then trains that row."""
-    import tacodata.dataset as td
     from safetensors.torch import load_file
 
+    import tacodata.dataset as td
     from tacodata.policy import train_policy
     from tacodata.policy.training import FrameBank
 

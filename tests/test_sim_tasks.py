@@ -139,7 +139,8 @@ def _stiffness(cols):
     from tacodata.sim.env import U_PARAMS
     from tacodata.sim.tasks.wipe_whiteboard_spring import P_STIFFNESS
 
-    return float(restore("wipe_whiteboard_spring", cols["observation.sim_state"][0], render=False).ud[U_PARAMS][P_STIFFNESS])
+    env = restore("wipe_whiteboard_spring", cols["observation.sim_state"][0], render=False)
+    return float(env.ud[U_PARAMS][P_STIFFNESS])
 
 
 def test_spring_board_expert_presses_in_the_window_base_fails_both_ways(spring):
