@@ -7,9 +7,12 @@
                                                [--option K=V ...]
         π₀ alone: DEMOS expert demos, label, train_policy (1500 steps, batch 64), held-out breakdown
     uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND ...] [--drop-failures KIND ...]
+                                               [--anchors LO:HI] [--oracle-onset]
                                                [--labels-one] [--bc] [--option K=V ...]
         post-train from INIT on DATA (800 steps, the loop's warm start), optionally without some kinds of
-        episode (annotated, imagined, policy) or their failures, with every label 1, or as BC, then the
+        episode (annotated, imagined, policy) or their failures, or of the corrections anchored outside
+        [LO, HI), with failed rollouts labelled at the simulator's onset instead of t*, with every
+        label 1, or as BC, then the
         held-out breakdown
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W]
         a trained policy's held-out breakdown, at its own guidance or at W
@@ -17,7 +20,7 @@
         one held-out episode, frame by frame: TCP, object, gripper command, dz
     uv run python benchmarks/policy_probe.py byparam TASK EVAL.json ...
         an evaluation's successes and mean press force by quartile of the hidden parameter
-    uv run python benchmarks/policy_probe.py anchors PROGRESS ...
+    uv run python benchmarks/policy_probe.py anchors PROGRESS ... [--rule Δ:ε ...] [--median W ...]
         where the stall rule puts t* against the simulator's onset, for several Δ, ε and median filters
 
 Every evaluation uses ``bench_policy.evaluate_breakdown`` on ``eval_seeds(0, N)``, the benchmark's scenes.
@@ -129,13 +132,28 @@ def cmd_post(a) -> None:
     data = td.open(a.data)
     drop = set(a.drop)
     rows = data.episodes_sidecar.to_pylist()
+    lo, hi = (int(x) for x in a.anchors.split(":")) if a.anchors else (0, 10**9)
     keep = [r["episode_index"] for r in rows if _kind(r) not in drop
-            and not (r["outcome"] == "failure" and _kind(r) in a.drop_failures)]
+            and not (r["outcome"] == "failure" and _kind(r) in a.drop_failures)
+            and not (_kind(r) == "imagined" and not lo <= r["anchor_frame"] < hi)]
     if len(keep) < data.num_episodes:
-        print(f"without {sorted(drop)} and the failures of {a.drop_failures}: "
-              f"{len(keep)} of {data.num_episodes} episodes")
+        print(f"without {sorted(drop)}, the failures of {a.drop_failures} and corrections anchored "
+              f"outside [{lo}, {hi}): {len(keep)} of {data.num_episodes} episodes")
         data = td.open(out / "data") if (out / "data").exists() else td.select_episodes(data, keep, out / "data",
                                                                                          stage="subset")
+    if a.oracle_onset:
+        y = data.column("advantage").copy()
+        n = 0
+        for r in data.episodes_sidecar.to_pylist():
+            if _kind(r) == "policy" and r["outcome"] == "failure" and r.get("eval_failure_onset", -1) >= 0:
+                sl = data.episode_slice(r["episode_index"])
+                seg = np.zeros(sl.stop - sl.start, dtype=y.dtype)
+                seg[:r["eval_failure_onset"]] = 1
+                n += int((seg != y[sl]).sum())
+                y[sl] = seg
+        print(f"failed rollouts relabelled at the simulator's onset: {n} frames changed")
+        data = td.open(out / "oracle") if (out / "oracle").exists() else td.with_columns(
+            data, {"advantage": y}, out / "oracle", stage="test")
     if a.labels_one:
         y = data.column("advantage")
         print(f"every label set to 1 ({int((y == 0).sum())} frames were y = 0)")
@@ -199,8 +217,10 @@ def cmd_anchors(a) -> None:
         p, ep = ds.column("progress_pred"), ds.column("episode_index")
         fails = [r for r in ds.episodes_sidecar.to_pylist() if r["outcome"] == "failure"]
         print(path)
-        for width in (1, 3, 5, 7):
-            for window, eps in ((3, 0.01), (5, 0.01), (5, 0.0), (5, -0.02), (7, 0.0), (7, 0.01)):
+        rules = [(int(w), float(e)) for w, e in (r.split(":") for r in a.rule)] if a.rule else \
+            [(3, 0.01), (5, 0.01), (5, 0.0), (5, -0.02), (7, 0.0), (7, 0.01)]
+        for width in a.median or (1, 3, 5, 7):
+            for window, eps in rules:
                 err = []
                 for r in fails:
                     pe = p[ep == r["episode_index"]]
@@ -238,6 +258,10 @@ def main() -> None:
                    help="leave out every episode of this kind (repeatable)")
     p.add_argument("--drop-failures", action="append", default=[], choices=("annotated", "policy"),
                    help="leave out the failed episodes of this kind (repeatable)")
+    p.add_argument("--anchors", default=None, metavar="LO:HI",
+                   help="keep only the corrections whose anchor frame is in [LO, HI)")
+    p.add_argument("--oracle-onset", action="store_true",
+                   help="label failed policy rollouts at the simulator's onset (eval_failure_onset), not t*")
     p.add_argument("--labels-one", action="store_true", help="every advantage label set to 1")
     p.add_argument("--bc", action="store_true", help="use_advantage off")
     p.add_argument("--option", action="append", default=[], help="a TacoConfig field, K=V (a number, true, false)")
@@ -259,6 +283,8 @@ def main() -> None:
     q.add_argument("evals", nargs="+")
     n = sub.add_parser("anchors")
     n.add_argument("progress", nargs="+")
+    n.add_argument("--rule", action="append", default=[], metavar="Δ:ε", help="a stall rule (default: six of them)")
+    n.add_argument("--median", action="append", type=int, default=[], help="a median filter width (default 1, 3, 5, 7)")
     a = ap.parse_args()
     {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace, "byparam": cmd_byparam,
      "anchors": cmd_anchors}[a.cmd](a)
