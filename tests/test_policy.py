@@ -188,6 +188,13 @@ def test_knowledge_insulation_freezes_exactly_the_trunk(sim_train, tmp_path):
     assert policy.config.freeze_trunk and frozen == {n for n, _ in policy.named_parameters()
                                                      if n.startswith("model.trunk.")}
     assert len(policy.get_optim_params()) == sum(1 for n, _ in policy.named_parameters() if n not in frozen)
+    # post-training runs at a tenth of the warm start's learning rate unless told otherwise
+    from tacodata.policy.configuration_taco import TacoConfig
+    from tacodata.policy.training import POST_LR
+    base_policy, _, _ = _load(base)
+    assert base_policy.config.optimizer_lr == TacoConfig().optimizer_lr > POST_LR == policy.config.optimizer_lr
+    told = train_policy(sim_train, tmp_path / "pi1-lr", steps=1, batch_size=8, threads=1, init=base, lr=3e-4)
+    assert _load(told)[0].config.optimizer_lr == 3e-4
 
 
 def test_train_bad_inputs(sim_train, tmp_path):
@@ -203,6 +210,9 @@ def test_train_bad_inputs(sim_train, tmp_path):
     assert res.returncode == 2 and "error:" in res.stderr and "advantage" in res.stderr
     assert not (tmp_path / "out").exists() and tree_digest(unlabelled) == before
     assert not list(tmp_path.glob(".out*"))
+    res = cli("policy", "train", sim_train.root, "-o", tmp_path / "out", "--steps", "2", "--lr", "0")
+    assert res.returncode == 2 and res.stderr.strip().startswith("error:") and "--lr" in res.stderr
+    assert not (tmp_path / "out").exists()
     (tmp_path / "exists").mkdir()
     with pytest.raises(TacoError, match="already exists"):
         train_policy(sim_train, tmp_path / "exists", steps=1)

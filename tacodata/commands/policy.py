@@ -36,6 +36,8 @@ def train(
     flow_steps: Annotated[int | None, typer.Option("--flow-steps", help="Euler steps at inference (default 10).",
                                                    show_default=False)] = None,
     seed: Annotated[int, typer.Option(help="Seed of the initialization and the batches.")] = 0,
+    lr: Annotated[float | None, typer.Option(help="Learning rate (default 1e-3, or 1e-4 with --init).",
+                                             show_default=False)] = None,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads (1 is faster on a busy machine).")] = None,
 ) -> None:
     """Train the [bold]taco[/bold] policy; the directory loads with lerobot's from_pretrained.
@@ -54,6 +56,8 @@ def train(
         raise TacoError(f"--chunk must be >= 1, got {chunk}")
     if flow_steps is not None and flow_steps < 1:
         raise TacoError(f"--flow-steps must be >= 1, got {flow_steps}")
+    if lr is not None and not (lr > 0 and math.isfinite(lr)):
+        raise TacoError(f"--lr must be a positive number, got {lr}")
     cols = (TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
             TimeElapsedColumn())
     with Progress(*cols, console=Console(stderr=True), transient=True) as prog:
@@ -65,7 +69,7 @@ def train(
         path = train_policy(dataset, out, steps=steps, guidance=guidance, use_advantage=not no_advantage,
                             use_tactile=not no_tactile, init=init, seed=seed, batch_size=batch_size,
                             chunk_size=chunk, n_action_steps=None if chunk is None else max(1, min(4, chunk)),
-                            flow_steps=flow_steps, threads=threads, progress=on_step)
+                            flow_steps=flow_steps, lr=lr, threads=threads, progress=on_step)
     rec = json.loads((path / "training.json").read_text())
     rows = [("policy", str(path)), ("dataset", f"{rec['dataset']} ({rec['episodes']} episodes, {rec['frames']} "
                                                "frames)"),

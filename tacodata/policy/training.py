@@ -36,6 +36,11 @@ STD_FLOOR = 1e-2
 
 POST_TACTILE_DROPOUT = 0.0   # tactile dropout and noise of a warm-started (post-training) run
 POST_TACTILE_NOISE = 0.0
+# The learning rate of a warm-started run unless ``lr`` is given: a tenth of the warm start's 1e-3.
+# At 1e-3, 800 steps of CFG-RL from π₀ on rollouts plus corrections forgot the grasp (no grasp 64
+# of 100 held-out episodes against π₀'s 20); at 1e-4 it kept it (2 of 100) and scored 0.60
+# against π₀'s 0.50 (RESULTS-policy.md, session 6).
+POST_LR = 1e-4
 
 
 def floor_stats(stats: dict) -> dict:
@@ -163,6 +168,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
     ``init``: a trained ``taco`` policy directory to warm-start from; its weights, architecture
     and normalisation statistics are kept and its image trunk is frozen (knowledge insulation),
     so only the tactile encoder, the adaptation layers and the action expert are updated.
+    A warm start trains at :data:`POST_LR` unless ``lr`` is given.
     ``options``: other ``TacoConfig`` fields to set (e.g. ``tactile_dropout``), warm start included.
     ``progress``: an optional callback ``progress(step, steps, loss)``.
     """
@@ -195,6 +201,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
         # correction a post-trained policy must learn is a response to force (measured:
         # RESULTS-policy.md, "Post-training with the tactile channel whole").
         cfg.tactile_dropout, cfg.tactile_noise = POST_TACTILE_DROPOUT, POST_TACTILE_NOISE
+        cfg.optimizer_lr = POST_LR
     else:
         cfg = TacoConfig(device="cpu", push_to_hub=False)
         features = dataset_to_policy_features(_metadata(ds.root).features)
