@@ -70,7 +70,9 @@ def recipe_task(task: str) -> str | None:
     return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
-ABLATION_ROWS = ("nofilter", "commanded", "notac", "w", "oracle")
+ABLATION_ROWS = ("nofilter", "commanded", "notac", "w", "oracle", "zoffset")
+# the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
+ZOFFSET_STD = (0.006, 0.006, 0.0015)
 W_GRID = (1.0, 1.5, 2.0, 3.0)
 
 PROFILES = {
@@ -542,8 +544,20 @@ def _loop_classes():
 
             return super()._step(name, path, oracle, section)
 
+    class ZOffsetLoop(BenchLoop):
+        """Diagnostic: TACO (sim) with the sim generator's z offset at 1.5 mm instead of 6 mm: on the
+        spring board (3.5–25 kN/m) 6 mm is 20–150 N against an erasing window of 15–45 N."""
+
+        def _generator(self, base, real):
+            import numpy as np
+
+            from tacodata.backends.sim import SimGenerator
+
+            spec, _ = super()._generator(base, real)
+            return f"{spec} (offset std {ZOFFSET_STD} m)", SimGenerator(offset_std=np.array(ZOFFSET_STD))
+
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
-            "oracle": OracleAnchorLoop}
+            "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -664,7 +678,8 @@ def run_task_seed(
     if want == {"base"}:  # π₀ alone: the annotated set, the warm start and its evaluation
         go("taco-sim", iterations=0)
         return res
-    if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac", "oracle"}:
+    if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac", "oracle",
+               "zoffset"}:
         go("taco-sim")
     if "rft" in want:
         go("rft", "rft", links={**shared_base, **pi0, **it1})
@@ -707,6 +722,18 @@ def run_task_seed(
         go(
             "commanded",
             "commanded",
+            links={
+                **shared_base,
+                **pi0,
+                **it1,
+                "base/idvm": ts / "base/idvm",
+                **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")},
+            },
+        )
+    if "zoffset" in want:
+        go(
+            "zoffset",
+            "zoffset",
             links={
                 **shared_base,
                 **pi0,
@@ -829,6 +856,7 @@ def table(results: dict, episodes: int) -> str:
         "nofilter": "ablation: no filter",
         "commanded": "ablation: commanded actions",
         "oracle": "diagnostic: anchors at the true onset",
+        "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "notac": "ablation: policy without tactile",
     }
     for task, seeds in results.items():
@@ -867,7 +895,8 @@ def table(results: dict, episodes: int) -> str:
                 c = cell(evs)
                 name = names["base"] if label == "base" else label
                 lines.append(f"| {task} | {name} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
-        for row in ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit", "nofilter", "commanded", "notac", "oracle"):
+        for row in ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit", "nofilter", "commanded", "notac", "oracle",
+                    "zoffset"):
             for it in (1, 2):
                 evs = gather(row, it)
                 if evs:
