@@ -74,6 +74,8 @@ ABLATION_ROWS = ("nofilter", "commanded", "notac", "w", "oracle", "zoffset")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 W_GRID = (1.0, 1.5, 2.0, 3.0)
+# the order of the table's post-trained rows (w is a grid over taco-sim's π₂, tabled apart)
+TABLE_ROWS = ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit") + tuple(r for r in ABLATION_ROWS if r != "w")
 
 PROFILES = {
     # tiny everything: the pipeline end to end, numbers meaningless (10 episodes per row)
@@ -553,8 +555,7 @@ def _loop_classes():
 
             from tacodata.backends.sim import SimGenerator
 
-            spec, _ = super()._generator(base, real)
-            return f"{spec} (offset std {ZOFFSET_STD} m)", SimGenerator(offset_std=np.array(ZOFFSET_STD))
+            return f"sim (offset std {ZOFFSET_STD} m)", SimGenerator(offset_std=np.array(ZOFFSET_STD))
 
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
             "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop}
@@ -678,8 +679,7 @@ def run_task_seed(
     if want == {"base"}:  # π₀ alone: the annotated set, the warm start and its evaluation
         go("taco-sim", iterations=0)
         return res
-    if want & {"taco-sim", "taco-vtdit", "rft", "dreamgen", "nofilter", "commanded", "w", "notac", "oracle",
-               "zoffset"}:
+    if want & (set(MAIN_ROWS + ABLATION_ROWS) - {"vision"}):   # every row but vision builds on taco-sim's
         go("taco-sim")
     if "rft" in want:
         go("rft", "rft", links={**shared_base, **pi0, **it1})
@@ -718,30 +718,12 @@ def run_task_seed(
             },
             open_filter=True,
         )
-    if "commanded" in want:
-        go(
-            "commanded",
-            "commanded",
-            links={
-                **shared_base,
-                **pi0,
-                **it1,
-                "base/idvm": ts / "base/idvm",
-                **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")},
-            },
-        )
-    if "zoffset" in want:
-        go(
-            "zoffset",
-            "zoffset",
-            links={
-                **shared_base,
-                **pi0,
-                **it1,
-                "base/idvm": ts / "base/idvm",
-                **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")},
-            },
-        )
+    # rows that differ from taco-sim only after its iteration-1 anchors
+    same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
+                    **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
+    for row in ("commanded", "zoffset"):
+        if row in want:
+            go(row, row, links=same_anchors)
     if "oracle" in want:
         go("oracle", "oracle", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm"})
     if "notac" in want:
@@ -895,8 +877,7 @@ def table(results: dict, episodes: int) -> str:
                 c = cell(evs)
                 name = names["base"] if label == "base" else label
                 lines.append(f"| {task} | {name} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
-        for row in ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit", "nofilter", "commanded", "notac", "oracle",
-                    "zoffset"):
+        for row in TABLE_ROWS:
             for it in (1, 2):
                 evs = gather(row, it)
                 if evs:

@@ -125,6 +125,7 @@ def cmd_post(a) -> None:
 
     import tacodata.dataset as td
     from tacodata.policy.training import train_policy
+    from tacodata.stages.label import advantage_labels
 
     torch.set_num_threads(1)
     out = Path(a.out)
@@ -147,8 +148,7 @@ def cmd_post(a) -> None:
         for r in data.episodes_sidecar.to_pylist():
             if _kind(r) == "policy" and r["outcome"] == "failure" and r.get("eval_failure_onset", -1) >= 0:
                 sl = data.episode_slice(r["episode_index"])
-                seg = np.zeros(sl.stop - sl.start, dtype=y.dtype)
-                seg[:r["eval_failure_onset"]] = 1
+                seg = advantage_labels(sl.stop - sl.start, "rollout", "failure", r["eval_failure_onset"])
                 n += int((seg != y[sl]).sum())
                 y[sl] = seg
         print(f"failed rollouts relabelled at the simulator's onset: {n} frames changed")

@@ -56,8 +56,6 @@ def train(
         raise TacoError(f"--chunk must be >= 1, got {chunk}")
     if flow_steps is not None and flow_steps < 1:
         raise TacoError(f"--flow-steps must be >= 1, got {flow_steps}")
-    if lr is not None and not (lr > 0 and math.isfinite(lr)):
-        raise TacoError(f"--lr must be a positive number, got {lr}")
     cols = (TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
             TimeElapsedColumn())
     with Progress(*cols, console=Console(stderr=True), transient=True) as prog:

@@ -15,7 +15,7 @@ from tacodata.errors import TacoError
 
 @contextlib.contextmanager
 def torch_threads(threads: int | None) -> Iterator[None]:
-    """torch's CPU thread count set to ``threads`` (None: unchanged) while training, then restored."""
+    """torch's CPU thread count set to ``threads`` (None: unchanged) inside the block, then restored."""
     import torch
 
     before = torch.get_num_threads()

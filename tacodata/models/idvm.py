@@ -27,6 +27,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from tacodata.errors import TacoError
+from tacodata.models.generator_data import torch_threads
 
 FORMAT = "tacodata-idvm"
 VERSION = 1
@@ -301,20 +302,13 @@ def predict_arrays(model: IDVM, frames: np.ndarray, tactile: np.ndarray, *, batc
     n = len(frames)
     actions = np.empty((n, model.config.action_dim), dtype=np.float32)
     progress = np.empty(n, dtype=np.float32)
-    on_cpu = torch.device(device).type == "cpu"
-    threads = torch.get_num_threads()
-    if on_cpu:
-        torch.set_num_threads(1)
-    try:
+    with torch_threads(1 if torch.device(device).type == "cpu" else None):
         for s in range(0, n, batch_size):
             img = prepare_images(frames[s:s + batch_size], model.config.image_size).to(device)
             tac = torch.as_tensor(np.asarray(tactile[s:s + batch_size], dtype=np.float32), device=device)
             a, p = model(img, tac)
             actions[s:s + batch_size] = model.denormalize_actions(a).cpu().numpy()
             progress[s:s + batch_size] = p.cpu().numpy()
-    finally:
-        if on_cpu:
-            torch.set_num_threads(threads)
     return actions, progress
 
 

@@ -65,9 +65,11 @@ def _processor_stats(pre) -> dict:
 
 
 def _check_inputs(dataset, out: Path, *, steps: int, guidance: float, use_advantage: bool, use_tactile: bool,
-                  init) -> None:
+                  init, lr: float | None = None) -> None:
     if steps < 1:
         raise TacoError(f"policy train: --steps must be >= 1, got {steps}")
+    if lr is not None and not (np.isfinite(lr) and lr > 0):
+        raise TacoError(f"policy train: --lr must be a positive number, got {lr}")
     if not np.isfinite(guidance) or guidance < 1.0:
         raise TacoError(f"policy train: --guidance must be >= 1 (w in u_null + w (u_1 - u_null)), got {guidance}")
     if out.exists():
@@ -175,7 +177,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
     ds = dataset if isinstance(dataset, td.Dataset) else _open(dataset)
     out = Path(out)
     _check_inputs(ds, out, steps=steps, guidance=guidance, use_advantage=use_advantage,
-                  use_tactile=use_tactile, init=init)
+                  use_tactile=use_tactile, init=init, lr=lr)
 
     import torch
     from lerobot.configs import PreTrainedConfig
