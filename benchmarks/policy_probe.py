@@ -22,6 +22,9 @@
         an evaluation's successes and mean press force by quartile of the hidden parameter
     uv run python benchmarks/policy_probe.py anchors PROGRESS ... [--rule Δ:ε ...] [--median W ...]
         where the stall rule puts t* against the simulator's onset, for several Δ, ε and median filters
+    uv run python benchmarks/policy_probe.py corrections ITER [--horizon 12] [--offset-std X Y Z] [--subset OUT]
+        each correction of ITER/train re-simulated from its seed: catch-up, share erased, peak force; the
+        IDVM's action labels against the commanded ones; optionally the set with only the erasing ones
 
 Every evaluation uses ``bench_policy.evaluate_breakdown`` on ``eval_seeds(0, N)``, the benchmark's scenes.
 """
@@ -206,6 +209,55 @@ def cmd_byparam(a) -> None:
         print(f, " | ".join(cells))
 
 
+def cmd_corrections(a) -> None:
+    """Re-simulate every correction of ITER/train from its anchor and seed (the sim generator's
+    draws: offset, then per-frame noise) and report what it does: the expert's catch-up at the
+    anchor, the share of the mark it erases, its peak normal force; then the IDVM's action labels
+    against the commanded ones on ITER/kept."""
+    import tacodata.dataset as td
+    from tacodata.backends.sim import SimGenerator
+    from tacodata.sim.env import restore_frame
+
+    it = Path(a.iter)
+    anc, train = td.open(it / "anchored"), td.open(it / "train")
+    gen = SimGenerator()
+    std = np.array(a.offset_std) if a.offset_std else gen.offset_std
+    keep, erasing, rows = [], 0, train.episodes_sidecar.to_pylist()
+    print("anchor  catch-up mm  erased at anchor → end  peak force N")
+    for r in rows:
+        if r["source"] != "imagined":
+            keep.append(r["episode_index"])
+            continue
+        env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
+        rng = np.random.default_rng(r["seed"])
+        offset = rng.normal(0, std, 3)
+        e0, peak = env.metrics()["erased"], 0.0
+        catch_up = 1000 * np.linalg.norm(env.expert_action(offset)[:3])
+        for _ in range(a.horizon):
+            act = env.expert_action(offset)
+            act[:3] += rng.normal(0, gen.noise_std, 3)
+            env.step(act)
+            peak = max(peak, env.metrics()["normal_force"])
+        e1 = env.metrics()["erased"]
+        env.close()
+        print(f"{r['anchor_frame']:6d}  {catch_up:11.1f}  {e0:.2f} → {e1:.2f}  {peak:12.1f}")
+        if e1 - e0 >= 0.5:
+            keep.append(r["episode_index"])
+            erasing += 1
+    n = sum(r["source"] == "imagined" for r in rows)
+    print(f"{erasing} of {n} corrections erase at least half the mark in their {a.horizon} frames")
+    kept = td.open(it / "kept")
+    if "action.commanded" in kept.features:
+        idvm, cmd = kept.column("action"), kept.column("action.commanded")
+        first = kept.from_index
+        print(f"kept: IDVM action error x/y/z {np.round(1000 * np.abs(idvm[:, :3] - cmd[:, :3]).mean(0), 1)} mm, "
+              f"commanded |motion| {np.round(1000 * np.abs(cmd[:, :3]).mean(0), 1)} mm; first frame dz: IDVM "
+              f"{1000 * idvm[first, 2].mean():.1f} mm, commanded {1000 * cmd[first, 2].mean():.1f} mm")
+    if a.subset:
+        td.select_episodes(train, keep, a.subset, stage="subset")
+        print(f"{a.subset}: the real episodes and the {erasing} erasing corrections")
+
+
 def cmd_anchors(a) -> None:
     from scipy.ndimage import median_filter
 
@@ -285,9 +337,15 @@ def main() -> None:
     n.add_argument("progress", nargs="+")
     n.add_argument("--rule", action="append", default=[], metavar="Δ:ε", help="a stall rule (default: six of them)")
     n.add_argument("--median", action="append", type=int, default=[], help="a median filter width (default 1, 3, 5, 7)")
+    c = sub.add_parser("corrections")
+    c.add_argument("iter", help="a loop iteration directory (ITER/anchored, ITER/train, ITER/kept)")
+    c.add_argument("--horizon", type=int, default=12)
+    c.add_argument("--offset-std", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="the generator's offset std (m) the corrections were made with (default: its own)")
+    c.add_argument("--subset", default=None, help="write the real episodes plus the erasing corrections here")
     a = ap.parse_args()
     {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace, "byparam": cmd_byparam,
-     "anchors": cmd_anchors}[a.cmd](a)
+     "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)
 
 
 if __name__ == "__main__":
