@@ -70,7 +70,7 @@ def recipe_task(task: str) -> str | None:
     return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
-ABLATION_ROWS = ("nofilter", "commanded", "notac", "w", "oracle", "zoffset")
+ABLATION_ROWS = ("nofilter", "commanded", "notac", "w", "oracle", "zoffset", "retry")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 W_GRID = (1.0, 1.5, 2.0, 3.0)
@@ -557,8 +557,21 @@ def _loop_classes():
 
             return f"sim (offset std {ZOFFSET_STD} m)", SimGenerator(offset_std=np.array(ZOFFSET_STD))
 
+    class RetryLoop(BenchLoop):
+        """Diagnostic: the zoffset row with the sim generator's expert re-timed (``retry``): from an
+        anchor past the stroke's approach, with the mark not erased, it goes back above the stroke's
+        start and wipes again, instead of finishing its own time-indexed stroke and lifting."""
+
+        def _generator(self, base, real):
+            import numpy as np
+
+            from tacodata.backends.sim import SimGenerator
+
+            return (f"sim (retry, offset std {ZOFFSET_STD} m)",
+                    SimGenerator(offset_std=np.array(ZOFFSET_STD), retry=True))
+
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
-            "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop}
+            "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -721,7 +734,7 @@ def run_task_seed(
     # rows that differ from taco-sim only after its iteration-1 anchors
     same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
-    for row in ("commanded", "zoffset"):
+    for row in ("commanded", "zoffset", "retry"):
         if row in want:
             go(row, row, links=same_anchors)
     if "oracle" in want:
@@ -839,6 +852,7 @@ def table(results: dict, episodes: int) -> str:
         "commanded": "ablation: commanded actions",
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
+        "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",
         "notac": "ablation: policy without tactile",
     }
     for task, seeds in results.items():

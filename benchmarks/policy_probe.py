@@ -220,8 +220,9 @@ def cmd_corrections(a) -> None:
 
     it = Path(a.iter)
     anc, train = td.open(it / "anchored"), td.open(it / "train")
-    gen = SimGenerator()
-    std = np.array(a.offset_std) if a.offset_std else gen.offset_std
+    gen = SimGenerator(retry=a.retry)
+    if a.offset_std:
+        gen.offset_std = np.array(a.offset_std)
     keep, erasing, rows = [], 0, train.episodes_sidecar.to_pylist()
     print("anchor  catch-up mm  erased at anchor → end  peak force N")
     for r in rows:
@@ -229,17 +230,11 @@ def cmd_corrections(a) -> None:
             keep.append(r["episode_index"])
             continue
         env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
-        rng = np.random.default_rng(r["seed"])
-        offset = rng.normal(0, std, 3)
-        e0, peak = env.metrics()["erased"], 0.0
-        catch_up = 1000 * np.linalg.norm(env.expert_action(offset)[:3])
-        for _ in range(a.horizon):
-            act = env.expert_action(offset)
-            act[:3] += rng.normal(0, gen.noise_std, 3)
-            env.step(act)
-            peak = max(peak, env.metrics()["normal_force"])
-        e1 = env.metrics()["erased"]
+        acts, mets = gen.run(env, r["seed"], a.horizon, lambda e: e.metrics())
         env.close()
+        e0, e1 = mets[0]["erased"], mets[-1]["erased"]
+        peak = max(m["normal_force"] for m in mets[1:])
+        catch_up = 1000 * np.linalg.norm(acts[0][:3])
         print(f"{r['anchor_frame']:6d}  {catch_up:11.1f}  {e0:.2f} → {e1:.2f}  {peak:12.1f}")
         if e1 - e0 >= 0.5:
             keep.append(r["episode_index"])
@@ -343,6 +338,7 @@ def main() -> None:
     c.add_argument("--offset-std", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                    help="the generator's offset std (m) the corrections were made with (default: its own)")
     c.add_argument("--subset", default=None, help="write the real episodes plus the erasing corrections here")
+    c.add_argument("--retry", action="store_true", help="re-simulate with the generator's retry (the expert re-timed)")
     a = ap.parse_args()
     {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace, "byparam": cmd_byparam,
      "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)

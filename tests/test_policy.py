@@ -197,6 +197,28 @@ def test_knowledge_insulation_freezes_exactly_the_trunk(sim_train, tmp_path):
     assert _load(told)[0].config.optimizer_lr == 3e-4
 
 
+def test_cosine_decay_reaches_its_floor_and_post_training_is_constant(sim_train, tmp_path):
+    """optimizer_decay_lr: lerobot's cosine decay from optimizer_lr down to it over the run; a warm
+    start from such a policy trains at the constant POST_LR."""
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+    from tacodata.policy.training import POST_LR
+
+    base = train_policy(sim_train, tmp_path / "pi0", steps=6, batch_size=8, threads=1,
+                        options={"optimizer_decay_lr": 2e-4})
+    rec = json.loads((base / "training.json").read_text())
+    assert rec["lr"] == 1e-3 and rec["decay_lr"] == 2e-4 and rec["final_lr"] == pytest.approx(2e-4)
+    cfg = _load(base)[0].config
+    assert cfg.scheduler_decay_steps == 6 and cfg.get_scheduler_preset().decay_lr == 2e-4
+    post = train_policy(sim_train, tmp_path / "pi1", steps=2, batch_size=8, threads=1, init=base)
+    rec = json.loads((post / "training.json").read_text())
+    assert rec["decay_lr"] is None and rec["final_lr"] == rec["lr"] == POST_LR
+    with pytest.raises(TacoError, match="optimizer_decay_lr"):
+        train_policy(sim_train, tmp_path / "bad", steps=2, batch_size=8, threads=1,
+                     options={"optimizer_decay_lr": 2e-3})
+    assert not (tmp_path / "bad").exists()
+
+
 def test_train_bad_inputs(sim_train, tmp_path):
     from tacodata.errors import TacoError
     from tacodata.policy import train_policy

@@ -181,3 +181,36 @@ def test_spring_board_is_the_same_scene_until_pressed(spring):
     for t in range(30, 36):
         assert np.array_equal(env.get_state(), a["observation.sim_state"][t])
         env.step(a["action"][t])
+
+
+def test_sim_generator_retry_goes_back_and_redoes_the_skimmed_stroke():
+    """A correction from mid-stroke of a too-light wipe: the time-indexed expert finishes its own
+    stroke from where it is and leaves the skimmed part; re-timed (``sim:retry``) it returns to
+    the stroke's start and wipes the whole mark. Before the retry landmark, or with the work done,
+    the expert keeps its schedule."""
+    from tacodata.backends.sim import SimGenerator
+
+    with SimEnv("wipe_whiteboard", size=32, render=False) as env:
+        env.reset(seed=5)
+        while env.t < 20:
+            env.step(env.expert_action())
+        assert env.retry_frame() == env.t
+        while env.t < 36:
+            env.step(env.expert_action(np.array([0, 0, 0.012]) if env.t >= 29 else None))  # too light
+        skimmed, state = env.metrics()["erased"], env.get_state()
+        assert skimmed < 0.9 and env.retry_frame() < 30
+        erased = {}
+        for spec in ("sim", "sim:retry"):
+            env.set_state(state)
+            gen = SimGenerator(spec.partition(":")[2] or None, offset_std=0.0, noise_std=0.0)
+            first = gen.run(env, 0, 12)[0][0]
+            erased[spec] = env.metrics()["erased"]
+            assert (first[1] < 0) == gen.retry            # back along the stroke only when re-timed
+        assert erased["sim"] < 0.9 <= erased["sim:retry"]
+        env.reset(seed=5)
+        while env.t < 44:
+            env.step(env.expert_action())
+        assert env.metrics()["erased"] >= 0.9 and env.retry_frame() == env.t   # done: nothing to redo
+    assert SimGenerator("wipe_whiteboard,retry").task == "wipe_whiteboard"
+    with pytest.raises(TacoError, match="sim:"):
+        SimGenerator("wipe_whiteboard,insert")

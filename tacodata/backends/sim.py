@@ -6,7 +6,10 @@ offset of the commanded position, drawn per candidate, plus per-frame noise), so
 range from clean recoveries to repeats of the failure. Video, tactile and state come from the
 simulator; the commanded actions are kept as ``action.commanded`` so the labelling model's
 actions can be scored against them. ``sim:TASK`` names the task; by default it is found from the
-episode's instruction.
+episode's instruction. ``sim:retry`` (or ``sim:TASK,retry``) re-times the expert: a correction
+from an anchor past the task's retry landmark, with the work not done, restarts the expert there
+(the wipe goes back above the stroke's start and wipes again) instead of finishing the expert's
+own time-indexed schedule from the anchor's frame.
 """
 
 from __future__ import annotations
@@ -20,8 +23,14 @@ class SimGenerator:
     name = "sim"
     resources = {"num_cpus": 1, "num_gpus": 0}  # one MuJoCo scene (physics and software rendering) per worker
 
-    def __init__(self, arg: str | None = None, *, offset_std: float = 0.006, noise_std: float = 0.0015):
-        self.task = arg
+    def __init__(self, arg: str | None = None, *, offset_std: float = 0.006, noise_std: float = 0.0015,
+                 retry: bool = False):
+        words = [w for w in (arg or "").split(",") if w]
+        self.retry = retry or "retry" in words
+        names = [w for w in words if w != "retry"]
+        if len(names) > 1:
+            raise TacoError(f"sim generator: sim:[TASK][,retry], got sim:{arg}")
+        self.task = names[0] if names else None
         self.offset_std = offset_std
         self.noise_std = noise_std
         self._envs: dict = {}
@@ -57,23 +66,33 @@ class SimGenerator:
         env = self._env(task, int(anchor.image.shape[0]))
         out = []
         for s in seeds:
-            rng = np.random.default_rng(s)
-            offset = rng.normal(0, self.offset_std, 3)
             env.set_state(anchor.sim_state)
-            frames, tactile, state, actions = [], [], [], []
-            for i in range(horizon + 1):
-                frames.append(env.render())
-                tactile.append(env.tactile())
-                state.append(env.state())
-                a = env.expert_action(offset)
-                a[:3] += rng.normal(0, self.noise_std, 3)
-                actions.append(a)
-                if i < horizon:
-                    env.step(a)
+            actions, seen = self.run(env, s, horizon, lambda e: (e.render(), e.tactile(), e.state()))
+            frames, tactile, state = zip(*seen, strict=True)
             out.append(Segment(frames=np.stack(frames).astype(np.uint8), tactile=np.array(tactile, np.float32),
                                state=np.array(state, np.float32),
                                extra={"action.commanded": np.array(actions, np.float32)}))
         return out
+
+    def run(self, env, seed: int, horizon: int, observe=None) -> tuple[list[np.ndarray], list]:
+        """One candidate from ``env``'s current state: ``horizon`` expert steps with the seeded
+        offset and noise (``retry``: the expert re-timed to the task's retry landmark). Returns the
+        ``horizon + 1`` actions (the last is commanded, not stepped) and ``observe(env)`` at each
+        frame before its action."""
+        rng = np.random.default_rng(seed)
+        offset = rng.normal(0, self.offset_std, 3)
+        frame = env.retry_frame() if self.retry else None
+        actions, seen = [], []
+        for i in range(horizon + 1):
+            a = env.expert_action(offset, frame)
+            a[:3] += rng.normal(0, self.noise_std, 3)
+            if observe is not None:
+                seen.append(observe(env))
+            actions.append(a)
+            if i < horizon:
+                env.step(a)
+                frame = None if frame is None else frame + 1
+        return actions, seen
 
     def close(self) -> None:
         for env in self._envs.values():

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
 STATE_KEY = "observation.state"
 TACTILE_KEY = "observation.tactile"
@@ -84,6 +85,11 @@ class TacoConfig(PreTrainedConfig):
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-4
     optimizer_grad_clip_norm: float = 10.0
+    # Cosine decay of the learning rate from optimizer_lr to optimizer_decay_lr over
+    # scheduler_decay_steps (lerobot's cosine_decay_with_warmup, without warmup); None: constant.
+    # train_policy sets scheduler_decay_steps to its own steps.
+    optimizer_decay_lr: float | None = None
+    scheduler_decay_steps: int = 30000
 
     def __post_init__(self):
         super().__post_init__()
@@ -102,14 +108,22 @@ class TacoConfig(PreTrainedConfig):
         if len(self.cnn_channels) != 4:
             raise ValueError("cnn_channels must list 4 layers")
         self.cnn_channels = [int(c) for c in self.cnn_channels]
+        if self.optimizer_decay_lr is not None and not 0 < self.optimizer_decay_lr <= self.optimizer_lr:
+            raise ValueError(f"optimizer_decay_lr must be in (0, optimizer_lr={self.optimizer_lr}], "
+                             f"got {self.optimizer_decay_lr}")
+        if self.scheduler_decay_steps < 1:
+            raise ValueError(f"scheduler_decay_steps must be >= 1, got {self.scheduler_decay_steps}")
 
     # ---- lerobot's hooks ---------------------------------------------------------------------
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(lr=self.optimizer_lr, weight_decay=self.optimizer_weight_decay,
                            grad_clip_norm=self.optimizer_grad_clip_norm)
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig | None:
+        if self.optimizer_decay_lr is None:
+            return None
+        return CosineDecayWithWarmupSchedulerConfig(num_warmup_steps=0, num_decay_steps=self.scheduler_decay_steps,
+                                                    peak_lr=self.optimizer_lr, decay_lr=self.optimizer_decay_lr)
 
     def validate_features(self) -> None:
         """Keep only the inputs the model reads (cameras, state, tactile): lerobot infers every

@@ -203,7 +203,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
         # correction a post-trained policy must learn is a response to force (measured:
         # RESULTS-policy.md, "Post-training with the tactile channel whole").
         cfg.tactile_dropout, cfg.tactile_noise = POST_TACTILE_DROPOUT, POST_TACTILE_NOISE
-        cfg.optimizer_lr = POST_LR
+        cfg.optimizer_lr, cfg.optimizer_decay_lr = POST_LR, None
     else:
         cfg = TacoConfig(device="cpu", push_to_hub=False)
         features = dataset_to_policy_features(_metadata(ds.root).features)
@@ -223,6 +223,8 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
         if name not in TacoConfig.__dataclass_fields__ or name in ("input_features", "output_features"):
             raise TacoError(f"policy train: unknown policy option {name!r}")
         setattr(cfg, name, value)
+    if cfg.optimizer_decay_lr is not None:
+        cfg.scheduler_decay_steps = steps       # the decay spans this run
     try:
         cfg.__post_init__()
     except ValueError as exc:
@@ -243,6 +245,8 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
     bank = FrameBank(ds, cfg.image_size, cfg.chunk_size, cfg.tactile_history, cfg.use_advantage)
     optim_cfg = cfg.get_optimizer_preset()
     optimizer = optim_cfg.build(policy.get_optim_params())
+    sched_cfg = cfg.get_scheduler_preset()
+    scheduler = sched_cfg.build(optimizer, steps) if sched_cfg is not None else None
     losses = []
     for step in range(steps):
         idx = torch.randint(0, bank.n, (batch_size,), generator=rng)
@@ -254,6 +258,8 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), optim_cfg.grad_clip_norm)
         optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
         losses.append(float(loss.detach()))
         if progress is not None:
             progress(step + 1, steps, losses[-1])
@@ -276,6 +282,8 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
                "parameters": sum(p.numel() for p in policy.parameters()),
                "trainable_parameters": sum(p.numel() for p in policy.get_optim_params()),
                "frames": int(ds.num_frames), "episodes": int(ds.num_episodes),
+               "lr": cfg.optimizer_lr, "decay_lr": cfg.optimizer_decay_lr,
+               "final_lr": float(optimizer.param_groups[0]["lr"]),
                "seconds": round(seconds, 2), "final_loss": float(np.mean(tail)),
                "loss_every_100": [round(float(np.mean(losses[i:i + 100])), 5) for i in range(0, len(losses), 100)]}
         (stage / "training.json").write_text(json.dumps(doc, indent=2) + "\n")

@@ -302,11 +302,21 @@ class SimEnv:
         self.spec.after_step(self)
         ud[U_T] += 1
 
-    def expert_action(self, offset: np.ndarray | None = None) -> np.ndarray:
+    def retry_frame(self) -> float:
+        """The schedule frame a correction from this frame starts the expert at: the task's retry
+        landmark (:attr:`SimTask.retry`) when this frame is past it and the task's work is not
+        done (the expert goes back and does that part again), else this frame."""
+        if self.spec.retry is None:
+            return float(self.t)
+        start = self._plan[0][self.spec.phases[self.spec.retry]]
+        return float(start) if self.t > start and not self.spec.done(self.metrics()) else float(self.t)
+
+    def expert_action(self, offset: np.ndarray | None = None, frame: float | None = None) -> np.ndarray:
         """The scripted expert's action now: towards the next waypoint (plus ``offset`` m, which
-        the perturbed policy uses), upright gripper, scheduled gripper command."""
+        the perturbed policy uses), upright gripper, scheduled gripper command. ``frame``: the
+        schedule's frame to act from instead of the episode's (a re-timed correction)."""
         frames, pts, grips = self._plan
-        t1 = min(self.t + 1, frames[-1])
+        t1 = min((self.t if frame is None else frame) + 1, frames[-1])
         target = schedule_target(frames, pts, t1, smooth=self._params[P_SCHEDULE] == SCHEDULES["smooth"])
         if offset is not None:
             target = target + offset

@@ -23,6 +23,9 @@ class SimTask(ABC):
     object_joint: str = ""      # the free joint of the object the gripper picks up
     # landmark name -> waypoint index, for failure onsets and the base policy's schedule
     phases: dict[str, int] = {}
+    # the landmark a correction anchored after it, with the work not done, restarts the expert at
+    # (SimEnv.retry_frame, the sim generator's ``retry``); None: the expert continues its schedule
+    retry: str | None = None
 
     # --- scene ---------------------------------------------------------------------------------
     @abstractmethod
