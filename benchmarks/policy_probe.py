@@ -98,11 +98,12 @@ def cmd_base(a) -> None:
     torch.set_num_threads(1)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    if not (out / "lab").exists():
+    data = Path(a.data) if a.data else out / "lab"
+    if not a.data and not (out / "lab").exists():
         ds = generate(a.task, out / "demos", demos=a.demos, rollouts=0, seed=a.seed, size=64, workers=1, progress=False)
         label(ds, out=out / "lab", onsets="annotated")
     if not (out / "pol").exists():
-        train_policy(out / "lab", out / "pol", steps=a.steps, batch_size=64, seed=a.seed, threads=1,
+        train_policy(data, out / "pol", steps=a.steps, batch_size=64, seed=a.seed, threads=1,
                      use_tactile=not a.no_tactile, options=_options(a.option))
     _evaluate(a.task, out / "pol", a.episodes, out)
 
@@ -295,6 +296,7 @@ def main() -> None:
     b.add_argument("--steps", type=int, default=1500)
     b.add_argument("--episodes", type=int, default=30)
     b.add_argument("--no-tactile", action="store_true")
+    b.add_argument("--data", default=None, help="train on this labelled dataset (e.g. a loop's base/demos) instead")
     b.add_argument("--option", action="append", default=[], help="a TacoConfig field, K=V (a number, true, false)")
     p = sub.add_parser("post")
     p.add_argument("data")

@@ -198,21 +198,25 @@ def test_knowledge_insulation_freezes_exactly_the_trunk(sim_train, tmp_path):
 
 
 def test_cosine_decay_reaches_its_floor_and_post_training_is_constant(sim_train, tmp_path):
-    """optimizer_decay_lr: lerobot's cosine decay from optimizer_lr down to it over the run; a warm
-    start from such a policy trains at the constant POST_LR."""
+    """The warm start decays the learning rate (lerobot's cosine schedule) from optimizer_lr to
+    optimizer_decay_lr, POST_LR by default, over the run; a warm start from it trains at the
+    constant POST_LR; optimizer_decay_lr None is a constant rate."""
     from tacodata.errors import TacoError
     from tacodata.policy import train_policy
     from tacodata.policy.training import POST_LR
 
-    base = train_policy(sim_train, tmp_path / "pi0", steps=6, batch_size=8, threads=1,
-                        options={"optimizer_decay_lr": 2e-4})
+    base = train_policy(sim_train, tmp_path / "pi0", steps=6, batch_size=8, threads=1)
     rec = json.loads((base / "training.json").read_text())
-    assert rec["lr"] == 1e-3 and rec["decay_lr"] == 2e-4 and rec["final_lr"] == pytest.approx(2e-4)
+    assert rec["lr"] == 1e-3 and rec["decay_lr"] == POST_LR and rec["final_lr"] == pytest.approx(POST_LR)
     cfg = _load(base)[0].config
-    assert cfg.scheduler_decay_steps == 6 and cfg.get_scheduler_preset().decay_lr == 2e-4
+    assert cfg.scheduler_decay_steps == 6 and cfg.get_scheduler_preset().decay_lr == POST_LR
     post = train_policy(sim_train, tmp_path / "pi1", steps=2, batch_size=8, threads=1, init=base)
     rec = json.loads((post / "training.json").read_text())
     assert rec["decay_lr"] is None and rec["final_lr"] == rec["lr"] == POST_LR
+    flat = train_policy(sim_train, tmp_path / "flat", steps=3, batch_size=8, threads=1,
+                        options={"optimizer_decay_lr": None})
+    rec = json.loads((flat / "training.json").read_text())
+    assert rec["final_lr"] == rec["lr"] == 1e-3 and _load(flat)[0].config.get_scheduler_preset() is None
     with pytest.raises(TacoError, match="optimizer_decay_lr"):
         train_policy(sim_train, tmp_path / "bad", steps=2, batch_size=8, threads=1,
                      options={"optimizer_decay_lr": 2e-3})

@@ -87,8 +87,11 @@ class TacoConfig(PreTrainedConfig):
     optimizer_grad_clip_norm: float = 10.0
     # Cosine decay of the learning rate from optimizer_lr to optimizer_decay_lr over
     # scheduler_decay_steps (lerobot's cosine_decay_with_warmup, without warmup); None: constant.
-    # train_policy sets scheduler_decay_steps to its own steps.
-    optimizer_decay_lr: float | None = None
+    # train_policy sets scheduler_decay_steps to its own steps; a warm start (post-training) runs at
+    # a constant training.POST_LR, the rate this decay ends at. The warm start on six demos with a
+    # constant 1e-3 was not converged: with the decay π₀ scores 0.386 against 0.233 (task score
+    # 0.508 against 0.368), 4 data seeds x 200 held-out episodes (RESULTS-policy.md, session 7).
+    optimizer_decay_lr: float | None = 1e-4
     scheduler_decay_steps: int = 30000
 
     def __post_init__(self):
