@@ -14,9 +14,11 @@ Rows (``seed s`` = simulated data seed s and policy/IDVM training seed s; every 
 on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no training set uses):
 
 - ``base``: π₀, warm-started on the demonstrations (Algorithm 1's first line).
-- ``rft``: RFT. π_k is trained supervised (``use_advantage`` off) on the demos plus the successful
-  rollouts of iterations 1..k, from π_{k-1} (image trunk frozen, as every post-training row);
-  π_{k-1} collects iteration k's rollouts.
+- ``rft``: RFT. π_k is trained supervised on the demos plus the successful rollouts of iterations
+  1..k, from π_{k-1} (image trunk frozen, as every post-training row), with y = 1 on every frame:
+  π₀ is trained with the label (y = 1, dropout to the null label), and post-training it with
+  ``use_advantage`` off took that conditioning away and lowered it (seed 2: 0.375 → 0.23 in BC
+  mode, 0.375 with y = 1; RESULTS-policy.md, session 7). π_{k-1} collects iteration k's rollouts.
 - ``dreamgen``: DreamGen-like. From the initial state (frame 0) of every rollout of iteration k,
   the ``sim`` generator imagines whole episodes (``dg_k1`` per state, horizon = episode length - 1:
   the simulator replaying the scripted expert with seeded offsets, which is what our generator can
@@ -174,7 +176,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
             "seed": seed,
             "threads": threads,
             "use_tactile": not notac,
-            "use_advantage": row not in ("rft", "dreamgen"),
+            "use_advantage": row != "dreamgen",
         },
         "warm_start_steps": prof["warm_steps"],
         "eval": {"episodes": prof["episodes"], "seed": 0},
@@ -371,10 +373,14 @@ def _loop_classes():
             wins = [r["episode_index"] for r in side if r["outcome"] == "success"]
             train = train_prev
             if wins:
+                from tacodata.stages.label import label
+
                 succ = self._step(
                     "successes", d / "successes", lambda p: td.select_episodes(src, wins, p, stage="rft-successes")
                 )
-                train = self._concat([train_prev, succ], d / "train", "aggregate")
+                # y = 1 on every frame: π_k keeps π₀'s label conditioning (see the module docstring)
+                lab = self._step("label", d / "labelled", lambda p: label(succ, out=p, onsets="annotated"))
+                train = self._concat([train_prev, lab], d / "train", "aggregate", carry=("advantage",))
             summary = {
                 "iteration": k,
                 "rollouts": src.num_episodes,

@@ -159,7 +159,7 @@ def cmd_post(a) -> None:
         data = td.open(out / "oracle") if (out / "oracle").exists() else td.with_columns(
             data, {"advantage": y}, out / "oracle", stage="test")
     if a.labels_one:
-        y = data.column("advantage")
+        y = data.column("advantage") if "advantage" in data.features else np.zeros(data.num_frames, np.int64)
         print(f"every label set to 1 ({int((y == 0).sum())} frames were y = 0)")
         data = td.open(out / "ones") if (out / "ones").exists() else td.with_columns(
             data, {"advantage": np.ones_like(y)}, out / "ones", stage="test")
