@@ -29,7 +29,7 @@ class SimGenerator:
         self.retry = retry or "retry" in words
         names = [w for w in words if w != "retry"]
         if len(names) > 1:
-            raise TacoError(f"sim generator: sim:[TASK][,retry], got sim:{arg}")
+            raise TacoError(f"sim generator: expected sim:[TASK][,retry] (one task at most), got sim:{arg}")
         self.task = names[0] if names else None
         self.offset_std = offset_std
         self.noise_std = noise_std
