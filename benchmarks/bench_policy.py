@@ -556,25 +556,23 @@ def _loop_classes():
         """Diagnostic: TACO (sim) with the sim generator's z offset at 1.5 mm instead of 6 mm: on the
         spring board (3.5–25 kN/m) 6 mm is 20–150 N against an erasing window of 15–45 N."""
 
+        retry = False
+
         def _generator(self, base, real):
             import numpy as np
 
             from tacodata.backends.sim import SimGenerator
 
-            return f"sim (offset std {ZOFFSET_STD} m)", SimGenerator(offset_std=np.array(ZOFFSET_STD))
+            what = "retry, " if self.retry else ""
+            return (f"sim ({what}offset std {ZOFFSET_STD} m)",
+                    SimGenerator(offset_std=np.array(ZOFFSET_STD), retry=self.retry))
 
-    class RetryLoop(BenchLoop):
+    class RetryLoop(ZOffsetLoop):
         """Diagnostic: the zoffset row with the sim generator's expert re-timed (``retry``): from an
         anchor past the stroke's approach, with the mark not erased, it goes back above the stroke's
         start and wipes again, instead of finishing its own time-indexed stroke and lifting."""
 
-        def _generator(self, base, real):
-            import numpy as np
-
-            from tacodata.backends.sim import SimGenerator
-
-            return (f"sim (retry, offset std {ZOFFSET_STD} m)",
-                    SimGenerator(offset_std=np.array(ZOFFSET_STD), retry=True))
+        retry = True
 
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
             "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop}

@@ -4,7 +4,7 @@
         the scripted expert and base policy on N seeds: outcome, erased share, mean press force, and
         the episode's hidden parameter (board height, stiffness), physics only
     uv run python benchmarks/policy_probe.py base TASK OUT [--demos 6] [--seed 0] [--no-tactile] [--episodes 30]
-                                               [--option K=V ...]
+                                               [--data DIR] [--option K=V ...]
         π₀ alone: DEMOS expert demos, label, train_policy (1500 steps, batch 64), held-out breakdown
     uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND ...] [--drop-failures KIND ...]
                                                [--anchors LO:HI] [--oracle-onset]
@@ -23,6 +23,7 @@
     uv run python benchmarks/policy_probe.py anchors PROGRESS ... [--rule Δ:ε ...] [--median W ...]
         where the stall rule puts t* against the simulator's onset, for several Δ, ε and median filters
     uv run python benchmarks/policy_probe.py corrections ITER [--horizon 12] [--offset-std X Y Z] [--subset OUT]
+                                               [--retry]
         each correction of ITER/train re-simulated from its seed: catch-up, share erased, peak force; the
         IDVM's action labels against the commanded ones; optionally the set with only the erasing ones
 
@@ -159,8 +160,11 @@ def cmd_post(a) -> None:
         data = td.open(out / "oracle") if (out / "oracle").exists() else td.with_columns(
             data, {"advantage": y}, out / "oracle", stage="test")
     if a.labels_one:
-        y = data.column("advantage") if "advantage" in data.features else np.zeros(data.num_frames, np.int64)
-        print(f"every label set to 1 ({int((y == 0).sum())} frames were y = 0)")
+        if "advantage" in data.features:
+            print(f"every label set to 1 ({int((data.column('advantage') == 0).sum())} frames were y = 0)")
+        else:
+            print(f"no labels: every one of the {data.num_frames} frames gets y = 1")
+        y = np.ones(data.num_frames, np.int64)
         data = td.open(out / "ones") if (out / "ones").exists() else td.with_columns(
             data, {"advantage": np.ones_like(y)}, out / "ones", stage="test")
     if not (out / "policy").exists():
