@@ -24,8 +24,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   the simulator replaying the scripted expert with seeded offsets, which is what our generator can
   do from an initial state), a vision-only IDVM (``use_tactile`` false) labels their actions and
   progress, the filter keeps the top ``dg_k2`` per state by predicted progress gain with FR3
-  kinematics but no tactile check; π_k = supervised (``use_advantage`` off) on demos + the kept
-  imagined episodes of iterations 1..k. Its policy has the same inputs as π₀ (tactile included).
+  kinematics but no tactile check; π_k = supervised on demos + the kept imagined episodes of
+  iterations 1..k with y = 1 on every frame (as RFT: π₀'s label conditioning kept). Its policy has
+  the same inputs as π₀ (tactile included).
 - ``vision``: vision-only TACO. The IDVM trained with ``use_tactile`` false, the filter with no
   tactile check (every tactile bound open), and the policy (π₀ included) without tactile.
 - ``taco-sim`` / ``taco-vtdit``: TACO iteration 1 and 2, the ``sim`` and the ``vtdit`` generator.
@@ -176,7 +177,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
             "seed": seed,
             "threads": threads,
             "use_tactile": not notac,
-            "use_advantage": row != "dreamgen",
+            "use_advantage": True,
         },
         "warm_start_steps": prof["warm_steps"],
         "eval": {"episodes": prof["episodes"], "seed": 0},
@@ -197,8 +198,10 @@ def open_bounds(bounds: dict) -> dict:
 def failure_class(task: str, mets: list[dict], ok: bool) -> str:
     """Why an episode failed, from the simulator's per-frame metrics: ``no grasp`` / ``dropped``
     (imitation), ``missed`` (never reached the contact the task needs: perception/trajectory) or a
-    contact failure (``under-erased``: the eraser touched the board but left > 10 % of the mark,
-    ``jammed``: the peg reached the hole's chamfer but did not go in)."""
+    contact failure: the eraser touched the board but left > 10 % of the mark, ``too light`` when
+    most contact frames are below the erasing force, ``too hard`` when most are above the
+    variant's upper limit (the spring board's 45 N, where the felt streaks), ``under-erased``
+    otherwise; ``jammed``: the peg reached the hole's chamfer but did not go in."""
     from tacodata.sim.episodes import lift_frame
 
     if ok:
@@ -207,11 +210,18 @@ def failure_class(task: str, mets: list[dict], ok: bool) -> str:
         return "no grasp"
     if not mets[-1]["grasped"]:
         return "dropped"
-    if task.startswith("wipe_whiteboard"):
-        return "under-erased (contact)" if any(m["contact"] for m in mets) else "missed the board"
     from tacodata.sim.tasks import get
 
     spec = get(task)
+    if task.startswith("wipe_whiteboard"):
+        f = [m["normal_force"] for m in mets if m["contact"]]
+        if not f:
+            return "missed the board"
+        light = sum(x < spec.wipe_threshold for x in f)
+        hard = sum(x >= spec.wipe_threshold and not spec.erases(x) for x in f)
+        if hard > len(f) - light - hard:
+            return "too hard (contact)"      # the felt streaks (a variant's upper force limit)
+        return "too light (contact)" if light > len(f) - light - hard else "under-erased (contact)"
     over = spec.hole_half + spec.chamfer - spec.peg_half[0]
     if min(m["hole_error"] for m in mets) > over:
         return "missed the hole"
@@ -247,6 +257,8 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
             from tacodata.sim.tasks import get
 
             row["pressing_frames"] = int(sum(x >= get(task).wipe_threshold for x in f))
+            # of those, the frames that erase (a variant may streak above a force limit)
+            row["erasing_frames"] = int(sum(get(task).erases(x) for x in f))
             row["erased"] = float(mets[-1]["erased"])
         else:
             row["min_hole_error_mm"] = 1000 * float(min(m["hole_error"] for m in mets))
@@ -497,7 +509,9 @@ def _loop_classes():
                 only = self._step(
                     "imagined", d / "imagined", lambda p: td.select_episodes(lab, imag, p, stage="dreamgen-imagined")
                 )
-                train = self._concat([train_prev, only], d / "train", "aggregate")
+                # y = 1 on every frame (imagined episodes are labelled 1): π_k keeps π₀'s label
+                # conditioning, as the RFT row does (module docstring)
+                train = self._concat([train_prev, only], d / "train", "aggregate", carry=("advantage",))
             summary.update(train_episodes=train.num_episodes, train_frames=train.num_frames, train=str(train.root))
             return anc, train, summary
 

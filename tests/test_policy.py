@@ -223,6 +223,43 @@ def test_cosine_decay_reaches_its_floor_and_post_training_is_constant(sim_train,
     assert not (tmp_path / "bad").exists()
 
 
+def test_weight_average_is_what_is_saved(sim_train, tmp_path):
+    """With ema_power the saved weights are the moving average (decay 1 - (1 + k)^-p), not the last
+    iterate; training itself is unchanged; a checkpoint written mid-run holds the average and
+    leaves the live weights as they were; a bad power is refused with nothing written."""
+    from safetensors.torch import load_file
+
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+
+    policy = _load(train_policy(sim_train, tmp_path / "pi0", steps=2, batch_size=8, threads=1))[0]
+    policy.config.ema_power = 1.0
+    w = policy.model.expert.out.weight
+    with torch.no_grad():
+        w.fill_(1.0)
+        policy.update()                      # k = 0: decay 0, the average is the weights
+        w.fill_(3.0)
+        policy.update()                      # k = 1: decay 1 - 2^-1 = 0.5
+    assert policy.has_average
+    policy.save_pretrained(tmp_path / "ckpt")
+    name = next(n for n, p in policy.named_parameters() if p is w)
+    saved = load_file(str(tmp_path / "ckpt" / "model.safetensors"))[name]
+    assert torch.allclose(saved, torch.full_like(saved, 2.0)) and torch.all(w == 3.0)
+    policy.adopt_average()
+    assert torch.all(w == 2.0) and not policy.has_average
+
+    last = train_policy(sim_train, tmp_path / "last", steps=8, batch_size=8, threads=1)
+    avg = train_policy(sim_train, tmp_path / "avg", steps=8, batch_size=8, threads=1, options={"ema_power": 0.75})
+    rec_last, rec_avg = (json.loads((d / "training.json").read_text()) for d in (last, avg))
+    assert rec_last["weights"] == "last" and rec_avg["weights"] == "average"
+    assert rec_last["loss_every_100"] == rec_avg["loss_every_100"]      # the average does not train
+    a, b = (load_file(str(d / "model.safetensors")) for d in (last, avg))
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(TacoError, match="ema_power"):
+        train_policy(sim_train, tmp_path / "bad", steps=2, batch_size=8, threads=1, options={"ema_power": 0})
+    assert not (tmp_path / "bad").exists()
+
+
 def test_train_bad_inputs(sim_train, tmp_path):
     from tacodata.errors import TacoError
     from tacodata.policy import train_policy

@@ -93,6 +93,12 @@ class TacoConfig(PreTrainedConfig):
     # 0.508 against 0.368), 4 data seeds x 200 held-out episodes (RESULTS-policy.md, session 7).
     optimizer_decay_lr: float | None = 1e-4
     scheduler_decay_steps: int = 30000
+    # An exponential moving average of the weights (``TacoPolicy.update``, which lerobot-train calls
+    # after every optimiser step), saved in place of the last iterate: decay 1 - (1 + step)^-ema_power,
+    # capped at ema_max_decay, counted from the run's start (a warm start's average starts at its
+    # init). None: the last iterate is saved.
+    ema_power: float | None = None
+    ema_max_decay: float = 0.9999
 
     def __post_init__(self):
         super().__post_init__()
@@ -116,6 +122,10 @@ class TacoConfig(PreTrainedConfig):
                              f"got {self.optimizer_decay_lr}")
         if self.scheduler_decay_steps < 1:
             raise ValueError(f"scheduler_decay_steps must be >= 1, got {self.scheduler_decay_steps}")
+        if self.ema_power is not None and not self.ema_power > 0:
+            raise ValueError(f"ema_power must be > 0 (or null: no average), got {self.ema_power}")
+        if not 0 <= self.ema_max_decay < 1:
+            raise ValueError(f"ema_max_decay must be in [0, 1), got {self.ema_max_decay}")
 
     # ---- lerobot's hooks ---------------------------------------------------------------------
     def get_optimizer_preset(self) -> AdamWConfig:

@@ -201,6 +201,8 @@ class TacoPolicy(PreTrainedPolicy):
         if config.freeze_trunk:
             self.freeze_trunk()
         self.generator: torch.Generator | None = None   # inference noise (None: torch's global RNG)
+        self._ema: dict[str, Tensor] | None = None       # the weight average (config.ema_power)
+        self._ema_steps = 0
         self.reset()
 
     # ---- dataset-derived lookups (lerobot-train drops the label column before forward) -------
@@ -297,6 +299,51 @@ class TacoPolicy(PreTrainedPolicy):
 
     def get_optim_params(self) -> list:
         return [p for p in self.parameters() if p.requires_grad]
+
+    # ---- weight average -------------------------------------------------------------------------
+    @torch.no_grad()
+    def update(self) -> None:
+        """Fold the current weights into the moving average (after each optimiser step; lerobot-train
+        calls it). Why: with a few demos, the last iterate of a run is a noisy draw, and two runs
+        on the same data differed by more than the effect the benchmark measures."""
+        if self.config.ema_power is None:
+            return
+        live = {n: p for n, p in self.named_parameters() if p.requires_grad}
+        if self._ema is None:
+            self._ema = {n: p.detach().clone() for n, p in live.items()}
+        decay = min(self.config.ema_max_decay, 1.0 - (1.0 + self._ema_steps) ** -self.config.ema_power)
+        for n, p in live.items():
+            self._ema[n].lerp_(p.detach(), 1.0 - decay)
+        self._ema_steps += 1
+
+    @property
+    def has_average(self) -> bool:
+        return self._ema is not None
+
+    @torch.no_grad()
+    def swap_average(self) -> None:
+        """Exchange the live weights and the average (twice: back again); no-op without one."""
+        if self._ema is None:
+            return
+        params = dict(self.named_parameters())
+        for n, avg in self._ema.items():
+            live = params[n].detach().clone()
+            params[n].copy_(avg)
+            avg.copy_(live)
+
+    @torch.no_grad()
+    def adopt_average(self) -> None:
+        """Keep the average as the weights, and drop it (the end of a run)."""
+        self.swap_average()
+        self._ema, self._ema_steps = None, 0
+
+    def _save_pretrained(self, save_directory, *args, **kwargs) -> None:
+        """A checkpoint holds the average (what a run's end adopts), not the last iterate."""
+        self.swap_average()
+        try:
+            super()._save_pretrained(save_directory, *args, **kwargs)
+        finally:
+            self.swap_average()
 
     # ---- inputs -------------------------------------------------------------------------------
     def _device(self) -> torch.device:

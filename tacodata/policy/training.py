@@ -258,12 +258,15 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), optim_cfg.grad_clip_norm)
         optimizer.step()
+        policy.update()
         if scheduler is not None:
             scheduler.step()
         losses.append(float(loss.detach()))
         if progress is not None:
             progress(step + 1, steps, losses[-1])
     seconds = time.perf_counter() - t0
+    averaged = policy.has_average
+    policy.adopt_average()
     seen = torch.unique(bank.label).tolist() if bank.label is not None else []
     settled = policy.settle_unseen_labels(seen)
 
@@ -283,6 +286,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
                "trainable_parameters": sum(p.numel() for p in policy.get_optim_params()),
                "frames": int(ds.num_frames), "episodes": int(ds.num_episodes),
                "lr": cfg.optimizer_lr, "decay_lr": cfg.optimizer_decay_lr,
+               "weights": "average" if averaged else "last",
                "final_lr": float(optimizer.param_groups[0]["lr"]),
                "seconds": round(seconds, 2), "final_loss": float(np.mean(tail)),
                "loss_every_100": [round(float(np.mean(losses[i:i + 100])), 5) for i in range(0, len(losses), 100)]}
