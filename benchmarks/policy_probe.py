@@ -17,7 +17,10 @@
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W]
         a trained policy's held-out breakdown, at its own guidance or at W
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
-        one held-out episode, frame by frame: TCP, object, gripper command, dz
+        one held-out episode, frame by frame: TCP, object, gripper command, dz, the board's normal force
+    uv run python benchmarks/policy_probe.py fit POLICY DATA
+        per episode of DATA: the policy's sampled chunk against the recorded actions, and the
+        commanded z the recorded actions add up to at the wipe's approach and press
     uv run python benchmarks/policy_probe.py byparam TASK EVAL.json ...
         an evaluation's successes and mean press force by quartile of the hidden parameter
     uv run python benchmarks/policy_probe.py anchors PROGRESS ... [--rule Δ:ε ...] [--median W ...]
@@ -174,6 +177,9 @@ def cmd_post(a) -> None:
 
 
 def cmd_eval(a) -> None:
+    import torch
+
+    torch.set_num_threads(1)        # one core per probe: two run side by side on the two-core machine
     _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance)
 
 
@@ -196,8 +202,42 @@ def cmd_trace(a) -> None:
         _, side, mets = record_episode(env, act, source="rollout")
     print(f"outcome {side['outcome']}")
     for t, (m, x) in enumerate(zip(mets, acts, strict=False)):
+        force = f" board force {m['normal_force']:.0f} N" if "normal_force" in m else ""
         print(f"{t:3d} tcp {np.round(m['tcp'], 3)} object {np.round(m['object'], 3)} grip {x[6]:.2f} "
-              f"dz {1000 * x[2]:.1f} mm")
+              f"dz {1000 * x[2]:.1f} mm{force}")
+
+
+def cmd_fit(a) -> None:
+    """Per episode of DATA: POLICY's sampled chunk (label 1, its guidance, seeded noise) against the
+    recorded actions (flow MSE in normalised units), and the commanded z the recorded actions add
+    up to (mm from the episode's start) at frames 27 and 31, the wipe's approach and press."""
+    import torch
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import tacodata.dataset as td
+    from tacodata.policy.modeling_taco import TacoPolicy
+    from tacodata.policy.training import FrameBank
+
+    torch.set_num_threads(1)
+    pol = TacoPolicy.from_pretrained(a.policy)
+    pol.eval()
+    pre, _ = make_pre_post_processors(pol.config, pretrained_path=a.policy)
+    ds = td.open(a.data)
+    bank = FrameBank(ds, pol.config.image_size, pol.config.chunk_size, pol.config.tactile_history, False)
+    acts = ds.column("action")
+    g = torch.Generator().manual_seed(0)
+    for e, r in enumerate(ds.episodes_sidecar.to_pylist()):
+        sl = ds.episode_slice(e)
+        obs, _ = bank.batch(torch.arange(sl.start, sl.stop))
+        batch = pre(obs)
+        noise = torch.randn(sl.stop - sl.start, pol.config.chunk_size, pol.model.expert.action_dim, generator=g)
+        x = pol.predict_action_chunk(batch, label=1, noise=noise)
+        valid = (~obs["action_is_pad"]).float()[..., None]
+        mse = float((((x - batch["action"]) ** 2) * valid).sum() / (valid.sum() * x.shape[-1]))
+        z = 1000 * np.cumsum(acts[sl][:, 2])
+        depth = " ".join(f"z@{t} {z[t]:.0f}" for t in (27, 31) if t < len(z))
+        print(f"{e:3d} {r['source']:8s} {r['outcome']:8s} frames {sl.stop - sl.start:3d}  mse {mse:.3f}  "
+              f"commanded {depth} mm")
 
 
 def cmd_byparam(a) -> None:
@@ -331,6 +371,9 @@ def main() -> None:
     t.add_argument("task")
     t.add_argument("policy")
     t.add_argument("--episode", type=int, default=0)
+    f = sub.add_parser("fit")
+    f.add_argument("policy")
+    f.add_argument("data")
     q = sub.add_parser("byparam")
     q.add_argument("task")
     q.add_argument("evals", nargs="+")
@@ -347,7 +390,7 @@ def main() -> None:
     c.add_argument("--retry", action="store_true", help="re-simulate with the generator's retry (the expert re-timed)")
     a = ap.parse_args()
     {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace, "byparam": cmd_byparam,
-     "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)
+     "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)
 
 
 if __name__ == "__main__":
