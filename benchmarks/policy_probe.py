@@ -209,7 +209,7 @@ def cmd_trace(a) -> None:
 
 def cmd_fit(a) -> None:
     """Per episode of DATA: POLICY's sampled chunk (label 1, its guidance, seeded noise) against the
-    recorded actions (flow MSE in normalised units), and the commanded z the recorded actions add
+    recorded actions (mean squared error, normalised units), and the commanded z the recorded actions add
     up to (mm from the episode's start) at frames 27 and 31, the wipe's approach and press."""
     import torch
     from lerobot.policies.factory import make_pre_post_processors

@@ -304,8 +304,9 @@ class TacoPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def update(self) -> None:
         """Fold the current weights into the moving average (after each optimiser step; lerobot-train
-        calls it). Why: with a few demos, the last iterate of a run is a noisy draw, and two runs
-        on the same data differed by more than the effect the benchmark measures."""
+        calls it). Why: with a few demos, the last iterate of a run is a noisy draw (four training
+        seeds on the same six demos: 0.335 to 0.735 success). Measured, the average did not narrow
+        that and lowered both draws it was tried on, so it is off by default (docs/policy.md)."""
         if self.config.ema_power is None:
             return
         live = {n: p for n, p in self.named_parameters() if p.requires_grad}
