@@ -235,7 +235,9 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
 
     from tacodata.sim.deploy import EVAL_SEED_BASE, _episodes, _policy_name, eval_seeds, wilson
     from tacodata.sim.episodes import task_score
+    from tacodata.sim.tasks import get
 
+    spec = get(task)
     seeds = eval_seeds(seed, episodes)
     per = []
     for s, (_, side, mets) in zip(seeds, _episodes(task, policy, seeds, size, length, False, "eval"), strict=True):
@@ -252,13 +254,10 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
         if task.startswith("wipe_whiteboard"):
             f = [m["normal_force"] for m in mets if m["contact"]]
             row["contact_frames"], row["mean_contact_force"] = len(f), float(np.mean(f)) if f else 0.0
-            # frames pressing hard enough to erase (the task's WIPE_THRESHOLD); few of them = pressure,
-            # many with the mark left = coverage (the stroke off the mark)
-            from tacodata.sim.tasks import get
-
-            row["pressing_frames"] = int(sum(x >= get(task).wipe_threshold for x in f))
-            # of those, the frames that erase (a variant may streak above a force limit)
-            row["erasing_frames"] = int(sum(get(task).erases(x) for x in f))
+            # frames at or above the erasing force, and of those the ones that erase (a variant's felt
+            # streaks above a force limit): many pressing but few erasing = too hard
+            row["pressing_frames"] = int(sum(x >= spec.wipe_threshold for x in f))
+            row["erasing_frames"] = int(sum(spec.erases(x) for x in f))
             row["erased"] = float(mets[-1]["erased"])
         else:
             row["min_hole_error_mm"] = 1000 * float(min(m["hole_error"] for m in mets))

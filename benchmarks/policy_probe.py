@@ -167,9 +167,8 @@ def cmd_post(a) -> None:
             print(f"every label set to 1 ({int((data.column('advantage') == 0).sum())} frames were y = 0)")
         else:
             print(f"no labels: every one of the {data.num_frames} frames gets y = 1")
-        y = np.ones(data.num_frames, np.int64)
         data = td.open(out / "ones") if (out / "ones").exists() else td.with_columns(
-            data, {"advantage": np.ones_like(y)}, out / "ones", stage="test")
+            data, {"advantage": np.ones(data.num_frames, np.int64)}, out / "ones", stage="test")
     if not (out / "policy").exists():
         train_policy(data, out / "policy", steps=a.steps, batch_size=64, seed=a.seed, threads=1, init=a.init,
                      use_advantage=not a.bc, options=_options(a.option))
