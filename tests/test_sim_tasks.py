@@ -183,6 +183,68 @@ def test_spring_board_is_the_same_scene_until_pressed(spring):
         env.step(a["action"][t])
 
 
+def _press_on(task, seed, stiffness, servo, offset=None):
+    """Run ``task``'s expert on scene ``seed`` with the board's stiffness set; the mean
+    eraser–board force over the stroke, the erased fraction and the stroke's commanded heights."""
+    from tacodata.sim.env import U_PARAMS, U_POS
+    from tacodata.sim.tasks.wipe_whiteboard_spring import P_STIFFNESS
+
+    with SimEnv(task, render=False) as env:
+        env.reset(seed)
+        env.ud[U_PARAMS.start + P_STIFFNESS] = stiffness
+        env.set_state(env.get_state())
+        force, z = [], []
+        while env.t < env.length - 1:
+            env.step(env.expert_action(offset if env.t >= 27 else None, servo=servo))
+            if 33 <= env.t <= 39:
+                force.append(env.metrics()["normal_force"])
+                z.append(float(env.ud[U_POS][2]))
+        return float(np.mean(force)), env.metrics()["erased"], np.array(z)
+
+
+def test_servo_expert_finds_the_force_on_every_board_the_plan_alone_does_not():
+    """``wipe_whiteboard_servo``'s expert knows no stiffness: with its force servo it lands near
+    30 N and erases the mark on the softest and the stiffest board; without (the base policy's
+    way) the same plan presses too hard on the stiff board and leaves the mark. The servo lifts on the stiff board
+    and presses deeper on the soft one, and a plan offset by 4 mm is servoed back to the force."""
+    from tacodata.sim.tasks.wipe_whiteboard_servo import TARGET_FORCE
+    from tacodata.sim.tasks.wipe_whiteboard_spring import STIFFNESS_RANGE
+
+    soft, stiff = STIFFNESS_RANGE
+    runs = {(k, servo): _press_on("wipe_whiteboard_servo", 3, k, servo) for k in (soft, stiff) for servo in (True, False)}
+    for k in (soft, stiff):
+        force, erased, _ = runs[k, True]
+        assert abs(force - TARGET_FORCE) < 4 and erased >= 0.9, (k, force, erased)
+    # open loop: too hard on the stiff board (near and above the 45 N limit), the mark left
+    assert runs[stiff, False][0] > runs[stiff, True][0] + 8 and runs[stiff, False][1] < 0.9
+    assert runs[stiff, True][2].mean() > runs[stiff, False][2].mean() + 0.004   # the servo lifted
+    assert runs[soft, True][2].mean() < runs[soft, False][2].mean() - 0.001     # and pressed the soft one
+    for dz in (-0.004, 0.004):
+        force, erased, _ = _press_on("wipe_whiteboard_servo", 3, 10000.0, True, np.array([0, 0, dz]))
+        assert abs(force - TARGET_FORCE) < 5 and erased >= 0.9, (dz, force)
+
+
+def test_servo_variant_keeps_the_spring_task_and_restores_exactly():
+    """The spring task's expert is unchanged by the servo hook (old datasets reproduce), the servo
+    variant's base policy does not servo, and a servo demo replays from a restored frame."""
+    from tacodata.sim import restore
+    from tacodata.sim.tasks.wipe_whiteboard_spring import WipeWhiteboardSpring
+
+    with SimEnv("wipe_whiteboard_spring", render=False) as env:
+        env.reset(4)
+        while env.t < 38:
+            assert np.array_equal(env.expert_action(), env.expert_action(servo=False))
+            env.step(env.expert_action())
+    assert WipeWhiteboardSpring().servo(None, np.ones(3), 30.0).tolist() == [1, 1, 1]
+    cols, side, _ = simulate("wipe_whiteboard_servo", 4, source="demo", render=False)
+    assert side["outcome"] == "success"
+    env = restore("wipe_whiteboard_servo", cols["observation.sim_state"][31], render=False)
+    for t in range(31, 38):
+        assert np.allclose(env.expert_action(), cols["action"][t], atol=1e-6)   # the servo reads the state
+        env.step(cols["action"][t])
+    assert np.ptp(cols["action"][31:40, 2]) > 0.001    # the stroke's height moves with the force
+
+
 def test_sim_generator_retry_goes_back_and_redoes_the_skimmed_stroke():
     """A correction from mid-stroke of a too-light wipe: the time-indexed expert finishes its own
     stroke from where it is and leaves the skimmed part; re-timed (``sim:retry``) it returns to

@@ -311,15 +311,20 @@ class SimEnv:
         start = self._plan[0][self.spec.phases[self.spec.retry]]
         return float(start) if self.t > start and not self.spec.done(self.metrics()) else float(self.t)
 
-    def expert_action(self, offset: np.ndarray | None = None, frame: float | None = None) -> np.ndarray:
+    def expert_action(self, offset: np.ndarray | None = None, frame: float | None = None,
+                      servo: bool = True) -> np.ndarray:
         """The scripted expert's action now: towards the next waypoint (plus ``offset`` m, which
         the perturbed policy uses), upright gripper, scheduled gripper command. ``frame``: the
-        schedule's frame to act from instead of the episode's (a re-timed correction)."""
+        schedule's frame to act from instead of the episode's (a re-timed correction).
+        ``servo``: let the task correct the target from what the fingertips feel
+        (:meth:`SimTask.servo`; the scripted base policy passes False)."""
         frames, pts, grips = self._plan
         t1 = min((self.t if frame is None else frame) + 1, frames[-1])
         target = schedule_target(frames, pts, t1, smooth=self._params[P_SCHEDULE] == SCHEDULES["smooth"])
         if offset is not None:
             target = target + offset
+        if servo:
+            target = self.spec.servo(self, target, t1)
         grip = grips[np.searchsorted(frames, t1, side="right") - 1] if t1 < frames[-1] else grips[-1]
         delta = target - self.ud[U_POS]
         n = np.linalg.norm(delta)

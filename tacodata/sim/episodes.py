@@ -18,7 +18,9 @@ OFFSET_RAMP = 4   # frames over which the smooth schedule's perturbed policy eas
 class BasePolicy:
     """The expert with seeded noise and the task's failure mode (``SimTask.failure_mode``): on
     ``wipe_whiteboard`` it often presses too lightly from some frame of the wipe on; on ``insert``
-    it carries a lateral bias to the hole, so the peg lands on the chamfer or the rim and jams."""
+    it carries a lateral bias to the hole, so the peg lands on the chamfer or the rim and jams.
+    It never servoes on force (``SimTask.servo``): on ``wipe_whiteboard_servo`` it presses the
+    plan's depth whatever the board."""
 
     # the smooth schedule's wrist noise (rad per frame, times 0.004): the linear schedule's alone
     # reached the FR3's 10 rad/s^2 on the wrist joints now and then
@@ -38,7 +40,7 @@ class BasePolicy:
         smooth = env.ud[U_PARAMS][P_SCHEDULE] == SCHEDULES["smooth"]
         if off is not None and smooth:
             off = off * min(1.0, (k + 1) / OFFSET_RAMP)   # no step in the command (FR3 acceleration)
-        a = env.expert_action(off)
+        a = env.expert_action(off, servo=False)
         a[:3] += self.rng.normal(0, 0.0015, 3)
         a[3:6] += self.rng.normal(0, 0.004, 3) * (self.ROT_NOISE_SMOOTH if smooth else 1.0)
         return a

@@ -12,6 +12,7 @@ from tacodata.sim.tasks.base import SimTask
 from tacodata.sim.tasks.insert import Insert
 from tacodata.sim.tasks.insert_touch import InsertTouch
 from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
+from tacodata.sim.tasks.wipe_whiteboard_servo import WipeWhiteboardServo
 from tacodata.sim.tasks.wipe_whiteboard_spring import WipeWhiteboardSpring
 from tacodata.sim.tasks.wipe_whiteboard_touch import WipeWhiteboardHeight, WipeWhiteboardTouch
 
@@ -43,5 +44,6 @@ register(WipeWhiteboardTouch())
 register(InsertTouch())
 register(WipeWhiteboardHeight())
 register(WipeWhiteboardSpring())
+register(WipeWhiteboardServo())   # the spring board with an expert that servoes on force
 
 __all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]

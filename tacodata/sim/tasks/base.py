@@ -54,6 +54,11 @@ class SimTask(ABC):
     def waypoints(self, params: np.ndarray) -> list[tuple]:
         """The expert's waypoints on the 45-frame schedule: (frame, x, y, z, gripper)."""
 
+    def servo(self, env, target: np.ndarray, t1: float) -> np.ndarray:
+        """The expert's TCP target for schedule frame ``t1`` corrected from what it measures now
+        (a force servo); the plan's ``target`` unchanged by default."""
+        return target
+
     # --- metrics -------------------------------------------------------------------------------
     def contact_metrics(self, env, out: dict) -> None:
         """Add the task's contact quantities and state to the per-frame metrics."""
