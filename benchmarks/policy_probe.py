@@ -50,7 +50,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import numpy as np  # noqa: E402
 
-HIDDEN = {"wipe_whiteboard_touch": 4, "wipe_whiteboard_height": 4, "wipe_whiteboard_spring": 6, "wipe_whiteboard_servo": 6, "insert_touch": 5}
+HIDDEN = {"wipe_whiteboard_touch": 4, "wipe_whiteboard_height": 4, "wipe_whiteboard_spring": 6,
+          "wipe_whiteboard_servo": 6, "insert_touch": 5}
 
 
 def hidden(task: str, seed: int) -> float | None:

@@ -211,7 +211,8 @@ def test_servo_expert_finds_the_force_on_every_board_the_plan_alone_does_not():
     from tacodata.sim.tasks.wipe_whiteboard_spring import STIFFNESS_RANGE
 
     soft, stiff = STIFFNESS_RANGE
-    runs = {(k, servo): _press_on("wipe_whiteboard_servo", 3, k, servo) for k in (soft, stiff) for servo in (True, False)}
+    runs = {(k, servo): _press_on("wipe_whiteboard_servo", 3, k, servo)
+            for k in (soft, stiff) for servo in (True, False)}
     for k in (soft, stiff):
         force, erased, _ = runs[k, True]
         assert abs(force - TARGET_FORCE) < 4 and erased >= 0.9, (k, force, erased)

@@ -9,7 +9,8 @@ Tasks (:data:`TASKS`, one :class:`~tacodata.sim.tasks.base.SimTask` module each 
 under enough normal force; failure: too little pressure), ``insert`` (grasp a peg, insert it into
 a chamfered square hole with 1.5 mm clearance; failure: misalignment and jamming), and their
 touch variants ``wipe_whiteboard_spring`` (a board of hidden stiffness: the policy benchmark's
-task), ``wipe_whiteboard_servo`` (the same board, an expert that servoes on the measured force), ``wipe_whiteboard_touch`` and ``wipe_whiteboard_height`` (hidden board height) and
+task), ``wipe_whiteboard_servo`` (the same board, an expert that servoes on the measured
+force), ``wipe_whiteboard_touch`` and ``wipe_whiteboard_height`` (hidden board height) and
 ``insert_touch`` (hidden block height).
 
 Deploying any policy (``reset()``, ``act(obs)``): :mod:`tacodata.sim.deploy` (``record``,
