@@ -159,11 +159,29 @@ def test_lerobot_train_then_from_pretrained(sim_train, tmp_path):
                      "observation.tactile": cols["observation.tactile"][t], "task": "wipe", "frame_index": t,
                      "episode_length": 20}) for t in range(6)]
     assert all(a.shape == (7,) and a.dtype == np.float32 and np.isfinite(a).all() for a in acts)
-    sim.reset()
-    again = sim.act({"observation.images.front": frames[0], "observation.state": cols["observation.state"][0],
-                     "observation.tactile": cols["observation.tactile"][0], "task": "wipe", "frame_index": 0,
-                     "episode_length": 20})
-    assert np.array_equal(again, acts[0])   # reset clears the queue and restarts the noise
+
+    def first(adapter, before: int):
+        """The first action of the adapter's second episode, after ``before`` actions in its first."""
+        for t in range(before):
+            adapter.act(obs(t))
+        adapter.reset()
+        adapter.reset()                       # a reset with no action in between starts no episode
+        return adapter.act(obs(0))
+
+    def obs(t):
+        return {"observation.images.front": frames[t], "observation.state": cols["observation.state"][t],
+                "observation.tactile": cols["observation.tactile"][t], "task": "wipe", "frame_index": t,
+                "episode_length": 20}
+
+    # each episode draws its own noise: the second episode's first action is not the first's ...
+    second = first(load_sim_policy(ckpt), 6)
+    assert not np.array_equal(second, acts[0])
+    # ... it is reproducible for the seed, whatever the first episode did (queue and history cleared)
+    assert np.array_equal(first(load_sim_policy(ckpt), 1), second)
+    assert not np.array_equal(first(load_sim_policy(ckpt, seed=1), 6), second)
+    fresh = load_sim_policy(ckpt)
+    fresh.reset()
+    assert np.array_equal(fresh.act(obs(0)), acts[0])   # the first episode's noise: the same for the seed
 
 
 def test_knowledge_insulation_freezes_exactly_the_trunk(sim_train, tmp_path):

@@ -1,6 +1,6 @@
 """A trained ``taco`` policy behind the simulator's ``SimPolicy`` interface (``reset``, ``act``).
 
-    policy = load_sim_policy("runs/wipe/pi1")          # seed: the flow's noise, reset per episode
+    policy = load_sim_policy("runs/wipe/pi1")          # seed: the flow's noise, drawn anew per episode
     tacodata.sim.deploy.evaluate("wipe_whiteboard", policy, episodes=30, seed=1000)
 
 The adapter runs lerobot's own loop (CONTRACT of ``notes/policy.md``): preprocessor →
@@ -60,6 +60,7 @@ class SimPolicyAdapter:
         self.seed = int(seed)
         self.guidance = guidance
         self._torch = torch
+        self.episode, self._acted = -1, False
         self.reset()
 
     @property
@@ -67,12 +68,24 @@ class SimPolicyAdapter:
         return self.policy.config
 
     def reset(self) -> None:
-        """New episode: empty tactile history and action queue; the same noise sequence for the
-        same seed, so an episode's rollout does not depend on the episodes before it."""
+        """New episode: empty tactile history and action queue, and the flow's noise for episode
+        i seeded by ``SeedSequence([seed, i])``: reproducible for a seed, and independent of what
+        the episodes before it did. Episodes are counted from 0 at construction; a reset with no
+        action since the last one starts no new episode (deploy resets before each episode).
+
+        Every episode used to start the same noise sequence. An evaluation then measured one
+        draw of the noise, not the policy: on the same 40 held-out scenes one π₀ succeeded 0.775,
+        0.25, 0.15 and 0.45 with noise seeds 0, 1000, 1 and 2 (benchmarks/RESULTS-policy.md,
+        session 9), and the loop's rollouts (noise seed 1000 + ...) differed from its evaluation
+        (noise seed 0) for that reason alone."""
         self.policy.reset()
-        self.policy.generator = self._torch.Generator().manual_seed(self.seed)
+        if self._acted or self.episode < 0:
+            self.episode, self._acted = self.episode + 1, False
+        state = np.random.SeedSequence([self.seed, self.episode]).generate_state(2, np.uint32)
+        self.policy.generator = self._torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
 
     def act(self, obs: dict) -> np.ndarray:
+        self._acted = True
         torch = self._torch
         cfg = self.policy.config
         batch = {}
