@@ -195,6 +195,23 @@ def open_bounds(bounds: dict) -> dict:
 
 
 # ---- evaluation with the failure breakdown -----------------------------------------------------------------
+def oracle_progress(n: int, onset: int, window: int, eps: float):
+    """The ``oracle`` row's progress column for an episode of ``n`` frames, for the anchor rule
+    p̂[t+Δ] − p̂[t] < ε (``window`` Δ, ``eps`` ε): rising by r per frame up to the simulator's
+    failure ``onset`` (−1: none, rising to the end), then falling by f per frame, so that the
+    rule holds from the onset on and nowhere before it. f = (max(0, −ε) + 0.01) / Δ makes Δ
+    frames after the onset a drop below ε; r = max(1/n, 2 max(ε, 0), 0.01) keeps every window
+    that ends up to Δ − 1 frames past the onset above ε."""
+    import numpy as np
+
+    t = np.arange(n, dtype=np.float64)
+    rise = max(1.0 / n, 2.0 * max(eps, 0.0), 0.01)
+    if onset < 0:
+        return (rise * t).astype(np.float32)
+    fall = (max(0.0, -eps) + 0.01) / window
+    return np.where(t <= onset, rise * t, rise * onset - fall * (t - onset)).astype(np.float32)
+
+
 def failure_class(task: str, mets: list[dict], ok: bool) -> str:
     """Why an episode failed, from the simulator's per-frame metrics: ``no grasp`` / ``dropped``
     (imitation), ``missed`` (never reached the contact the task needs: perception/trajectory) or a
@@ -539,9 +556,12 @@ def _loop_classes():
 
     class OracleAnchorLoop(BenchLoop):
         """Diagnostic: TACO (sim) with t* at the simulator's true onset. The progress column the
-        anchor stage reads is replaced by one rising 1/L per frame up to each failure's
-        ``eval_failure_onset`` and flat after it, so the stall rule puts t* exactly there (and the
-        other anchors after it); U's own p̂ still ranks the candidates."""
+        anchor stage reads is replaced by :func:`oracle_progress`: rising up to each failure's
+        ``eval_failure_onset`` and falling after it, for the recipe's anchor window Δ and threshold
+        ε, so the rule p̂[t+Δ] − p̂[t] < ε puts t* exactly there and the other anchors after it;
+        U's own p̂ still ranks the candidates. (Flat after the onset, as it was until session 9,
+        suits a stall rule, ε > 0, only: with the wipe recipe's drop rule, ε = −0.3 since
+        session 6, it found no anchor at all.)"""
 
         def _step(self, name, path, make, section=None):
             if name != "progress":
@@ -551,13 +571,14 @@ def _loop_classes():
                 import numpy as np
 
                 model = make(p.parent / "progress-model")
+                rule = self.r.get("anchor", {})
+                window, eps = int(rule.get("window", 5)), float(rule.get("eps", 0.01))
                 col = np.zeros(model.num_frames, dtype=np.float32)
                 for r in model.episodes_sidecar.to_pylist():
                     sl = model.episode_slice(r["episode_index"])
                     n = sl.stop - sl.start
                     onset = r.get("eval_failure_onset", -1) if r["outcome"] == "failure" else -1
-                    t = np.arange(n)
-                    col[sl] = np.minimum(t, onset if onset >= 0 else n) / n
+                    col[sl] = oracle_progress(n, onset, window, eps)
                 src = td.open(td.lineage_parent(model))
                 added = {k: model.column(k) for k in model.features if k not in src.features}
                 added["progress_pred"] = col

@@ -1,0 +1,28 @@
+"""The policy benchmark's ``oracle`` diagnostic row: its progress column must put the anchor
+stage's t* at the simulator's true onset under the recipe's rule, a stall rule (ε > 0) or the
+wipe recipe's drop rule (ε = −0.3). Until session 9 it was flat after the onset, which a drop
+rule never fires on, so the row ran with no anchor at all."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+from bench_policy import oracle_progress  # noqa: E402
+
+from tacodata.stages.anchor import candidate_set  # noqa: E402
+
+
+@pytest.mark.parametrize("window,eps", [(3, -0.3), (5, 0.01), (3, 0.01), (4, -0.5), (8, -0.3), (2, 0.05)])
+def test_oracle_column_puts_t_star_at_the_true_onset(window, eps):
+    for n in (30, 45, 90, 200):
+        for onset in range(1, n - window):
+            a = candidate_set(oracle_progress(n, onset, window, eps), window, eps)
+            assert a.size and a[0] == onset, (n, onset, a[:3])
+            assert np.array_equal(a, np.arange(onset, n - window))     # and the rest after it
+        assert candidate_set(oracle_progress(n, -1, window, eps), window, eps).size == 0   # no onset, no anchor
