@@ -16,7 +16,7 @@ import numpy as np
 
 from tacodata.sim.tasks.wipe_whiteboard_spring import P_STIFFNESS, STIFFNESS_RANGE, WipeWhiteboardSpring
 
-TARGET_FORCE = 33.0        # N the servo presses to: the middle of the 15–45 N erasing window
+TARGET_FORCE = 33.0        # N the servo presses to, in the 15–45 N erasing window (at 30 N one board of 12 erased 0.89)
 CONTACT_FORCE = 3.0        # N of measured press below which the eraser is not on the board
 # N per m of commanded depth: the press's measured slope through the position-controlled arm,
 # 1.1 N/mm on the softest board and 2.3 N/mm on middle and stiff ones (the arm's own
