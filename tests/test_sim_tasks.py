@@ -204,7 +204,7 @@ def _press_on(task, seed, stiffness, servo, offset=None):
 
 def test_servo_expert_finds_the_force_on_every_board_the_plan_alone_does_not():
     """``wipe_whiteboard_servo``'s expert knows no stiffness: with its force servo it lands near
-    30 N and erases the mark on the softest and the stiffest board; without (the base policy's
+    its 33 N target and erases the mark on the softest and the stiffest board; without (the base policy's
     way) the same plan presses too hard on the stiff board and leaves the mark. The servo lifts on the stiff board
     and presses deeper on the soft one, and a plan offset by 4 mm is servoed back to the force."""
     from tacodata.sim.tasks.wipe_whiteboard_servo import TARGET_FORCE

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tacodata.sim.tasks.wipe_whiteboard_spring import P_STIFFNESS, STIFFNESS_RANGE, WipeWhiteboardSpring
+from tacodata.sim.tasks.wipe_whiteboard_spring import MID_STIFFNESS, WipeWhiteboardSpring, depth_for
 
 TARGET_FORCE = 33.0        # N the servo presses to, in the 15–45 N erasing window (at 30 N one board of 12 erased 0.89)
 CONTACT_FORCE = 3.0        # N of measured press below which the eraser is not on the board
@@ -40,9 +40,7 @@ class WipeWhiteboardServo(WipeWhiteboardSpring):
     def extra_depth(self, params) -> float:
         """The middle board's extra depth, whatever this board's stiffness: the plan knows no
         stiffness, the servo finds the force."""
-        mid = np.zeros(P_STIFFNESS + 1)
-        mid[P_STIFFNESS] = float(np.sqrt(STIFFNESS_RANGE[0] * STIFFNESS_RANGE[1]))
-        return super().extra_depth(mid)
+        return depth_for(MID_STIFFNESS)
 
     def servo(self, env, target, t1):
         """From the frame before the press waypoint to the stroke's end: the commanded height

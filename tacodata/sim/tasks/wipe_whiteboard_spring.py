@@ -18,6 +18,7 @@ MAX_FORCE = 45.0                      # N above which the felt streaks instead o
 # extra press depth (m) the expert adds for a stiffness (N/m): measured to land near 33 N
 EXTRA_DEPTH = ((3500.0, 0.012), (4000.0, 0.010), (6000.0, 0.004), (20000.0, -0.002), (25000.0, -0.003))
 P_STIFFNESS = 6                       # plan-parameter slot
+MID_STIFFNESS = float(np.sqrt(STIFFNESS_RANGE[0] * STIFFNESS_RANGE[1]))   # what a plan without the board assumes
 
 
 class WipeWhiteboardSpring(WipeWhiteboardTouch):
@@ -55,8 +56,7 @@ class WipeWhiteboardSpring(WipeWhiteboardTouch):
         """0 for the frames-only plan (``phase_frames`` passes no stiffness)."""
         if len(params) <= P_STIFFNESS or params[P_STIFFNESS] <= 0:
             return 0.0
-        k, d = np.array(EXTRA_DEPTH).T
-        return float(np.interp(np.log(params[P_STIFFNESS]), np.log(k), d))
+        return depth_for(params[P_STIFFNESS])
 
     def waypoints(self, params) -> list[tuple]:
         """The original plan, the two pressing waypoints deeper (or shallower) by the stiffness's
@@ -72,6 +72,10 @@ class WipeWhiteboardSpring(WipeWhiteboardTouch):
 
     def failure_mode(self, rng, length, phases, params):
         """Plans for a board of middle stiffness: too hard on a stiff board, too light on a soft one."""
-        mid = params.copy()
-        mid[P_STIFFNESS] = float(np.sqrt(STIFFNESS_RANGE[0] * STIFFNESS_RANGE[1]))
-        return phases["press"] - 1, np.array([0.0, 0.0, self.extra_depth(params) - self.extra_depth(mid)])
+        return phases["press"] - 1, np.array([0.0, 0.0, self.extra_depth(params) - depth_for(MID_STIFFNESS)])
+
+
+def depth_for(stiffness: float) -> float:
+    """The expert's extra press depth (m) for a board stiffness (N/m), interpolated in log stiffness."""
+    k, d = np.array(EXTRA_DEPTH).T
+    return float(np.interp(np.log(stiffness), np.log(k), d))
