@@ -18,6 +18,9 @@
         a trained policy's held-out breakdown, at its own guidance or at W
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
         one held-out episode, frame by frame: TCP, object, gripper command, dz, the board's normal force
+    uv run python benchmarks/policy_probe.py reach TASK POLICY|expert [--episodes 40] [--out F]
+        where the grasp is aimed: at the gripper's close, the slope of TCP x/y on the object's and
+        the offset between them, over held-out scenes
     uv run python benchmarks/policy_probe.py fit POLICY DATA
         per episode of DATA: the policy's sampled chunk against the recorded actions, and the
         commanded z the recorded actions add up to at the wipe's approach and press
@@ -51,7 +54,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import numpy as np  # noqa: E402
 
 HIDDEN = {"wipe_whiteboard_touch": 4, "wipe_whiteboard_height": 4, "wipe_whiteboard_spring": 6,
-          "wipe_whiteboard_servo": 6, "insert_touch": 5}
+          "wipe_whiteboard_servo": 6, "wipe_whiteboard_press": 6, "insert_touch": 5}
 
 
 def hidden(task: str, seed: int) -> float | None:
@@ -205,6 +208,55 @@ def cmd_trace(a) -> None:
         force = f" board force {m['normal_force']:.0f} N" if "normal_force" in m else ""
         print(f"{t:3d} tcp {np.round(m['tcp'], 3)} object {np.round(m['object'], 3)} grip {x[6]:.2f} "
               f"dz {1000 * x[2]:.1f} mm{force}")
+
+
+def cmd_reach(a) -> None:
+    """Does POLICY aim its grasp at the object? Over N held-out scenes (``eval_seeds(0, N)``, each
+    run with the policy's noise for that episode, as in an evaluation), at the frame its gripper
+    command first passes 0.5: the TCP's x and y against the object's, as the least-squares slope
+    of TCP on object position (1: it follows the object as the expert does, 0: it goes to one place
+    whatever the scene), the mean offset TCP − object, and whether the object is lifted. POLICY
+    ``expert``: the scripted expert."""
+    import torch
+
+    from tacodata.policy.sim_adapter import load_sim_policy
+    from tacodata.sim.deploy import eval_seeds
+    from tacodata.sim.env import SimEnv
+    from tacodata.sim.episodes import lift_frame, record_episode
+
+    torch.set_num_threads(1)
+    pol = None if a.policy == "expert" else load_sim_policy(a.policy, seed=0)
+    tcp, obj, lifted, close = [], [], [], []
+    with SimEnv(a.task, size=64, render=pol is not None) as env:
+        for s in eval_seeds(0, a.episodes):
+            env.reset(s)
+            grips = []
+            if pol is not None:
+                pol.reset()
+
+            def act(obs):
+                x = np.asarray(pol.act(obs) if pol is not None else env.expert_action(), dtype=np.float32)
+                grips.append(float(x[6]))
+                return x
+
+            _, _, mets = record_episode(env, act, source="rollout", render=pol is not None)
+            t = next((i for i, g in enumerate(grips) if g > 0.5), len(mets) - 1)
+            tcp.append(np.asarray(mets[t]["tcp"][:2]))
+            obj.append(np.asarray(mets[max(t - 1, 0)]["object"][:2]))
+            lifted.append(lift_frame(mets) is not None)
+            close.append(t)
+    tcp, obj = np.array(tcp), np.array(obj)
+    res = {"policy": a.policy, "episodes": a.episodes, "close_frame_mean": float(np.mean(close)),
+           "lifted": float(np.mean(lifted))}
+    for i, axis in enumerate("xy"):
+        slope = float(np.polyfit(obj[:, i], tcp[:, i], 1)[0])
+        off = tcp[:, i] - obj[:, i]
+        res[axis] = {"slope": round(slope, 3), "offset_mean_mm": round(1000 * float(off.mean()), 1),
+                     "offset_std_mm": round(1000 * float(off.std()), 1),
+                     "object_std_mm": round(1000 * float(obj[:, i].std()), 1)}
+    print(json.dumps(res))
+    if a.out:
+        Path(a.out).write_text(json.dumps(res) + "\n")
 
 
 def cmd_fit(a) -> None:
@@ -371,6 +423,11 @@ def main() -> None:
     t.add_argument("task")
     t.add_argument("policy")
     t.add_argument("--episode", type=int, default=0)
+    r = sub.add_parser("reach")
+    r.add_argument("task")
+    r.add_argument("policy", help="a policy directory, or expert")
+    r.add_argument("--episodes", type=int, default=40)
+    r.add_argument("--out", default=None, help="also write the result here (JSON)")
     f = sub.add_parser("fit")
     f.add_argument("policy")
     f.add_argument("data")
@@ -389,7 +446,8 @@ def main() -> None:
     c.add_argument("--subset", default=None, help="write the real episodes plus the erasing corrections here")
     c.add_argument("--retry", action="store_true", help="re-simulate with the generator's retry (the expert re-timed)")
     a = ap.parse_args()
-    {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace, "byparam": cmd_byparam,
+    {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace, "reach": cmd_reach,
+     "byparam": cmd_byparam,
      "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)
 
 

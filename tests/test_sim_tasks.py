@@ -277,3 +277,29 @@ def test_sim_generator_retry_goes_back_and_redoes_the_skimmed_stroke():
     assert SimGenerator("wipe_whiteboard,retry").task == "wipe_whiteboard"
     with pytest.raises(TacoError, match="sim:"):
         SimGenerator("wipe_whiteboard,insert")
+
+
+def test_press_variant_is_the_servo_board_with_the_eraser_near_one_place():
+    """``wipe_whiteboard_press`` draws the servo board's scene with the eraser's offset scaled from
+    ± 20 mm to ± 5 mm: the same seed gives the same stiffness and a quarter of the offset, and
+    its expert (the force servo) still succeeds."""
+    from tacodata.sim.env import U_PARAMS
+    from tacodata.sim.tasks.wipe_whiteboard_spring import P_STIFFNESS
+
+    def scene(task, seed):
+        with SimEnv(task, render=False) as env:
+            env.reset(seed)
+            p = env.ud[U_PARAMS].copy()
+            return p[1:3] - (0.40, -0.27), p[P_STIFFNESS], env.data.qpos[env.obj:env.obj + 2].copy()
+
+    wide = []
+    for seed in range(12):
+        off, k, pos = scene("wipe_whiteboard_press", seed)
+        off_servo, k_servo, _ = scene("wipe_whiteboard_servo", seed)
+        assert np.abs(off).max() <= 0.005 and np.allclose(off, off_servo / 4, atol=1e-9)
+        assert k == k_servo and np.allclose(pos, (0.40, -0.27) + off)     # the eraser is where the plan says
+        wide.append(np.abs(off_servo).max())
+    assert max(wide) > 0.01
+    for seed in (0, 5):
+        _, side, _ = simulate("wipe_whiteboard_press", seed, source="demo", render=False)
+        assert side["outcome"] == "success"

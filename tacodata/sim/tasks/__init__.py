@@ -12,6 +12,7 @@ from tacodata.sim.tasks.base import SimTask
 from tacodata.sim.tasks.insert import Insert
 from tacodata.sim.tasks.insert_touch import InsertTouch
 from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
+from tacodata.sim.tasks.wipe_whiteboard_press import WipeWhiteboardPress
 from tacodata.sim.tasks.wipe_whiteboard_servo import WipeWhiteboardServo
 from tacodata.sim.tasks.wipe_whiteboard_spring import WipeWhiteboardSpring
 from tacodata.sim.tasks.wipe_whiteboard_touch import WipeWhiteboardHeight, WipeWhiteboardTouch
@@ -45,5 +46,6 @@ register(InsertTouch())
 register(WipeWhiteboardHeight())
 register(WipeWhiteboardSpring())
 register(WipeWhiteboardServo())   # the spring board with an expert that servoes on force
+register(WipeWhiteboardPress())   # the servo board with the eraser within ± 5 mm: the grasp needs no aim
 
 __all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]

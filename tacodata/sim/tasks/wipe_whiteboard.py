@@ -28,6 +28,7 @@ class WipeWhiteboard(SimTask):
     retry = "approach"                # lift back above the stroke's start, press again, wipe
     wipe_threshold = WIPE_THRESHOLD   # N; a variant may ask for a firmer press
     board_half_z = BOARD_HALF[2]      # m; a variant may stand the board higher (room to lower it)
+    eraser_spread = 0.02              # m; the eraser is placed uniformly within ± this in x and y
 
     def objects_xml(self) -> str:
         return f"""
@@ -77,7 +78,8 @@ class WipeWhiteboard(SimTask):
     def place(self, env, rng, params) -> None:
         from tacodata.sim.env import U_MEM
 
-        ex, ey, mx = 0.40 + rng.uniform(-0.02, 0.02), -0.27 + rng.uniform(-0.02, 0.02), 0.55
+        d = self.eraser_spread
+        ex, ey, mx = 0.40 + rng.uniform(-d, d), -0.27 + rng.uniform(-d, d), 0.55
         q = env.data.qpos
         q[env.obj:env.obj + 3] = (ex, ey, q[env.obj + 2])
         params[1:4] = ex, ey, mx
