@@ -234,7 +234,7 @@ def cmd_reach(a) -> None:
             if pol is not None:
                 pol.reset()
 
-            def act(obs):
+            def act(obs, grips=grips):
                 x = np.asarray(pol.act(obs) if pol is not None else env.expert_action(), dtype=np.float32)
                 grips.append(float(x[6]))
                 return x
