@@ -21,6 +21,8 @@
     uv run python benchmarks/policy_probe.py reach TASK POLICY|expert [--episodes 40] [--out F]
         where the grasp is aimed: at the gripper's close, the slope of TCP x/y on the object's and
         the offset between them, over held-out scenes
+    uv run python benchmarks/policy_probe.py labels POLICY DATA
+        how far the label moves the policy's chunk on DATA's frames (label 1, 0, null; same noise)
     uv run python benchmarks/policy_probe.py fit POLICY DATA
         per episode of DATA: the policy's sampled chunk against the recorded actions, and the
         commanded z the recorded actions add up to at the wipe's approach and press
@@ -259,6 +261,47 @@ def cmd_reach(a) -> None:
         Path(a.out).write_text(json.dumps(res) + "\n")
 
 
+def cmd_labels(a) -> None:
+    """How much the label moves POLICY's chunk on DATA's frames: with the same noise, the chunks at
+    label 1, label 0 and the null label (w = 1), their mean squared differences and each one's error
+    against the recorded actions (normalised units), per kind of episode and label."""
+    import torch
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import tacodata.dataset as td
+    from tacodata.policy.modeling_taco import TacoPolicy
+    from tacodata.policy.training import FrameBank
+
+    torch.set_num_threads(1)
+    pol = TacoPolicy.from_pretrained(a.policy)
+    pol.eval()
+    pre, _ = make_pre_post_processors(pol.config, pretrained_path=a.policy)
+    ds = td.open(a.data)
+    bank = FrameBank(ds, pol.config.image_size, pol.config.chunk_size, pol.config.tactile_history, True)
+    obs, extra = bank.batch(torch.arange(ds.num_frames))
+    batch = pre(obs)
+    noise = torch.randn(ds.num_frames, pol.config.chunk_size, pol.model.expert.action_dim,
+                        generator=torch.Generator().manual_seed(0))
+    chunk = {name: pol.predict_action_chunk(batch, label=y, guidance=1.0, noise=noise)
+             for name, y in (("1", 1), ("0", 0), ("null", None))}
+    kinds = np.concatenate([[_kind(r)] * (ds.episode_slice(e).stop - ds.episode_slice(e).start)
+                            for e, r in enumerate(ds.episodes_sidecar.to_pylist())])
+    y = extra["advantage"].numpy()
+    for kind in dict.fromkeys(kinds):
+        for lab in (0, 1):
+            sel = torch.as_tensor((kinds == kind) & (y == lab))
+            if not sel.any():
+                continue
+
+            def msd(u, v, sel=sel):
+                return float(((u - v) ** 2)[sel].mean())
+
+            print(f"{kind:9s} y={lab} frames {int(sel.sum()):5d}  |1-null|² {msd(chunk['1'], chunk['null']):.4f}  "
+                  f"|0-null|² {msd(chunk['0'], chunk['null']):.4f}  error² 1 / 0 / null "
+                  f"{msd(chunk['1'], batch['action']):.4f} / {msd(chunk['0'], batch['action']):.4f} / "
+                  f"{msd(chunk['null'], batch['action']):.4f}")
+
+
 def cmd_fit(a) -> None:
     """Per episode of DATA: POLICY's sampled chunk (label 1, its guidance, seeded noise) against the
     recorded actions (mean squared error, normalised units), and the commanded z the recorded actions add
@@ -428,6 +471,9 @@ def main() -> None:
     r.add_argument("policy", help="a policy directory, or expert")
     r.add_argument("--episodes", type=int, default=40)
     r.add_argument("--out", default=None, help="also write the result here (JSON)")
+    lb = sub.add_parser("labels")
+    lb.add_argument("policy")
+    lb.add_argument("data")
     f = sub.add_parser("fit")
     f.add_argument("policy")
     f.add_argument("data")
@@ -446,7 +492,8 @@ def main() -> None:
     c.add_argument("--subset", default=None, help="write the real episodes plus the erasing corrections here")
     c.add_argument("--retry", action="store_true", help="re-simulate with the generator's retry (the expert re-timed)")
     a = ap.parse_args()
-    {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace, "reach": cmd_reach,
+    {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
+     "reach": cmd_reach, "labels": cmd_labels,
      "byparam": cmd_byparam,
      "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)
 
