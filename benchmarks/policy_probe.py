@@ -23,6 +23,8 @@
         the offset between them, over held-out scenes
     uv run python benchmarks/policy_probe.py labels POLICY DATA
         how far the label moves the policy's chunk on DATA's frames (label 1, 0, null; same noise)
+    uv run python benchmarks/policy_probe.py spread DATA POLICY ... [--frames 16]
+        how widely each policy samples its actions on DATA's approach frames (std over 8 noise draws)
     uv run python benchmarks/policy_probe.py fit POLICY DATA
         per episode of DATA: the policy's sampled chunk against the recorded actions, and the
         commanded z the recorded actions add up to at the wipe's approach and press
@@ -217,7 +219,8 @@ def cmd_reach(a) -> None:
     run with the policy's noise for that episode, as in an evaluation), at the frame its gripper
     command first passes 0.5: the TCP's x and y against the object's, as the least-squares slope
     of TCP on object position (1: it follows the object as the expert does, 0: it goes to one place
-    whatever the scene), the mean offset TCP − object, and whether the object is lifted. POLICY
+    whatever the scene), the mean offset TCP − object, the TCP's lowest height up to the close,
+    and whether the object is lifted. POLICY
     ``expert``: the scripted expert."""
     import torch
 
@@ -228,7 +231,7 @@ def cmd_reach(a) -> None:
 
     torch.set_num_threads(1)
     pol = None if a.policy == "expert" else load_sim_policy(a.policy, seed=0)
-    tcp, obj, lifted, close = [], [], [], []
+    tcp, obj, lifted, close, low = [], [], [], [], []
     with SimEnv(a.task, size=64, render=pol is not None) as env:
         for s in eval_seeds(0, a.episodes):
             env.reset(s)
@@ -244,11 +247,14 @@ def cmd_reach(a) -> None:
             _, _, mets = record_episode(env, act, source="rollout", render=pol is not None)
             t = next((i for i, g in enumerate(grips) if g > 0.5), len(mets) - 1)
             tcp.append(np.asarray(mets[t]["tcp"][:2]))
+            low.append(min(m["tcp"][2] for m in mets[:t + 1]))
             obj.append(np.asarray(mets[max(t - 1, 0)]["object"][:2]))
             lifted.append(lift_frame(mets) is not None)
             close.append(t)
     tcp, obj = np.array(tcp), np.array(obj)
     res = {"policy": a.policy, "episodes": a.episodes, "close_frame_mean": float(np.mean(close)),
+           "lowest_tcp_z_mm": round(1000 * float(np.mean(low)), 1),
+           "lowest_tcp_z_std_mm": round(1000 * float(np.std(low)), 1),
            "lifted": float(np.mean(lifted))}
     for i, axis in enumerate("xy"):
         slope = float(np.polyfit(obj[:, i], tcp[:, i], 1)[0])
@@ -300,6 +306,38 @@ def cmd_labels(a) -> None:
                   f"|0-null|² {msd(chunk['0'], chunk['null']):.4f}  error² 1 / 0 / null "
                   f"{msd(chunk['1'], batch['action']):.4f} / {msd(chunk['0'], batch['action']):.4f} / "
                   f"{msd(chunk['null'], batch['action']):.4f}")
+
+
+def cmd_spread(a) -> None:
+    """How widely each POLICY samples its actions where the grasp is decided: on DATA's first
+    FRAMES frames of every episode (the approach), the std of the first 4 actions of the chunk over
+    8 noise draws (label 1, the policy's guidance), in mm per frame for x, y, z. The approach is
+    open loop (``reach``), so this spread is a random walk of the grasp point."""
+    import torch
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import tacodata.dataset as td
+    from tacodata.policy.modeling_taco import TacoPolicy
+    from tacodata.policy.training import FrameBank
+
+    torch.set_num_threads(1)
+    ds = td.open(a.data)
+    for path in a.policies:
+        pol = TacoPolicy.from_pretrained(path)
+        pol.eval()
+        pre, post = make_pre_post_processors(pol.config, pretrained_path=path)
+        bank = FrameBank(ds, pol.config.image_size, pol.config.chunk_size, pol.config.tactile_history, False)
+        idx = torch.cat([torch.arange(ds.episode_slice(e).start, min(ds.episode_slice(e).start + a.frames,
+                                                                       ds.episode_slice(e).stop))
+                         for e in range(ds.num_episodes)])
+        obs, _ = bank.batch(idx)
+        batch = pre(obs)
+        g = torch.Generator().manual_seed(0)
+        draws = np.array([post(pol.predict_action_chunk(batch, label=1, noise=torch.randn(
+            len(idx), pol.config.chunk_size, pol.model.expert.action_dim, generator=g))[:, :4]).numpy()
+            for _ in range(8)])
+        sd = 1000 * draws.std(0).mean((0, 1))
+        print(f"{path}: spread x {sd[0]:.2f} y {sd[1]:.2f} z {sd[2]:.2f} mm/frame")
 
 
 def cmd_fit(a) -> None:
@@ -474,6 +512,10 @@ def main() -> None:
     lb = sub.add_parser("labels")
     lb.add_argument("policy")
     lb.add_argument("data")
+    sp = sub.add_parser("spread")
+    sp.add_argument("data")
+    sp.add_argument("policies", nargs="+")
+    sp.add_argument("--frames", type=int, default=16)
     f = sub.add_parser("fit")
     f.add_argument("policy")
     f.add_argument("data")
@@ -493,7 +535,7 @@ def main() -> None:
     c.add_argument("--retry", action="store_true", help="re-simulate with the generator's retry (the expert re-timed)")
     a = ap.parse_args()
     {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
-     "reach": cmd_reach, "labels": cmd_labels,
+     "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,
      "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)
 
