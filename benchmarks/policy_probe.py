@@ -14,8 +14,8 @@
         [LO, HI), with failed rollouts labelled at the simulator's onset instead of t*, with every
         label 1, or as BC, then the
         held-out breakdown
-    uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W]
-        a trained policy's held-out breakdown, at its own guidance or at W
+    uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W] [--noise-scale S]
+        a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
         one held-out episode, frame by frame: TCP, object, gripper command, dz, the board's normal force
     uv run python benchmarks/policy_probe.py reach TASK POLICY|expert [--episodes 40] [--out F]
@@ -88,14 +88,18 @@ def cmd_sim(a) -> None:
             print(f"  hidden {r[0]}  {r[1]}  erased {r[2]}  mean force {r[3]} N  peak {r[4]} N")
 
 
-def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None) -> None:
+def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None,
+              noise_scale: float | None = None) -> None:
     from bench_policy import evaluate_breakdown
 
     from tacodata.policy.sim_adapter import load_sim_policy
 
     out.mkdir(parents=True, exist_ok=True)
-    r = evaluate_breakdown(task, load_sim_policy(policy_dir, seed=0, guidance=guidance), episodes=episodes, seed=0,
-                           size=64, length=None)
+    pol = load_sim_policy(policy_dir, seed=0, guidance=guidance)
+    if noise_scale is not None:
+        pol.config.noise_scale = float(noise_scale)
+        pol.config.__post_init__()
+    r = evaluate_breakdown(task, pol, episodes=episodes, seed=0, size=64, length=None)
     (out / "eval.json").write_text(json.dumps(r))
     print(json.dumps({k: r[k] for k in ("success_rate", "wilson95", "task_score", "classes")}))
 
@@ -187,7 +191,7 @@ def cmd_eval(a) -> None:
     import torch
 
     torch.set_num_threads(1)        # one core per probe: two run side by side on the two-core machine
-    _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance)
+    _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale)
 
 
 def cmd_trace(a) -> None:
@@ -500,6 +504,8 @@ def main() -> None:
     e.add_argument("out")
     e.add_argument("--episodes", type=int, default=30)
     e.add_argument("--guidance", type=float, default=None)
+    e.add_argument("--noise-scale", type=float, default=None,
+                   help="the flow's starting noise std (TacoConfig.noise_scale)")
     t = sub.add_parser("trace")
     t.add_argument("task")
     t.add_argument("policy")

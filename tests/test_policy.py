@@ -517,3 +517,32 @@ def test_a_label_no_run_has_seen_is_the_null_label(label_ds, tmp_path):
     doc1 = json.loads((pi1 / "training.json").read_text())
     assert doc1["labels_trained"] == [0, 1] and doc1["labels_set_to_null"] == []
     assert not torch.equal(emb1[0], emb1[2])      # trained from the null label's start
+
+
+def test_noise_scale_scales_the_flows_starting_noise(label_ds, tmp_path):
+    """``noise_scale`` is the std of the inference noise: 0 makes the chunk the same for every
+    generator, s gives exactly the chunk of s times the unit noise, and a negative one is refused."""
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+    from tacodata.policy.training import FrameBank
+
+    with pytest.raises(TacoError, match="noise_scale"):
+        train_policy(label_ds, tmp_path / "bad", steps=1, options={"noise_scale": -1.0})
+    assert not (tmp_path / "bad").exists()
+    out = train_policy(label_ds, tmp_path / "pi", steps=20, batch_size=8, threads=1)
+    policy, pre, _ = _load(out)
+    assert policy.config.noise_scale == 1.0
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, _ = bank.batch(torch.arange(0, 12))
+    batch = pre(obs)
+
+    def chunk(scale, seed):
+        policy.config.noise_scale = scale
+        policy.generator = torch.Generator().manual_seed(seed)
+        return policy.predict_action_chunk(batch)
+
+    assert torch.equal(chunk(0.0, 1), chunk(0.0, 2))
+    assert not torch.allclose(chunk(1.0, 1), chunk(1.0, 2))
+    unit = torch.randn(12, policy.config.chunk_size, 7, generator=torch.Generator().manual_seed(3))
+    assert torch.allclose(chunk(0.5, 3), policy.predict_action_chunk(batch, noise=0.5 * unit))

@@ -8,6 +8,7 @@ Importing this module registers the type name ``taco``; lerobot finds the model 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
@@ -61,6 +62,11 @@ class TacoConfig(PreTrainedConfig):
     # embedding as large as c_sigma (RESULTS-policy.md, session 5).
     labels_trained: list[int] = field(default_factory=list)
     flow_steps: int = 10                # Euler steps from sigma = 1 to 0
+    # The std of the noise the flow starts from at inference (1: sample the trained distribution;
+    # below 1: nearer its mode, 0: deterministic). Why: the approach of a policy that does not see
+    # the eraser is open loop, so the spread of each sampled action is a random walk of the grasp
+    # point (RESULTS-policy.md, session 10). Training is unchanged.
+    noise_scale: float = 1.0
 
     # Knowledge insulation: the image trunk (CNN, spatial softmax, prefix MLP) gets no updates.
     freeze_trunk: bool = False
@@ -112,6 +118,8 @@ class TacoConfig(PreTrainedConfig):
             raise ValueError(f"tactile_dropout must be in [0, 1], got {self.tactile_dropout}")
         if self.tactile_noise < 0:
             raise ValueError(f"tactile_noise must be >= 0, got {self.tactile_noise}")
+        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+            raise ValueError(f"noise_scale must be a number >= 0, got {self.noise_scale}")
         if not 0 <= self.label_dropout < 1:
             raise ValueError(f"label_dropout must be in [0, 1), got {self.label_dropout}")
         if len(self.cnn_channels) != 4:

@@ -433,8 +433,8 @@ class TacoPolicy(PreTrainedPolicy):
         tactile = self._tactile(batch)
         b, dev = z.shape[0], z.device
         a_dim = self.model.expert.action_dim
-        x = noise if noise is not None else torch.randn(b, cfg.chunk_size, a_dim, generator=self.generator,
-                                                        device="cpu").to(dev)
+        x = noise if noise is not None else cfg.noise_scale * torch.randn(
+            b, cfg.chunk_size, a_dim, generator=self.generator, device="cpu").to(dev)
         y = None
         if cfg.use_advantage:
             y = torch.full((b,), NULL_LABEL if label is None else int(label), dtype=torch.long, device=dev)
