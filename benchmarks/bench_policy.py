@@ -979,6 +979,10 @@ def main() -> None:
     ap.add_argument("--demos", type=int, default=None, help="demonstrations in the annotated set")
     ap.add_argument("--batch-size", type=int, default=None, help="policy batch size")
     ap.add_argument("--idvm-steps", type=int, default=None, help="IDVM (value model) training steps")
+    ap.add_argument("--k1", type=int, default=None, help="segments imagined per anchor (profile's 8; the paper's 32)")
+    ap.add_argument("--k2", type=int, default=None, help="segments kept per anchor (profile's 4; the paper's 8)")
+    ap.add_argument("--max-anchors", type=int, default=None,
+                    help="anchors imagined from per failed rollout (profile's 3; the paper's 10)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
@@ -997,7 +1001,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     prof = dict(PROFILES["quick" if args.quick else "main"])
-    for key in ("episodes", "warm_steps", "steps", "demos", "batch_size", "idvm_steps"):
+    for key in ("episodes", "warm_steps", "steps", "demos", "batch_size", "idvm_steps", "k1", "k2", "max_anchors"):
         if getattr(args, key) is not None:
             prof[key] = getattr(args, key)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else prof["seeds"]
