@@ -271,23 +271,33 @@ def cmd_reach(a) -> None:
         Path(a.out).write_text(json.dumps(res) + "\n")
 
 
+def _policy_and_frames(policy: str, data, labels: bool):
+    """(policy in eval mode, its pre- and post-processors, the FrameBank of ``data``): what the
+    offline probes (labels, spread, fit) read a trained policy and a dataset's frames with."""
+    import torch
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from tacodata.policy.modeling_taco import TacoPolicy
+    from tacodata.policy.training import FrameBank
+
+    torch.set_num_threads(1)
+    pol = TacoPolicy.from_pretrained(policy)
+    pol.eval()
+    pre, post = make_pre_post_processors(pol.config, pretrained_path=policy)
+    bank = FrameBank(data, pol.config.image_size, pol.config.chunk_size, pol.config.tactile_history, labels)
+    return pol, pre, post, bank
+
+
 def cmd_labels(a) -> None:
     """How much the label moves POLICY's chunk on DATA's frames: with the same noise, the chunks at
     label 1, label 0 and the null label (w = 1), their mean squared differences and each one's error
     against the recorded actions (normalised units), per kind of episode and label."""
     import torch
-    from lerobot.policies.factory import make_pre_post_processors
 
     import tacodata.dataset as td
-    from tacodata.policy.modeling_taco import TacoPolicy
-    from tacodata.policy.training import FrameBank
 
-    torch.set_num_threads(1)
-    pol = TacoPolicy.from_pretrained(a.policy)
-    pol.eval()
-    pre, _ = make_pre_post_processors(pol.config, pretrained_path=a.policy)
     ds = td.open(a.data)
-    bank = FrameBank(ds, pol.config.image_size, pol.config.chunk_size, pol.config.tactile_history, True)
+    pol, pre, _, bank = _policy_and_frames(a.policy, ds, True)
     obs, extra = bank.batch(torch.arange(ds.num_frames))
     batch = pre(obs)
     noise = torch.randn(ds.num_frames, pol.config.chunk_size, pol.model.expert.action_dim,
@@ -318,19 +328,12 @@ def cmd_spread(a) -> None:
     8 noise draws (label 1, the policy's guidance), in mm per frame for x, y, z. The approach is
     open loop (``reach``), so this spread is a random walk of the grasp point."""
     import torch
-    from lerobot.policies.factory import make_pre_post_processors
 
     import tacodata.dataset as td
-    from tacodata.policy.modeling_taco import TacoPolicy
-    from tacodata.policy.training import FrameBank
 
-    torch.set_num_threads(1)
     ds = td.open(a.data)
     for path in a.policies:
-        pol = TacoPolicy.from_pretrained(path)
-        pol.eval()
-        pre, post = make_pre_post_processors(pol.config, pretrained_path=path)
-        bank = FrameBank(ds, pol.config.image_size, pol.config.chunk_size, pol.config.tactile_history, False)
+        pol, pre, post, bank = _policy_and_frames(path, ds, False)
         idx = torch.cat([torch.arange(ds.episode_slice(e).start, min(ds.episode_slice(e).start + a.frames,
                                                                        ds.episode_slice(e).stop))
                          for e in range(ds.num_episodes)])
@@ -349,18 +352,11 @@ def cmd_fit(a) -> None:
     recorded actions (mean squared error, normalised units), and the commanded z the recorded actions add
     up to (mm from the episode's start) at frames 27 and 31, the wipe's approach and press."""
     import torch
-    from lerobot.policies.factory import make_pre_post_processors
 
     import tacodata.dataset as td
-    from tacodata.policy.modeling_taco import TacoPolicy
-    from tacodata.policy.training import FrameBank
 
-    torch.set_num_threads(1)
-    pol = TacoPolicy.from_pretrained(a.policy)
-    pol.eval()
-    pre, _ = make_pre_post_processors(pol.config, pretrained_path=a.policy)
     ds = td.open(a.data)
-    bank = FrameBank(ds, pol.config.image_size, pol.config.chunk_size, pol.config.tactile_history, False)
+    pol, pre, _, bank = _policy_and_frames(a.policy, ds, False)
     acts = ds.column("action")
     g = torch.Generator().manual_seed(0)
     for e, r in enumerate(ds.episodes_sidecar.to_pylist()):
