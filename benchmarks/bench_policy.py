@@ -571,8 +571,8 @@ def _loop_classes():
                 import numpy as np
 
                 model = make(p.parent / "progress-model")
-                rule = self.r.get("anchor", {})
-                window, eps = int(rule.get("window", 5)), float(rule.get("eps", 0.01))
+                # the merged recipe's rule (its defaults filled in), as Loop reads it
+                window, eps = self.r["anchor"]["window"], self.r["anchor"]["eps"]
                 col = np.zeros(model.num_frames, dtype=np.float32)
                 for r in model.episodes_sidecar.to_pylist():
                     sl = model.episode_slice(r["episode_index"])

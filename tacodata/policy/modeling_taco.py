@@ -426,7 +426,8 @@ class TacoPolicy(PreTrainedPolicy):
                              guidance: float | None = None, noise: Tensor | None = None, **_) -> Tensor:
         """A normalised action chunk (B, chunk, A): Euler steps of the guided field from sigma = 1
         to 0. ``label`` 1 with ``guidance`` w (default: the config's) is the CFG policy; label 0 or
-        None (the null label) with w = 1 give the conditional policies, for diagnostics."""
+        None (the null label) with w = 1 give the conditional policies, for diagnostics. ``noise``
+        given is used as it is; drawn, it is scaled by the config's ``noise_scale``."""
         cfg = self.config
         w = cfg.guidance if guidance is None else float(guidance)
         z = self._prefix(batch, training=False)
