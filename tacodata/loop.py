@@ -6,6 +6,8 @@ The data follows Algorithm 1 (docs/run.md):
   episodes): annotated once under ``DIR/base/``; it trains the first value model U₀ (the IDVM)
   and, for a trainable generator, G₀; it calibrates the tactile bounds; labelled, it is
   D_train(0) and so enters D_train exactly once;
+- the **tactile bounds** of iteration k (``iter-k/bounds.json``) are calibrated on the annotated
+  set and the policy rollouts of iterations 1..k, when ``calibrate.sources`` counts rollouts;
 - **iteration k** reads that iteration's policy rollouts (``data.rollouts[k-1]``, or fresh
   outcome-only rollouts from the simulator), which carry only success/failure. U_{k-1} scores
   them (``progress``), anchors and t* come from p̂, the generator imagines, filter keeps,
@@ -15,7 +17,7 @@ The data follows Algorithm 1 (docs/run.md):
   see :func:`refit_value_data` and docs/run.md.
 
     base/{source,annotated,labelled,idvm,vtdit,bounds.json}
-    iter-k/{source,progress,anchored,candidates,kept,labelled,train,refit/}
+    iter-k/{source,bounds.json,progress,anchored,candidates,kept,labelled,train,refit/}
 
 If the recipe lists fewer rollouts than ``iterations``, the iterations with data run and the
 summary says which rollouts come next; a rerun with the list extended resumes. A rerun of the
@@ -268,7 +270,6 @@ class Loop:
     def prepare(self):
         """base/: the annotated set, its labels (D_train(0)), U₀ and the tactile bounds."""
         from tacodata.stages.annotate import annotate, load_keyframes
-        from tacodata.stages.calibrate import calibrate
         from tacodata.stages.label import label
 
         base = self.out / "base"
@@ -279,20 +280,35 @@ class Loop:
         ann = self._step("annotate", base / "annotated",
                          lambda p: annotate(src, kf, out=p, subtasks=len(r["subtasks"])))
         labelled = self._step("label", base / "labelled", lambda p: label(ann, out=p, onsets="annotated"))
-        c = r["calibrate"]
-        bounds_path = base / "bounds.json"
-
-        def make_bounds(p):
-            kw = {kw: c[key] for key, kw in STAGES["calibrate"].params.items()}
-            kw["sources"] = tuple(kw["sources"])
-            doc = calibrate(ann, **kw)
-            atomic_write_text(p, json.dumps(doc, indent=2))
-            return p
-
-        self._step("calibrate", bounds_path, make_bounds, "calibrate")
+        bounds = self._calibrate(base / "bounds.json", ann)
         self.base_stats = {name: record(ds.stats) for name, ds in (("annotate", ann), ("label", labelled))
                            if ds.stats is not None}
-        return ann, labelled, json.loads(bounds_path.read_text())
+        return ann, labelled, bounds
+
+    def _calibrate(self, path: Path, ann, rollouts: tuple = ()) -> dict:
+        """The bounds document at ``path``, calibrated with the recipe's ``calibrate`` section on the
+        annotated set and ``rollouts``."""
+        from tacodata.stages.calibrate import calibrate
+
+        c = self.r["calibrate"]
+
+        def make(p):
+            kw = {kw: c[key] for key, kw in STAGES["calibrate"].params.items()}
+            kw["sources"] = tuple(kw["sources"])
+            atomic_write_text(p, json.dumps(calibrate(ann, also=tuple(rollouts), **kw), indent=2))
+            return p
+
+        self._step("calibrate", path, make, "calibrate")
+        return json.loads(path.read_text())
+
+    def _bounds(self, d: Path, ann, rollouts: list, base: dict) -> dict:
+        """Iteration k's tactile bounds: calibrated on the annotated set and every policy rollout
+        so far (iterations 1..k), when the recipe's ``calibrate.sources`` counts rollouts. The
+        rollouts are real physics too, and they reach the contact states that the candidates
+        start from (docs/run.md); otherwise the annotated set's bounds."""
+        if "rollout" not in self.r["calibrate"]["sources"]:
+            return base
+        return self._calibrate(d / "bounds.json", ann, tuple(rollouts))
 
     # ---- one iteration ---------------------------------------------------------------------------
     def iteration(self, k: int, src, value, generator, bounds: dict, train_prev):
@@ -318,7 +334,8 @@ class Loop:
         summary = {"iteration": k, "rollouts": src.num_episodes, "source": str(src.root),
                    "rollout_success": round(sum(s["outcome"] == "success" for s in side) / max(1, len(side)), 4),
                    "failed_rollouts": sum(s["outcome"] == "failure" for s in side),
-                   "anchors": n_anchors, "candidates": 0, "kept": 0, "value_model": spec}
+                   "anchors": n_anchors, "candidates": 0, "kept": 0, "value_model": spec,
+                   "bounds_episodes": (bounds.get("source") or {}).get("episodes")}
         kept = None
         if n_anchors:
             gspec, gen = generator
@@ -386,15 +403,17 @@ class Loop:
         if policy is not None:
             self.base_policy = self._evaluate(policy, self.out / "base" / "eval.json")
         generator = None
-        anchored = []
+        anchored, rollouts = [], []
         n = min(total, self.available_iterations())
         try:
             for k in range(1, n + 1):
                 d = self.out / f"iter-{k}"
                 src = self._rollouts(k, d, policy)
+                rollouts.append(src)
                 if generator is None:
                     generator = self._generator(self.out / "base", ann)
-                anc, train, summary = self.iteration(k, src, value, generator, bounds, train)
+                anc, train, summary = self.iteration(k, src, value, generator,
+                                                     self._bounds(d, ann, rollouts, bounds), train)
                 if policy is not None:  # π_k by CFG-RL on D_train(k), from π_{k−1}
                     summary["rollout_policy"] = str(policy)
                     policy = self._policy("policy train", d / "policy", train, policy)

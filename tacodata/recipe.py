@@ -232,6 +232,9 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
     given_g = g["type"] not in TRAINABLE or g.get("checkpoint")
     lines.append(f"generator: {backend_spec(g) if given_g else g['type'] + ' trained on the annotated set'}; "
                  f"refit: {'nothing to fit' if given_g else g.get('refit', 'none')}")
+    cal = r["calibrate"]["sources"]
+    lines.append("tactile bounds: calibrated on the annotated set's " + " and ".join(cal) + " episodes"
+                 + ("; per iteration again with every policy rollout so far" if "rollout" in cal else ""))
     stages = "progress → anchor → imagine → filter → label → aggregate (D_train)"
     pol = r.get("policy")
     if pol:

@@ -178,6 +178,29 @@ def test_calibrate_on_demos(lerobot_ds):
     assert doc["channels"] == synthetic.TACTILE_NAMES and doc["source"]["episodes"] == len(demos)
 
 
+def test_calibrate_counts_further_real_datasets(lerobot_ds, tmp_path):
+    """``also`` (the loop's policy rollouts, the CLI's further inputs): their episodes count as the
+    first dataset's, so a rollout's stronger press widens the bounds."""
+    ds = td.open(lerobot_ds)
+    tac = ds.column("observation.tactile")
+    harder = td.with_columns(ds, {"observation.tactile": tac * 3.0}, tmp_path / "harder", stage="test")
+    one = calibrate(ds, quantile=0.0, margin=0.0, floor=0.0)
+    both = calibrate(ds, also=(harder,), quantile=0.0, margin=0.0, floor=0.0)
+    x = np.concatenate([tac, tac * 3.0])
+    np.testing.assert_allclose(both["max"], x.max(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(both["min"], x.min(axis=0), rtol=1e-6)
+    assert (np.asarray(both["max"]) > np.asarray(one["max"])).any()
+    assert both["source"]["episodes"] == 2 * one["source"]["episodes"]
+    assert both["source"]["also"] == [str((tmp_path / "harder").resolve())] and "also" not in one["source"]
+    assert sum(both["source"]["by_kind"].values()) == 2 * sum(one["source"]["by_kind"].values())
+    res = run("calibrate", lerobot_ds, tmp_path / "harder", "--quantile", "0", "--margin", "0", "--floor", "0",
+              "-o", tmp_path / "b.json")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "b.json").read_text())["max"] == both["max"]
+    assert_user_error(run("calibrate", lerobot_ds, tmp_path / "none", "-o", tmp_path / "c.json"), "none")
+    assert not (tmp_path / "c.json").exists()
+
+
 def test_residual_margin_and_noise_factor_widen_the_residual_checks(lerobot_ds, tmp_path):
     ds = td.open(lerobot_ds)
     base = calibrate(ds)

@@ -83,6 +83,16 @@ def test_two_iterations_write_every_version(two_iterations):
         if its[k - 1]["kept"]:
             kept = td.open(out / f"iter-{k}/kept")
             assert kept.sidecar("verdicts").num_rows == its[k - 1]["candidates"]
+    # iteration k's tactile bounds count the annotated set and the rollouts of iterations 1..k, and
+    # iteration k's filter checked its candidates against them
+    n_ann = td.open(out / "base/annotated").num_episodes
+    for k in (1, 2):
+        doc = json.loads((out / f"iter-{k}/bounds.json").read_text())
+        assert doc["source"]["also"] == [str((out / f"iter-{j}/source").resolve()) for j in range(1, k + 1)]
+        assert doc["source"]["episodes"] == its[k - 1]["bounds_episodes"] == n_ann + 3 * k
+        if its[k - 1]["kept"]:
+            used = td.open(out / f"iter-{k}/kept").lineage["params"]["bounds"]
+            assert used["also"] == doc["source"]["also"]
     # the value model of iteration 2 is refitted on the annotated set + iteration 1's rollouts
     assert its[1]["value_model"] == f"idvm:{out / 'iter-1/refit/idvm'}"
     refit = td.open(out / "iter-1/refit/value-data")
@@ -102,10 +112,10 @@ def test_rerun_resumes_without_redoing(two_iterations):
     # nothing is made again: every step reports its reused output, none a new one ("name: 1.2 s → path")
     made = [line for line in res.stderr.splitlines() if re.search(r": \d+\.\d s →", line)]
     assert not made, made
-    # base (source, annotate, label, calibrate, idvm) and per iteration at least rollouts, progress, anchor,
-    # label, aggregate (imagine and filter too where there were anchors), the refit between the two
+    # base (source, annotate, label, calibrate, idvm) and per iteration at least rollouts, calibrate, progress,
+    # anchor, label, aggregate (imagine and filter too where there were anchors), the refit between the two
     n_anchored = sum(td.open(base / "out" / f"iter-{k}" / "anchored").sidecar("anchors").num_rows > 0 for k in (1, 2))
-    assert res.stderr.count("reusing") >= 5 + 2 * 5 + 1 + 2 * n_anchored
+    assert res.stderr.count("reusing") >= 5 + 2 * 6 + 1 + 2 * n_anchored
     after = {p: td.open(p).lineage["id"] for p in before}
     assert after == before
 

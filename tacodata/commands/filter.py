@@ -12,7 +12,8 @@ from tacodata.commands._ui import bar, print_stats, print_table
 
 
 def calibrate(
-    src: Annotated[Path, typer.Argument(help="Dataset with valid real trajectories.", show_default=False)],
+    src: Annotated[list[Path], typer.Argument(help="Datasets with valid real trajectories of one task (the annotated "
+                                                  "set, then any policy rollouts).", show_default=False)],
     out: Annotated[Path, typer.Option("-o", "--out", help="Bounds JSON to write (must not exist).",
                                       show_default=False)],
     sources: Annotated[str, typer.Option(help="Comma-separated real sources to calibrate on (demo, rollout).")
@@ -35,10 +36,11 @@ def calibrate(
     import tacodata.dataset as td
     from tacodata.stages.calibrate import calibrate as run
 
-    td.check_target(out, [src])
-    doc = run(td.open(src), sources=tuple(s.strip() for s in sources.split(",") if s.strip()), failures=failures,
-              quantile=quantile, margin=margin, floor=floor, window=window, residual_margin=residual_margin,
-              noise_factor=noise_factor)
+    td.check_target(out, src)
+    first, *more = (td.open(s) for s in src)
+    doc = run(first, also=tuple(more), sources=tuple(s.strip() for s in sources.split(",") if s.strip()),
+              failures=failures, quantile=quantile, margin=margin, floor=floor, window=window,
+              residual_margin=residual_margin, noise_factor=noise_factor)
     td.atomic_write_text(out, json.dumps(doc, indent=2) + "\n", overwrite=False)
     rows = [(name, f"[{lo:8.3f}, {hi:8.3f}]  Δ ≤ {d:.3f}  spike ≤ {sp:.3f}") for name, lo, hi, d, sp in
             zip(doc["channels"], doc["min"], doc["max"], doc["max_change"], doc["max_spike"], strict=True)]

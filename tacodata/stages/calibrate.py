@@ -229,12 +229,16 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
               quantile: float = 0.001, margin: float = 1.5, floor: float = 0.05,
               window: int = ROUGHNESS_WINDOW, spike_share: float = SPIKE_SHARE,
               residual_margin: float = RESIDUAL_MARGIN, noise_window: int = NOISE_WINDOW,
-              noise_factor: float = NOISE_FACTOR) -> dict:
-    """The bounds document (schemas/bounds.schema.json, version 3) for a dataset.
+              noise_factor: float = NOISE_FACTOR, also: tuple = ()) -> dict:
+    """The bounds document (schemas/bounds.schema.json, version 3) for a dataset, and for the
+    datasets in ``also`` with it: more real recordings of the same task (the loop passes each
+    iteration's policy rollouts, docs/run.md), whose episodes of ``sources`` count as ``ds``'s do.
 
     ``residual_margin`` widens the spike bounds and ``noise_factor`` (× the real data's largest
     noise statistic) sets the noise bound: the two checks on the cross-channel residual."""
-    ds.require("observation.tactile")
+    datasets = [ds, *also]
+    for d in datasets:
+        d.require("observation.tactile")
     if not 0 <= quantile < 0.5:
         raise BadParameter("quantile", f"must be in [0, 0.5), got {quantile}")
     for name, value in (("margin", margin), ("floor", floor), ("residual_margin", residual_margin)):
@@ -251,29 +255,36 @@ def calibrate(ds, *, sources: tuple[str, ...] = ("demo", "rollout"), failures: s
     bad = [s for s in sources if s not in ("demo", "rollout")]
     if bad:
         raise BadParameter("sources", f"{bad[0]!r} is not real data (demo or rollout)")
-    chosen = calibration_slices(ds, sources=tuple(sources), failures=failures)
-    if not chosen:
-        raise TacoError(f"{ds.root}: no {' or '.join(sources)} episode to calibrate on (failures: {failures})")
-    tactile = ds.column("observation.tactile")
-    if tactile.shape[1:] != (12,):
-        raise TacoError(f"{ds.root}: observation.tactile must have 12 channels, has {tactile.shape[1:]}")
-    x = np.concatenate([tactile[ds.episode_slice(e)][:n] for e, n in chosen])
-    if not np.isfinite(x).all():
-        raise TacoError(f"{ds.root}: observation.tactile has non-finite values in the calibration episodes")
-    lengths = np.array([n for _, n in chosen])
+    parts, lengths, by_kind = [], [], {}
+    for d in datasets:
+        chosen = calibration_slices(d, sources=tuple(sources), failures=failures)
+        if not chosen:
+            continue
+        tactile = d.column("observation.tactile")
+        if tactile.shape[1:] != (12,):
+            raise TacoError(f"{d.root}: observation.tactile must have 12 channels, has {tactile.shape[1:]}")
+        x = np.concatenate([tactile[d.episode_slice(e)][:n] for e, n in chosen])
+        if not np.isfinite(x).all():
+            raise TacoError(f"{d.root}: observation.tactile has non-finite values in the calibration episodes")
+        parts.append(x)
+        lengths += [n for _, n in chosen]
+        side = {r["episode_index"]: r for r in d.episodes_sidecar.to_pylist()}
+        for e, _ in chosen:
+            kind = f"{side[e]['source']} {side[e]['outcome']}"
+            by_kind[kind] = by_kind.get(kind, 0) + 1
+    if not parts:
+        where = ds.root if not also else f"{ds.root} and {len(also)} more"
+        raise TacoError(f"{where}: no {' or '.join(sources)} episode to calibrate on (failures: {failures})")
+    x, lengths = np.concatenate(parts), np.array(lengths)
     b = bounds_kernel(x, lengths, quantile=quantile, margin=margin, floor=floor, window=window,
                       spike_share=spike_share, residual_margin=residual_margin, noise_window=noise_window,
                       noise_factor=noise_factor)
     names = ds.features["observation.tactile"].get("names")
-    side = {r["episode_index"]: r for r in ds.episodes_sidecar.to_pylist()}
-    by_kind: dict[str, int] = {}
-    for e, _ in chosen:
-        kind = f"{side[e]['source']} {side[e]['outcome']}"
-        by_kind[kind] = by_kind.get(kind, 0) + 1
+    extra = {"also": [str(Path(d.root).resolve()) for d in also]} if also else {}
     return {"version": VERSION, "channels": names if isinstance(names, list) and len(names) == 12 else CHANNELS,
             **b,
             "source": {"dataset": str(Path(ds.root).resolve()), "lineage_id": (ds.lineage or {}).get("id"),
-                       "episodes": len(chosen), "frames": int(lengths.sum()), "sources": list(sources),
+                       **extra, "episodes": len(lengths), "frames": int(lengths.sum()), "sources": list(sources),
                        "failures": failures, "by_kind": by_kind},
             "params": {"quantile": quantile, "margin": margin, "floor": floor, "window": window,
                        "spike_share": spike_share, "residual_margin": residual_margin,
