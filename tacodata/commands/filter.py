@@ -12,8 +12,9 @@ from tacodata.commands._ui import bar, print_stats, print_table
 
 
 def calibrate(
-    src: Annotated[list[Path], typer.Argument(help="Datasets with valid real trajectories of one task (the annotated "
-                                                  "set, then any policy rollouts).", show_default=False)],
+    datasets: Annotated[list[Path], typer.Argument(help="Datasets with valid real trajectories of one task (the "
+                                                        "annotated set, then any policy rollouts).",
+                                                   show_default=False)],
     out: Annotated[Path, typer.Option("-o", "--out", help="Bounds JSON to write (must not exist).",
                                       show_default=False)],
     sources: Annotated[str, typer.Option(help="Comma-separated real sources to calibrate on (demo, rollout).")
@@ -36,8 +37,8 @@ def calibrate(
     import tacodata.dataset as td
     from tacodata.stages.calibrate import calibrate as run
 
-    td.check_target(out, src)
-    first, *more = (td.open(s) for s in src)
+    td.check_target(out, datasets)
+    first, *more = (td.open(d) for d in datasets)
     doc = run(first, also=tuple(more), sources=tuple(s.strip() for s in sources.split(",") if s.strip()),
               failures=failures, quantile=quantile, margin=margin, floor=floor, window=window,
               residual_margin=residual_margin, noise_factor=noise_factor)
