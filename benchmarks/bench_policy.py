@@ -346,6 +346,10 @@ def _loop_classes():
             ann, labelled, bounds = super().prepare()
             return ann, labelled, (open_bounds(bounds) if self.open_filter else bounds)
 
+        def _bounds(self, d, ann, rollouts, base):
+            # an open filter stays open: no iteration recalibrates its bounds
+            return base if self.open_filter else super()._bounds(d, ann, rollouts, base)
+
         def _evaluate(self, policy, path):
             from tacodata.dataset import atomic_write_text
             from tacodata.policy import load_sim_policy

@@ -335,7 +335,8 @@ class Loop:
                    "rollout_success": round(sum(s["outcome"] == "success" for s in side) / max(1, len(side)), 4),
                    "failed_rollouts": sum(s["outcome"] == "failure" for s in side),
                    "anchors": n_anchors, "candidates": 0, "kept": 0, "value_model": spec,
-                   "bounds_episodes": (bounds.get("source") or {}).get("episodes")}
+                   "bounds_episodes": (bounds.get("source") if isinstance(bounds.get("source"), dict)
+                                       else {}).get("episodes")}
         kept = None
         if n_anchors:
             gspec, gen = generator
