@@ -26,3 +26,18 @@ def test_oracle_column_puts_t_star_at_the_true_onset(window, eps):
             assert a.size and a[0] == onset, (n, onset, a[:3])
             assert np.array_equal(a, np.arange(onset, n - window))     # and the rest after it
         assert candidate_set(oracle_progress(n, -1, window, eps), window, eps).size == 0   # no onset, no anchor
+
+
+def test_an_open_filter_stays_open_across_iterations(tmp_path):
+    """The vision-only, DreamGen-like and no-filter rows open every tactile bound. The loop
+    recalibrates the bounds per iteration on the rollouts; those rows must not get them back."""
+    from bench_policy import PROFILES, _loop_classes, open_bounds, recipe_for
+
+    bench = _loop_classes()["bench"]
+    recipe = recipe_for("wipe_whiteboard", 0, PROFILES["quick"], threads=1, row="vision")
+    base = open_bounds({"channels": [f"c{i}" for i in range(12)], "min": [0.0] * 12, "max": [1.0] * 12,
+                        "max_change": [1.0] * 12})
+    assert "rollout" in recipe["calibrate"]["sources"]     # the plain loop would recalibrate here
+    loop = bench(recipe, tmp_path / "row", open_filter=True)
+    assert loop._bounds(tmp_path / "row/iter-1", None, [], base) is base
+    assert not (tmp_path / "row/iter-1/bounds.json").exists()
