@@ -147,6 +147,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
         "anchor": {"max_anchors": prof["max_anchors"]},
         "imagine": {"k1": prof["k1"], "horizon": prof["horizon"], "seed": seed},
         "filter": {"k2": prof["k2"]},
+        **({"label": {"ratio": prof["ratio"]}} if prof.get("ratio") else {}),
         "backends": {
             "value": {
                 "type": "idvm",
@@ -985,6 +986,8 @@ def main() -> None:
     ap.add_argument("--idvm-steps", type=int, default=None, help="IDVM (value model) training steps")
     ap.add_argument("--k1", type=int, default=None, help="segments imagined per anchor (profile's 8; the paper's 32)")
     ap.add_argument("--k2", type=int, default=None, help="segments kept per anchor (profile's 4; the paper's 8)")
+    ap.add_argument("--ratio", default=None,
+                    help="label ratio real:imagined, 1:N (the recipe's 1:1; the paper's Table 4 runs 1:2 to 1:16)")
     ap.add_argument("--max-anchors", type=int, default=None,
                     help="anchors imagined from per failed rollout (profile's 3; the paper's 10)")
     ap.add_argument("--out", type=Path, default=None)
@@ -1005,7 +1008,8 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     prof = dict(PROFILES["quick" if args.quick else "main"])
-    for key in ("episodes", "warm_steps", "steps", "demos", "batch_size", "idvm_steps", "k1", "k2", "max_anchors"):
+    for key in ("episodes", "warm_steps", "steps", "demos", "batch_size", "idvm_steps", "k1", "k2", "max_anchors",
+                "ratio"):
         if getattr(args, key) is not None:
             prof[key] = getattr(args, key)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else prof["seeds"]
