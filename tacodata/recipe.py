@@ -234,7 +234,7 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
                  f"refit: {'nothing to fit' if given_g else g.get('refit', 'none')}")
     cal = r["calibrate"]["sources"]
     lines.append("tactile bounds: calibrated on the annotated set's " + " and ".join(cal) + " episodes"
-                 + ("; per iteration again with every policy rollout so far" if "rollout" in cal else ""))
+                 + ("; again each iteration, with the iterations' rollouts so far" if "rollout" in cal else ""))
     stages = "progress → anchor → imagine → filter → label → aggregate (D_train)"
     pol = r.get("policy")
     if pol:
