@@ -32,6 +32,11 @@
         an evaluation's successes and mean press force by quartile of the hidden parameter
     uv run python benchmarks/policy_probe.py anchors PROGRESS ... [--rule Δ:ε ...] [--median W ...]
         where the stall rule puts t* against the simulator's onset, for several Δ, ε and median filters
+    uv run python benchmarks/policy_probe.py bounds RUN ...
+        the share of each iteration's candidates that passes the tactile checks, with the annotated
+        set's bounds and with bounds recalibrated on the annotated set plus rollouts 1..k
+    uv run python benchmarks/policy_probe.py idvm-error ITER OUT MODEL ...
+        each IDVM's action error on ITER's kept corrections, against the simulator's commanded actions
     uv run python benchmarks/policy_probe.py corrections ITER [--horizon 12] [--offset-std X Y Z] [--subset OUT]
                                                [--retry]
         each correction of ITER/train re-simulated from its seed: catch-up, share erased, peak force; the
@@ -458,6 +463,53 @@ def cmd_anchors(a) -> None:
                       f"{sum(abs(e) <= 3 for e in got)}/{len(err)}, no anchor {len(err) - len(got)}")
 
 
+def cmd_bounds(a) -> None:
+    from collections import Counter
+
+    import tacodata.dataset as td
+    from tacodata.stages.calibrate import calibrate
+    from tacodata.stages.filter import tactile_reason
+
+    def verdicts(cands, bounds) -> Counter:
+        tac, c = cands.column("observation.tactile"), Counter()
+        for e in range(cands.num_episodes):
+            r = tactile_reason(tac[cands.episode_slice(e)], bounds)
+            c["pass" if r is None else " ".join(str(r).split(" ")[:2])] += 1
+        return c
+
+    for run in map(Path, a.run):
+        base, ann, rollouts = json.loads((run / "base/bounds.json").read_text()), td.open(run / "base/annotated"), []
+        for k in (1, 2):
+            it = run / f"iter-{k}"
+            if not (it / "source").exists():
+                break
+            rollouts.append(td.open(it / "source"))
+            if not (it / "candidates").exists():
+                continue
+            cands = td.open(it / "candidates")
+            n = cands.num_episodes
+            b, u = verdicts(cands, base), verdicts(cands, calibrate(ann, also=tuple(rollouts)))
+            print(f"{run} iter {k}: {n} candidates; annotated-set bounds pass {b['pass']} ({b['pass'] / n:.0%}); "
+                  f"+ rollouts 1..{k} pass {u['pass']} ({u['pass'] / n:.0%}); first failing then: "
+                  f"{[kv for kv in u.most_common(4) if kv[0] != 'pass']}")
+
+
+def cmd_idvm_error(a) -> None:
+    import tacodata.dataset as td
+    from tacodata.backends import resolve
+    from tacodata.stages.progress import progress
+
+    kept = td.open(Path(a.iter) / "kept")
+    cmd = kept.column("action.commanded")
+    out = Path(a.out)
+    for i, model in enumerate(a.model):
+        d = out / f"pred-{i}"
+        ds = td.open(d) if d.exists() else progress(kept, resolve(f"idvm:{model}"), out=d)
+        err = 1000 * np.abs(ds.column("action_pred")[:, :3] - cmd[:, :3]).mean(0)
+        print(f"{model}: action error x/y/z {np.round(err, 1)} mm per frame on {kept.num_episodes} corrections "
+              f"(commanded |motion| {np.round(1000 * np.abs(cmd[:, :3]).mean(0), 1)} mm)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -535,8 +587,15 @@ def main() -> None:
                    help="the generator's offset std (m) the corrections were made with (default: its own)")
     c.add_argument("--subset", default=None, help="write the real episodes plus the erasing corrections here")
     c.add_argument("--retry", action="store_true", help="re-simulate with the generator's retry (the expert re-timed)")
+    bo = sub.add_parser("bounds")
+    bo.add_argument("run", nargs="+", help="loop directories (RUN/base/bounds.json, RUN/iter-k/candidates)")
+    ie = sub.add_parser("idvm-error")
+    ie.add_argument("iter", help="a loop iteration directory whose kept corrections carry action.commanded")
+    ie.add_argument("out", help="where the models' predictions are written")
+    ie.add_argument("model", nargs="+", help="IDVM checkpoint directories")
     a = ap.parse_args()
-    {"sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
+    {"bounds": cmd_bounds, "idvm-error": cmd_idvm_error,
+     "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
      "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,
      "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)
