@@ -191,7 +191,9 @@ def open_bounds(bounds: dict) -> dict:
     """Tactile bounds no candidate can fail: the vision-only filter."""
     n = len(bounds["channels"])
     out = {k: v for k, v in bounds.items() if k not in ("max_spike", "max_roughness", "max_repeat")}
-    out.update(min=[-OPEN] * n, max=[OPEN] * n, max_change=[OPEN] * n, source="open (no tactile check)")
+    # source stays an object (schemas/bounds.schema.json): what the bounds were calibrated on, marked open
+    out.update(min=[-OPEN] * n, max=[OPEN] * n, max_change=[OPEN] * n,
+               source={**(bounds.get("source") or {}), "open": "no tactile check"})
     return out
 
 

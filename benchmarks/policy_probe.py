@@ -467,6 +467,7 @@ def cmd_bounds(a) -> None:
     from collections import Counter
 
     import tacodata.dataset as td
+    from tacodata.stages import STAGES
     from tacodata.stages.calibrate import calibrate
     from tacodata.stages.filter import tactile_reason
 
@@ -479,6 +480,7 @@ def cmd_bounds(a) -> None:
 
     for run in map(Path, a.run):
         base, ann, rollouts = json.loads((run / "base/bounds.json").read_text()), td.open(run / "base/annotated"), []
+        kw = STAGES["calibrate"].kwargs(json.loads((run / "recipe.json").read_text())["calibrate"])
         for k in (1, 2):
             it = run / f"iter-{k}"
             if not (it / "source").exists():
@@ -488,7 +490,10 @@ def cmd_bounds(a) -> None:
                 continue
             cands = td.open(it / "candidates")
             n = cands.num_episodes
-            b, u = verdicts(cands, base), verdicts(cands, calibrate(ann, also=tuple(rollouts)))
+            # the run's own recalibrated bounds when it has them (runs since session 11), else made here
+            again = (json.loads((it / "bounds.json").read_text()) if (it / "bounds.json").exists()
+                     else calibrate(ann, also=tuple(rollouts), **kw))
+            b, u = verdicts(cands, base), verdicts(cands, again)
             print(f"{run} iter {k}: {n} candidates; annotated-set bounds pass {b['pass']} ({b['pass'] / n:.0%}); "
                   f"+ rollouts 1..{k} pass {u['pass']} ({u['pass'] / n:.0%}); first failing then: "
                   f"{[kv for kv in u.most_common(4) if kv[0] != 'pass']}")

@@ -285,16 +285,14 @@ class Loop:
                            if ds.stats is not None}
         return ann, labelled, bounds
 
-    def _calibrate(self, path: Path, ann, rollouts: tuple = ()) -> dict:
+    def _calibrate(self, path: Path, ann, rollouts=()) -> dict:
         """The bounds document at ``path``, calibrated with the recipe's ``calibrate`` section on the
         annotated set and ``rollouts``."""
         from tacodata.stages.calibrate import calibrate
 
-        c = self.r["calibrate"]
+        kw = STAGES["calibrate"].kwargs(self.r["calibrate"])
 
         def make(p):
-            kw = {kw: c[key] for key, kw in STAGES["calibrate"].params.items()}
-            kw["sources"] = tuple(kw["sources"])
             atomic_write_text(p, json.dumps(calibrate(ann, also=tuple(rollouts), **kw), indent=2))
             return p
 
@@ -308,7 +306,7 @@ class Loop:
         start from (docs/run.md); otherwise the annotated set's bounds."""
         if "rollout" not in self.r["calibrate"]["sources"]:
             return base
-        return self._calibrate(d / "bounds.json", ann, tuple(rollouts))
+        return self._calibrate(d / "bounds.json", ann, rollouts)
 
     # ---- one iteration ---------------------------------------------------------------------------
     def iteration(self, k: int, src, value, generator, bounds: dict, train_prev):
@@ -335,8 +333,7 @@ class Loop:
                    "rollout_success": round(sum(s["outcome"] == "success" for s in side) / max(1, len(side)), 4),
                    "failed_rollouts": sum(s["outcome"] == "failure" for s in side),
                    "anchors": n_anchors, "candidates": 0, "kept": 0, "value_model": spec,
-                   "bounds_episodes": (bounds.get("source") if isinstance(bounds.get("source"), dict)
-                                       else {}).get("episodes")}
+                   "bounds_episodes": (bounds.get("source") or {}).get("episodes")}
         kept = None
         if n_anchors:
             gspec, gen = generator

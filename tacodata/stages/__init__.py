@@ -54,6 +54,12 @@ class Stage:
             out[key] = list(default) if isinstance(default, tuple) else default
         return out
 
+    def kwargs(self, section: dict) -> dict:
+        """The function's keyword arguments from a recipe section ({recipe key: value}); lists
+        become tuples, as the signatures' defaults are."""
+        return {kw: tuple(section[key]) if isinstance(section[key], list) else section[key]
+                for key, kw in self.params.items()}
+
     def check_input(self, ds, where: str = "") -> None:
         """MissingColumn/MissingSidecar naming what the stage needs and ``ds`` lacks."""
         missing = [c for c in self.requires if c != "camera" and c not in ds.features]
