@@ -85,6 +85,42 @@ def test_architecture_follows_the_paper():
         assert torch.equal(vision(img, tac)[1], vision(img, tac + 5)[1])   # --no-tactile ignores it
 
 
+def test_next_index_pairs_each_frame_with_the_next_in_its_sequence():
+    from tacodata.models.idvm import next_index
+
+    assert next_index([3, 1, 2]).tolist() == [1, 2, 2, 3, 5, 5]   # an end pairs with itself, never across
+    assert next_index([0, 2]).tolist() == [1, 1]
+    assert next_index([]).tolist() == []
+
+
+def test_two_frame_model_sees_the_next_frame_and_only_it():
+    """frames = 2: U(I_t, I_t+1, F_t, F_t+1). Changing frame i + 1 moves the labels of frames i and
+    i + 1 only; the one-frame model's label of frame i depends on frame i alone."""
+    import torch
+
+    from tacodata.models.idvm import IDVM, IDVMConfig, predict_arrays
+
+    torch.manual_seed(0)
+    pair = IDVM(IDVMConfig(image_size=32, frames=2)).eval()
+    assert pair.backbone.net[0].in_channels == 6                    # I_t and I_t+1 − I_t, stacked
+    assert pair.tactile[0].in_features == 24
+    single = IDVM(IDVMConfig(image_size=32)).eval()
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (6, 32, 32, 3), dtype=np.uint8)
+    tactile = rng.normal(size=(6, 12)).astype(np.float32)
+    moved = frames.copy()
+    moved[3] = 255 - moved[3]
+    for model, changed in ((pair, {2, 3}), (single, {3})):
+        a, p = predict_arrays(model, frames, tactile)
+        b, q = predict_arrays(model, moved, tactile)
+        differs = {i for i in range(6) if not np.allclose(a[i], b[i], atol=1e-6)}
+        assert differs == changed, (model.config.frames, differs)
+    a, _ = predict_arrays(pair, frames, tactile, batch_size=4)      # a pair across a mini-batch's edge
+    assert np.allclose(a, predict_arrays(pair, frames, tactile)[0], atol=1e-5)
+    with pytest.raises(TacoError, match="frames must be 1"):
+        IDVMConfig(frames=3).check()
+
+
 def test_dinov2_backbone_without_transformers_or_weights(tmp_path):
     from tacodata.models.idvm import IDVM, IDVMConfig
 
@@ -200,6 +236,24 @@ def test_bad_input(wipe, ckpt, tmp_path):
     with pytest.raises(TacoError, match="annotate"):
         evaluate(raw, resolve("oracle"))
     assert not (tmp_path / "y").exists()
+
+
+def test_two_frame_model_labels_actions_better(wipe, ckpt, tmp_path):
+    """A motion of a few millimetres is invisible in one frame and visible between two: trained
+    the same way on the same split, the two-frame IDVM's held-out action loss is lower (measured
+    0.19 against 0.23 here; on the press board at 64 px the y / z error falls from 3.3 / 4.2 to
+    1.8 / 2.0 mm per frame, docs/benchmarks.md)."""
+    out = tmp_path / "pair"
+    res = cli("idvm", "train", wipe[1].root, "-o", out, *TRAIN_ARGS, "--frames", "2")
+    assert res.returncode == 0, res.stderr
+    assert "cnn / 2 / yes" in res.stdout
+    one, two = (json.loads((d / "config.json").read_text()) for d in (ckpt, out))
+    assert two["config"]["frames"] == 2 and two["training"]["val_episodes"] == one["training"]["val_episodes"]
+    best = {k: min(h["val_action"] for h in d["training"]["history"]) for k, d in (("one", one), ("two", two))}
+    print("best held-out action loss, one / two frames:", best)
+    assert best["two"] < 0.9 * best["one"], best
+    assert_user_error(cli("idvm", "train", wipe[1].root, "-o", tmp_path / "x", "--frames", "3"), "frames must be 1")
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("steps", [1, 2, 3, 10])

@@ -31,6 +31,8 @@ def train(
     backbone: Annotated[str, typer.Option(help="'cnn' (small CNN from scratch) or 'dinov2:PATH' (local "
                                           "DINOv2-with-registers weights; needs the wan or dinov2 extra).")
                        ] = "cnn",
+    frames: Annotated[int, typer.Option(help="Frames the model sees: 1 (I_t, the paper's U(I_t, F_t)) or 2 "
+                                        "(I_t and I_t+1: inverse dynamics that sees the motion).")] = 1,
     tune_blocks: Annotated[int, typer.Option("--tune-blocks", help="dinov2: fine-tune its last N blocks "
                                              "(0: frozen).")] = 0,
     no_tactile: Annotated[bool, typer.Option("--no-tactile", help="Vision only (the paper's Table 2 ablation).")]
@@ -55,7 +57,7 @@ def train(
 
     ds = td.open(src)
     opts = TrainOptions(epochs=epochs, steps=steps, batch_size=batch_size, image_size=image_size, seed=seed,
-                        backbone=backbone, tune_blocks=tune_blocks, use_tactile=not no_tactile,
+                        backbone=backbone, frames=frames, tune_blocks=tune_blocks, use_tactile=not no_tactile,
                         val_fraction=val_fraction, lr=lr, device=device, threads=threads)
     cols = (TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
             TimeElapsedColumn())
@@ -71,7 +73,7 @@ def train(
         path, rec = run(ds, out, opts, on_step=on_step)
     final = rec["history"][-1] if rec["history"] else {}
     rows = [("checkpoint", str(path)), ("dataset", f"{rec['dataset']} ({rec['dataset_id']})"),
-            ("backbone / tactile", f"{backbone} / {'no' if no_tactile else 'yes'}"),
+            ("backbone / frames / tactile", f"{backbone} / {frames} / {'no' if no_tactile else 'yes'}"),
             ("episodes train / val", f"{len(rec['train_episodes'])} / {len(rec['val_episodes'])} "
                                      f"(val: {', '.join(map(str, rec['val_episodes'])) or '-'})"),
             ("frames train / val", f"{rec['train_frames']} / {rec['val_frames']}"),

@@ -1,7 +1,10 @@
 """The inverse dynamics and value model (IDVM) of the paper's Section 3.1 and Appendix B.
 
 One RGB frame I_t and its tactile reading F_t (12,) give an action â_t (7,) and a signed progress
-p̂_t: (â_t, p̂_t) = U(I_t, F_t). The visual pathway is a backbone's patch-feature map followed by a
+p̂_t: (â_t, p̂_t) = U(I_t, F_t). With ``frames`` = 2 (a deviation, docs/contract.md §10.4) the model
+also sees the next frame: U(I_t, I_{t+1}, F_t, F_{t+1}), a true inverse dynamics model, since one
+frame shows where the arm is but not where it goes next; the last frame of a sequence is paired
+with itself. The visual pathway is a backbone's patch-feature map followed by a
 direction-aware decoder (four dilated-convolution branches and angle-sensitive pooling), the
 tactile pathway an MLP 12 → 128 → 256; the two embeddings are concatenated and feed an action head
 (hidden 512 → 7) and a progress head (hidden 256 → 1). Loss: SmoothL1(â, a) + (p̂ − p)².
@@ -42,6 +45,7 @@ class IDVMConfig:
     """Architecture and input normalization; saved as JSON next to the weights."""
 
     backbone: str = "cnn"  # "cnn" or "dinov2:/local/path"
+    frames: int = 1  # 1: U(I_t, F_t), the paper's; 2: U(I_t, I_{t+1}, F_t, F_{t+1})
     tune_blocks: int = 0  # dinov2: fine-tune its last N transformer blocks (0: all frozen)
     image_size: int = 64
     use_tactile: bool = True
@@ -79,6 +83,8 @@ class IDVMConfig:
     def check(self, where: str = "config") -> None:
         if self.backbone != "cnn" and not self.backbone.startswith("dinov2:"):
             raise TacoError(f"{where}: backbone must be 'cnn' or 'dinov2:PATH', got {self.backbone!r}")
+        if self.frames not in (1, 2):
+            raise TacoError(f"{where}: frames must be 1 (I_t) or 2 (I_t and I_t+1), got {self.frames!r}")
         if self.image_size < 16 or self.image_size > 1024:
             raise TacoError(f"{where}: image size must be 16–1024 px, got {self.image_size}")
         if not isinstance(self.tune_blocks, int) or self.tune_blocks < 0:
@@ -101,11 +107,11 @@ class IDVMConfig:
 
 # ---- visual pathway ------------------------------------------------------------------------------
 class SmallCNN(nn.Module):
-    """A four-block CNN: (B, 3, S, S) → a (B, C, S/8, S/8) feature map, trained from scratch."""
+    """A four-block CNN: (B, 3·n, S, S) → a (B, C, S/8, S/8) feature map, trained from scratch."""
 
-    def __init__(self, width: int = 128):
+    def __init__(self, width: int = 128, in_channels: int = 3):
         super().__init__()
-        chans = [3, width // 4, width // 2, width // 2, width]
+        chans = [in_channels, width // 4, width // 2, width // 2, width]
         strides = [2, 2, 1, 2]
         layers = []
         for cin, cout, s in zip(chans[:-1], chans[1:], strides, strict=True):
@@ -236,33 +242,50 @@ def _mlp(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
 class IDVM(nn.Module):
     """U(I_t, F_t) → (normalized action (B, 7), signed progress (B,)).
 
-    ``forward`` takes images as float (B, 3, S, S) in [0, 1] and raw tactile (B, 12); input
-    normalization (from the config) happens inside, so a checkpoint is self-contained.
+    ``forward`` takes images as float (B, 3·frames, S, S) in [0, 1] (I_t, then I_{t+1}) and raw
+    tactile (B, 12·frames); input normalization (from the config) happens inside, so a checkpoint
+    is self-contained. With two frames the CNN sees I_t and I_{t+1} − I_t stacked (early fusion:
+    a motion of a pixel or less survives only before the first stride), DINOv2 each frame apart,
+    its features then stacked with their difference.
     """
 
     def __init__(self, config: IDVMConfig):
         super().__init__()
         config.check()
         self.config = config
+        n = config.frames
         if config.backbone == "cnn":
-            self.backbone = SmallCNN(config.cnn_width)
+            self.backbone = SmallCNN(config.cnn_width, 3 * n)
+            feat = self.backbone.out_channels
         else:
             self.backbone = Dinov2Backbone(config.backbone.partition(":")[2], config.tune_blocks)
-        self.decoder = DirectionAwareDecoder(self.backbone.out_channels, config.decoder_width, config.visual_dim,
+            feat = self.backbone.out_channels * n
+        self.decoder = DirectionAwareDecoder(feat, config.decoder_width, config.visual_dim,
                                              config.dilations, config.angle_bins)
         fused = config.visual_dim
         if config.use_tactile:
-            self.tactile = _mlp(12, config.tactile_hidden, config.tactile_dim)
+            self.tactile = _mlp(12 * n, config.tactile_hidden, config.tactile_dim)
             fused += config.tactile_dim
         self.action_head = _mlp(fused, config.action_hidden, config.action_dim)
         self.progress_head = _mlp(fused, config.progress_hidden, 1)
         for name in ("image_mean", "image_std", "tactile_mean", "tactile_std", "action_mean", "action_std"):
             t = torch.tensor(getattr(config, name), dtype=torch.float32)
-            self.register_buffer(name, t.reshape(1, 3, 1, 1) if name.startswith("image") else t.reshape(1, -1),
+            if not name.startswith("action"):  # one copy per input frame
+                t = t.repeat(n)
+            self.register_buffer(name, t.reshape(1, 3 * n, 1, 1) if name.startswith("image") else t.reshape(1, -1),
                                  persistent=False)
 
+    def _visual(self, x: torch.Tensor) -> torch.Tensor:
+        if self.config.frames == 1:
+            return self.backbone(x)
+        now, nxt = x[:, :3], x[:, 3:]
+        if isinstance(self.backbone, SmallCNN):
+            return self.backbone(torch.cat([now, nxt - now], dim=1))
+        f_now, f_nxt = self.backbone(now), self.backbone(nxt)
+        return torch.cat([f_now, f_nxt - f_now], dim=1)
+
     def forward(self, images: torch.Tensor, tactile: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        z = self.decoder(self.backbone((images - self.image_mean) / self.image_std))
+        z = self.decoder(self._visual((images - self.image_mean) / self.image_std))
         if self.config.use_tactile:
             z = torch.cat([z, self.tactile((tactile - self.tactile_mean) / self.tactile_std)], dim=1)
         return self.action_head(z), self.progress_head(z).squeeze(-1)
@@ -290,23 +313,39 @@ def prepare_images(frames: np.ndarray, size: int) -> torch.Tensor:
     return x
 
 
+def next_index(lengths) -> np.ndarray:
+    """For each frame of consecutive sequences of these lengths, the index of the frame after it
+    in the same sequence; a sequence's last frame is its own (the two-frame IDVM's pair)."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    idx = np.arange(int(lengths.sum()), dtype=np.int64) + 1
+    ends = np.cumsum(lengths) - 1
+    idx[ends[lengths > 0]] = ends[lengths > 0]
+    return idx
+
+
 @torch.no_grad()
 def predict_arrays(model: IDVM, frames: np.ndarray, tactile: np.ndarray, *, batch_size: int = 64,
                    device: str | torch.device = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Actions (N, 7) in the dataset's units and progress (N,), float32, in mini-batches.
+    """Actions (N, 7) in the dataset's units and progress (N,), float32, in mini-batches; the N
+    frames are one sequence in time order (a two-frame model pairs each with the next).
 
     On a CPU this runs on one intra-op thread, so the labels do not depend on how many threads
     the process has: a Ray worker runs one, the local runner as many as the machine has cores,
     and on an AMD EPYC host the two differed in the last bit of 24 % of the action labels."""
     model.eval()
-    n = len(frames)
+    n, k = len(frames), model.config.frames
+    nxt = next_index([n])
+    tactile = np.asarray(tactile, dtype=np.float32)
     actions = np.empty((n, model.config.action_dim), dtype=np.float32)
     progress = np.empty(n, dtype=np.float32)
     with torch_threads(1 if torch.device(device).type == "cpu" else None):
         for s in range(0, n, batch_size):
-            img = prepare_images(frames[s:s + batch_size], model.config.image_size).to(device)
-            tac = torch.as_tensor(np.asarray(tactile[s:s + batch_size], dtype=np.float32), device=device)
-            a, p = model(img, tac)
+            rows = np.arange(s, min(n, s + batch_size))
+            img = prepare_images(frames[rows], model.config.image_size)
+            if k == 2:
+                img = torch.cat([img, prepare_images(frames[nxt[rows]], model.config.image_size)], dim=1)
+            tac = tactile[rows] if k == 1 else np.concatenate([tactile[rows], tactile[nxt[rows]]], axis=1)
+            a, p = model(img.to(device), torch.as_tensor(tac, device=device))
             actions[s:s + batch_size] = model.denormalize_actions(a).cpu().numpy()
             progress[s:s + batch_size] = p.cpu().numpy()
     return actions, progress

@@ -26,6 +26,7 @@ class TrainOptions:
     image_size: int = 64
     seed: int = 0
     backbone: str = "cnn"
+    frames: int = 1  # 2: the model also sees the next frame (I_t, I_t+1)
     tune_blocks: int = 0  # dinov2: fine-tune the last N blocks (0: frozen)
     use_tactile: bool = True
     val_fraction: float = 0.2
@@ -56,10 +57,11 @@ def split_episodes(outcomes: list[str], val_fraction: float, seed: int) -> tuple
 
 
 def load_frames(ds, episodes: list[int], image_size: int, camera: str | None, progress=None) -> dict:
-    """Images (N, 3, S, S) uint8 torch tensor, tactile (N, 12), action (N, 7), progress (N,)."""
+    """Images (N, 3, S, S) uint8 torch tensor, tactile (N, 12), action (N, 7), progress (N,), and
+    ``next`` (N,): the row of the frame after each in its episode (its own row at the episode's end)."""
     import torch
 
-    from tacodata.models.idvm import prepare_images
+    from tacodata.models.idvm import next_index, prepare_images
 
     images, sl = [], []
     iterator = episodes if progress is None else progress(episodes)
@@ -71,7 +73,8 @@ def load_frames(ds, episodes: list[int], image_size: int, camera: str | None, pr
     return {"images": torch.cat(images) if images else torch.zeros(0, 3, image_size, image_size, dtype=torch.uint8),
             "tactile": ds.column("observation.tactile")[idx].astype(np.float32),
             "action": ds.column("action")[idx].astype(np.float32),
-            "progress": ds.column("progress")[idx].astype(np.float32)}
+            "progress": ds.column("progress")[idx].astype(np.float32),
+            "next": next_index([len(x) for x in sl])}
 
 
 def check_dataset(ds) -> None:
@@ -148,7 +151,7 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
         raise TacoError(f"{ds.root}: {ds.num_episodes} episode; a validation split needs at least 2 "
                         "(or pass --val-fraction 0)")
     train_eps, val_eps = split_episodes(outcomes, opts.val_fraction, opts.seed)
-    cfg = IDVMConfig(backbone=opts.backbone, image_size=opts.image_size, use_tactile=opts.use_tactile, camera=camera,
+    cfg = IDVMConfig(backbone=opts.backbone, frames=opts.frames, image_size=opts.image_size, use_tactile=opts.use_tactile, camera=camera,
                      tune_blocks=opts.tune_blocks)
     cfg.check("idvm train")
     if opts.backbone.startswith("dinov2:"):
@@ -188,11 +191,16 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
     t_tr = {k: torch.as_tensor(v) for k, v in tr.items()}
 
     def batch(data: dict, idx, aug: bool):
-        img = data["images"][idx].float().div_(255.0)
+        img = data["images"][idx]
+        if cfg.frames > 1:
+            img = torch.cat([img, data["images"][data["next"][idx]]], dim=1)
+        img = img.float().div_(255.0)
         if aug:
-            img = _shift(img, opts.augment, gen)
-        return (img.to(device), data["tactile"][idx].to(device), data["action"][idx].to(device),
-                data["progress"][idx].to(device))
+            img = _shift(img, opts.augment, gen)  # one offset for both frames of a pair: no false motion
+        tac = data["tactile"][idx]
+        if cfg.frames > 1:
+            tac = torch.cat([tac, data["tactile"][data["next"][idx]]], dim=1)
+        return (img.to(device), tac.to(device), data["action"][idx].to(device), data["progress"][idx].to(device))
 
     def validate() -> dict:
         if va is None:
@@ -248,7 +256,7 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
         "val_frames": 0 if va is None else len(va["progress"]),
         "steps": total, "epochs": round(total / per_epoch, 2), "batch_size": opts.batch_size, "lr": opts.lr,
         "weight_decay": opts.weight_decay, "augment": opts.augment, "seed": opts.seed,
-        "val_fraction": opts.val_fraction, "best_step": best_step, "best_loss": best,
+        "val_fraction": opts.val_fraction, "frames": cfg.frames, "best_step": best_step, "best_loss": best,
         "history": history, "seconds": round(time.perf_counter() - t0, 1), "device": str(device),
         "torch": torch.__version__,
     }
