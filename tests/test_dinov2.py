@@ -52,6 +52,21 @@ def test_forward_shapes_and_patch_features(dino):
     assert actions.shape == (3, 7) and progress.shape == (3,)
 
 
+def test_two_frames_run_the_backbone_on_each_and_stack_the_difference(dino):
+    """frames = 2 with DINOv2: each frame through the backbone alone, the decoder reads
+    [f(I_t); f(I_t+1) − f(I_t)]; a pair of equal frames has a zero second half."""
+    model = IDVM(_cfg(dino, frames=2)).eval()
+    assert model.decoder.reduce[0].in_channels == 2 * 32 and model.tactile[0].in_features == 24
+    x, y = torch.rand(2, 3, SIZE, SIZE), torch.rand(2, 3, SIZE, SIZE)
+    with torch.no_grad():
+        same = model._visual(torch.cat([x, x], 1))
+        moved = model._visual(torch.cat([x, y], 1))
+        torch.testing.assert_close(same[:, :32], model.backbone(x))
+        assert same[:, 32:].abs().max() == 0 and moved[:, 32:].abs().max() > 0
+        a, p = model(torch.cat([x, y], 1), torch.randn(2, 24))
+    assert a.shape == (2, 7) and p.shape == (2,)
+
+
 def test_frozen_by_default_and_last_blocks_fine_tune(dino):
     frozen = IDVM(_cfg(dino))
     assert not any(k.startswith("backbone.") for k in frozen.state_dict())  # not copied into checkpoints

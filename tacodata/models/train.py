@@ -151,8 +151,8 @@ def train(ds, out: Path, opts: TrainOptions, *, on_step: Callable[[int, int, dic
         raise TacoError(f"{ds.root}: {ds.num_episodes} episode; a validation split needs at least 2 "
                         "(or pass --val-fraction 0)")
     train_eps, val_eps = split_episodes(outcomes, opts.val_fraction, opts.seed)
-    cfg = IDVMConfig(backbone=opts.backbone, frames=opts.frames, image_size=opts.image_size, use_tactile=opts.use_tactile, camera=camera,
-                     tune_blocks=opts.tune_blocks)
+    cfg = IDVMConfig(backbone=opts.backbone, frames=opts.frames, image_size=opts.image_size,
+                     use_tactile=opts.use_tactile, camera=camera, tune_blocks=opts.tune_blocks)
     cfg.check("idvm train")
     if opts.backbone.startswith("dinov2:"):
         check_dinov2(opts.backbone.partition(":")[2])  # before minutes of frame decoding
