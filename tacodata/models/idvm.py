@@ -340,11 +340,13 @@ def predict_arrays(model: IDVM, frames: np.ndarray, tactile: np.ndarray, *, batc
     progress = np.empty(n, dtype=np.float32)
     with torch_threads(1 if torch.device(device).type == "cpu" else None):
         for s in range(0, n, batch_size):
-            rows = np.arange(s, min(n, s + batch_size))
-            img = prepare_images(frames[rows], model.config.image_size)
+            e = min(n, s + batch_size)
+            # a two-frame model also needs the frame after the batch: each frame is resized once
+            x = prepare_images(frames[s:min(n, e + k - 1)], model.config.image_size)
+            img, tac = x[:e - s], tactile[s:e]
             if k == 2:
-                img = torch.cat([img, prepare_images(frames[nxt[rows]], model.config.image_size)], dim=1)
-            tac = tactile[rows] if k == 1 else np.concatenate([tactile[rows], tactile[nxt[rows]]], axis=1)
+                img = torch.cat([img, x[nxt[s:e] - s]], dim=1)
+                tac = np.concatenate([tac, tactile[nxt[s:e]]], axis=1)
             a, p = model(img.to(device), torch.as_tensor(tac, device=device))
             actions[s:s + batch_size] = model.denormalize_actions(a).cpu().numpy()
             progress[s:s + batch_size] = p.cpu().numpy()
