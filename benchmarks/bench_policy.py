@@ -34,7 +34,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   workspace box, no gain ranking: k2 = k1, tau_p = -inf; the FR3 IK check stays because filter
   derives the joint state from it), ``commanded`` (corrections carry the simulator's commanded
   actions ``action.commanded`` instead of the IDVM's), ``pair`` (TACO with the two-frame IDVM,
-  U(I_t, I_t+1, F_t, F_t+1): its own U₀, anchors and labels from π₀'s rollouts), ``notac`` (TACO data, policy without
+  U(I_t, I_t+1, F_t, F_t+1): its own U₀, anchors and labels from π₀'s rollouts), ``demo-start``
+  (TACO with ``d_train.start: demos``: D_train(0) is the demos alone, Algorithm 1's line 2, not
+  the whole annotated set; iteration 1's curation is taco-sim's), ``notac`` (TACO data, policy without
   tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
   policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
   (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
@@ -74,7 +76,7 @@ def recipe_task(task: str) -> str | None:
     return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
-ABLATION_ROWS = ("nofilter", "commanded", "pair", "notac", "w", "oracle", "zoffset", "retry")
+ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "notac", "w", "oracle", "zoffset", "retry")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 W_GRID = (1.0, 1.5, 2.0, 3.0)
@@ -149,6 +151,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
         "imagine": {"k1": prof["k1"], "horizon": prof["horizon"], "seed": seed},
         "filter": {"k2": prof["k2"]},
         **({"label": {"ratio": prof["ratio"]}} if prof.get("ratio") else {}),
+        **({"d_train": {"start": "demos"}} if row == "demo-start" else {}),
         "backends": {
             "value": {
                 "type": "idvm",
@@ -784,6 +787,9 @@ def run_task_seed(
     for row in ("commanded", "zoffset", "retry"):
         if row in want:
             go(row, row, links=same_anchors)
+    if "demo-start" in want:  # D_train(0) = D_demo: iteration 1's curation is taco-sim's, its D_train is not
+        go("demo-start", links={**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
+            "bounds.json", "candidates", "kept", "labelled", "replay.json", "refit")}})
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
         go("pair", links={**shared_base, **pi0, **it1})
     if "oracle" in want:
@@ -900,6 +906,7 @@ def table(results: dict, episodes: int) -> str:
         "nofilter": "ablation: no filter",
         "commanded": "ablation: commanded actions",
         "pair": "ablation: two-frame IDVM",
+        "demo-start": "ablation: D_train(0) = the demos (Algorithm 1)",
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",

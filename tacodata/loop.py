@@ -5,7 +5,8 @@ The data follows Algorithm 1 (docs/run.md):
 - the **annotated set** (``data.path``, or the simulator's demos and annotated scripted
   episodes): annotated once under ``DIR/base/``; it trains the first value model U₀ (the IDVM)
   and, for a trainable generator, G₀; it calibrates the tactile bounds; labelled, it is
-  D_train(0) and so enters D_train exactly once;
+  D_train(0) and so enters D_train exactly once (with ``d_train.start: demos`` only its
+  demonstrations are, as Algorithm 1's line 2);
 - the **tactile bounds** of iteration k (``iter-k/bounds.json``) are calibrated on the annotated
   set and the policy rollouts of iterations 1..k, when ``calibrate.sources`` counts rollouts;
 - **iteration k** reads that iteration's policy rollouts (``data.rollouts[k-1]``, or fresh
@@ -395,9 +396,10 @@ class Loop:
         self.out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.out / "recipe.json",
                           json.dumps({k: v for k, v in self.r.items() if not k.startswith("_")}, indent=2))
-        ann, train, bounds = self.prepare()
+        ann, labelled, bounds = self.prepare()
         value = self._value_model(self.out / "base", ann)
-        policy = self._warm_start(train) if self.r.get("policy") else None
+        train = self._d_train0(labelled)
+        policy = self._warm_start(labelled) if self.r.get("policy") else None
         if policy is not None:
             self.base_policy = self._evaluate(policy, self.out / "base" / "eval.json")
         generator = None
@@ -479,16 +481,26 @@ class Loop:
         return {"policy": str(policy), "policy_success": res["success_rate"], "policy_wilson95": res["wilson95"],
                 "policy_task_score": res["task_score"], "policy_eval_episodes": res["episodes"]}
 
-    def _warm_start(self, labelled) -> Path:
-        """π₀ on the demonstrations (y = 1), Algorithm 1's warm start."""
-
+    def _demos(self, labelled, why: str):
+        """base/demos: the labelled annotated set's demonstrations (y = 1), D_demo."""
         demos = [r["episode_index"] for r in labelled.episodes_sidecar.to_pylist() if r["source"] == "demo"]
         if not demos:
-            raise TacoError("policy: the annotated set has no demonstrations to warm-start π₀ on")
-        base = self.out / "base"
-        data = self._step("demos", base / "demos", lambda p: td.select_episodes(labelled, demos, p, stage="demos"))
+            raise TacoError(f"{why}: the annotated set has no demonstrations (source = demo)")
+        return self._step("demos", self.out / "base" / "demos",
+                          lambda p: td.select_episodes(labelled, demos, p, stage="demos"))
+
+    def _d_train0(self, labelled):
+        """D_train(0) (contract §8): the labelled annotated set, or with ``d_train.start: demos``
+        only its demonstrations, as Algorithm 1's line 2 (D_train ← D_demo)."""
+        if self.r["d_train"]["start"] == "demos":
+            return self._demos(labelled, "d_train.start: demos")
+        return labelled
+
+    def _warm_start(self, labelled) -> Path:
+        """π₀ on the demonstrations (y = 1), Algorithm 1's warm start."""
+        data = self._demos(labelled, "policy: π₀'s warm start")
         p = self.r["policy"]
-        return self._policy("policy warm start", base / "policy", data, None, p.get("warm_start_steps"))
+        return self._policy("policy warm start", self.out / "base" / "policy", data, None, p.get("warm_start_steps"))
 
     @staticmethod
     def _close(generator) -> None:

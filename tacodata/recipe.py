@@ -18,6 +18,7 @@ def _defaults() -> dict:
     return {"iterations": 1, **defaults(),
             "backends": {"value": {"type": "idvm", "train": {}, "refit": "rollouts"},
                          "generator": {"type": "sim", "train": {}, "refit": "real"}},
+            "d_train": {"start": "annotated"},
             "runner": "local"}
 
 
@@ -190,6 +191,7 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
     lines = [f"recipe {r['name']}: {total} iteration(s) → {out}"]
     if Path(out).exists() and not Path(out).is_dir():
         raise TacoError(f"{out}: exists and is not a directory")
+    kf = None
     if "path" in data:
         ann = _open(data["path"], "data.path")
         if data.get("keyframes"):
@@ -219,6 +221,7 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
         for k in range(1, total + 1):
             lines.append(f"iteration {k}: {s['rollouts']} outcome-only simulated rollouts")
     _check_parameters(r)
+    lines.append(_d_train_line(r, ann if "path" in data else None, kf if "path" in data else None))
     v, g = r["backends"]["value"], r["backends"]["generator"]
     for role, spec in (("value", v), ("generator", g)):
         if spec.get("checkpoint"):
@@ -244,6 +247,23 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
         lines.append(f"policy: π₀ warm-started on the demos; {where}")
     lines.append(f"stages per iteration: {stages}")
     return lines
+
+
+def _d_train_line(r: dict, ann=None, kf=None) -> str:
+    """What D_train(0) is (contract §8); ``d_train.start: demos`` needs demonstrations in the
+    annotated set, which a real one marks in its sidecar or keyframes file (source = demo)."""
+    if r["d_train"]["start"] == "annotated":
+        return "D_train(0): the whole annotated set, labelled with its annotated onsets"
+    if ann is not None:
+        sources = {row["episode_index"]: row["source"] for row in ann.episodes_sidecar.to_pylist()}
+        for ep, ek in (kf.episodes.items() if kf is not None else ()):
+            if ek.source:
+                sources[ep] = ek.source
+        if "demo" not in sources.values():
+            raise TacoError("d_train.start: demos needs demonstrations in the annotated set (data.path), and "
+                            "none of its episodes has source = demo; mark them (tacodata record --demos, or "
+                            "source: demo in the keyframes file) or use start: annotated")
+    return "D_train(0): the annotated set's demonstrations (y = 1), as Algorithm 1's line 2"
 
 
 def _open(path: str, where: str):

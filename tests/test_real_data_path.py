@@ -156,6 +156,48 @@ def test_check_prints_the_plan_and_writes_nothing(team):
     assert not (base / "planned").exists()
 
 
+def test_d_train_can_start_from_the_demos(team):
+    """``d_train.start: demos`` (Algorithm 1's line 2, D_train ← D_demo): the annotated set's
+    failures train the value model but never enter D_train; its demos do, with y = 1."""
+    base, truth = team
+    recipe = base / "demos.yaml"
+    recipe.write_text(RECIPE.format(rollouts=ROLLOUTS_1).replace("iterations: 2", "iterations: 1")
+                      + "d_train: {start: demos}\n")
+    plan = run("run", recipe, "-o", base / "out-demos", "--check")
+    assert plan.returncode == 0, plan.stderr
+    assert "D_train(0): the annotated set's demonstrations" in plan.stdout
+    res = run("run", recipe, "-o", base / "out-demos")
+    assert res.returncode == 0, res.stderr
+    train = td.open(base / "out-demos/iter-1/train")
+    real = [r for r in train.episodes_sidecar.to_pylist() if r["source"] != "imagined"]
+    demos = [r for r in truth["annotated"] if r["source"] == "demo"]
+    expected = [*demos, *truth["r1"]]
+    assert 0 < len(demos) < len(truth["annotated"]) and len(real) == len(expected)
+    tactile, y = train.column("observation.tactile"), train.column("advantage")
+    for r, want in zip(real, expected, strict=True):
+        sl = train.episode_slice(r["episode_index"])
+        np.testing.assert_array_equal(tactile[sl], want["tactile"])
+        if want["source"] == "demo":
+            assert r["source"] == "demo" and (y[sl] == 1).all()
+    # the value model still trained on the whole annotated set, failures included
+    idvm = json.loads((base / "out-demos/base/idvm/config.json").read_text())
+    assert len(idvm["training"]["train_episodes"]) + len(idvm["training"]["val_episodes"]) == len(truth["annotated"])
+
+
+def test_d_train_from_demos_needs_demos(team):
+    base, truth = team
+    kf = json.loads((base / "annotated.keyframes.json").read_text())
+    for e in kf["episodes"]:
+        e["source"] = "rollout"
+    (base / "no-demos.keyframes.json").write_text(json.dumps(kf))
+    recipe = base / "no-demos.yaml"
+    recipe.write_text(RECIPE.format(rollouts=ROLLOUTS_1).replace("annotated.keyframes.json", "no-demos.keyframes.json")
+                      + "d_train: {start: demos}\n")
+    assert_user_error(run("run", recipe, "-o", base / "no-demos-out", "--check"), "d_train.start: demos needs")
+    assert_user_error(run("run", recipe, "-o", base / "no-demos-out"), "d_train.start: demos needs")
+    assert not (base / "no-demos-out").exists()
+
+
 @pytest.mark.parametrize("edit,needle", [
     (lambda s: s.replace("rollouts-1", "rollouts-9"), "rollouts[0]"),
     (lambda s: s.replace("type: vtdit", "type: nonesuch"), "unknown backend 'nonesuch'"),
