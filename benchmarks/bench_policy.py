@@ -151,7 +151,8 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
         "imagine": {"k1": prof["k1"], "horizon": prof["horizon"], "seed": seed},
         "filter": {"k2": prof["k2"]},
         **({"label": {"ratio": prof["ratio"]}} if prof.get("ratio") else {}),
-        **({"d_train": {"start": "demos"}} if row == "demo-start" else {}),
+        # RFT and DreamGen train on the demos + their own data; demo-start is TACO from D_demo
+        **({"d_train": {"start": "demos"}} if row in ("rft", "dreamgen", "demo-start") else {}),
         "backends": {
             "value": {
                 "type": "idvm",
@@ -385,18 +386,8 @@ def _loop_classes():
                 "policy_eval_episodes": res["episodes"],
             }
 
-        def _demos(self, labelled):
-            demos = [r["episode_index"] for r in labelled.episodes_sidecar.to_pylist() if r["source"] == "demo"]
-            return self._step(
-                "demos", self.out / "base" / "demos", lambda p: td.select_episodes(labelled, demos, p, stage="demos")
-            )
-
     class RFTLoop(BenchLoop):
         """Rejection-sampling fine-tuning: D(k) = demos + successful rollouts 1..k, supervised."""
-
-        def prepare(self):
-            ann, labelled, bounds = super().prepare()
-            return ann, self._demos(labelled), bounds
 
         def _value_model(self, base, annotated):
             return None, None
@@ -440,10 +431,6 @@ def _loop_classes():
         def __init__(self, recipe, out, *, dg_k1, dg_k2, **kw):
             super().__init__(recipe, out, open_filter=True, **kw)
             self.dg_k1, self.dg_k2 = dg_k1, dg_k2
-
-        def prepare(self):
-            ann, labelled, bounds = super().prepare()
-            return ann, self._demos(labelled), bounds
 
         def _refit(self, k, d, annotated, anchored, value, generator):
             return value, generator
