@@ -36,7 +36,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   actions ``action.commanded`` instead of the IDVM's), ``pair`` (TACO with the two-frame IDVM,
   U(I_t, I_t+1, F_t, F_t+1): its own U₀, anchors and labels from π₀'s rollouts), ``demo-start``
   (TACO with ``d_train.start: demos``: D_train(0) is the demos alone, Algorithm 1's line 2, not
-  the whole annotated set; iteration 1's curation is taco-sim's), ``notac`` (TACO data, policy without
+  the whole annotated set; iteration 1's curation is taco-sim's), ``clean`` (a diagnostic: the
+  commanded row with the sim generator's offset std 1 mm and no per-frame noise), ``notac`` (TACO data, policy without
   tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
   policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
   (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
@@ -76,9 +77,11 @@ def recipe_task(task: str) -> str | None:
     return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
-ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "notac", "w", "oracle", "zoffset", "retry")
+ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "notac", "w", "oracle", "zoffset", "retry", "clean")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
+# the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
+CLEAN_SPREAD = (0.001, 0.0)
 W_GRID = (1.0, 1.5, 2.0, 3.0)
 # the order of the table's post-trained rows (w is a grid over taco-sim's π₂, tabled apart)
 TABLE_ROWS = ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit") + tuple(r for r in ABLATION_ROWS if r != "w")
@@ -607,8 +610,19 @@ def _loop_classes():
 
         retry = True
 
+    class CleanLoop(CommandedLoop):
+        """Diagnostic: the commanded row with the sim generator's spread nearly removed (offset std
+        1 mm, no per-frame noise, ``CLEAN_SPREAD``): exact actions on near-expert corrections. It
+        asks whether the generator's offsets and noise are what makes exact corrections cost."""
+
+        def _generator(self, base, real):
+            from tacodata.backends.sim import SimGenerator
+
+            offset, noise = CLEAN_SPREAD
+            return f"sim (offset std {offset} m, noise std {noise} m)", SimGenerator(offset_std=offset, noise_std=noise)
+
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
-            "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop}
+            "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -771,7 +785,7 @@ def run_task_seed(
     # rows that differ from taco-sim only after its iteration-1 anchors
     same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
-    for row in ("commanded", "zoffset", "retry"):
+    for row in ("commanded", "zoffset", "retry", "clean"):
         if row in want:
             go(row, row, links=same_anchors)
     if "demo-start" in want:  # D_train(0) = D_demo: iteration 1's curation is taco-sim's, its D_train is not
@@ -897,6 +911,7 @@ def table(results: dict, episodes: int) -> str:
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",
+        "clean": "diagnostic: commanded actions, generator offset 1 mm, no noise",
         "notac": "ablation: policy without tactile",
     }
     for task, seeds in results.items():
