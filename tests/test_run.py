@@ -149,6 +149,8 @@ def test_recipe_errors(tmp_path):
     res = run("run", bad, "-o", tmp_path / "o")
     assert_user_error(res, "r.yaml: filter.workspace must be", "min < max")
     assert "--workspace" not in res.stderr
+    bad.write_text(sim + "d_train: {start: everything}\n")
+    assert_user_error(run("run", bad, "-o", tmp_path / "o", "--check"), "d_train")
     bad.write_text(sim + "anchor: {eps: .inf}\n")
     assert_user_error(run("run", bad, "-o", tmp_path / "o", "--check"), "anchor.eps must be finite")
     assert not (tmp_path / "o").exists()
