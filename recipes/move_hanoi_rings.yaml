@@ -23,6 +23,7 @@ imagine: {k1: 32, horizon: 48, seed: 0}
 calibrate: {sources: [demo, rollout], failures: whole, quantile: 0.001, margin: 1.5}   # all real episodes (docs/calibrate.md)
 filter: {k2: 8, tau_p: 0.05, workspace: [0.2, 0.8, -0.45, 0.45, 0.0, 0.6]}
 label: {ratio: "1:16"}   # real:imagined, the largest (and best) ratio of the paper's Table 4
+d_train: {start: demos}   # Algorithm 1, line 2: D_train ← D_demo (mark demos source: demo); annotated adds the rest
 # On a GPU host (docs/gpu.md), the paper's models:
 #   value: {type: idvm, train: {epochs: 20, image_size: 224, backbone: "dinov2:weights/dinov2-with-registers-base"}}
 #   generator: {type: wan, checkpoint: ckpt/wan}          # tacodata wan train … --base weights/Wan2.2-TI2V-5B-Diffusers
