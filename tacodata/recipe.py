@@ -221,7 +221,7 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
         for k in range(1, total + 1):
             lines.append(f"iteration {k}: {s['rollouts']} outcome-only simulated rollouts")
     _check_parameters(r)
-    lines.append(_d_train_line(r, ann if "path" in data else None, kf if "path" in data else None))
+    lines.append(_d_train_line(r, ann if "path" in data else None, kf))
     v, g = r["backends"]["value"], r["backends"]["generator"]
     for role, spec in (("value", v), ("generator", g)):
         if spec.get("checkpoint"):
@@ -251,7 +251,8 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
 
 def _d_train_line(r: dict, ann=None, kf=None) -> str:
     """What D_train(0) is (contract §8); ``d_train.start: demos`` needs demonstrations in the
-    annotated set, which a real one marks in its sidecar or keyframes file (source = demo)."""
+    annotated set, which a real one marks in its sidecar or keyframes file (source = demo; a
+    simulated one has ``data.sim.demos`` ≥ 1 by the schema)."""
     if r["d_train"]["start"] == "annotated":
         return "D_train(0): the whole annotated set, labelled with its annotated onsets"
     if ann is not None:
@@ -261,8 +262,8 @@ def _d_train_line(r: dict, ann=None, kf=None) -> str:
                 sources[ep] = ek.source
         if "demo" not in sources.values():
             raise TacoError("d_train.start: demos needs demonstrations in the annotated set (data.path), and "
-                            "none of its episodes has source = demo; mark them (tacodata record --demos, or "
-                            "source: demo in the keyframes file) or use start: annotated")
+                            "none of its episodes has source = demo; mark them (source: demo in the keyframes "
+                            "file or the episodes sidecar) or use start: annotated")
     return "D_train(0): the annotated set's demonstrations (y = 1), as Algorithm 1's line 2"
 
 
