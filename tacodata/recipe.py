@@ -255,15 +255,12 @@ def _d_train_line(r: dict, ann=None, kf=None) -> str:
     simulated one has ``data.sim.demos`` ≥ 1 by the schema)."""
     if r["d_train"]["start"] == "annotated":
         return "D_train(0): the whole annotated set, labelled with its annotated onsets"
-    if ann is not None:
-        sources = {row["episode_index"]: row["source"] for row in ann.episodes_sidecar.to_pylist()}
-        for ep, ek in (kf.episodes.items() if kf is not None else ()):
-            if ek.source:
-                sources[ep] = ek.source
-        if "demo" not in sources.values():
-            raise TacoError("d_train.start: demos needs demonstrations in the annotated set (data.path), and "
-                            "none of its episodes has source = demo; mark them (source: demo in the keyframes "
-                            "file or the episodes sidecar) or use start: annotated")
+    from tacodata.stages.annotate import annotated_sources
+
+    if ann is not None and "demo" not in annotated_sources(ann, kf):
+        raise TacoError("d_train.start: demos needs demonstrations in the annotated set (data.path), and "
+                        "none of its episodes has source = demo; mark them (source: demo in the keyframes "
+                        "file or the episodes sidecar) or use start: annotated")
     return "D_train(0): the annotated set's demonstrations (y = 1), as Algorithm 1's line 2"
 
 

@@ -162,6 +162,14 @@ def from_sidecar(ds, subtasks: int | None = None) -> Keyframes:
     return Keyframes(subtasks, episodes)
 
 
+def annotated_sources(src, keyframes: Keyframes | None = None) -> list[str]:
+    """Each episode's ``source`` as annotate writes it: the keyframes file's where an entry gives
+    one, else the episodes sidecar's (``run --check`` reads it before anything is annotated)."""
+    given = keyframes.episodes if keyframes is not None else {}
+    return [given[e].source if e in given and given[e].source else s
+            for e, s in enumerate(src.episodes_sidecar["source"].to_pylist())]
+
+
 # ---- stage ----------------------------------------------------------------------------------------
 def annotate(src, keyframes: Keyframes | None = None, *, out: Path, subtasks: int | None = None,
              where: str = "keyframes", progress=None):
@@ -185,6 +193,7 @@ def annotate(src, keyframes: Keyframes | None = None, *, out: Path, subtasks: in
     missing = [e for e in range(src.num_episodes) if e not in keyframes.episodes]
     if missing:
         raise TacoError(f"{where}: episode {missing[0]} has no annotation (every episode needs one)")
+    sources = annotated_sources(src, keyframes)
     target = np.empty(src.num_frames, dtype=np.float32)
     iterator = range(src.num_episodes) if progress is None else progress(range(src.num_episodes))
     for e in iterator:
@@ -193,9 +202,7 @@ def annotate(src, keyframes: Keyframes | None = None, *, out: Path, subtasks: in
         check_episode(ek, length, keyframes.subtasks, where)
         target[src.episode_slice(e)] = progress_target(length, ek.frames, ek.values, ek.outcome, ek.failure_onset)
         side[e].update(outcome=ek.outcome, failure_onset=ek.failure_onset if ek.outcome == "failure" else -1,
-                       keyframes=list(ek.frames), keyframe_values=list(ek.values))
-        if ek.source:
-            side[e]["source"] = ek.source
+                       keyframes=list(ek.frames), keyframe_values=list(ek.values), source=sources[e])
     stats = Stats({"episodes": src.num_episodes, **_outcome_counts(side), "frames": src.num_frames})
     return td.with_columns(src, {"progress": target}, out, stage="annotate",
                            params={"subtasks": keyframes.subtasks, "source": where},
