@@ -37,7 +37,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   U(I_t, I_t+1, F_t, F_t+1): its own U₀, anchors and labels from π₀'s rollouts), ``demo-start``
   (TACO with ``d_train.start: demos``: D_train(0) is the demos alone, Algorithm 1's line 2, not
   the whole annotated set; iteration 1's curation is taco-sim's), ``clean`` (a diagnostic: the
-  commanded row with the sim generator's offset std 1 mm and no per-frame noise), ``notac`` (TACO data, policy without
+  commanded row with the sim generator's offset std 1 mm and no per-frame noise), ``aim`` and ``aim-commanded``
+  (TACO (sim) and the commanded row with ``sim:aim``: no generator offset while the gripper is
+  scheduled open, so corrections through the grasp close on the object), ``notac`` (TACO data, policy without
   tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
   policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
   (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
@@ -77,7 +79,8 @@ def recipe_task(task: str) -> str | None:
     return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
-ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "notac", "w", "oracle", "zoffset", "retry", "clean")
+ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "notac", "w", "oracle", "zoffset", "retry", "clean",
+                 "aim", "aim-commanded")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
@@ -173,6 +176,8 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
             "generator": (
                 {"type": "vtdit", "refit": "real", "train": dict(prof["vtdit"])}
                 if row == "taco-vtdit"
+                # the aim rows: no generator offset while the gripper is scheduled open
+                else {"type": "sim", "arg": "aim"} if row in ("aim", "aim-commanded")
                 else {"type": "sim"}
             ),
         },
@@ -622,7 +627,8 @@ def _loop_classes():
             return f"sim (offset std {offset} m, noise std {noise} m)", SimGenerator(offset_std=offset, noise_std=noise)
 
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
-            "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop}
+            "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop,
+            "aim-commanded": CommandedLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -785,9 +791,11 @@ def run_task_seed(
     # rows that differ from taco-sim only after its iteration-1 anchors
     same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
-    for row in ("commanded", "zoffset", "retry", "clean"):
+    for row in ("commanded", "zoffset", "retry", "clean", "aim-commanded"):
         if row in want:
             go(row, row, links=same_anchors)
+    if "aim" in want:
+        go("aim", links=same_anchors)
     if "demo-start" in want:  # D_train(0) = D_demo: iteration 1's curation is taco-sim's, its D_train is not
         go("demo-start", links={**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
             "bounds.json", "candidates", "kept", "labelled", "replay.json", "refit")}})
@@ -912,6 +920,8 @@ def table(results: dict, episodes: int) -> str:
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",
         "clean": "diagnostic: commanded actions, generator offset 1 mm, no noise",
+        "aim": "ablation: sim:aim (no offset on the grasp)",
+        "aim-commanded": "ablation: sim:aim + commanded actions",
         "notac": "ablation: policy without tactile",
     }
     for task, seeds in results.items():

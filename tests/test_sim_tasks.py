@@ -246,6 +246,44 @@ def test_servo_variant_keeps_the_spring_task_and_restores_exactly():
     assert np.ptp(cols["action"][31:40, 2]) > 0.001    # the stroke's height moves with the force
 
 
+def test_sim_generator_aim_closes_on_the_object_from_an_arm_left_off_it():
+    """A correction from before the grasp, with the arm left off the eraser by the rollout: the
+    time-indexed expert closes on schedule wherever its seeded offset and the lag put it;
+    aimed (``sim:aim``) it goes back above the object, descends and closes on it. After the
+    close both are the same expert, offset included."""
+    from tacodata.backends.sim import SimGenerator
+
+    def close_error(env, spec, seed):
+        acts, mets = SimGenerator(spec).run(env, seed, 12, lambda e: e.metrics())
+        t = next(i for i, a in enumerate(acts) if a[6] > 0.5)
+        return float(np.linalg.norm(mets[t]["tcp"][:2] - mets[t]["object"][:2]))
+
+    with SimEnv("wipe_whiteboard_press", size=32, render=False) as env:
+        errors = {None: [], "aim": []}
+        for off in ([0.015, 0.01, 0.0], [0.0, 0.0, 0.03]):   # the arm off in x/y, or high
+            env.reset(seed=5)
+            while env.t < 12:
+                env.step(env.expert_action(np.array(off)))
+            state = env.get_state()
+            for spec in errors:
+                for seed in range(4):
+                    env.set_state(state)
+                    errors[spec].append(close_error(env, spec, seed))
+                    assert spec != "aim" or env.metrics()["grasped"]     # aimed, it holds the eraser
+        assert np.median(errors["aim"]) < 0.003 < np.median(errors[None])
+        assert max(errors["aim"]) < max(errors[None])
+        env.reset(seed=5)
+        while env.t < 20:                                           # past the close: nothing to aim
+            env.step(env.expert_action())
+        state = env.get_state()
+        runs = []
+        for spec in (None, "aim"):
+            env.set_state(state)
+            runs.append(SimGenerator(spec).run(env, 3, 6)[0])
+        np.testing.assert_array_equal(np.array(runs[0]), np.array(runs[1]))
+    assert SimGenerator("wipe_whiteboard,retry,aim").aim and not SimGenerator("aim").retry
+
+
 def test_sim_generator_retry_goes_back_and_redoes_the_skimmed_stroke():
     """A correction from mid-stroke of a too-light wipe: the time-indexed expert finishes its own
     stroke from where it is and leaves the skimmed part; re-timed (``sim:retry``) it returns to

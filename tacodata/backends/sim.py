@@ -9,7 +9,13 @@ actions can be scored against them. ``sim:TASK`` names the task; by default it i
 episode's instruction. ``sim:retry`` (or ``sim:TASK,retry``) re-times the expert: a correction
 from an anchor past the task's retry landmark, with the work not done, restarts the expert there
 (the wipe goes back above the stroke's start and wipes again) instead of finishing the expert's
-own time-indexed schedule from the anchor's frame.
+own time-indexed schedule from the anchor's frame. ``sim:aim`` aims the grasp: before
+the gripper's scheduled close the offset is held at zero and the target is the object's current
+x/y, and a correction from an anchor whose fingertips are more than ``AIM_TOL`` off the object in
+x/y restarts the expert's schedule above the object (the task's ``grasp_above`` landmark), so it
+descends and closes as the expert does from a reset. Without it the expert follows its schedule
+from wherever the rollout left the arm and closes 3–24 mm off the eraser (RESULTS-policy.md,
+session 13). Words combine: ``sim:TASK,retry,aim``.
 """
 
 from __future__ import annotations
@@ -18,18 +24,20 @@ import numpy as np
 
 from tacodata.errors import TacoError
 
+AIM_TOL = 0.003     # m: x/y distance of the fingertips from the object past which ``aim`` re-approaches
 
 class SimGenerator:
     name = "sim"
     resources = {"num_cpus": 1, "num_gpus": 0}  # one MuJoCo scene (physics and software rendering) per worker
 
     def __init__(self, arg: str | None = None, *, offset_std: float = 0.006, noise_std: float = 0.0015,
-                 retry: bool = False):
+                 retry: bool = False, aim: bool = False):
         words = [w for w in (arg or "").split(",") if w]
         self.retry = retry or "retry" in words
-        names = [w for w in words if w != "retry"]
+        self.aim = aim or "aim" in words
+        names = [w for w in words if w not in ("retry", "aim")]
         if len(names) > 1:
-            raise TacoError(f"sim generator: expected sim:[TASK][,retry] (one task at most), got sim:{arg}")
+            raise TacoError(f"sim generator: expected sim:[TASK][,retry][,aim] (one task at most), got sim:{arg}")
         self.task = names[0] if names else None
         self.offset_std = offset_std
         self.noise_std = noise_std
@@ -76,22 +84,33 @@ class SimGenerator:
 
     def run(self, env, seed: int, horizon: int, observe=None) -> tuple[list[np.ndarray], list]:
         """One candidate from ``env``'s current state: ``horizon`` expert steps with the seeded
-        offset and noise (``retry``: the expert re-timed to the task's retry landmark). Returns the
+        offset and noise (``retry``: the expert re-timed to the task's retry landmark; ``aim``: the
+        grasp aimed at the object). Returns the
         ``horizon + 1`` actions (the last is commanded, not stepped) and ``observe(env)`` at each
         frame before its action."""
         rng = np.random.default_rng(seed)
         offset = rng.normal(0, self.offset_std, 3)
-        frame = env.retry_frame() if self.retry else None
+        frame = env.retry_frame() if self.retry else float(env.t)   # the expert's schedule frame
+        above, close = env.grasp_frames()
+        if self.aim and above < frame < close - 1:
+            met = env.metrics()
+            if np.linalg.norm(np.asarray(met["tcp"])[:2] - np.asarray(met["object"])[:2]) > AIM_TOL:
+                frame = float(above)
         actions, seen = [], []
         for i in range(horizon + 1):
-            a = env.expert_action(offset, frame)
+            if self.aim and frame < close - 1:   # the gripper scheduled open, before the close
+                target = env.expert_target(None, frame)
+                target[:2] = env.metrics()["object"][:2]
+                a = env.action_towards(target, env.scheduled_grip(frame))
+            else:
+                a = env.expert_action(offset, frame)
             a[:3] += rng.normal(0, self.noise_std, 3)
             if observe is not None:
                 seen.append(observe(env))
             actions.append(a)
             if i < horizon:
                 env.step(a)
-                frame = None if frame is None else frame + 1
+                frame += 1
         return actions, seen
 
     def close(self) -> None:

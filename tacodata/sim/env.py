@@ -318,20 +318,42 @@ class SimEnv:
         schedule's frame to act from instead of the episode's (a re-timed correction).
         ``servo``: let the task correct the target from what the fingertips feel
         (:meth:`SimTask.servo`; the scripted base policy passes False)."""
-        frames, pts, grips = self._plan
+        return self.action_towards(self.expert_target(offset, frame, servo), self.scheduled_grip(frame))
+
+    def expert_target(self, offset: np.ndarray | None = None, frame: float | None = None,
+                      servo: bool = True) -> np.ndarray:
+        """The TCP position :meth:`expert_action` commands towards (same arguments)."""
+        frames, pts, _ = self._plan
         t1 = min((self.t if frame is None else frame) + 1, frames[-1])
         target = schedule_target(frames, pts, t1, smooth=self._params[P_SCHEDULE] == SCHEDULES["smooth"])
         if offset is not None:
             target = target + offset
         if servo:
             target = self.spec.servo(self, target, t1)
-        grip = grips[np.searchsorted(frames, t1, side="right") - 1] if t1 < frames[-1] else grips[-1]
+        return target
+
+    def action_towards(self, target: np.ndarray, grip: float) -> np.ndarray:
+        """The action that moves the commanded TCP towards ``target`` (at most MAX_STEP), upright
+        gripper, gripper command ``grip``."""
         delta = target - self.ud[U_POS]
         n = np.linalg.norm(delta)
         if n > MAX_STEP:
             delta *= MAX_STEP / n
         rot = mat_to_euler(R_DOWN @ _quat_to_mat(self.ud[U_QUAT]).T)
         return np.concatenate([delta, rot, [grip]])
+
+    def grasp_frames(self) -> tuple[float, float]:
+        """The schedule frames the expert is above the object (``grasp_above``) and closes the
+        gripper on it (``grasp_closed``)."""
+        frames, ph = self._plan[0], self.spec.phases
+        return float(frames[ph["grasp_above"]]), float(frames[ph["grasp_closed"]])
+
+    def scheduled_grip(self, frame: float | None = None) -> float:
+        """The expert's scheduled gripper command for its next action (1 closed, 0 open), from
+        this frame or from schedule frame ``frame``."""
+        frames, _, grips = self._plan
+        t1 = min((self.t if frame is None else frame) + 1, frames[-1])
+        return float(grips[np.searchsorted(frames, t1, side="right") - 1] if t1 < frames[-1] else grips[-1])
 
 
 def restore_frame(ds, index: int, *, size: int | None = None, render: bool = True) -> SimEnv:

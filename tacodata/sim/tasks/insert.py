@@ -61,7 +61,7 @@ class Insert(SimTask):
     instruction = "pick up the green peg and insert it into the square hole"
     subtasks = ("grasp the peg", "insert the peg")
     object_joint = "peg"
-    phases = {"grasp_closed": 3, "insert": 6, "insert_end": 7}
+    phases = {"grasp_above": 1, "grasp_closed": 3, "insert": 6, "insert_end": 7}
     peg_half = PEG_HALF
     hole_half, hole_top, chamfer = HOLE_HALF, HOLE_TOP, CHAMFER
     max_bias = 0.014             # m of lateral bias the base policy carries at most

@@ -24,7 +24,7 @@ class WipeWhiteboard(SimTask):
     instruction = "pick up the eraser and wipe the blue mark off the whiteboard"
     subtasks = ("grasp the eraser", "wipe off the mark")
     object_joint = "eraser"
-    phases = {"grasp_closed": 3, "approach": 5, "press": 6, "wipe_end": 7}
+    phases = {"grasp_above": 1, "grasp_closed": 3, "approach": 5, "press": 6, "wipe_end": 7}
     retry = "approach"                # lift back above the stroke's start, press again, wipe
     wipe_threshold = WIPE_THRESHOLD   # N; a variant may ask for a firmer press
     board_half_z = BOARD_HALF[2]      # m; a variant may stand the board higher (room to lower it)
