@@ -10,12 +10,14 @@ episode's instruction. ``sim:retry`` (or ``sim:TASK,retry``) re-times the expert
 from an anchor past the task's retry landmark, with the work not done, restarts the expert there
 (the wipe goes back above the stroke's start and wipes again) instead of finishing the expert's
 own time-indexed schedule from the anchor's frame. ``sim:aim`` aims the grasp: before
-the gripper's scheduled close the offset is held at zero and the target is the object's current
-x/y, and a correction from an anchor whose fingertips are more than ``AIM_TOL`` off the object in
-x/y restarts the expert's schedule above the object (the task's ``grasp_above`` landmark), so it
-descends and closes as the expert does from a reset. Without it the expert follows its schedule
-from wherever the rollout left the arm and closes 3–24 mm off the eraser (RESULTS-policy.md,
-session 13). Words combine: ``sim:TASK,retry,aim``.
+the gripper's scheduled close the offset is held at zero, the target is the object's current x/y
+and the commanded step is at most ``AIM_STEP``; a correction from an anchor past the expert's
+approach above the object re-enters the schedule's descent at the height the arm is at (at least
+``AIM_CLEAR`` above the object), and while its fingertips are more than ``AIM_TOL`` off the object
+in x/y the schedule waits (at most ``AIM_WAIT`` frames), so it closes on the object as the expert
+does from a reset. Without it the expert follows its schedule from wherever the rollout left the
+arm and closes 3–24 mm off the eraser (RESULTS-policy.md, session 13). Words combine:
+``sim:TASK,retry,aim``.
 """
 
 from __future__ import annotations
@@ -24,7 +26,10 @@ import numpy as np
 
 from tacodata.errors import TacoError
 
-AIM_TOL = 0.003     # m: x/y distance of the fingertips from the object past which ``aim`` re-approaches
+AIM_TOL = 0.003     # m: x/y distance of the fingertips from the object the aimed expert descends within
+AIM_CLEAR = 0.04    # m above the object's centre the aimed expert re-enters the descent at least
+AIM_STEP = 0.02     # m: the aimed expert's commanded step at most (the FR3's joint accelerations)
+AIM_WAIT = 4        # frames the aimed expert's schedule waits for the alignment at most
 
 class SimGenerator:
     name = "sim"
@@ -93,15 +98,19 @@ class SimGenerator:
         frame = env.retry_frame() if self.retry else float(env.t)   # the expert's schedule frame
         above, close = env.grasp_frames()
         if self.aim and above < frame < close - 1:
-            met = env.metrics()
-            if np.linalg.norm(np.asarray(met["tcp"])[:2] - np.asarray(met["object"])[:2]) > AIM_TOL:
-                frame = float(above)
+            frame = self._reentry(env, frame, above)
+        waited = 0
         actions, seen = [], []
         for i in range(horizon + 1):
+            hold = False
             if self.aim and frame < close - 1:   # the gripper scheduled open, before the close
+                met = env.metrics()
+                obj, tcp = np.asarray(met["object"]), np.asarray(met["tcp"])
+                hold = frame >= above and waited < AIM_WAIT and np.linalg.norm(tcp[:2] - obj[:2]) > AIM_TOL
+                waited += hold
                 target = env.expert_target(None, frame)
-                target[:2] = env.metrics()["object"][:2]
-                a = env.action_towards(target, env.scheduled_grip(frame))
+                target[:2] = obj[:2]
+                a = env.action_towards(target, env.scheduled_grip(frame), AIM_STEP)
             else:
                 a = env.expert_action(offset, frame)
             a[:3] += rng.normal(0, self.noise_std, 3)
@@ -110,8 +119,21 @@ class SimGenerator:
             actions.append(a)
             if i < horizon:
                 env.step(a)
-                frame += 1
+                frame += 0 if hold else 1
         return actions, seen
+
+    @staticmethod
+    def _reentry(env, frame: float, above: float) -> float:
+        """The schedule frame in the expert's descent onto the object (from ``above`` to the
+        anchor's ``frame``) whose height is the arm's commanded height now, or AIM_CLEAR above
+        the object if that is lower: the aimed correction goes on from there, not from below it."""
+        from tacodata.sim.env import U_POS
+
+        want = max(float(env.ud[U_POS][2]), float(env.metrics()["object"][2]) + AIM_CLEAR)
+        for f in np.arange(frame, above, -0.25):
+            if env.expert_target(None, f)[2] >= want:
+                return float(f)
+        return float(above)
 
     def close(self) -> None:
         for env in self._envs.values():

@@ -332,13 +332,13 @@ class SimEnv:
             target = self.spec.servo(self, target, t1)
         return target
 
-    def action_towards(self, target: np.ndarray, grip: float) -> np.ndarray:
-        """The action that moves the commanded TCP towards ``target`` (at most MAX_STEP), upright
-        gripper, gripper command ``grip``."""
+    def action_towards(self, target: np.ndarray, grip: float, max_step: float = MAX_STEP) -> np.ndarray:
+        """The action that moves the commanded TCP towards ``target`` (at most ``max_step`` m),
+        upright gripper, gripper command ``grip``."""
         delta = target - self.ud[U_POS]
         n = np.linalg.norm(delta)
-        if n > MAX_STEP:
-            delta *= MAX_STEP / n
+        if n > max_step:
+            delta *= max_step / n
         rot = mat_to_euler(R_DOWN @ _quat_to_mat(self.ud[U_QUAT]).T)
         return np.concatenate([delta, rot, [grip]])
 
