@@ -436,6 +436,43 @@ def cmd_corrections(a) -> None:
         print(f"{a.subset}: the real episodes and the {erasing} erasing corrections")
 
 
+def cmd_grasps(a) -> None:
+    """Re-simulate every correction of ITER/train anchored before the grasp's close, from its
+    anchor and seed, with the sim generator as it is and aimed (``sim:aim``): where the gripper
+    closes (x/y from the object, mm) and how far the object is lifted by the segment's end."""
+    import tacodata.dataset as td
+    from tacodata.backends.sim import SimGenerator
+    from tacodata.sim.env import restore_frame
+
+    it = Path(a.iter)
+    anc, train = td.open(it / "anchored"), td.open(it / "train")
+    print("anchor   plain: close frame, x/y mm, lift mm   aimed: close frame, x/y mm, lift mm")
+    errors = {"plain": [], "aim": []}
+    for r in train.episodes_sidecar.to_pylist():
+        if r["source"] != "imagined":
+            continue
+        line = f"{r['anchor_frame']:6d}"
+        for name, gen in (("plain", SimGenerator()), ("aim", SimGenerator("aim"))):
+            env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
+            if not r["anchor_frame"] < env.grasp_frames()[1] - 1:
+                break
+            acts, mets = gen.run(env, r["seed"], a.horizon, lambda e: e.metrics())
+            env.close()
+            t = next((i for i, x in enumerate(acts) if x[6] > 0.5), None)
+            if t is None:
+                line += f"   {name}: no close in {a.horizon} frames"
+                continue
+            err = 1000 * float(np.linalg.norm(mets[t]["tcp"][:2] - mets[t]["object"][:2]))
+            errors[name].append(err)
+            line += f"   {t:5d} {err:6.1f} {1000 * (mets[-1]['object'][2] - mets[0]['object'][2]):6.1f}"
+        else:
+            print(line)
+    for name, e in errors.items():
+        if e:
+            print(f"{name}: {len(e)} closes, x/y from the object {min(e):.1f}–{max(e):.1f} mm "
+                  f"(median {np.median(e):.1f})")
+
+
 def cmd_anchors(a) -> None:
     from scipy.ndimage import median_filter
 
@@ -592,6 +629,9 @@ def main() -> None:
                    help="the generator's offset std (m) the corrections were made with (default: its own)")
     c.add_argument("--subset", default=None, help="write the real episodes plus the erasing corrections here")
     c.add_argument("--retry", action="store_true", help="re-simulate with the generator's retry (the expert re-timed)")
+    gr = sub.add_parser("grasps")
+    gr.add_argument("iter", help="a loop iteration directory (ITER/anchored, ITER/train)")
+    gr.add_argument("--horizon", type=int, default=12)
     bo = sub.add_parser("bounds")
     bo.add_argument("run", nargs="+", help="loop directories (RUN/base/bounds.json, RUN/iter-k/candidates)")
     ie = sub.add_parser("idvm-error")
@@ -603,7 +643,7 @@ def main() -> None:
      "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
      "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,
-     "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections}[a.cmd](a)
+     "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections, "grasps": cmd_grasps}[a.cmd](a)
 
 
 if __name__ == "__main__":
