@@ -31,6 +31,7 @@ AIM_CLEAR = 0.04    # m above the object's centre the aimed expert re-enters the
 AIM_STEP = 0.02     # m: the aimed expert's commanded step at most (the FR3's joint accelerations)
 AIM_WAIT = 4        # frames the aimed expert's schedule waits for the alignment at most
 
+
 class SimGenerator:
     name = "sim"
     resources = {"num_cpus": 1, "num_gpus": 0}  # one MuJoCo scene (physics and software rendering) per worker
@@ -90,9 +91,8 @@ class SimGenerator:
     def run(self, env, seed: int, horizon: int, observe=None) -> tuple[list[np.ndarray], list]:
         """One candidate from ``env``'s current state: ``horizon`` expert steps with the seeded
         offset and noise (``retry``: the expert re-timed to the task's retry landmark; ``aim``: the
-        grasp aimed at the object). Returns the
-        ``horizon + 1`` actions (the last is commanded, not stepped) and ``observe(env)`` at each
-        frame before its action."""
+        grasp aimed at the object). Returns the ``horizon + 1`` actions (the last is commanded,
+        not stepped) and ``observe(env)`` at each frame before its action."""
         rng = np.random.default_rng(seed)
         offset = rng.normal(0, self.offset_std, 3)
         frame = env.retry_frame() if self.retry else float(env.t)   # the expert's schedule frame
