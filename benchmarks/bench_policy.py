@@ -38,8 +38,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   (TACO with ``d_train.start: demos``: D_train(0) is the demos alone, Algorithm 1's line 2, not
   the whole annotated set; iteration 1's curation is taco-sim's), ``clean`` (a diagnostic: the
   commanded row with the sim generator's offset std 1 mm and no per-frame noise), ``aim`` and ``aim-commanded``
-  (TACO (sim) and the commanded row with ``sim:aim``: no generator offset while the gripper is
-  scheduled open, so corrections through the grasp close on the object), ``notac`` (TACO data, policy without
+  (TACO (sim) and the commanded row with ``sim:aim``: the sim generator aims a correction's grasp at
+  the object, with no offset before the close and a re-approach from the arm's height), ``notac`` (TACO data, policy without
   tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
   policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
   (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
@@ -176,7 +176,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
             "generator": (
                 {"type": "vtdit", "refit": "real", "train": dict(prof["vtdit"])}
                 if row == "taco-vtdit"
-                # the aim rows: no generator offset while the gripper is scheduled open
+                # the aim rows: the sim generator aims a correction's grasp (docs/imagine.md)
                 else {"type": "sim", "arg": "aim"} if row in ("aim", "aim-commanded")
                 else {"type": "sim"}
             ),
@@ -920,7 +920,7 @@ def table(results: dict, episodes: int) -> str:
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",
         "clean": "diagnostic: commanded actions, generator offset 1 mm, no noise",
-        "aim": "ablation: sim:aim (no offset on the grasp)",
+        "aim": "ablation: sim:aim (the corrections' grasp aimed)",
         "aim-commanded": "ablation: sim:aim + commanded actions",
         "notac": "ablation: policy without tactile",
     }
