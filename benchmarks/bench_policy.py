@@ -39,8 +39,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   the whole annotated set; iteration 1's curation is taco-sim's), ``clean`` (a diagnostic: the
   commanded row with the sim generator's offset std 1 mm and no per-frame noise), ``aim`` and ``aim-commanded``
   (TACO (sim) and the commanded row with ``sim:aim``: the sim generator aims a correction's grasp at
-  the object, with no offset before the close and a re-approach from the arm's height), ``notac`` (TACO data, policy without
-  tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
+  the object, with no offset before the close and a re-approach from the arm's height), ``notac``
+  (TACO data, policy without tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
   policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
   (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
   evaluation-only ``eval_failure_onset``; it measures what the value model's anchors cost).
