@@ -134,6 +134,11 @@ def check_backend(role: str, spec: dict, where: str) -> None:
                         f"available: {', '.join(sorted(names))}")
     if spec["type"] == "remote" and not spec.get("url"):
         raise TacoError(f"{where}: backends.{role}: the remote generator needs url: http://HOST:PORT")
+    if spec["type"] == "sim":   # cheap to build (no scene until it samples): its argument is checked now
+        try:
+            build_backend(spec)
+        except TacoError as exc:
+            raise TacoError(f"{where}: backends.{role}: {exc}") from None
     env = spec.get("token_env")
     if env and env not in os.environ:
         raise TacoError(f"{where}: backends.{role}.token_env: environment variable {env} is not set")

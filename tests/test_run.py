@@ -144,6 +144,9 @@ def test_recipe_errors(tmp_path):
     assert_user_error(run("run", bad, "-o", tmp_path / "o"), "TACO_NO_SUCH_VAR is not set")
     bad.write_text(sim + "backends: {generator: {type: remote}}\n")
     assert_user_error(run("run", bad, "-o", tmp_path / "o"), "needs url")
+    bad.write_text(sim + "backends: {generator: {type: sim, arg: aimm}}\n")   # a misspelt option: before any work
+    res = run("run", bad, "-o", tmp_path / "o", "--check")
+    assert_user_error(res, "backends.generator", "'aimm' is neither a task")
     # a bad stage parameter names the recipe key, not a CLI option
     bad.write_text(sim + "filter: {workspace: [0.8, 0.2, -0.4, 0.4, 0, 0.6]}\n")
     res = run("run", bad, "-o", tmp_path / "o")

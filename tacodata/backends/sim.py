@@ -45,6 +45,12 @@ class SimGenerator:
         if len(names) > 1:
             raise TacoError(f"sim generator: expected sim:[TASK][,retry][,aim] (one task at most), got sim:{arg}")
         self.task = names[0] if names else None
+        if self.task is not None:
+            from tacodata.sim.tasks import TASKS  # the registry alone: no MuJoCo
+
+            if self.task not in TASKS:
+                raise TacoError(f"sim generator: {self.task!r} is neither a task ({', '.join(TASKS)}) "
+                                f"nor an option (retry, aim)")
         self.offset_std = offset_std
         self.noise_std = noise_std
         self._envs: dict = {}
@@ -62,8 +68,6 @@ class SimGenerator:
         from tacodata.sim.env import TASKS
 
         if self.task:
-            if self.task not in TASKS:
-                raise TacoError(f"sim generator: unknown task {self.task!r} (known: {', '.join(TASKS)})")
             return self.task
         by_instruction = {v: k for k, v in TASKS.items()}
         if anchor.task not in by_instruction:
