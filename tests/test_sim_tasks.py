@@ -104,6 +104,29 @@ def test_touch_variants_randomise_what_the_camera_barely_sees(variants):
             assert len(heights) == 6 and max(heights) - min(heights) > 0.002
 
 
+def test_insert_press_places_the_peg_and_the_hole_near_one_place():
+    """insert_press is insert_touch with the peg and the hole within ± 5 mm (not ± 20) of their
+    centres, and the hidden height drawn as insert_touch draws it; the expert still inserts."""
+    from tacodata.sim.env import U_PARAMS
+    from tacodata.sim.tasks.insert_touch import P_HEIGHT
+
+    spread = {}
+    for task in ("insert_touch", "insert_press"):
+        with SimEnv(task, render=False) as env:
+            params = []
+            for s in range(12):
+                env.reset(s)
+                params.append(env.ud[U_PARAMS].copy())
+            params = np.array(params)
+            centre = np.array([0.45, -0.15, 0.56, 0.12])
+            spread[task] = np.abs(params[:, 1:5] - centre).max()
+            heights = params[:, P_HEIGHT]
+    assert spread["insert_press"] <= 0.005 < spread["insert_touch"] <= 0.02
+    assert np.ptp(heights) > 0.004                                       # the height still varies
+    _, side, _ = simulate("insert_press", 3, source="demo", render=False)
+    assert side["outcome"] == "success"
+
+
 def _height(task, cols, slot):
     from tacodata.sim import restore
     from tacodata.sim.env import U_PARAMS

@@ -10,6 +10,7 @@ from __future__ import annotations
 from tacodata.errors import TacoError
 from tacodata.sim.tasks.base import SimTask
 from tacodata.sim.tasks.insert import Insert
+from tacodata.sim.tasks.insert_press import InsertPress
 from tacodata.sim.tasks.insert_touch import InsertTouch
 from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
 from tacodata.sim.tasks.wipe_whiteboard_press import WipeWhiteboardPress
@@ -47,5 +48,6 @@ register(WipeWhiteboardHeight())
 register(WipeWhiteboardSpring())
 register(WipeWhiteboardServo())   # the spring board with an expert that servoes on force
 register(WipeWhiteboardPress())   # the servo board with the eraser within ± 5 mm: the grasp needs no aim
+register(InsertPress())           # insert_touch with the peg and the hole within ± 5 mm
 
 __all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]

@@ -65,6 +65,7 @@ class Insert(SimTask):
     peg_half = PEG_HALF
     hole_half, hole_top, chamfer = HOLE_HALF, HOLE_TOP, CHAMFER
     max_bias = 0.014             # m of lateral bias the base policy carries at most
+    peg_spread = hole_spread = 0.02   # m; the peg and the hole are placed uniformly within ± this in x and y
 
     def objects_xml(self) -> str:
         p = self.peg_half
@@ -82,8 +83,9 @@ class Insert(SimTask):
                 "hole_body": blk}
 
     def place(self, env, rng, params) -> None:
-        px, py = 0.45 + rng.uniform(-0.02, 0.02), -0.15 + rng.uniform(-0.02, 0.02)
-        hx, hy = 0.56 + rng.uniform(-0.02, 0.02), 0.12 + rng.uniform(-0.02, 0.02)
+        d, e = self.peg_spread, self.hole_spread
+        px, py = 0.45 + rng.uniform(-d, d), -0.15 + rng.uniform(-d, d)
+        hx, hy = 0.56 + rng.uniform(-e, e), 0.12 + rng.uniform(-e, e)
         q = env.data.qpos
         q[env.obj:env.obj + 3] = (px, py, q[env.obj + 2])
         env.model.body_pos[env.handles["hole_body"]][:2] = hx, hy
