@@ -272,8 +272,8 @@ def test_servo_variant_keeps_the_spring_task_and_restores_exactly():
 def test_sim_generator_aim_closes_on_the_object_from_an_arm_left_off_it():
     """A correction from before the grasp, with the arm left off the eraser by the rollout: the
     time-indexed expert closes on schedule wherever its seeded offset and the lag put it;
-    aimed (``sim:aim``) it goes back above the object, descends and closes on it. After the
-    close both are the same expert, offset included."""
+    aimed (``sim:aim``) it re-enters the descent at the arm's height, aligns over the object and
+    closes on it. After the close both are the same expert, offset included."""
     from tacodata.backends.sim import SimGenerator
 
     def close_error(env, spec, seed):
