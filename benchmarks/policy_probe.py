@@ -446,18 +446,20 @@ def cmd_grasps(a) -> None:
 
     it = Path(a.iter)
     anc, train = td.open(it / "anchored"), td.open(it / "train")
+    gens = {"plain": SimGenerator(), "aim": SimGenerator("aim")}
     print("anchor   plain: close frame, x/y mm, lift mm   aimed: close frame, x/y mm, lift mm")
-    errors = {"plain": [], "aim": []}
+    errors = {name: [] for name in gens}
     for r in train.episodes_sidecar.to_pylist():
         if r["source"] != "imagined":
             continue
-        line = f"{r['anchor_frame']:6d}"
-        for name, gen in (("plain", SimGenerator()), ("aim", SimGenerator("aim"))):
-            env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
-            if not r["anchor_frame"] < env.grasp_frames()[1] - 1:
-                break
-            acts, mets = gen.run(env, r["seed"], a.horizon, lambda e: e.metrics())
+        env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
+        if r["anchor_frame"] >= env.grasp_frames()[1] - 1:   # anchored at or after the close: nothing to aim
             env.close()
+            continue
+        state, line = env.get_state(), f"{r['anchor_frame']:6d}"
+        for name, gen in gens.items():
+            env.set_state(state)
+            acts, mets = gen.run(env, r["seed"], a.horizon, lambda e: e.metrics())
             t = next((i for i, x in enumerate(acts) if x[6] > 0.5), None)
             if t is None:
                 line += f"   {name}: no close in {a.horizon} frames"
@@ -465,8 +467,8 @@ def cmd_grasps(a) -> None:
             err = 1000 * float(np.linalg.norm(mets[t]["tcp"][:2] - mets[t]["object"][:2]))
             errors[name].append(err)
             line += f"   {t:5d} {err:6.1f} {1000 * (mets[-1]['object'][2] - mets[0]['object'][2]):6.1f}"
-        else:
-            print(line)
+        env.close()
+        print(line)
     for name, e in errors.items():
         if e:
             print(f"{name}: {len(e)} closes, x/y from the object {min(e):.1f}–{max(e):.1f} mm "

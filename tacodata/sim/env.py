@@ -324,7 +324,7 @@ class SimEnv:
                       servo: bool = True) -> np.ndarray:
         """The TCP position :meth:`expert_action` commands towards (same arguments)."""
         frames, pts, _ = self._plan
-        t1 = min((self.t if frame is None else frame) + 1, frames[-1])
+        t1 = self._next_frame(frame)
         target = schedule_target(frames, pts, t1, smooth=self._params[P_SCHEDULE] == SCHEDULES["smooth"])
         if offset is not None:
             target = target + offset
@@ -352,8 +352,13 @@ class SimEnv:
         """The expert's scheduled gripper command for its next action (1 closed, 0 open), from
         this frame or from schedule frame ``frame``."""
         frames, _, grips = self._plan
-        t1 = min((self.t if frame is None else frame) + 1, frames[-1])
+        t1 = self._next_frame(frame)
         return float(grips[np.searchsorted(frames, t1, side="right") - 1] if t1 < frames[-1] else grips[-1])
+
+    def _next_frame(self, frame: float | None) -> float:
+        """The schedule frame the next action heads for: one past this frame (or ``frame``), at
+        most the schedule's last."""
+        return min((self.t if frame is None else frame) + 1, self._plan[0][-1])
 
 
 def restore_frame(ds, index: int, *, size: int | None = None, render: bool = True) -> SimEnv:
