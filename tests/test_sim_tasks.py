@@ -127,6 +127,37 @@ def test_insert_press_places_the_peg_and_the_hole_near_one_place():
     assert side["outcome"] == "success"
 
 
+
+def _lifts_with_a_high_close(task: str, dz: float, seeds=range(100, 103)) -> int:
+    """In how many scenes the expert still lifts the peg when its TCP is held ``dz`` m above its
+    grasp height until the close."""
+    lifted = 0
+    with SimEnv(task, render=False) as env:
+        for s in seeds:
+            env.reset(s)
+            z0 = env.metrics()["object"][2]
+            while env.t < 24:
+                env.step(env.expert_action(np.array([0.0, 0.0, dz]) if env.t < 17 else None))
+            lifted += env.metrics()["object"][2] - z0 > 0.03
+    return lifted
+
+
+def test_insert_grip_grasps_low_so_a_high_close_still_lifts_the_peg():
+    """insert_grip closes 34 mm below the peg's top (insert_press: 14 mm). A close 12 mm above the
+    expert's height loses insert_press's peg and keeps insert_grip's, and the expert still inserts
+    the peg grasped low, with the block at its highest and lowest."""
+    from tacodata.sim.tasks.insert_touch import P_HEIGHT
+
+    assert registry.get("insert_grip").grasp_depth > registry.get("insert_press").grasp_depth
+    assert _lifts_with_a_high_close("insert_press", 0.012) == 0
+    assert _lifts_with_a_high_close("insert_grip", 0.012) == 3
+    heights = []
+    for s in range(8):
+        cols, side, _ = simulate("insert_grip", s, source="demo", render=False)
+        assert side["outcome"] == "success"
+        heights.append(_height("insert_grip", cols, P_HEIGHT))
+    assert max(heights) > 0.004 and min(heights) < -0.004          # high and low blocks both inserted
+
 def _height(task, cols, slot):
     from tacodata.sim import restore
     from tacodata.sim.env import U_PARAMS

@@ -290,6 +290,8 @@ class SimEnv:
         pos = np.clip(ud[U_POS] + a[:3], *WORKSPACE)
         rot = euler_to_mat(a[3:6]) @ _quat_to_mat(ud[U_QUAT])
         grip = float(np.clip(a[6], 0.0, 1.0))
+        if self.spec.grip_threshold is not None:
+            grip = float(grip > self.spec.grip_threshold)
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = rot, pos
         q, _ = ik(pose, d.qpos[self._arm_q], iters=30)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from tacodata.errors import TacoError
 from tacodata.sim.tasks.base import SimTask
 from tacodata.sim.tasks.insert import Insert
+from tacodata.sim.tasks.insert_grip import InsertGrip
 from tacodata.sim.tasks.insert_press import InsertPress
 from tacodata.sim.tasks.insert_touch import InsertTouch
 from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
@@ -51,3 +52,4 @@ register(WipeWhiteboardPress())   # the servo board with the eraser within ± 5 
 register(InsertPress())           # insert_touch with the peg and the hole within ± 5 mm
 
 __all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]
+register(InsertGrip())            # insert_press grasped 34 mm below the top: the grasp survives a close 20 mm high

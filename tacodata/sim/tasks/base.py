@@ -26,6 +26,10 @@ class SimTask(ABC):
     # the landmark a correction anchored after it, with the work not done, restarts the expert at
     # (SimEnv.retry_frame, the sim generator's ``retry``); None: the expert continues its schedule
     retry: str | None = None
+    # None: the gripper command in [0, 1] sets the finger opening continuously (0.7 leaves a 24 mm
+    # peg loose); a number: commands above it close fully and the rest open, as a hand driven by
+    # grasp/open primitives does
+    grip_threshold: float | None = None
 
     # --- scene ---------------------------------------------------------------------------------
     @abstractmethod

@@ -66,6 +66,7 @@ class Insert(SimTask):
     hole_half, hole_top, chamfer = HOLE_HALF, HOLE_TOP, CHAMFER
     max_bias = 0.014             # m of lateral bias the base policy carries at most
     peg_spread = hole_spread = 0.02   # m; the peg and the hole are placed uniformly within ± this in x and y
+    grasp_depth = 0.014          # m; the TCP closes this far below the peg's top
 
     def objects_xml(self) -> str:
         p = self.peg_half
@@ -104,8 +105,7 @@ class Insert(SimTask):
         from tacodata.sim.env import START_POS
 
         px, py, hx, hy = params[1:5]
-        grasp = 2 * self.peg_half[2] - 0.014
-        below = 2 * self.peg_half[2] - 0.014           # TCP height above the peg's bottom
+        grasp = below = 2 * self.peg_half[2] - self.grasp_depth   # TCP height above the peg's bottom
         top = self.hole_top + self.block_z(params)
         return [(0, *START_POS, 0), (8, px, py, grasp + 0.08, 0), (13, px, py, grasp, 0), (16, px, py, grasp, 1),
                 (21, px, py, 0.2, 1), (29, hx, hy, top + below + 0.02, 1),
