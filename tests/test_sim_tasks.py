@@ -158,6 +158,17 @@ def test_insert_grip_grasps_low_so_a_high_close_still_lifts_the_peg():
         heights.append(_height("insert_grip", cols, P_HEIGHT))
     assert max(heights) > 0.004 and min(heights) < -0.004          # high and low blocks both inserted
 
+
+def test_a_grip_threshold_makes_the_gripper_binary():
+    """insert_grip's hand closes fully on any command above 0.5 and opens below it; the other tasks
+    keep the continuous opening, so their datasets replay as recorded."""
+    for task, expect in (("insert_grip", {0.7: 0.0, 0.3: 0.04}), ("insert_press", {0.7: 0.012, 0.3: 0.028})):
+        with SimEnv(task, render=False) as env:
+            for grip, ctrl in expect.items():
+                env.reset(0)
+                env.step(np.array([0, 0, 0, 0, 0, 0, grip]))
+                assert env.data.ctrl[7:9] == pytest.approx([ctrl, ctrl]), (task, grip)
+
 def _height(task, cols, slot):
     from tacodata.sim import restore
     from tacodata.sim.env import U_PARAMS
