@@ -231,7 +231,9 @@ def oracle_progress(n: int, onset: int, window: int, eps: float):
 
 def failure_class(task: str, mets: list[dict], ok: bool) -> str:
     """Why an episode failed, from the simulator's per-frame metrics: ``no grasp`` / ``dropped``
-    (imitation), ``missed`` (never reached the contact the task needs: perception/trajectory) or a
+    (imitation; but ``dropped at contact``, a contact failure, when the object touched the board or
+    the block between the lift and the loss: true of every insert_grip drop session 15 looked
+    at), ``missed`` (never reached the contact the task needs: perception/trajectory) or a
     contact failure: the eraser touched the board but left > 10 % of the mark, ``too light`` when
     most contact frames are below the erasing force, ``too hard`` when most are above the
     variant's upper limit (the spring board's 45 N, where the felt streaks), ``under-erased``
@@ -240,10 +242,13 @@ def failure_class(task: str, mets: list[dict], ok: bool) -> str:
 
     if ok:
         return "success"
-    if lift_frame(mets) is None:
+    lift = lift_frame(mets)
+    if lift is None:
         return "no grasp"
     if not mets[-1]["grasped"]:
-        return "dropped"
+        lost = next(t for t in range(lift, len(mets)) if not mets[t]["grasped"])
+        # a drop after the object touched the board or the block is how that contact ended
+        return "dropped at contact (contact)" if any(m["contact"] for m in mets[lift:lost + 1]) else "dropped"
     from tacodata.sim.tasks import get
 
     spec = get(task)

@@ -41,3 +41,30 @@ def test_an_open_filter_stays_open_across_iterations(tmp_path):
     loop = bench(recipe, tmp_path / "row", open_filter=True)
     assert loop._bounds(tmp_path / "row/iter-1", None, [], base) is base
     assert not (tmp_path / "row/iter-1/bounds.json").exists()
+
+
+def _frames(n, lift=None, lost=None, contact=()):
+    """Per-frame simulator metrics of an insert episode: lifted from ``lift``, let go at ``lost``,
+    peg–block contact at the frames in ``contact``."""
+    out = []
+    for t in range(n):
+        held = lift is not None and t >= lift and (lost is None or t < lost)
+        out.append({"grasped": held, "object": [0.45, -0.15, 0.04 + (0.05 if held else 0.0)],
+                    "contact": t in contact, "hole_error": 0.1, "peg_bottom": 0.08, "hole_z": 0.0,
+                    "lateral_force": 0.0})
+    return out
+
+
+def test_a_drop_after_contact_is_a_contact_failure():
+    """The breakdown calls a drop that follows peg–block contact a contact failure, a drop in free
+    air an imitation one, and an episode never lifted ``no grasp``."""
+    from bench_policy import failure_class
+
+    def cls(ok=False, **kw):
+        return failure_class("insert_grip", _frames(45, **kw), ok)
+
+    assert cls() == "no grasp"
+    assert cls(lift=18, lost=30) == "dropped"
+    assert cls(lift=18, lost=30, contact={28}) == "dropped at contact (contact)"
+    assert cls(lift=18, lost=30, contact={35}) == "dropped"          # the contact came after the loss
+    assert cls(True, lift=18, lost=30, contact={28}) == "success"
