@@ -37,6 +37,9 @@
         set's bounds and with bounds recalibrated on the annotated set plus rollouts 1..k
     uv run python benchmarks/policy_probe.py idvm-error ITER OUT MODEL ...
         each IDVM's action error on ITER's kept corrections, against the simulator's commanded actions
+    uv run python benchmarks/policy_probe.py idvm-size ITER OUT SIZE ... [--frames 1|2] [--steps 300]
+        the IDVM's action error on ITER's kept corrections with its frames (annotated set, training,
+        the corrections re-simulated) at each SIZE px
     uv run python benchmarks/policy_probe.py corrections ITER [--horizon 12] [--offset-std X Y Z] [--subset OUT]
                                                [--retry]
         each correction of ITER/train re-simulated from its seed: catch-up, share erased, peak force; the
@@ -554,6 +557,57 @@ def cmd_idvm_error(a) -> None:
               f"(commanded |motion| {np.round(1000 * np.abs(cmd[:, :3]).mean(0), 1)} mm)")
 
 
+def cmd_idvm_size(a) -> None:
+    """The IDVM's action error on ITER's kept corrections when its frames are larger: the
+    annotated set is simulated again at each SIZE (the same scenes: the bench's data seed), an IDVM
+    is trained on it at that size (one or two frames), and every kept correction is re-simulated
+    from its anchor and seed at that size and labelled. The re-simulated commanded actions must
+    equal the recorded ones, or the comparison is void."""
+    import subprocess
+
+    import tacodata.dataset as td
+    from tacodata.backends.sim import SimGenerator
+    from tacodata.models.idvm import load_checkpoint, predict_arrays
+    from tacodata.sim.env import restore_frame
+
+    it, out = Path(a.iter), Path(a.out)
+    anc, kept = td.open(it / "anchored"), td.open(it / "kept")
+    task = json.loads(anc.sidecar_path("sim.json").read_text())["task"]
+    rows = kept.episodes_sidecar.to_pylist()
+    cmd_all = kept.column("action.commanded")
+    ends = list(kept.from_index[1:]) + [kept.num_frames]
+    gen = SimGenerator()
+    cli = [sys.executable, "-m", "tacodata.cli"]
+    for size in a.sizes:
+        ann, model = out / f"annotated-{size}", out / f"idvm-{size}-f{a.frames}"
+        if not ann.exists():
+            subprocess.run([*cli, "sim", task, "-o", str(out / f"raw-{size}"), "--demos", str(a.demos),
+                            "--rollouts", str(a.annotated), "--seed", str(a.data_seed), "--size", str(size)],
+                           check=True)
+            subprocess.run([*cli, "annotate", str(out / f"raw-{size}"), "-o", str(ann), "--subtasks", "2"], check=True)
+        if not model.exists():
+            subprocess.run([*cli, "idvm", "train", str(ann), "-o", str(model), "--steps", str(a.steps), "--batch-size",
+                            "32", "--image-size", str(size), "--frames", str(a.frames), "--seed", str(a.seed)],
+                           check=True)
+        net, _ = load_checkpoint(model)
+        err, motion = [], []
+        for i, r in enumerate(rows):
+            env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), size=size)
+            acts, seen = gen.run(env, r["seed"], len(range(kept.from_index[i], ends[i])) - 1,
+                                 lambda e: (e.render(), e.tactile()))
+            env.close()
+            cmd = cmd_all[kept.from_index[i]:ends[i]]
+            if not np.allclose(np.array(acts, np.float32), cmd, atol=1e-5):
+                raise SystemExit(f"correction {i}: the re-simulated actions differ from the recorded ones")
+            frames, tactile = (np.stack(x) for x in zip(*seen, strict=True))
+            pred, _ = predict_arrays(net, frames.astype(np.uint8), tactile.astype(np.float32))
+            err.append(np.abs(pred[:, :3] - cmd[:, :3]))
+            motion.append(np.abs(cmd[:, :3]))
+        e, m = np.concatenate(err), np.concatenate(motion)
+        print(f"{size} px, {a.frames} frame(s): IDVM action error x/y/z {np.round(1000 * e.mean(0), 1)} mm per frame "
+              f"on {len(rows)} corrections (commanded |motion| {np.round(1000 * m.mean(0), 1)} mm)", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -636,12 +690,22 @@ def main() -> None:
     gr.add_argument("--horizon", type=int, default=12)
     bo = sub.add_parser("bounds")
     bo.add_argument("run", nargs="+", help="loop directories (RUN/base/bounds.json, RUN/iter-k/candidates)")
+    isz = sub.add_parser("idvm-size")
+    isz.add_argument("iter")
+    isz.add_argument("out")
+    isz.add_argument("sizes", type=int, nargs="+")
+    isz.add_argument("--frames", type=int, default=1)
+    isz.add_argument("--steps", type=int, default=300)
+    isz.add_argument("--seed", type=int, default=0, help="the IDVM's training seed")
+    isz.add_argument("--data-seed", type=int, default=0, help="the annotated set's simulation seed")
+    isz.add_argument("--demos", type=int, default=6)
+    isz.add_argument("--annotated", type=int, default=12)
     ie = sub.add_parser("idvm-error")
     ie.add_argument("iter", help="a loop iteration directory whose kept corrections carry action.commanded")
     ie.add_argument("out", help="where the models' predictions are written")
     ie.add_argument("model", nargs="+", help="IDVM checkpoint directories")
     a = ap.parse_args()
-    {"bounds": cmd_bounds, "idvm-error": cmd_idvm_error,
+    {"bounds": cmd_bounds, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
      "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
      "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,
