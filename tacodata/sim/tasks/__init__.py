@@ -50,6 +50,6 @@ register(WipeWhiteboardSpring())
 register(WipeWhiteboardServo())   # the spring board with an expert that servoes on force
 register(WipeWhiteboardPress())   # the servo board with the eraser within ± 5 mm: the grasp needs no aim
 register(InsertPress())           # insert_touch with the peg and the hole within ± 5 mm
+register(InsertGrip())            # insert_press grasped 34 mm below the top: the grasp survives a close 20 mm high
 
 __all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]
-register(InsertGrip())            # insert_press grasped 34 mm below the top: the grasp survives a close 20 mm high
