@@ -34,6 +34,17 @@ def test_help_is_quiet_and_lists_commands():
     assert res.stderr == ""
 
 
+def test_sim_help_names_every_registered_task():
+    """The help's task list is written out (the CLI does not import the simulator to build it), so
+    a newly registered task must be added to it."""
+    from tacodata.sim.tasks import REGISTRY
+
+    res = run("sim", "--help", env={"COLUMNS": "400"})
+    assert res.returncode == 0, res.stderr
+    missing = [t for t in REGISTRY if t not in res.stdout]
+    assert not missing, f"sim --help does not name {missing}"
+
+
 @pytest.fixture
 def broken(tmp_path, lerobot_ds):
     """A fresh copy of the lerobot dataset to break."""
