@@ -564,6 +564,7 @@ def cmd_idvm_size(a) -> None:
     from its anchor and seed at that size and labelled. The re-simulated commanded actions must
     equal the recorded ones, or the comparison is void."""
     import subprocess
+    from collections import defaultdict
 
     import tacodata.dataset as td
     from tacodata.backends.sim import SimGenerator
@@ -575,7 +576,6 @@ def cmd_idvm_size(a) -> None:
     task = json.loads(anc.sidecar_path("sim.json").read_text())["task"]
     rows = kept.episodes_sidecar.to_pylist()
     cmd_all = kept.column("action.commanded")
-    ends = list(kept.from_index[1:]) + [kept.num_frames]
     gen = SimGenerator()
     cli = [sys.executable, "-m", "tacodata.cli"]
     for size in a.sizes:
@@ -591,18 +591,25 @@ def cmd_idvm_size(a) -> None:
                            check=True)
         net, _ = load_checkpoint(model)
         err, motion = [], []
+        by_anchor = defaultdict(list)   # the corrections of one anchor share one restored frame
         for i, r in enumerate(rows):
-            env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), size=size)
-            acts, seen = gen.run(env, r["seed"], len(range(kept.from_index[i], ends[i])) - 1,
-                                 lambda e: (e.render(), e.tactile()))
+            by_anchor[int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"])].append(i)
+        for frame, members in by_anchor.items():
+            env = restore_frame(anc, frame, size=size)
+            state = env.get_state()
+            for i in members:
+                env.set_state(state)
+                sl = kept.episode_slice(i)
+                acts, seen = gen.run(env, rows[i]["seed"], sl.stop - sl.start - 1,
+                                     lambda e: (e.render(), e.tactile()))
+                cmd = cmd_all[sl]
+                if not np.allclose(np.array(acts, np.float32), cmd, atol=1e-5):
+                    raise SystemExit(f"correction {i}: the re-simulated actions differ from the recorded ones")
+                frames, tactile = (np.stack(x) for x in zip(*seen, strict=True))
+                pred, _ = predict_arrays(net, frames.astype(np.uint8), tactile.astype(np.float32))
+                err.append(np.abs(pred[:, :3] - cmd[:, :3]))
+                motion.append(np.abs(cmd[:, :3]))
             env.close()
-            cmd = cmd_all[kept.from_index[i]:ends[i]]
-            if not np.allclose(np.array(acts, np.float32), cmd, atol=1e-5):
-                raise SystemExit(f"correction {i}: the re-simulated actions differ from the recorded ones")
-            frames, tactile = (np.stack(x) for x in zip(*seen, strict=True))
-            pred, _ = predict_arrays(net, frames.astype(np.uint8), tactile.astype(np.float32))
-            err.append(np.abs(pred[:, :3] - cmd[:, :3]))
-            motion.append(np.abs(cmd[:, :3]))
         e, m = np.concatenate(err), np.concatenate(motion)
         print(f"{size} px, {a.frames} frame(s): IDVM action error x/y/z {np.round(1000 * e.mean(0), 1)} mm per frame "
               f"on {len(rows)} corrections (commanded |motion| {np.round(1000 * m.mean(0), 1)} mm)", flush=True)

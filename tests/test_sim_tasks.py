@@ -127,7 +127,6 @@ def test_insert_press_places_the_peg_and_the_hole_near_one_place():
     assert side["outcome"] == "success"
 
 
-
 def _lifts_with_a_high_close(task: str, dz: float, seeds=range(100, 103)) -> int:
     """In how many scenes the expert still lifts the peg when its TCP is held ``dz`` m above its
     grasp height until the close."""
@@ -168,6 +167,7 @@ def test_a_grip_threshold_makes_the_gripper_binary():
                 env.reset(0)
                 env.step(np.array([0, 0, 0, 0, 0, 0, grip]))
                 assert env.data.ctrl[7:9] == pytest.approx([ctrl, ctrl]), (task, grip)
+
 
 def _height(task, cols, slot):
     from tacodata.sim import restore
