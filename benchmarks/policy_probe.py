@@ -144,7 +144,10 @@ def _options(pairs: list[str]) -> dict:
 def _kind(r: dict) -> str:
     """demo, annotated (a scripted episode of the annotated set), policy (an outcome-only rollout) or imagined."""
     if r["source"] == "rollout":
-        return "annotated" if r.get("keyframes") is not None and r.get("estimated_onset") is None else "policy"
+        # The annotated set carries keyframes; an outcome-only rollout has none (an empty list once
+        # it is aggregated with annotated episodes). RFT's rollouts have no estimated_onset either,
+        # so that field cannot tell them apart (it made RFT's rollouts "annotated" until session 17).
+        return "annotated" if r.get("keyframes") else "policy"
     return r["source"]
 
 
@@ -182,6 +185,20 @@ def cmd_post(a) -> None:
         print(f"failed rollouts relabelled at the simulator's onset: {n} frames changed")
         data = td.open(out / "oracle") if (out / "oracle").exists() else td.with_columns(
             data, {"advantage": y}, out / "oracle", stage="test")
+    if a.binary_grip is not None:
+        # What the binary hand executed instead of what the policy commanded: a rollout's grip
+        # channel thresholded as the simulator's step does (SimTask.grip_threshold).
+        act = data.column("action").copy()
+        n = 0
+        for r in data.episodes_sidecar.to_pylist():
+            if _kind(r) == "policy":
+                sl = data.episode_slice(r["episode_index"])
+                g = (np.clip(act[sl, 6], 0.0, 1.0) > a.binary_grip).astype(act.dtype)
+                n += int((np.abs(g - act[sl, 6]) > 1e-6).sum())
+                act[sl, 6] = g
+        print(f"rollouts' grip set to the executed binary command: {n} frames changed")
+        data = td.open(out / "binary") if (out / "binary").exists() else td.with_columns(
+            data, {"action": act}, out / "binary", stage="test")
     if a.labels_one:
         if "advantage" in data.features:
             print(f"every label set to 1 ({int((data.column('advantage') == 0).sum())} frames were y = 0)")
@@ -646,6 +663,8 @@ def main() -> None:
     p.add_argument("--oracle-onset", action="store_true",
                    help="label failed policy rollouts at the simulator's onset (eval_failure_onset), not t*")
     p.add_argument("--labels-one", action="store_true", help="every advantage label set to 1")
+    p.add_argument("--binary-grip", type=float, default=None, metavar="THRESHOLD",
+                   help="the policy rollouts' grip action set to what a binary hand with this threshold executed")
     p.add_argument("--bc", action="store_true", help="use_advantage off")
     p.add_argument("--option", action="append", default=[], help="a TacoConfig field, K=V (a number, true, false)")
     p.add_argument("--seed", type=int, default=1)
