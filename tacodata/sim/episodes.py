@@ -100,7 +100,10 @@ def record_episode(env: SimEnv, act, *, source: str, render: bool = True,
         sim.append(env.get_state())
         mets.append(env.metrics())
         obs = observation(env, images[t] if render else None, tactile[-1], state[-1])
-        a = np.asarray(act(obs), np.float32).astype(np.float64)   # what is stored is what was applied
+        # What is stored is what the policy commanded, rounded to float32 as stored. A binary hand
+        # (SimTask.grip_threshold) thresholds the grip when it steps. Storing the executed grip
+        # instead did not help (RESULTS-policy.md, session 17).
+        a = np.asarray(act(obs), np.float32).astype(np.float64)
         action.append(a)
         env.step(a)
     columns = {
