@@ -37,7 +37,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   U(I_t, I_t+1, F_t, F_t+1): its own U₀, anchors and labels from π₀'s rollouts), ``demo-start``
   (TACO with ``d_train.start: demos``: D_train(0) is the demos alone, Algorithm 1's line 2, not
   the whole annotated set; iteration 1's curation is taco-sim's), ``clean`` (a diagnostic: the
-  commanded row with the sim generator's offset std 1 mm and no per-frame noise), ``aim`` and ``aim-commanded``
+  commanded row with the sim generator's offset std 1 mm and no per-frame noise; ``clean-retry``: the same with
+  ``sim:retry``), ``aim`` and ``aim-commanded``
   (TACO (sim) and the commanded row with ``sim:aim``: the sim generator aims a correction's grasp at
   the object, with no offset before the close and a re-approach from the arm's height), ``notac``
   (TACO data, policy without tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
@@ -80,7 +81,7 @@ def recipe_task(task: str) -> str | None:
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "notac", "w", "oracle", "zoffset", "retry", "clean",
-                 "aim", "aim-commanded")
+                 "clean-retry", "aim", "aim-commanded")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
@@ -625,15 +626,26 @@ def _loop_classes():
         1 mm, no per-frame noise, ``CLEAN_SPREAD``): exact actions on near-expert corrections. It
         asks whether the generator's offsets and noise are what makes exact corrections cost."""
 
+        retry = False
+
         def _generator(self, base, real):
             from tacodata.backends.sim import SimGenerator
 
             offset, noise = CLEAN_SPREAD
-            return f"sim (offset std {offset} m, noise std {noise} m)", SimGenerator(offset_std=offset, noise_std=noise)
+            what = "retry, " if self.retry else ""
+            return (f"sim ({what}offset std {offset} m, noise std {noise} m)",
+                    SimGenerator(offset_std=offset, noise_std=noise, retry=self.retry))
+
+    class CleanRetryLoop(CleanLoop):
+        """Diagnostic: the clean row with the expert re-timed (``sim:retry``). On insert_grip a
+        correction from past the landmark 2 cm above the hole, with the peg not inserted, goes back
+        up over the hole and descends again instead of pressing on from a jam."""
+
+        retry = True
 
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
             "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop,
-            "aim-commanded": CommandedLoop}
+            "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -796,7 +808,7 @@ def run_task_seed(
     # rows that differ from taco-sim only after its iteration-1 anchors
     same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
-    for row in ("commanded", "zoffset", "retry", "clean", "aim-commanded"):
+    for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "aim-commanded"):
         if row in want:
             go(row, row, links=same_anchors)
     if "aim" in want:
@@ -925,6 +937,7 @@ def table(results: dict, episodes: int) -> str:
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",
         "clean": "diagnostic: commanded actions, generator offset 1 mm, no noise",
+        "clean-retry": "diagnostic: the clean row with the expert re-timed (retry)",
         "aim": "ablation: sim:aim (the corrections' grasp aimed)",
         "aim-commanded": "ablation: sim:aim + commanded actions",
         "notac": "ablation: policy without tactile",

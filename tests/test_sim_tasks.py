@@ -169,6 +169,37 @@ def test_a_grip_threshold_makes_the_gripper_binary():
                 assert env.data.ctrl[7:9] == pytest.approx([ctrl, ctrl]), (task, grip)
 
 
+def test_insert_grip_retry_lifts_off_a_jam_and_reinserts():
+    """insert_grip's retry landmark is 2 cm above the hole. A correction from a peg jammed on the
+    block (the arm 12 mm off the hole since the carry) goes back up over the hole and inserts on
+    every seed under ``sim:retry``. The expert's own schedule presses on from the jam and fails on
+    some seeds. Before the landmark, and on insert_press, the expert keeps its schedule."""
+    from tacodata.backends.sim import SimGenerator
+
+    done = {None: 0, "retry": 0}
+    with SimEnv("insert_grip", size=32, render=False) as env:
+        for seed in range(4):
+            env.reset(seed=seed)
+            while env.t < 36:
+                env.step(env.expert_action(np.array([0.012, 0, 0]) if env.t >= 22 else None))
+                if env.t == 25:
+                    assert env.retry_frame() == env.t
+            assert env.metrics()["contact"] and env.metrics()["hole_error"] > 0.01     # jammed beside the hole
+            assert env.retry_frame() < 30
+            state = env.get_state()
+            for spec in done:
+                env.set_state(state)
+                first = SimGenerator(spec, offset_std=0.0, noise_std=0.0).run(env, 0, 12)[0][0]
+                assert (first[2] > 0.01) == (spec == "retry")          # lifts first only when re-timed
+                done[spec] += env.spec.done(env.metrics())
+    assert done["retry"] == 4 > done[None]
+    with SimEnv("insert_press", size=32, render=False) as env:
+        env.reset(seed=0)
+        while env.t < 36:
+            env.step(env.expert_action())
+        assert env.retry_frame() == env.t
+
+
 def _height(task, cols, slot):
     from tacodata.sim import restore
     from tacodata.sim.env import U_PARAMS

@@ -19,3 +19,9 @@ class InsertGrip(InsertPress):
     instruction = "pick up the green peg low and insert it into the square hole in front of it, whatever its height"
     grasp_depth = GRIP_DEPTH
     grip_threshold = 0.5
+    # The retry landmark (``sim:retry``): 2 cm above the hole, the expert's waypoint before its descent.
+    # A correction from a jam or a miss past it goes back up over the true hole and descends again,
+    # instead of pressing on from where the peg is. This is only used when the sim generator is asked
+    # to retry, so insert_grip's data and corrections without it are unchanged.
+    phases = {**InsertPress.phases, "above_hole": 5}
+    retry = "above_hole"
