@@ -186,14 +186,15 @@ def cmd_post(a) -> None:
         data = td.open(out / "oracle") if (out / "oracle").exists() else td.with_columns(
             data, {"advantage": y}, out / "oracle", stage="test")
     if a.binary_grip is not None:
-        # What the binary hand executed instead of what the policy commanded: a rollout's grip
-        # channel thresholded as the simulator's step does (SimTask.grip_threshold).
+        # What the binary hand executed instead of what the policy commanded (the simulator's rule).
+        from tacodata.sim.env import executed_grip
+
         act = data.column("action").copy()
         n = 0
         for r in data.episodes_sidecar.to_pylist():
             if _kind(r) == "policy":
                 sl = data.episode_slice(r["episode_index"])
-                g = (np.clip(act[sl, 6], 0.0, 1.0) > a.binary_grip).astype(act.dtype)
+                g = executed_grip(act[sl, 6], a.binary_grip).astype(act.dtype)
                 n += int((np.abs(g - act[sl, 6]) > 1e-6).sum())
                 act[sl, 6] = g
         print(f"rollouts' grip set to the executed binary command: {n} frames changed")

@@ -97,6 +97,13 @@ def schedule_target(frames: np.ndarray, pts: np.ndarray, t: float, smooth: bool)
     return np.array([np.interp(s, frames, pts[:, k]).mean() for k in range(3)])
 
 
+def executed_grip(command, threshold: float | None):
+    """The gripper command the hand carries out (scalar or array): clipped to [0, 1], and with a
+    binary hand (``SimTask.grip_threshold``) 1 above the threshold and 0 otherwise."""
+    grip = np.clip(command, 0.0, 1.0)
+    return grip if threshold is None else (grip > threshold).astype(np.float64)
+
+
 def phase_frames(task: str, length: int) -> dict:
     """Frame numbers of the schedule's landmarks (for failure onsets), e.g. where pressing or
     inserting starts and ends."""
@@ -289,9 +296,7 @@ class SimEnv:
         m, d, ud = self.model, self.data, self.ud
         pos = np.clip(ud[U_POS] + a[:3], *WORKSPACE)
         rot = euler_to_mat(a[3:6]) @ _quat_to_mat(ud[U_QUAT])
-        grip = float(np.clip(a[6], 0.0, 1.0))
-        if self.spec.grip_threshold is not None:
-            grip = float(grip > self.spec.grip_threshold)
+        grip = float(executed_grip(a[6], self.spec.grip_threshold))
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = rot, pos
         q, _ = ik(pose, d.qpos[self._arm_q], iters=30)
