@@ -8,12 +8,12 @@
         π₀ alone: DEMOS expert demos, label, train_policy (1500 steps, batch 64), held-out breakdown
     uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND ...] [--drop-failures KIND ...]
                                                [--anchors LO:HI] [--oracle-onset]
-                                               [--labels-one] [--bc] [--option K=V ...]
+                                               [--labels-one] [--binary-grip T] [--bc] [--option K=V ...]
         post-train from INIT on DATA (800 steps, the loop's warm start), optionally without some kinds of
         episode (annotated, imagined, policy) or their failures, or of the corrections anchored outside
         [LO, HI), with failed rollouts labelled at the simulator's onset instead of t*, with every
-        label 1, or as BC, then the
-        held-out breakdown
+        label 1, with the policy rollouts' grip set to what a binary hand with threshold T executed,
+        or as BC, then the held-out breakdown
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W] [--noise-scale S]
         a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
