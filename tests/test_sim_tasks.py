@@ -437,3 +437,30 @@ def test_press_variant_is_the_servo_board_with_the_eraser_near_one_place():
     for seed in (0, 5):
         _, side, _ = simulate("wipe_whiteboard_press", seed, source="demo", render=False)
         assert side["outcome"] == "success"
+
+
+def test_insert_grip_hold_is_insert_grip_with_time_after_the_insertion():
+    """insert_grip_hold's expert is insert_grip's frame for frame, then holds the peg for 15 frames
+    (60 by default, its landmarks where insert_grip's are). From a jam at frame 40, which on
+    insert_grip leaves 4 frames, a re-timed correction (``sim:retry``) inserts before the episode
+    ends."""
+    from tacodata.backends.sim import SimGenerator
+    from tacodata.sim.env import phase_frames
+
+    short, _, _ = simulate("insert_grip", 3, source="demo", size=32, render=False)
+    long, side, mets = simulate("insert_grip_hold", 3, source="demo", size=32, render=False)
+    assert len(short["action"]) == 45 and len(long["action"]) == 60
+    np.testing.assert_allclose(np.asarray(long["action"])[:45], np.asarray(short["action"]), atol=1e-5)
+    assert np.abs(np.asarray(long["action"])[45:, :3]).max() < 2e-3 and side["outcome"] == "success"
+    assert phase_frames("insert_grip_hold", 60) == phase_frames("insert_grip", 45)
+    inserted = 0
+    with SimEnv("insert_grip_hold", size=32, render=False) as env:
+        for seed in range(3):
+            env.reset(seed=seed)
+            assert env.length == 60
+            while env.t < 40:
+                env.step(env.expert_action(np.array([0.012, 0, 0]) if env.t >= 22 else None))
+            assert env.metrics()["contact"] and not env.spec.done(env.metrics())     # jammed beside the hole
+            SimGenerator("retry", offset_std=0.0, noise_std=0.0).run(env, 0, env.length - 1 - env.t)
+            inserted += env.spec.done(env.metrics())
+    assert inserted == 3

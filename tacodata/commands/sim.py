@@ -21,7 +21,8 @@ def sim(
     rollouts: Annotated[int, typer.Option(help="Perturbed base-policy rollouts (roughly half fail).")] = 8,
     seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same episodes.")] = 0,
     size: Annotated[int, typer.Option(help="Front camera image size in pixels (square).")] = 96,
-    length: Annotated[int | None, typer.Option(help="Frames per episode at 10 fps (default 45).",
+    length: Annotated[int | None, typer.Option(help="Frames per episode at 10 fps (default: the task's "
+                                               "schedule, 45 frames; insert_grip_hold 60).",
                                                show_default=False)] = None,
     workers: Annotated[int, typer.Option(help="Parallel processes.")] = 2,
     keyframes: Annotated[str, typer.Option(help="'progress': a failure's keyframes carry the true partial progress "

@@ -22,7 +22,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 FPS = 10
 SUBSTEPS = 50                    # 2 ms physics steps per 100 ms frame
-DEFAULT_LENGTH = 45
 MAX_STEP = 0.06                  # m per frame the expert commands at most (0.6 m/s)
 WORKSPACE = (np.array([0.2, -0.45, 0.0]), np.array([0.8, 0.45, 0.5]))   # box for the commanded TCP
 R_DOWN = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])   # TCP z down, fingers closing along world x
@@ -76,23 +75,27 @@ def _mat_to_quat(r):
 
 def plan(task: str, params: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The expert's waypoints (frames, TCP positions, gripper commands) from the plan parameters:
-    the task's 45-frame schedule stretched to the episode length ``params[0]``."""
+    the task's schedule (45 frames unless :attr:`SimTask.schedule_end` says otherwise) stretched
+    to the episode length ``params[0]``."""
     length = int(params[0])
-    pts = np.array(get(task).waypoints(params), dtype=float)
-    frames = np.round(pts[:, 0] * (length - 1) / 44.0)
+    spec = get(task)
+    pts = np.array(spec.waypoints(params), dtype=float)
+    frames = np.round(pts[:, 0] * (length - 1) / spec.schedule_end)
     frames = np.maximum.accumulate(frames + np.arange(len(frames)) * 1e-3)   # keep them increasing
     return frames, pts[:, 1:4], pts[:, 4]
 
 
-def schedule_target(frames: np.ndarray, pts: np.ndarray, t: float, smooth: bool) -> np.ndarray:
+def schedule_target(frames: np.ndarray, pts: np.ndarray, t: float, smooth: bool,
+                    schedule_end: float = 44.0) -> np.ndarray:
     """The expert's TCP target at (fractional) frame ``t``: piecewise-linear between waypoints, or
     (``smooth``) that path averaged over [t - w/2, t + w/2], which spreads each corner's velocity
-    change over w frames: w = SMOOTH_WIDTH at the 45-frame schedule, times the cube of the stretch
-    for other lengths (a compressed schedule's corners are closer: with a 2-frame window insert's
-    30-frame expert descends before it is over the hole and jams; 0.9 frames keeps it)."""
+    change over w frames: w = SMOOTH_WIDTH at the task's own length (``schedule_end`` + 1
+    frames), times the cube of the stretch for other lengths (a compressed schedule's corners
+    are closer: with a 2-frame window insert's 30-frame expert descends before it is over the
+    hole and jams; 0.9 frames keeps it)."""
     if not smooth:
         return np.array([np.interp(t, frames, pts[:, k]) for k in range(3)])
-    w = SMOOTH_WIDTH * ((frames[-1] - frames[0]) / 44.0) ** 3
+    w = SMOOTH_WIDTH * ((frames[-1] - frames[0]) / schedule_end) ** 3
     s = np.clip(t + np.linspace(-w / 2, w / 2, 17), frames[0], frames[-1])
     return np.array([np.interp(s, frames, pts[:, k]).mean() for k in range(3)])
 
@@ -216,7 +219,7 @@ class SimEnv:
 
         from tacodata.robot import ik
 
-        length = DEFAULT_LENGTH if length is None else int(length)
+        length = self.spec.schedule_end + 1 if length is None else int(length)
         if length < 20:
             raise TacoError(f"sim: episode length must be at least 20 frames, got {length}")
         if schedule not in SCHEDULES:
@@ -332,7 +335,8 @@ class SimEnv:
         """The TCP position :meth:`expert_action` commands towards (same arguments)."""
         frames, pts, _ = self._plan
         t1 = self._next_frame(frame)
-        target = schedule_target(frames, pts, t1, smooth=self._params[P_SCHEDULE] == SCHEDULES["smooth"])
+        target = schedule_target(frames, pts, t1, smooth=self._params[P_SCHEDULE] == SCHEDULES["smooth"],
+                                 schedule_end=self.spec.schedule_end)
         if offset is not None:
             target = target + offset
         if servo:

@@ -11,6 +11,7 @@ from tacodata.errors import TacoError
 from tacodata.sim.tasks.base import SimTask
 from tacodata.sim.tasks.insert import Insert
 from tacodata.sim.tasks.insert_grip import InsertGrip
+from tacodata.sim.tasks.insert_grip_hold import InsertGripHold
 from tacodata.sim.tasks.insert_press import InsertPress
 from tacodata.sim.tasks.insert_touch import InsertTouch
 from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
@@ -51,5 +52,6 @@ register(WipeWhiteboardServo())   # the spring board with an expert that servoes
 register(WipeWhiteboardPress())   # the servo board with the eraser within ± 5 mm: the grasp needs no aim
 register(InsertPress())           # insert_touch with the peg and the hole within ± 5 mm
 register(InsertGrip())            # insert_press grasped 34 mm below the top: the grasp survives a close 20 mm high
+register(InsertGripHold())        # insert_grip with 15 frames after the insertion: time for a correction from a jam
 
 __all__ = ["REGISTRY", "TASKS", "SimTask", "get", "register"]

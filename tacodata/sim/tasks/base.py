@@ -30,6 +30,9 @@ class SimTask(ABC):
     # peg loose); a number: commands above it close fully and the rest open, as a hand driven by
     # grasp/open primitives does
     grip_threshold: float | None = None
+    # the last waypoint's frame: the schedule has schedule_end + 1 frames, the default episode
+    # length, and another length stretches it by (length - 1) / schedule_end
+    schedule_end: int = 44
 
     # --- scene ---------------------------------------------------------------------------------
     @abstractmethod
@@ -56,7 +59,8 @@ class SimTask(ABC):
     # --- plan ----------------------------------------------------------------------------------
     @abstractmethod
     def waypoints(self, params: np.ndarray) -> list[tuple]:
-        """The expert's waypoints on the 45-frame schedule: (frame, x, y, z, gripper)."""
+        """The expert's waypoints on the task's schedule (frames 0 to :attr:`schedule_end`, 45 frames
+        unless a task says otherwise): (frame, x, y, z, gripper)."""
 
     def servo(self, env, target: np.ndarray, t1: float) -> np.ndarray:
         """The expert's TCP target for schedule frame ``t1`` corrected from what it measures now

@@ -167,4 +167,4 @@ class Insert(SimTask):
         """A lateral bias of 0 to :attr:`max_bias` to the hole, in a random direction, from the
         lift on: the peg lands on the chamfer or the rim and jams."""
         ang, mag = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, self.max_bias)
-        return int(round(21 * (length - 1) / 44)), mag * np.array([np.cos(ang), np.sin(ang), 0.0])
+        return int(round(21 * (length - 1) / self.schedule_end)), mag * np.array([np.cos(ang), np.sin(ang), 0.0])
