@@ -38,7 +38,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   (TACO with ``d_train.start: demos``: D_train(0) is the demos alone, Algorithm 1's line 2, not
   the whole annotated set; iteration 1's curation is taco-sim's), ``clean`` (a diagnostic: the
   commanded row with the sim generator's offset std 1 mm and no per-frame noise; ``clean-retry``: the same with
-  ``sim:retry``), ``aim`` and ``aim-commanded``
+  ``sim:retry``), ``taco-retry`` and ``commanded-retry`` (TACO (sim) and the commanded row with ``sim:retry``,
+  the generator's default spread), ``aim`` and ``aim-commanded``
   (TACO (sim) and the commanded row with ``sim:aim``: the sim generator aims a correction's grasp at
   the object, with no offset before the close and a re-approach from the arm's height), ``notac``
   (TACO data, policy without tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
@@ -81,7 +82,7 @@ def recipe_task(task: str) -> str | None:
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "notac", "w", "oracle", "zoffset", "retry", "clean",
-                 "clean-retry", "aim", "aim-commanded")
+                 "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
@@ -179,6 +180,8 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
                 if row == "taco-vtdit"
                 # the aim rows: the sim generator aims a correction's grasp (docs/imagine.md)
                 else {"type": "sim", "arg": "aim"} if row in ("aim", "aim-commanded")
+                # the retry rows: the sim generator's expert re-timed from a jam or a lapse (docs/imagine.md)
+                else {"type": "sim", "arg": "retry"} if row in ("taco-retry", "commanded-retry")
                 else {"type": "sim"}
             ),
         },
@@ -645,7 +648,7 @@ def _loop_classes():
 
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
             "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop,
-            "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop}
+            "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop, "commanded-retry": CommandedLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -808,11 +811,12 @@ def run_task_seed(
     # rows that differ from taco-sim only after its iteration-1 anchors
     same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
-    for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "aim-commanded"):
+    for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "commanded-retry", "aim-commanded"):
         if row in want:
             go(row, row, links=same_anchors)
-    if "aim" in want:
-        go("aim", links=same_anchors)
+    for row in ("aim", "taco-retry"):
+        if row in want:
+            go(row, links=same_anchors)
     if "demo-start" in want:  # D_train(0) = D_demo: iteration 1's curation is taco-sim's, its D_train is not
         go("demo-start", links={**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
             "bounds.json", "candidates", "kept", "labelled", "replay.json", "refit")}})
@@ -938,6 +942,8 @@ def table(results: dict, episodes: int) -> str:
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",
         "clean": "diagnostic: commanded actions, generator offset 1 mm, no noise",
         "clean-retry": "diagnostic: the clean row with the expert re-timed (retry)",
+        "taco-retry": "ablation: sim:retry (the expert re-timed)",
+        "commanded-retry": "ablation: sim:retry + commanded actions",
         "aim": "ablation: sim:aim (the corrections' grasp aimed)",
         "aim-commanded": "ablation: sim:aim + commanded actions",
         "notac": "ablation: policy without tactile",

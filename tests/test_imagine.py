@@ -166,3 +166,30 @@ def test_imagine_through_tacodata_serve(anchored, tmp_path):
         np.testing.assert_array_equal(a.column(col), b.column(col))
     np.testing.assert_array_equal(a.frames(1), b.frames(1))
     assert [r["seed"] for r in a.episodes_sidecar.to_pylist()] == [r["seed"] for r in b.episodes_sidecar.to_pylist()]
+
+
+def test_imagine_gives_the_sim_generator_the_recorded_task(anchored):
+    """run_anchor's Anchor carries the task of the dataset's sim.json (``scene``, read by
+    ``recorded_task``); a dataset without one (a real recording) carries None."""
+    from tacodata.backends import resolve
+    from tacodata.backends.sim import SimGenerator
+    from tacodata.sim.env import recorded_task
+    from tacodata.stages.imagine import run_anchor
+
+    seen = []
+
+    class Recording(SimGenerator):
+        def sample(self, anchor, seeds, horizon):
+            seen.append(anchor.scene)
+            return super().sample(anchor, seeds, horizon)
+
+    anc = anchored["anchored"]
+    row = anc.sidecar("anchors").to_pylist()[0]
+    out = run_anchor(anc, Recording(), resolve(anchored["model"]), row, k1=1, horizon=2, seed=0,
+                     camera="observation.images.front")
+    assert seen == ["wipe_whiteboard"] == [recorded_task(anc)] and len(out["frames"]) == 1
+    (anc.sidecar_path("sim.json")).rename(anc.root / "sim.json.away")
+    try:
+        assert recorded_task(anc) is None
+    finally:
+        (anc.root / "sim.json.away").rename(anc.sidecar_path("sim.json"))

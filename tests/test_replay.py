@@ -185,3 +185,17 @@ def test_replay_cli_report_and_unknown_instruction(tmp_path):
     assert_user_error(run("replay", cands.root, "--scene", "table", "--tactile-tol", "0", "--report",
                           tmp_path / "t.json"), "tactile tolerance")
     assert not (tmp_path / "t.json").exists()
+
+
+def test_a_shared_instruction_needs_the_recorded_task():
+    """The spring, servo and press boards share an instruction: replay takes the scene from the
+    dataset's sim.json (passed as ``scene``) and refuses to guess without it."""
+    from tacodata.errors import TacoError
+    from tacodata.sim import TASKS
+    from tacodata.stages.replay import scene_of
+
+    text = TASKS["wipe_whiteboard_spring"]
+    assert scene_of(text, "wipe_whiteboard_servo") == "wipe_whiteboard_servo"
+    assert scene_of(TASKS["wipe_whiteboard"], None) == "wipe_whiteboard"
+    with pytest.raises(TacoError, match="shared by wipe_whiteboard_spring, wipe_whiteboard_servo"):
+        scene_of(text, None)

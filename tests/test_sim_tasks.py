@@ -464,3 +464,34 @@ def test_insert_grip_hold_is_insert_grip_with_time_after_the_insertion():
             SimGenerator("retry", offset_std=0.0, noise_std=0.0).run(env, 0, env.length - 1 - env.t)
             inserted += env.spec.done(env.metrics())
     assert inserted == 3
+
+
+def test_sim_generator_runs_the_task_the_anchor_was_recorded_in(spring):
+    """The spring, servo and press boards share one instruction. The sim generator takes the task
+    from the anchor's ``scene`` (imagine reads it from the dataset's sim.json), so a spring-board
+    anchor is imagined on the spring board with its own expert, not on the last task registered
+    with that instruction. With no scene, a shared instruction is an error that names the tasks."""
+    from tacodata.backends import Anchor
+    from tacodata.backends.sim import SimGenerator
+
+    cols, _, _ = spring["rollout"][0]
+    t = 20
+
+    def anchor(scene):
+        return Anchor(episode=0, frame=t, task=TASKS["wipe_whiteboard_spring"], image=np.zeros((32, 32, 3), np.uint8),
+                      tactile=np.zeros(12, np.float32), sim_state=cols["observation.sim_state"][t], scene=scene)
+
+    gen = SimGenerator(offset_std=0.0, noise_std=0.0)
+    seg = gen.sample(anchor("wipe_whiteboard_spring"), [0], 6)[0]
+    assert [task for task, _ in gen._envs] == ["wipe_whiteboard_spring"]
+    with SimEnv("wipe_whiteboard_spring", size=32, render=False) as env:
+        env.set_state(cols["observation.sim_state"][t])
+        expert = []
+        for _ in range(7):
+            expert.append(env.expert_action())
+            env.step(expert[-1])
+    np.testing.assert_allclose(seg.extra["action.commanded"], np.array(expert), atol=1e-6)
+    shared = [k for k, v in TASKS.items() if v == TASKS["wipe_whiteboard_spring"]]
+    assert len(shared) > 1
+    with pytest.raises(TacoError, match="is shared by"):
+        SimGenerator().sample(anchor(None), [0], 2)

@@ -75,6 +75,9 @@ class Anchor:
     sim_state: np.ndarray | None = None  # observation.sim_state at t (simulated datasets)
     progress: float = float("nan")  # p̂[t]
     fps: int = 10
+    # the simulated task the source was recorded in (its sim.json sidecar), for a simulator dataset:
+    # tasks can share an instruction (the spring, servo and press boards do)
+    scene: str | None = None
 
 
 @dataclass

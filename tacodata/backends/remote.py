@@ -50,7 +50,8 @@ def _load_npz(body: bytes) -> dict[str, np.ndarray]:
 
 def encode_request(anchor, seeds: list[int], horizon: int) -> bytes:
     meta = {"task": anchor.task, "episode": int(anchor.episode), "frame": int(anchor.frame),
-            "progress": float(anchor.progress), "fps": int(anchor.fps), "horizon": int(horizon)}
+            "progress": float(anchor.progress), "fps": int(anchor.fps), "horizon": int(horizon),
+            "scene": getattr(anchor, "scene", None)}
     arrays = {"image": np.asarray(anchor.image, np.uint8), "tactile": np.asarray(anchor.tactile, np.float32),
               "seeds": np.asarray(seeds, np.int64), "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
     if anchor.state is not None:
@@ -82,7 +83,8 @@ def decode_request(body: bytes):
     anchor = Anchor(episode=int(meta.get("episode", 0)), frame=int(meta.get("frame", 0)),
                     task=str(meta.get("task", "")),
                     image=image, tactile=tactile, state=a.get("state"), sim_state=a.get("sim_state"),
-                    progress=float(meta.get("progress", float("nan"))), fps=int(meta.get("fps", 10)))
+                    progress=float(meta.get("progress", float("nan"))), fps=int(meta.get("fps", 10)),
+                    scene=meta.get("scene") if isinstance(meta.get("scene"), str) else None)
     return anchor, [int(s) for s in seeds], horizon
 
 

@@ -5,8 +5,9 @@ frame's exact physics state and runs the scripted expert with seeded perturbatio
 offset of the commanded position, drawn per candidate, plus per-frame noise), so candidates
 range from clean recoveries to repeats of the failure. Video, tactile and state come from the
 simulator; the commanded actions are kept as ``action.commanded`` so the labelling model's
-actions can be scored against them. ``sim:TASK`` names the task; by default it is found from the
-episode's instruction. ``sim:retry`` (or ``sim:TASK,retry``) re-times the expert: a correction
+actions can be scored against them. ``sim:TASK`` names the task; by default it is the task the
+anchor's dataset was recorded in (its ``sim.json``), else the one task with the episode's
+instruction. ``sim:retry`` (or ``sim:TASK,retry``) re-times the expert: a correction
 from an anchor past the task's retry landmark, with the work not done, restarts the expert there
 (the wipe goes back above the stroke's start and wipes again) instead of finishing the expert's
 own time-indexed schedule from the anchor's frame. ``sim:aim`` aims the grasp: before
@@ -69,11 +70,18 @@ class SimGenerator:
 
         if self.task:
             return self.task
-        by_instruction = {v: k for k, v in TASKS.items()}
-        if anchor.task not in by_instruction:
-            raise TacoError(f"sim generator: the instruction {anchor.task!r} is not a simulated task's; "
-                            f"name it with sim:TASK ({', '.join(TASKS)})")
-        return by_instruction[anchor.task]
+        scene = getattr(anchor, "scene", None)
+        if scene:
+            if scene not in TASKS:
+                raise TacoError(f"sim generator: the anchor's dataset was recorded in {scene!r}, not a task "
+                                f"({', '.join(TASKS)})")
+            return scene
+        named = [k for k, v in TASKS.items() if v == anchor.task]
+        if len(named) != 1:
+            what = "is not a simulated task's" if not named else f"is shared by {', '.join(named)}"
+            raise TacoError(f"sim generator: the instruction {anchor.task!r} {what}; "
+                            f"name the task with sim:TASK ({', '.join(TASKS)})")
+        return named[0]
 
     def sample(self, anchor, seeds: list[int], horizon: int):
         from tacodata.backends import Segment

@@ -372,6 +372,15 @@ class SimEnv:
         return min((self.t if frame is None else frame) + 1, self._plan[0][-1])
 
 
+def recorded_task(ds) -> str | None:
+    """The simulated task a dataset was recorded in, from its ``sim.json`` sidecar (``tacodata sim``
+    writes it and every stage carries it on); None for a dataset that was not simulated. Tasks can
+    share an instruction (the spring, servo and press boards do), so this, not the instruction,
+    says which scene and which expert a frame belongs to."""
+    path = ds.sidecar_path("sim.json")
+    return str(read_json(path)["task"]) if path.is_file() else None
+
+
 def restore_frame(ds, index: int, *, size: int | None = None, render: bool = True) -> SimEnv:
     """:func:`restore` at global frame ``index`` of a dataset written by ``tacodata sim`` (or
     derived from one): the task comes from its ``sim.json`` sidecar, the image size from the

@@ -79,6 +79,7 @@ def run_anchor(src, generator, labeler, anchor_row: dict, *, k1: int, horizon: i
                camera: str) -> dict[str, np.ndarray]:
     """One work unit: K1 labelled candidates of one anchor, stacked as arrays."""
     from tacodata.backends import Anchor
+    from tacodata.sim.env import recorded_task
 
     e, t = int(anchor_row["episode_index"]), int(anchor_row["frame_index"])
     row = src.episode_slice(e).start + t
@@ -88,7 +89,7 @@ def run_anchor(src, generator, labeler, anchor_row: dict, *, k1: int, horizon: i
         tactile=src.column("observation.tactile")[row],
         state=src.column("observation.state")[row] if has_state else None,
         sim_state=src.column("observation.sim_state")[row] if "observation.sim_state" in src.features else None,
-        progress=float(src.column("progress_pred")[row]), fps=src.fps)
+        progress=float(src.column("progress_pred")[row]), fps=src.fps, scene=recorded_task(src))
     seeds = candidate_seeds(seed, e, t, k1)
     segments = generator.sample(anchor, seeds, horizon)
     if len(segments) != k1:

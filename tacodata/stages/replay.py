@@ -297,8 +297,9 @@ def _to_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 
 # ---- which scene ------------------------------------------------------------------------------------
 def scene_of(instruction: str, scene: str | None) -> str:
-    """The scene for an episode: ``scene`` when given (a task or ``table``), else the simulated
-    task whose instruction it is; an unknown instruction is an error."""
+    """The scene for an episode: ``scene`` when given (a task or ``table``; the dataset's recorded
+    task, :func:`tacodata.sim.env.recorded_task`, when it has one), else the one simulated task
+    whose instruction it is; an unknown instruction, or one several tasks share, is an error."""
     from tacodata.sim import TASKS
 
     known = [*TASKS, TABLE]
@@ -306,9 +307,12 @@ def scene_of(instruction: str, scene: str | None) -> str:
         if scene not in known:
             raise TacoError(f"replay: --scene {scene!r} is not a scene (known: {', '.join(known)})")
         return scene
-    for task, text in TASKS.items():
-        if text == instruction:
-            return task
+    named = [task for task, text in TASKS.items() if text == instruction]
+    if len(named) > 1:
+        raise TacoError(f"replay: the instruction {instruction!r} is shared by {', '.join(named)} and the dataset has "
+                        f"no sim.json to say which; name the scene with --scene")
+    if named:
+        return named[0]
     raise TacoError(f"replay: the instruction {instruction!r} is not a simulated task's; name the scene with "
                     f"--scene ({', '.join(known)})")
 
@@ -406,7 +410,10 @@ def calibrate_tactile(ds, *, horizon: int = 12, step: int = 3, tol: float = TACT
     tac, act, sim = (ds.column(c) for c in ("observation.tactile", "action", "observation.sim_state"))
     side = ds.episodes_sidecar.to_pylist() if ds.episodes_sidecar is not None else []
     rows = {r["episode_index"]: r for r in side}
+    from tacodata.sim.env import recorded_task
+
     physics: dict[str, TactilePhysics] = {}
+    recorded = recorded_task(ds)
     errs, used = [], Counter()
     try:
         for e in range(ds.num_episodes):
@@ -414,7 +421,7 @@ def calibrate_tactile(ds, *, horizon: int = 12, step: int = 3, tol: float = TACT
             n = int(ds.lengths[e])
             end = r.get("failure_onset") if r.get("outcome") == "failure" else n
             end = n if end is None else int(end)
-            task = scene_of(ds.episode_task(e), None)
+            task = scene_of(ds.episode_task(e), recorded)
             for t in range(0, end - horizon, step):
                 sl = slice(ds.from_index[e] + t, ds.from_index[e] + t + horizon + 1)
                 ph = physics.setdefault(task, TactilePhysics(task))   # no scene until its first run
@@ -452,6 +459,11 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
         if sample < 1:
             raise TacoError(f"--sample must be at least 1, got {sample}")
         order = np.sort(np.random.default_rng(seed).permutation(n)[:sample])
+    if scene is None:   # the task the anchors were recorded in: tasks can share an instruction
+        from tacodata.sim.env import recorded_task
+
+        recorded = anchor_source(cands, parent)
+        scene = recorded_task(recorded) if recorded is not None else None
     scenes_of = {int(e): scene_of(cands.episode_task(int(e)), scene) for e in order}  # errors before any work
     q0, _ = anchor_context(cands, parent)
     states, source = None, None
