@@ -570,9 +570,15 @@ def cmd_idvm_error(a) -> None:
     for i, model in enumerate(a.model):
         d = out / f"pred-{i}"
         ds = td.open(d) if d.exists() else progress(kept, resolve(f"idvm:{model}"), out=d)
-        err = 1000 * np.abs(ds.column("action_pred")[:, :3] - cmd[:, :3]).mean(0)
+        pred = ds.column("action_pred")
+        err = 1000 * np.abs(pred[:, :3] - cmd[:, :3]).mean(0)
+        # a binary hand (insert_grip's) opens on any command at or below 0.5
+        closed = cmd[:, 6] > 0.5
+        opened = int((pred[closed, 6] <= 0.5).sum())
         print(f"{model}: action error x/y/z {np.round(err, 1)} mm per frame on {kept.num_episodes} corrections "
-              f"(commanded |motion| {np.round(1000 * np.abs(cmd[:, :3]).mean(0), 1)} mm)")
+              f"(commanded |motion| {np.round(1000 * np.abs(cmd[:, :3]).mean(0), 1)} mm); gripper error "
+              f"{np.abs(pred[:, 6] - cmd[:, 6]).mean():.3f}, labelled <= 0.5 on {opened} of {int(closed.sum())} "
+              f"frames commanded closed")
 
 
 def cmd_idvm_size(a) -> None:
