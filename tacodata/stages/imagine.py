@@ -76,8 +76,9 @@ class SegmentInput:
 
 
 def run_anchor(src, generator, labeler, anchor_row: dict, *, k1: int, horizon: int, seed: int,
-               camera: str) -> dict[str, np.ndarray]:
-    """One work unit: K1 labelled candidates of one anchor, stacked as arrays."""
+               camera: str, scene: str | None = None) -> dict[str, np.ndarray]:
+    """One work unit: K1 labelled candidates of one anchor, stacked as arrays. ``scene``: the task
+    ``src`` was recorded in (:func:`tacodata.sim.env.recorded_task`), read from it when not given."""
     from tacodata.backends import Anchor
     from tacodata.sim.env import recorded_task
 
@@ -89,7 +90,8 @@ def run_anchor(src, generator, labeler, anchor_row: dict, *, k1: int, horizon: i
         tactile=src.column("observation.tactile")[row],
         state=src.column("observation.state")[row] if has_state else None,
         sim_state=src.column("observation.sim_state")[row] if "observation.sim_state" in src.features else None,
-        progress=float(src.column("progress_pred")[row]), fps=src.fps, scene=recorded_task(src))
+        progress=float(src.column("progress_pred")[row]), fps=src.fps,
+        scene=recorded_task(src) if scene is None else scene)
     seeds = candidate_seeds(seed, e, t, k1)
     segments = generator.sample(anchor, seeds, horizon)
     if len(segments) != k1:
@@ -145,6 +147,7 @@ class AnchorWorker:
         self.root, self.generator_spec, self.model_spec = root, generator_spec, model_spec
         self.k1, self.horizon, self.seed, self.camera = k1, horizon, seed, camera
         self.src, self.generator, self.labeler = src, generator, labeler
+        self.scene: str | None = None   # setup reads it from src once
 
     def __getstate__(self) -> dict:  # what travels to an actor: the specs, never a built backend
         return {**self.__dict__, "src": None, "generator": None, "labeler": None}
@@ -158,10 +161,13 @@ class AnchorWorker:
             self.generator = resolve(self.generator_spec, Generator)
         if self.labeler is None:
             self.labeler = resolve(self.model_spec, ProgressModel)
+        from tacodata.sim.env import recorded_task
+
+        self.scene = recorded_task(self.src)   # once, not per anchor
 
     def __call__(self, row: dict) -> dict[str, np.ndarray]:
         return run_anchor(self.src, self.generator, self.labeler, row, k1=self.k1, horizon=self.horizon,
-                          seed=self.seed, camera=self.camera)
+                          seed=self.seed, camera=self.camera, scene=self.scene)
 
 
 def imagine(src, generator, labeler, *, out: Path, k1: int = 32, horizon: int = 48, seed: int = 0,

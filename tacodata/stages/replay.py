@@ -459,16 +459,15 @@ def replay(cands, *, sample: int | None = None, seed: int = 0, render_dir: Path 
         if sample < 1:
             raise TacoError(f"--sample must be at least 1, got {sample}")
         order = np.sort(np.random.default_rng(seed).permutation(n)[:sample])
-    if scene is None:   # the task the anchors were recorded in: tasks can share an instruction
+    source = anchor_source(cands, parent) if scene != TABLE else None   # the anchors' dataset, walked once
+    if scene is None and source is not None:   # the task the anchors were recorded in: tasks can share an instruction
         from tacodata.sim.env import recorded_task
 
-        recorded = anchor_source(cands, parent)
-        scene = recorded_task(recorded) if recorded is not None else None
+        scene = recorded_task(source)
     scenes_of = {int(e): scene_of(cands.episode_task(int(e)), scene) for e in order}  # errors before any work
     q0, _ = anchor_context(cands, parent)
-    states, source = None, None
+    states = None
     if any(s != TABLE for s in scenes_of.values()):
-        source = anchor_source(cands, parent)
         states = anchor_sim_states(cands, source) if source is not None else None
     action_space = (cands.robot or {}).get("action_space", "delta_ee")
     chk = KinematicCheck(fps=cands.fps, workspace=Workspace.parse("-10,10,-10,10,-10,10"), command_margin=0.0,
