@@ -44,6 +44,10 @@
                                                [--retry]
         each correction of ITER/train re-simulated from its seed: catch-up, share erased, peak force; the
         IDVM's action labels against the commanded ones; optionally the set with only the erasing ones
+    uv run python benchmarks/policy_probe.py grip-dips TASK POLICY DEMOS [--episodes 40] [--clip K|none]
+        held-out episodes of a tactile policy: where it commands the hand open after the close, and how far
+        out of the training data (DEMOS, z-scores by the policy's own normaliser) its tactile input is there;
+        with --clip, the policy's tactile_clip set to K at inference (none: off)
 
 Every evaluation uses ``bench_policy.evaluate_breakdown`` on ``eval_seeds(0, N)``, the benchmark's scenes.
 """
@@ -639,6 +643,66 @@ def cmd_idvm_size(a) -> None:
               f"on {len(rows)} corrections (commanded |motion| {np.round(1000 * m.mean(0), 1)} mm)", flush=True)
 
 
+def cmd_grip_dips(a) -> None:
+    """Where a tactile π₀ opens the hand after its close, and what its tactile input looks like there."""
+    from bench_policy import failure_class
+
+    import tacodata.dataset as td
+    from tacodata.policy.sim_adapter import load_sim_policy
+    from tacodata.sim.deploy import eval_seeds
+    from tacodata.sim.env import SimEnv
+    from tacodata.sim.episodes import record_episode
+
+    pol = load_sim_policy(a.policy, seed=0)
+    if a.clip is not None:
+        pol.config.tactile_clip = None if a.clip == "none" else float(a.clip)
+    clip = pol.config.tactile_clip
+    pre = pol.pre
+    frame_z = []
+
+    def wrapped(batch):                  # the normalised input before the policy's own clip
+        out = pre(batch)
+        frame_z.append(out["observation.tactile"][0].detach().cpu().numpy().copy())
+        return out
+
+    pol.pre = wrapped
+    demo = td.open(a.demos).column("observation.tactile").astype(np.float64)
+    zs = []
+    with SimEnv(a.task, size=64, render=True) as env:
+        for s in eval_seeds(0, a.episodes):
+            env.reset(s)
+            pol.reset()
+            frame_z.clear()
+            cols, side, mets = record_episode(env, pol.act, source="rollout")
+            g = np.asarray(cols["action"])[:, 6]
+            z = np.abs(np.stack(frame_z))            # (T, 12), the policy's normalised tactile input
+            close = int(np.argmax(g > 0.5)) if (g > 0.5).any() else len(g)
+            dips = [t for t in range(close, len(g)) if g[t] <= 0.5]
+            contact = [t for t, m in enumerate(mets) if m["contact"]]
+            zs.append({"seed": s, "outcome": side["outcome"], "class": failure_class(a.task, mets, side["outcome"] == "success"),
+                       "close": close, "dips": dips, "first_contact": contact[0] if contact else None,
+                       "zmax_dip": float(z[dips].max()) if dips else None,
+                       "zmax_closed": float(z[close:].max()) if close < len(g) else None,
+                       "zmax_before_contact": float(z[close:contact[0]].max()) if contact and contact[0] > close else None})
+    lo, hi = demo.min(0), demo.max(0)
+    print(f"demos' tactile range per channel (N, N·m): min {np.round(lo, 1)} max {np.round(hi, 1)}")
+    for r in zs:
+        print(r)
+    n_dip = sum(bool(r["dips"]) for r in zs)
+    wins = sum(r["outcome"] == "success" for r in zs)
+    classes = {}
+    for r in zs:
+        classes[r["class"]] = classes.get(r["class"], 0) + 1
+    after = [r["dips"][0] - r["first_contact"] for r in zs if r["dips"] and r["first_contact"] is not None]
+    print(json.dumps({"episodes": a.episodes, "clip": clip, "success": wins / a.episodes, "classes": classes,
+                      "episodes_with_a_dip": n_dip, "first_dip_minus_first_contact": after,
+                      "zmax_at_dips_median": float(np.median([r["zmax_dip"] for r in zs if r["dips"]])) if n_dip else None,
+                      "zmax_before_contact_median": float(np.median([r["zmax_before_contact"] for r in zs
+                                                                     if r["zmax_before_contact"] is not None]))}))
+    if a.out:
+        Path(a.out).write_text(json.dumps(zs))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -694,6 +758,13 @@ def main() -> None:
     r.add_argument("policy", help="a policy directory, or expert")
     r.add_argument("--episodes", type=int, default=40)
     r.add_argument("--out", default=None, help="also write the result here (JSON)")
+    gd = sub.add_parser("grip-dips")
+    gd.add_argument("task")
+    gd.add_argument("policy")
+    gd.add_argument("demos", help="the policy's training data (for the tactile range)")
+    gd.add_argument("--episodes", type=int, default=40)
+    gd.add_argument("--clip", default=None, help="the policy's tactile_clip K (a number, or none) instead of its own")
+    gd.add_argument("--out", default=None)
     lb = sub.add_parser("labels")
     lb.add_argument("policy")
     lb.add_argument("data")
@@ -738,7 +809,7 @@ def main() -> None:
     ie.add_argument("out", help="where the models' predictions are written")
     ie.add_argument("model", nargs="+", help="IDVM checkpoint directories")
     a = ap.parse_args()
-    {"bounds": cmd_bounds, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
+    {"bounds": cmd_bounds, "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
      "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
      "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,

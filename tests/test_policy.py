@@ -546,3 +546,42 @@ def test_noise_scale_scales_the_flows_starting_noise(label_ds, tmp_path):
     assert not torch.allclose(chunk(1.0, 1), chunk(1.0, 2))
     unit = torch.randn(12, policy.config.chunk_size, 7, generator=torch.Generator().manual_seed(3))
     assert torch.allclose(chunk(0.5, 3), policy.predict_action_chunk(batch, noise=0.5 * unit))
+
+
+def test_tactile_input_is_clipped_where_the_training_data_never_went(label_ds, tmp_path):
+    """A jam's torques reached the encoder at 30–80 standard deviations of the demos' and π₀ let
+    go of the peg. With ``tactile_clip`` K every normalised tactile number beyond ±K reads as ±K:
+    an input at 50 σ gives the chunk of one at K σ, and with the clip off it does not. A policy
+    saved before the option existed loads with it off, so it acts as it was trained."""
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+    from tacodata.policy.configuration_taco import load_config
+    from tacodata.policy.training import FrameBank
+
+    with pytest.raises(TacoError, match="tactile_clip"):
+        train_policy(label_ds, tmp_path / "bad", steps=1, options={"tactile_clip": 0.0})
+    assert not (tmp_path / "bad").exists()
+    out = train_policy(label_ds, tmp_path / "pi", steps=20, batch_size=8, threads=1)
+    policy, pre, _ = _load(out)
+    assert policy.config.tactile_clip == 3.0
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, _ = bank.batch(torch.arange(0, 12))
+    batch = pre(obs)
+    noise = torch.randn(12, policy.config.chunk_size, 7, generator=torch.Generator().manual_seed(0))
+
+    def chunk(z):
+        b = dict(batch)
+        b["observation.tactile"] = torch.full_like(batch["observation.tactile"], z)
+        return policy.predict_action_chunk(b, noise=noise)
+
+    assert torch.equal(chunk(50.0), chunk(3.0)) and torch.equal(chunk(-50.0), chunk(-3.0))
+    assert not torch.allclose(chunk(3.0), chunk(1.0))          # inside ±K the input still counts
+    policy.config.tactile_clip = None
+    assert not torch.allclose(chunk(50.0), chunk(3.0))
+
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["tactile_clip"] == 3.0 and load_config(out).tactile_clip == 3.0
+    del saved["tactile_clip"]
+    (out / "config.json").write_text(json.dumps(saved))
+    assert load_config(out).tactile_clip is None

@@ -20,6 +20,18 @@ TACTILE_KEY = "observation.tactile"
 LABEL_KEY = "advantage"
 
 
+def load_config(path) -> TacoConfig:
+    """A trained policy directory's config. A config saved before ``tactile_clip`` existed loads
+    with the clip off, so that policy acts (and warm-starts) as it was trained."""
+    import json
+    from pathlib import Path
+
+    cfg = PreTrainedConfig.from_pretrained(path)
+    if "tactile_clip" not in json.loads((Path(path) / "config.json").read_text()):
+        cfg.tactile_clip = None
+    return cfg
+
+
 @PreTrainedConfig.register_subclass("taco")
 @dataclass
 class TacoConfig(PreTrainedConfig):
@@ -55,6 +67,13 @@ class TacoConfig(PreTrainedConfig):
     # the normalised tactile history.
     tactile_dropout: float = 0.5
     tactile_noise: float = 0.3
+    # The normalised tactile input is clipped to [-tactile_clip, tactile_clip] (training and
+    # inference; None: not clipped). Why: the statistics come from a few demos, whose torques and
+    # shear are near zero (std at the 1e-2 floor), so a jam's forces reached the encoder at 30–80
+    # standard deviations and π₀ commanded the hand open and dropped the peg on 36 of 40 held-out
+    # insert_grip_hold scenes; clipped at 3 at inference alone, the same π₀ dropped none
+    # (RESULTS-policy.md, session 19).
+    tactile_clip: float | None = 3.0
     lambda_y: float = 1.0
     # The advantage labels (0, 1) some training run of this policy has seen. A label no run has
     # seen is saved as a copy of the learned null label (``TacoPolicy.settle_unseen_labels``), so
@@ -116,6 +135,8 @@ class TacoConfig(PreTrainedConfig):
             raise ValueError(f"flow_steps must be >= 1, got {self.flow_steps}")
         if not 0 <= self.tactile_dropout <= 1:
             raise ValueError(f"tactile_dropout must be in [0, 1], got {self.tactile_dropout}")
+        if self.tactile_clip is not None and not self.tactile_clip > 0:
+            raise ValueError(f"tactile_clip must be > 0 or None, got {self.tactile_clip}")
         if self.tactile_noise < 0:
             raise ValueError(f"tactile_noise must be >= 0, got {self.tactile_noise}")
         if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):

@@ -381,7 +381,10 @@ class TacoPolicy(PreTrainedPolicy):
             t = t[:, None]
         if t.shape[1] < h:                   # too short a history: repeat the oldest frame (as lerobot pads)
             t = torch.cat([t[:, :1].expand(-1, h - t.shape[1], -1), t], dim=1)
-        return t[:, -h:]
+        t = t[:, -h:]
+        if self.config.tactile_clip is not None:   # forces far outside the training data's (a jam)
+            t = t.clamp(-self.config.tactile_clip, self.config.tactile_clip)
+        return t
 
     def _prefix(self, batch: dict, training: bool) -> Tensor:
         return self.model.trunk(self._images(batch, training), self._state(batch), self._fraction(batch, training))

@@ -33,13 +33,12 @@ def load_policy(path, *, device: str = "cpu"):
         raise TacoError(f"{cfg_file}: not JSON ({exc})") from None
     if kind != "taco":
         raise TacoError(f"{path}: a {kind!r} policy; tacodata deploys 'taco' policies")
-    from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
 
-    import tacodata.policy.configuration_taco  # noqa: F401  (registers the type name)
+    from tacodata.policy.configuration_taco import load_config
     from tacodata.policy.modeling_taco import TacoPolicy
 
-    cfg = PreTrainedConfig.from_pretrained(path)
+    cfg = load_config(path)
     cfg.device = device
     with contextlib.redirect_stdout(io.StringIO()):   # lerobot prints "Loading weights ..." to stdout
         policy = TacoPolicy.from_pretrained(path, config=cfg)

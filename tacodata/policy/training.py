@@ -180,12 +180,11 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
                   use_tactile=use_tactile, init=init, lr=lr)
 
     import torch
-    from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.utils.feature_utils import dataset_to_policy_features
     from safetensors.torch import load_model
 
-    from tacodata.policy.configuration_taco import TacoConfig
+    from tacodata.policy.configuration_taco import TacoConfig, load_config
     from tacodata.policy.modeling_taco import TacoPolicy
     if threads:
         torch.set_num_threads(threads)
@@ -195,7 +194,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
     lengths = ds.lengths
 
     if init is not None:
-        cfg = PreTrainedConfig.from_pretrained(init)
+        cfg = load_config(init)
         cfg.device = "cpu"
         cfg.pretrained_path = None
         # Post-training sees the tactile channel whole (unless ``options`` say otherwise): the
