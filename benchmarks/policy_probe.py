@@ -645,6 +645,8 @@ def cmd_idvm_size(a) -> None:
 
 def cmd_grip_dips(a) -> None:
     """Where a tactile π₀ opens the hand after its close, and what its tactile input looks like there."""
+    from collections import Counter
+
     from bench_policy import failure_class
 
     import tacodata.dataset as td
@@ -679,26 +681,25 @@ def cmd_grip_dips(a) -> None:
             close = int(np.argmax(g > 0.5)) if (g > 0.5).any() else len(g)
             dips = [t for t in range(close, len(g)) if g[t] <= 0.5]
             contact = [t for t, m in enumerate(mets) if m["contact"]]
-            zs.append({"seed": s, "outcome": side["outcome"], "class": failure_class(a.task, mets, side["outcome"] == "success"),
+            ok = side["outcome"] == "success"
+            before = z[close:contact[0]] if contact and contact[0] > close else None
+            zs.append({"seed": s, "outcome": side["outcome"], "class": failure_class(a.task, mets, ok),
                        "close": close, "dips": dips, "first_contact": contact[0] if contact else None,
                        "zmax_dip": float(z[dips].max()) if dips else None,
                        "zmax_closed": float(z[close:].max()) if close < len(g) else None,
-                       "zmax_before_contact": float(z[close:contact[0]].max()) if contact and contact[0] > close else None})
-    lo, hi = demo.min(0), demo.max(0)
-    print(f"demos' tactile range per channel (N, N·m): min {np.round(lo, 1)} max {np.round(hi, 1)}")
+                       "zmax_before_contact": float(before.max()) if before is not None else None})
+    print(f"demos' tactile range per channel (N, N·m): min {np.round(demo.min(0), 1)} max {np.round(demo.max(0), 1)}")
     for r in zs:
         print(r)
-    n_dip = sum(bool(r["dips"]) for r in zs)
-    wins = sum(r["outcome"] == "success" for r in zs)
-    classes = {}
-    for r in zs:
-        classes[r["class"]] = classes.get(r["class"], 0) + 1
-    after = [r["dips"][0] - r["first_contact"] for r in zs if r["dips"] and r["first_contact"] is not None]
-    print(json.dumps({"episodes": a.episodes, "clip": clip, "success": wins / a.episodes, "classes": classes,
-                      "episodes_with_a_dip": n_dip, "first_dip_minus_first_contact": after,
-                      "zmax_at_dips_median": float(np.median([r["zmax_dip"] for r in zs if r["dips"]])) if n_dip else None,
-                      "zmax_before_contact_median": float(np.median([r["zmax_before_contact"] for r in zs
-                                                                     if r["zmax_before_contact"] is not None]))}))
+    dipped = [r for r in zs if r["dips"]]
+    before = [r["zmax_before_contact"] for r in zs if r["zmax_before_contact"] is not None]
+    print(json.dumps({
+        "episodes": a.episodes, "clip": clip, "success": sum(r["outcome"] == "success" for r in zs) / a.episodes,
+        "classes": dict(Counter(r["class"] for r in zs)), "episodes_with_a_dip": len(dipped),
+        "first_dip_minus_first_contact": [r["dips"][0] - r["first_contact"] for r in dipped
+                                          if r["first_contact"] is not None],
+        "zmax_at_dips_median": float(np.median([r["zmax_dip"] for r in dipped])) if dipped else None,
+        "zmax_before_contact_median": float(np.median(before)) if before else None}))
     if a.out:
         Path(a.out).write_text(json.dumps(zs))
 

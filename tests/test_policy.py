@@ -519,23 +519,35 @@ def test_a_label_no_run_has_seen_is_the_null_label(label_ds, tmp_path):
     assert not torch.equal(emb1[0], emb1[2])      # trained from the null label's start
 
 
-def test_noise_scale_scales_the_flows_starting_noise(label_ds, tmp_path):
-    """``noise_scale`` is the std of the inference noise: 0 makes the chunk the same for every
-    generator, s gives exactly the chunk of s times the unit noise, and a negative one is refused."""
+def _refused(label_ds, tmp_path, option: str, value) -> None:
+    """train_policy refuses a bad option value with an error naming it, and writes nothing."""
     from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+
+    with pytest.raises(TacoError, match=option):
+        train_policy(label_ds, tmp_path / "bad", steps=1, options={option: value})
+    assert not (tmp_path / "bad").exists()
+
+
+def _trained_with_a_batch(label_ds, tmp_path, n: int = 12):
+    """(directory, policy, normalised batch of n frames) of a policy trained 20 steps on label_ds."""
     from tacodata.policy import train_policy
     from tacodata.policy.training import FrameBank
 
-    with pytest.raises(TacoError, match="noise_scale"):
-        train_policy(label_ds, tmp_path / "bad", steps=1, options={"noise_scale": -1.0})
-    assert not (tmp_path / "bad").exists()
     out = train_policy(label_ds, tmp_path / "pi", steps=20, batch_size=8, threads=1)
     policy, pre, _ = _load(out)
-    assert policy.config.noise_scale == 1.0
     bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
                      use_advantage=True)
-    obs, _ = bank.batch(torch.arange(0, 12))
-    batch = pre(obs)
+    obs, _ = bank.batch(torch.arange(0, n))
+    return out, policy, pre(obs)
+
+
+def test_noise_scale_scales_the_flows_starting_noise(label_ds, tmp_path):
+    """``noise_scale`` is the std of the inference noise: 0 makes the chunk the same for every
+    generator, s gives exactly the chunk of s times the unit noise, and a negative one is refused."""
+    _refused(label_ds, tmp_path, "noise_scale", -1.0)
+    _, policy, batch = _trained_with_a_batch(label_ds, tmp_path)
+    assert policy.config.noise_scale == 1.0
 
     def chunk(scale, seed):
         policy.config.noise_scale = scale
@@ -553,21 +565,11 @@ def test_tactile_input_is_clipped_where_the_training_data_never_went(label_ds, t
     go of the peg. With ``tactile_clip`` K every normalised tactile number beyond ±K reads as ±K:
     an input at 50 σ gives the chunk of one at K σ, and with the clip off it does not. A policy
     saved before the option existed loads with it off, so it acts as it was trained."""
-    from tacodata.errors import TacoError
-    from tacodata.policy import train_policy
     from tacodata.policy.configuration_taco import load_config
-    from tacodata.policy.training import FrameBank
 
-    with pytest.raises(TacoError, match="tactile_clip"):
-        train_policy(label_ds, tmp_path / "bad", steps=1, options={"tactile_clip": 0.0})
-    assert not (tmp_path / "bad").exists()
-    out = train_policy(label_ds, tmp_path / "pi", steps=20, batch_size=8, threads=1)
-    policy, pre, _ = _load(out)
+    _refused(label_ds, tmp_path, "tactile_clip", 0.0)
+    out, policy, batch = _trained_with_a_batch(label_ds, tmp_path)
     assert policy.config.tactile_clip == 3.0
-    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
-                     use_advantage=True)
-    obs, _ = bank.batch(torch.arange(0, 12))
-    batch = pre(obs)
     noise = torch.randn(12, policy.config.chunk_size, 7, generator=torch.Generator().manual_seed(0))
 
     def chunk(z):
