@@ -189,6 +189,18 @@ def cmd_post(a) -> None:
         print(f"failed rollouts relabelled at the simulator's onset: {n} frames changed")
         data = td.open(out / "oracle") if (out / "oracle").exists() else td.with_columns(
             data, {"advantage": y}, out / "oracle", stage="test")
+    if a.failures_zero:
+        # y = 0 on every frame of a failed policy rollout, not only from t* on (the paper's rule)
+        y = data.column("advantage").copy()
+        n = 0
+        for r in data.episodes_sidecar.to_pylist():
+            if _kind(r) == "policy" and r["outcome"] == "failure":
+                sl = data.episode_slice(r["episode_index"])
+                n += int((y[sl] != 0).sum())
+                y[sl] = 0
+        print(f"failed rollouts labelled y = 0 on every frame: {n} frames changed")
+        data = td.open(out / "zeros") if (out / "zeros").exists() else td.with_columns(
+            data, {"advantage": y}, out / "zeros", stage="test")
     if a.binary_grip is not None:
         # What the binary hand executed instead of what the policy commanded (the simulator's rule).
         from tacodata.sim.env import executed_grip
@@ -735,6 +747,8 @@ def main() -> None:
     p.add_argument("--oracle-onset", action="store_true",
                    help="label failed policy rollouts at the simulator's onset (eval_failure_onset), not t*")
     p.add_argument("--labels-one", action="store_true", help="every advantage label set to 1")
+    p.add_argument("--failures-zero", action="store_true",
+                   help="y = 0 on every frame of a failed policy rollout (not only from t* on)")
     p.add_argument("--binary-grip", type=float, default=None, metavar="THRESHOLD",
                    help="the policy rollouts' grip action set to what a binary hand with this threshold executed")
     p.add_argument("--bc", action="store_true", help="use_advantage off")

@@ -367,7 +367,7 @@ class Loop:
         lb = r["label"]
         lab = self._step("label", d / "labelled", lambda p: label(
             anc, out=p, corrections=kept, ratio=parse_ratio(lb["ratio"]) if lb["ratio"] and kept is not None else None,
-            seed=lb["seed"]), "label")
+            seed=lb["seed"], before_onset=lb["before_onset"]), "label")
         summary["stats"] = {name: record(ds.stats) for name, ds in (("progress", prog), ("anchor", anc))}
         if n_anchors:
             summary["stats"].update(imagine=record(cands.stats), filter=filter_stats)

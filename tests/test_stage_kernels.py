@@ -147,6 +147,9 @@ def test_label_counts(length, data):
         assert (y[:onset] == 1).all() and (y[onset:] == 0).all()
     for source, outcome in (("demo", "success"), ("rollout", "success"), ("imagined", "unknown")):
         assert int(advantage_labels(length, source, outcome).sum()) == length
+    # before_onset 0: the whole failed rollout is negative; nothing else changes
+    assert int(advantage_labels(length, "rollout", "failure", onset, before_onset=0).sum()) == 0
+    assert int(advantage_labels(length, "rollout", "success", onset, before_onset=0).sum()) == length
 
 
 def test_label_unknown_outcome_is_an_error():

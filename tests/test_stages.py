@@ -111,6 +111,25 @@ def test_label_follows_the_rules(chain):
     assert [s in res.stdout for s in ("label", "anchor", "progress", "annotate")] == [True] * 4
 
 
+def test_label_before_onset_0_labels_the_whole_failed_rollout_negative(chain, tmp_path):
+    res = run("label", chain["anchored"], "--before-onset", "0", "-o", tmp_path / "neg")
+    assert res.returncode == 0, res.stderr
+    ds, paper = td.open(tmp_path / "neg"), td.open(chain["labelled"])
+    y, y_paper = ds.column("advantage"), paper.column("advantage")
+    failed = [r for r in ds.episodes_sidecar.to_pylist() if r["outcome"] == "failure"]
+    assert failed and any(r["estimated_onset"] > 0 for r in failed)   # the paper's rule has y = 1 frames there
+    for r in ds.episodes_sidecar.to_pylist():
+        sl = ds.episode_slice(r["episode_index"])
+        assert (y[sl] == (1 if r["outcome"] == "success" else 0)).all()
+        if r["outcome"] == "success":
+            assert (y_paper[sl] == 1).all()
+    assert ds.lineage["params"]["before_onset"] == 0 and paper.lineage["params"]["before_onset"] == 1
+    before = tree_digest(chain["anchored"])
+    bad = run("label", chain["anchored"], "--before-onset", "2", "-o", tmp_path / "bad")
+    assert_user_error(bad, "--before-onset must be 0 or 1")
+    assert not (tmp_path / "bad").exists() and tree_digest(chain["anchored"]) == before
+
+
 def _corrections(tmp_path, n=4, length=12):
     """A dataset of imagined candidates with the real dataset's features (as filter would keep)."""
     size = 32

@@ -140,6 +140,8 @@ def label(
     onsets: Annotated[str, typer.Option(help="t* of failed rollouts: 'anchor' (the anchor stage's estimate) or "
                                              "'annotated' (the annotated failure_onset of an annotated set).")
                       ] = "anchor",
+    before_onset: Annotated[int, typer.Option(help="y of a failed rollout's frames before t*: 1 (the paper's) or 0 "
+                                                   "(the whole failed rollout negative).")] = 1,
 ) -> None:
     """Binary advantage labels ([bold]advantage[/bold]) for CFG-RL; with --corrections, the training set.
 
@@ -153,7 +155,8 @@ def label(
 
     ds = td.open(src)
     corr = td.open(corrections) if corrections else None
-    res = run(ds, out=out, corrections=corr, ratio=parse_ratio(ratio), seed=seed, onsets=onsets)
+    res = run(ds, out=out, corrections=corr, ratio=parse_ratio(ratio), seed=seed, onsets=onsets,
+              before_onset=before_onset)
     y = res.column("advantage")
     src_of_frame = np.repeat(np.array(res.episodes_sidecar["source"].to_pylist()), res.lengths)
     rows = [("label balance", f"y=1 {int(y.sum())} ({y.mean():.0%}), y=0 {int(len(y) - y.sum())}")]

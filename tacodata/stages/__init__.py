@@ -92,7 +92,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
           requires_sidecars=("episodes",), adds_sidecars=("episodes", "verdicts"),
           params={"k2": "k2", "tau_p": "tau_p", "workspace": "workspace"}),
     Stage("label", "tacodata.stages.label:label", requires_sidecars=("episodes",), adds=("advantage",),
-          params={"ratio": "ratio", "seed": "seed"}),
+          params={"ratio": "ratio", "seed": "seed", "before_onset": "before_onset"}),
 )}
 
 

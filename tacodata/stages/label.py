@@ -3,7 +3,8 @@
 - demos and successful rollouts: y = 1 on every frame;
 - failed rollouts: y = 1 for t < t*, y = 0 for t ≥ t*, with t* = min A from ``anchor``;
   y = 0 on every frame when A is empty; with ``onsets="annotated"`` (an annotated set), t* is
-  the annotated failure onset;
+  the annotated failure onset; with ``before_onset=0`` (not the paper's rule, an option), y = 0
+  on every frame of a failed rollout: the frames before t* are the approach that led to it;
 - retained imagined corrections: y = 1 on every frame.
 
 With ``corrections`` the output is the aggregated training set: the labelled input followed by
@@ -29,14 +30,15 @@ CORE = ("observation.tactile", "observation.state", "action")
 
 
 # ---- kernels ------------------------------------------------------------------------------------------
-def advantage_labels(length: int, source: str, outcome: str, onset: int = -1) -> np.ndarray:
-    """y for one episode (int64). ``onset`` is t* for a failed rollout, −1 when A is empty."""
+def advantage_labels(length: int, source: str, outcome: str, onset: int = -1, before_onset: int = 1) -> np.ndarray:
+    """y for one episode (int64). ``onset`` is t* for a failed rollout, −1 when A is empty;
+    ``before_onset`` is the label of a failed rollout's frames before t* (the paper's 1)."""
     if source == "imagined" or source == "demo" or outcome == "success":
         return np.ones(length, dtype=np.int64)
     if outcome == "failure":
         y = np.zeros(length, dtype=np.int64)
         if onset >= 0:
-            y[:onset] = 1
+            y[:onset] = before_onset
         return y
     raise TacoError(f"an episode with outcome {outcome!r} cannot be labelled (annotate it first)")
 
@@ -74,7 +76,7 @@ def parse_ratio(text: str | None) -> float | None:
 ONSETS = ("anchor", "annotated")
 
 
-def labels_for(ds, onset_from: str = "anchor") -> np.ndarray:
+def labels_for(ds, onset_from: str = "anchor", before_onset: int = 1) -> np.ndarray:
     """The advantage column. t* of a failed rollout is the anchor stage's estimate (``anchor``),
     or the annotated ``failure_onset`` (``annotated``: an annotated set, Algorithm 1's
     teleoperated successes and failures, which no value model needs to localise)."""
@@ -82,6 +84,8 @@ def labels_for(ds, onset_from: str = "anchor") -> np.ndarray:
 
     if onset_from not in ONSETS:
         raise BadParameter("onsets", f"must be one of {', '.join(ONSETS)}, got {onset_from!r}")
+    if before_onset not in (0, 1):
+        raise BadParameter("before_onset", f"must be 0 or 1, got {before_onset!r}")
     side = ds.require_sidecar("label").to_pylist()
     failed = [r for r in side if r["source"] == "rollout" and r["outcome"] == "failure"]
     if not failed:
@@ -99,19 +103,21 @@ def labels_for(ds, onset_from: str = "anchor") -> np.ndarray:
         e = r["episode_index"]
         if r["source"] == "rollout" and r["outcome"] == "unknown":
             raise TacoError(f"{ds.root}: episode {e} is a rollout with outcome 'unknown'; annotate it first")
-        y[ds.episode_slice(e)] = advantage_labels(int(ds.lengths[e]), r["source"], r["outcome"], t_star.get(e, -1))
+        y[ds.episode_slice(e)] = advantage_labels(int(ds.lengths[e]), r["source"], r["outcome"], t_star.get(e, -1),
+                                                  before_onset)
     return y
 
 
 def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed: int = 0,
-          onsets: str = "anchor"):
+          onsets: str = "anchor", before_onset: int = 1):
     """A new version with the ``advantage`` column; with ``corrections``, the aggregated set."""
-    y = labels_for(src, onsets)
+    y = labels_for(src, onsets, before_onset)
     if corrections is None:
         if ratio is not None:
             raise BadParameter("ratio", "applies only with corrections (--corrections)")
         stats = Stats({"episodes": src.num_episodes, "frames": src.num_frames, "frames with y=1": int(y.sum())})
-        return td.with_columns(src, {"advantage": y}, out, stage="label", params={"onsets": onsets},
+        return td.with_columns(src, {"advantage": y}, out, stage="label",
+                               params={"onsets": onsets, "before_onset": before_onset},
                                stage_stats=stats)
 
     sources = set(corrections.episodes_sidecar["source"].to_pylist())
@@ -129,7 +135,7 @@ def label(src, *, out: Path, corrections=None, ratio: float | None = None, seed:
     keep.append("advantage")
     dropped = [k for k in src.features if k not in keep and k not in need and k not in src.camera_keys]
     params = {"corrections": str(Path(corrections.root).resolve()), "ratio": ratio, "seed": seed,
-              "dropped_columns": dropped}
+              "before_onset": before_onset, "dropped_columns": dropped}
     chosen = np.arange(corrections.num_episodes)
     if ratio is not None:
         chosen = cap_corrections(corrections.lengths, src.num_frames, ratio, seed)
