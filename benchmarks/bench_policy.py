@@ -38,7 +38,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   (TACO with ``d_train.start: demos``: D_train(0) is the demos alone, Algorithm 1's line 2, not
   the whole annotated set; iteration 1's curation is taco-sim's), ``fail-zero`` (TACO with
   ``label.before_onset: 0``: y = 0 on every frame of a failed rollout, not only from t* on;
-  iteration 1's curation is taco-sim's), ``clean`` (a diagnostic: the
+  iteration 1's curation is taco-sim's; ``demo-fail-zero``: the same with ``d_train.start: demos``),
+  ``clean`` (a diagnostic: the
   commanded row with the sim generator's offset std 1 mm and no per-frame noise; ``clean-retry``: the same with
   ``sim:retry``), ``taco-retry`` and ``commanded-retry`` (TACO (sim) and the commanded row with ``sim:retry``,
   the generator's default spread), ``aim`` and ``aim-commanded``
@@ -83,8 +84,8 @@ def recipe_task(task: str) -> str | None:
     return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
-ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "notac", "w", "oracle", "zoffset", "retry",
-                 "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
+ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero", "notac", "w", "oracle",
+                 "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
@@ -162,9 +163,9 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
         "filter": {"k2": prof["k2"]},
         "label": {**({"ratio": prof["ratio"]} if prof.get("ratio") else {}),
                   # fail-zero: y = 0 on every frame of a failed rollout, not only from t* on
-                  **({"before_onset": 0} if row == "fail-zero" else {})},
+                  **({"before_onset": 0} if row in ("fail-zero", "demo-fail-zero") else {})},
         # RFT and DreamGen train on the demos + their own data; demo-start is TACO from D_demo
-        **({"d_train": {"start": "demos"}} if row in ("rft", "dreamgen", "demo-start") else {}),
+        **({"d_train": {"start": "demos"}} if row in ("rft", "dreamgen", "demo-start", "demo-fail-zero") else {}),
         "backends": {
             "value": {
                 "type": "idvm",
@@ -824,9 +825,10 @@ def run_task_seed(
     if "demo-start" in want:  # D_train(0) = D_demo: iteration 1's curation is taco-sim's, its D_train is not
         go("demo-start", links={**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
             "bounds.json", "candidates", "kept", "labelled", "replay.json", "refit")}})
-    if "fail-zero" in want:  # taco-sim's curation; only the failed rollouts' labels differ
-        go("fail-zero", links={**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
-            "bounds.json", "candidates", "kept", "replay.json", "refit")}})
+    for row in ("fail-zero", "demo-fail-zero"):  # taco-sim's curation; the failed rollouts' labels differ
+        if row in want:
+            go(row, links={**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
+                "bounds.json", "candidates", "kept", "replay.json", "refit")}})
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
         go("pair", links={**shared_base, **pi0, **it1})
     if "oracle" in want:
@@ -945,6 +947,7 @@ def table(results: dict, episodes: int) -> str:
         "pair": "ablation: two-frame IDVM",
         "demo-start": "ablation: D_train(0) = the demos (Algorithm 1)",
         "fail-zero": "ablation: failed rollouts y = 0 on every frame",
+        "demo-fail-zero": "ablation: D_train(0) = the demos, failed rollouts y = 0 on every frame",
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",
