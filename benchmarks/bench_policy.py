@@ -822,13 +822,14 @@ def run_task_seed(
     for row in ("aim", "taco-retry"):
         if row in want:
             go(row, links=same_anchors)
-    if "demo-start" in want:  # D_train(0) = D_demo: iteration 1's curation is taco-sim's, its D_train is not
-        go("demo-start", links={**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
-            "bounds.json", "candidates", "kept", "labelled", "replay.json", "refit")}})
-    for row in ("fail-zero", "demo-fail-zero"):  # taco-sim's curation; the failed rollouts' labels differ
+    # rows whose iteration-1 curation is taco-sim's (everything up to the kept corrections)
+    same_curation = {**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
+        "bounds.json", "candidates", "kept", "replay.json", "refit")}}
+    if "demo-start" in want:  # D_train(0) = D_demo: its labelled rollouts are taco-sim's, its D_train is not
+        go("demo-start", links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
+    for row in ("fail-zero", "demo-fail-zero"):  # the failed rollouts' labels differ
         if row in want:
-            go(row, links={**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
-                "bounds.json", "candidates", "kept", "replay.json", "refit")}})
+            go(row, links=same_curation)
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
         go("pair", links={**shared_base, **pi0, **it1})
     if "oracle" in want:

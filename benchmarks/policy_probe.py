@@ -190,14 +190,15 @@ def cmd_post(a) -> None:
         data = td.open(out / "oracle") if (out / "oracle").exists() else td.with_columns(
             data, {"advantage": y}, out / "oracle", stage="test")
     if a.failures_zero:
-        # y = 0 on every frame of a failed policy rollout, not only from t* on (the paper's rule)
+        # the label stage's before_onset 0: y = 0 on every frame of a failed policy rollout
         y = data.column("advantage").copy()
         n = 0
         for r in data.episodes_sidecar.to_pylist():
             if _kind(r) == "policy" and r["outcome"] == "failure":
                 sl = data.episode_slice(r["episode_index"])
-                n += int((y[sl] != 0).sum())
-                y[sl] = 0
+                seg = advantage_labels(sl.stop - sl.start, "rollout", "failure", before_onset=0)
+                n += int((seg != y[sl]).sum())
+                y[sl] = seg
         print(f"failed rollouts labelled y = 0 on every frame: {n} frames changed")
         data = td.open(out / "zeros") if (out / "zeros").exists() else td.with_columns(
             data, {"advantage": y}, out / "zeros", stage="test")
