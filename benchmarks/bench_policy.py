@@ -38,7 +38,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   (TACO with ``d_train.start: demos``: D_train(0) is the demos alone, Algorithm 1's line 2, not
   the whole annotated set; iteration 1's curation is taco-sim's), ``fail-zero`` (TACO with
   ``label.before_onset: 0``: y = 0 on every frame of a failed rollout, not only from t* on;
-  iteration 1's curation is taco-sim's; ``demo-fail-zero``: the same with ``d_train.start: demos``),
+  iteration 1's curation is taco-sim's; ``demo-fail-zero``: the same with ``d_train.start: demos``;
+  ``demo-fail-commanded``: ``demo-fail-zero`` with the commanded row's corrections, exact actions,
+  from taco-sim's anchors),
   ``clean`` (a diagnostic: the
   commanded row with the sim generator's offset std 1 mm and no per-frame noise; ``clean-retry``: the same with
   ``sim:retry``), ``taco-retry`` and ``commanded-retry`` (TACO (sim) and the commanded row with ``sim:retry``,
@@ -84,7 +86,8 @@ def recipe_task(task: str) -> str | None:
     return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
-ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero", "notac", "w", "oracle",
+ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
+                 "demo-fail-commanded", "notac", "w", "oracle",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
@@ -163,9 +166,10 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
         "filter": {"k2": prof["k2"]},
         "label": {**({"ratio": prof["ratio"]} if prof.get("ratio") else {}),
                   # fail-zero: y = 0 on every frame of a failed rollout, not only from t* on
-                  **({"before_onset": 0} if row in ("fail-zero", "demo-fail-zero") else {})},
+                  **({"before_onset": 0} if row in ("fail-zero", "demo-fail-zero", "demo-fail-commanded") else {})},
         # RFT and DreamGen train on the demos + their own data; demo-start is TACO from D_demo
-        **({"d_train": {"start": "demos"}} if row in ("rft", "dreamgen", "demo-start", "demo-fail-zero") else {}),
+        **({"d_train": {"start": "demos"}}
+           if row in ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded") else {}),
         "backends": {
             "value": {
                 "type": "idvm",
@@ -653,7 +657,8 @@ def _loop_classes():
 
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
             "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop,
-            "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop, "commanded-retry": CommandedLoop}
+            "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop, "commanded-retry": CommandedLoop,
+            "demo-fail-commanded": CommandedLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -816,7 +821,8 @@ def run_task_seed(
     # rows that differ from taco-sim only after its iteration-1 anchors
     same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
-    for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "commanded-retry", "aim-commanded"):
+    for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "commanded-retry", "aim-commanded",
+                "demo-fail-commanded"):
         if row in want:
             go(row, row, links=same_anchors)
     for row in ("aim", "taco-retry"):
@@ -949,6 +955,7 @@ def table(results: dict, episodes: int) -> str:
         "demo-start": "ablation: D_train(0) = the demos (Algorithm 1)",
         "fail-zero": "ablation: failed rollouts y = 0 on every frame",
         "demo-fail-zero": "ablation: D_train(0) = the demos, failed rollouts y = 0 on every frame",
+        "demo-fail-commanded": "ablation: demo-fail-zero with commanded actions",
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",

@@ -4,6 +4,7 @@ writes nothing."""
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -162,6 +163,57 @@ def build_backend(spec: dict):
 
 
 # ---- checks ---------------------------------------------------------------------------------------------
+# Recipe keys a rerun may change: none of them changes what a finished version holds
+# (iterations and data.rollouts extend the run; threads and the runner only change the speed).
+RESUME_FREE = ("name", "iterations", "runner")
+
+
+def _flat(doc, key: str = "") -> dict:
+    if isinstance(doc, dict):
+        return {k: v for name, sub in doc.items() if not name.startswith("_")
+                for k, v in _flat(sub, f"{key}.{name}" if key else name).items()}
+    return {key: doc}
+
+
+def recipe_changes(old: dict, new: dict) -> list[str]:
+    """What differs between the recipe a run directory was made with (its ``recipe.json``) and the
+    one a rerun gives, as ``key: old → new`` lines. A rerun reuses every finished version as it
+    is, so any other change would mix two recipes' outputs in one run. Free: :data:`RESUME_FREE`,
+    any ``threads``, and ``data.rollouts`` extended (its old entries unchanged). A key the old
+    recipe lacks (a tacodata that predates it) counts as unchanged while the new value is its
+    default."""
+    new = json.loads(json.dumps({k: v for k, v in new.items() if not k.startswith("_")}))
+    old_roll, new_roll = old.get("data", {}).get("rollouts", []), new.get("data", {}).get("rollouts", [])
+    out = []
+    if new_roll[:len(old_roll)] != old_roll:
+        out.append(f"data.rollouts: {old_roll} → {new_roll} (only appending to the list resumes)")
+    a, b, defaults = _flat(old), _flat(new), _flat(json.loads(json.dumps(DEFAULTS)))
+    for k in sorted(set(a) | set(b)):
+        if k.startswith("data.rollouts") or k in RESUME_FREE or k.rsplit(".", 1)[-1] == "threads":
+            continue
+        if k not in a and k in defaults and b.get(k) == defaults[k]:
+            continue
+        if a.get(k, "(unset)") != b.get(k, "(unset)"):
+            out.append(f"{k}: {a.get(k, '(unset)')} → {b.get(k, '(unset)')}")
+    return out
+
+
+def check_same_recipe(recipe: dict, out: Path) -> None:
+    """A rerun into a run directory gives the recipe that directory was made with (:func:`recipe_changes`)."""
+    prev = Path(out) / "recipe.json"
+    if not prev.is_file():
+        return
+    try:
+        old = json.loads(prev.read_text())
+    except json.JSONDecodeError as exc:
+        raise TacoError(f"{prev}: not valid JSON ({exc.msg}); the run directory is damaged, use a new -o") from None
+    changes = recipe_changes(old, recipe)
+    if changes:
+        more = f" (and {len(changes) - 1} more)" if len(changes) > 1 else ""
+        raise TacoError(f"{out} was made with another recipe: {changes[0]}{more}. A rerun reuses its finished "
+                        f"versions as they are; rerun with the recipe in {prev}, or write to a new -o")
+
+
 def check_rollouts(ds, where: str) -> None:
     """A rollouts dataset carries an outcome (success/failure) for every episode, and nothing else is needed."""
     side = ds.require_sidecar(f"{where} (rollouts)")
@@ -196,6 +248,7 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
     lines = [f"recipe {r['name']}: {total} iteration(s) → {out}"]
     if Path(out).exists() and not Path(out).is_dir():
         raise TacoError(f"{out}: exists and is not a directory")
+    check_same_recipe(r, out)
     kf = None
     if "path" in data:
         ann = _open(data["path"], "data.path")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import re
 
@@ -118,6 +119,52 @@ def test_rerun_resumes_without_redoing(two_iterations):
     assert res.stderr.count("reusing") >= 5 + 2 * 6 + 1 + 2 * n_anchored
     after = {p: td.open(p).lineage["id"] for p in before}
     assert after == before
+
+
+def _snapshot(out):
+    return {p: p.stat().st_mtime_ns for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def test_rerun_with_a_changed_stage_option_is_refused(two_iterations):
+    """A rerun reuses every finished version as it is, so a changed stage option would mix two
+    recipes' outputs in one run: refused, nothing written, with the key that changed."""
+    base, _ = two_iterations
+    out = base / "out"
+    before = _snapshot(out)
+    changed = base / "changed.yaml"
+    changed.write_text(RECIPE.replace('label: {ratio: "1:1"}', 'label: {ratio: "1:1", before_onset: 0}'))
+    assert_user_error(run("run", changed, "-o", out), "was made with another recipe",
+                      "label.before_onset: 1 → 0", "recipe.json")
+    assert_user_error(run("run", changed, "-o", out, "--check"), "label.before_onset: 1 → 0")
+    changed.write_text(RECIPE.replace("imagine: {k1: 3, horizon: 5}", "imagine: {k1: 4, horizon: 6}"))
+    assert_user_error(run("run", changed, "-o", out), "imagine.horizon: 5 → 6", "(and 1 more)")
+    assert _snapshot(out) == before
+
+
+def test_rerun_with_only_threads_or_name_changed_resumes(two_iterations):
+    base, _ = two_iterations
+    same = base / "same.yaml"
+    same.write_text(RECIPE.replace("name: tiny", "name: tiny-renamed").replace(
+        "val_fraction: 0.0}", "val_fraction: 0.0, threads: 2}"))
+    res = run("run", same, "-o", base / "out", "--iterations", "2")
+    assert res.returncode == 0, res.stderr
+    assert not [line for line in res.stderr.splitlines() if re.search(r": \d+\.\d s →", line)]
+
+
+def test_recipe_changes_lets_the_rollouts_grow_only_at_the_end():
+    from tacodata.recipe import DEFAULTS, merge_recipe, recipe_changes
+
+    old = merge_recipe(DEFAULTS, {"name": "x", "data": {"path": "/a", "rollouts": [{"path": "/r1"}]}})
+    grown = merge_recipe(old, {"data": {"rollouts": [{"path": "/r1"}, {"path": "/r2"}]}})
+    assert recipe_changes(old, grown) == []
+    swapped = merge_recipe(old, {"data": {"rollouts": [{"path": "/r9"}, {"path": "/r2"}]}})
+    assert recipe_changes(old, swapped)[0].startswith("data.rollouts:")
+    # a key an older recipe.json lacks is unchanged while the rerun keeps its default
+    older = copy.deepcopy(old)
+    del older["label"]["before_onset"]
+    assert recipe_changes(older, old) == []
+    negative = merge_recipe(old, {"label": {"before_onset": 0}})
+    assert recipe_changes(older, negative) == ["label.before_onset: (unset) → 0"]
 
 
 def test_recipe_errors(tmp_path):
