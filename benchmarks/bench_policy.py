@@ -150,7 +150,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
     r = load_recipe(ROOT / "recipes" / f"{recipe_task(task)}_sim.yaml")
     notac = row in ("vision", "notac")
     over = {
-        "iterations": 2,
+        "iterations": prof.get("iterations", 2),
         "data": {
             "sim": {
                 "task": task,
@@ -1053,6 +1053,8 @@ def main() -> None:
     ap.add_argument("--demos", type=int, default=None, help="demonstrations in the annotated set")
     ap.add_argument("--annotated", type=int, default=None,
                     help="scripted (teleoperation-like) episodes in the annotated set besides the demos (12)")
+    ap.add_argument("--rollouts", type=int, default=None, help="policy rollouts per iteration (16)")
+    ap.add_argument("--iterations", type=int, default=None, help="iterations per row (2)")
     ap.add_argument("--batch-size", type=int, default=None, help="policy batch size")
     ap.add_argument("--idvm-steps", type=int, default=None, help="IDVM (value model) training steps")
     ap.add_argument("--k1", type=int, default=None, help="segments imagined per anchor (profile's 8; the paper's 32)")
@@ -1079,8 +1081,8 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     prof = dict(PROFILES["quick" if args.quick else "main"])
-    for key in ("episodes", "warm_steps", "steps", "demos", "annotated", "batch_size", "idvm_steps", "k1", "k2",
-                "max_anchors", "ratio"):
+    for key in ("episodes", "warm_steps", "steps", "demos", "annotated", "rollouts", "iterations", "batch_size",
+                "idvm_steps", "k1", "k2", "max_anchors", "ratio"):
         if getattr(args, key) is not None:
             prof[key] = getattr(args, key)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else prof["seeds"]

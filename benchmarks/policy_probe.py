@@ -48,6 +48,15 @@
         held-out episodes of a tactile policy: where it commands the hand open after the close, and how far
         out of the training data (DEMOS, z-scores by the policy's own normaliser) its tactile input is there;
         with --clip, the policy's tactile_clip set to K at inference (none: off)
+    uv run python benchmarks/policy_probe.py jam-offset ITER ...
+        insert only: at every jammed frame of ITER/anchored's failed rollouts (peg–block contact, peg above
+        the hole), which way the hole is (x/y, mm) and how well a ridge regression on the tactile input,
+        the joint state or both predicts it (leave one episode out); then, per kept correction of ITER/kept,
+        whether its action labels' x/y move and its commanded one point at the hole
+    uv run python benchmarks/policy_probe.py candidates ITER ...
+        insert only: every imagined candidate of ITER re-simulated from its anchor and seed; the share that ends
+        inserted, among all, the kept and the rest; how well the filter's gain and U's last p̂ tell them apart
+        (AUC); and the kept share inserted above thresholds on the gain and on the last p̂
 
 Every evaluation uses ``bench_policy.evaluate_breakdown`` on ``eval_seeds(0, N)``, the benchmark's scenes.
 """
@@ -656,6 +665,122 @@ def cmd_idvm_size(a) -> None:
               f"on {len(rows)} corrections (commanded |motion| {np.round(1000 * m.mean(0), 1)} mm)", flush=True)
 
 
+def _ridge_loeo(feats, y, groups, lam: float = 1.0):
+    """Leave-one-group-out ridge predictions of ``y`` from standardised ``feats`` (and a bias)."""
+    pred = np.zeros_like(y)
+    for g in np.unique(groups):
+        tr, te = groups != g, groups == g
+        mu, sd = feats[tr].mean(0), feats[tr].std(0) + 1e-9
+        a = np.c_[(feats[tr] - mu) / sd, np.ones(tr.sum())]
+        w = np.linalg.solve(a.T @ a + lam * np.eye(a.shape[1]), a.T @ y[tr])
+        pred[te] = np.c_[(feats[te] - mu) / sd, np.ones(te.sum())] @ w
+    return pred
+
+
+def _cos(u, v):
+    return (u * v).sum(-1) / (np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1) + 1e-12)
+
+
+def cmd_jam_offset(a) -> None:
+    import tacodata.dataset as td
+    from tacodata.sim.env import restore_frame
+    from tacodata.sim.tasks.insert import INSERT_DEPTH
+
+    groups, offs, tacs, states, corr = [], [], [], [], []
+    for it in a.iter:
+        anc = td.open(Path(it) / "anchored")
+        tac, st = np.asarray(anc.column("observation.tactile")), np.asarray(anc.column("observation.state"))
+        for e, r in enumerate(anc.episodes_sidecar.to_pylist()):
+            if r["source"] != "rollout" or r["outcome"] != "failure" or r["eval_failure_onset"] < 0:
+                continue
+            s0 = int(anc.from_index[e])
+            for f in range(r["eval_failure_onset"], int(anc.lengths[e])):
+                env = restore_frame(anc, s0 + f, render=False)
+                m = env.metrics()
+                env.close()
+                if m["contact"] and m["peg_bottom"] >= INSERT_DEPTH + m["hole_z"]:   # jammed: touching, not in
+                    groups.append(f"{it}:{e}")
+                    offs.append(1000 * (m["hole"] - m["object"][:2]))
+                    tacs.append(tac[s0 + f])
+                    states.append(st[s0 + f])
+        kept = Path(it) / "kept"
+        if td.is_dataset(kept) and "action.commanded" in td.open(kept).features:
+            k = td.open(kept)
+            lab, cmd = np.asarray(k.column("action"), float), np.asarray(k.column("action.commanded"), float)
+            for i, r in enumerate(k.episodes_sidecar.to_pylist()):
+                at = int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"])
+                env = restore_frame(anc, at, render=False)
+                m = env.metrics()
+                env.close()
+                sl, off = k.episode_slice(i), m["hole"] - m["object"][:2]
+                corr.append((_cos(lab[sl, :2].sum(0), off), _cos(cmd[sl, :2].sum(0), off), 1000 * np.linalg.norm(off)))
+    g, y = np.array(groups), np.array(offs)
+    tac, st = np.array(tacs), np.array(states)
+    doc = {"jammed_frames": len(y), "episodes": len(set(groups)),
+           "offset_mm_median": float(np.median(np.linalg.norm(y, axis=1))), "predictors": {}}
+    print(f"{len(y)} jammed frames of {doc['episodes']} failed rollouts; hole offset median "
+          f"{doc['offset_mm_median']:.1f} mm (std x {y[:, 0].std():.1f}, y {y[:, 1].std():.1f})")
+    for name, feats in (("tactile", tac), ("state", st), ("tactile + state", np.c_[tac, st])):
+        pred = _ridge_loeo(feats, y, g)
+        r2 = 1 - ((y - pred) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)
+        ep = np.array([_cos(pred[g == e].mean(0), y[g == e].mean(0)) for e in np.unique(g)])
+        c = _cos(pred, y)
+        doc["predictors"][name] = {"r2_x": float(r2[0]), "r2_y": float(r2[1]), "frames_toward": float(np.mean(c > 0)),
+                                   "median_cos": float(np.median(c)), "episodes_toward": float(np.mean(ep > 0))}
+        print(f"  {name:16s} R² x {r2[0]:+.2f} y {r2[1]:+.2f}; the predicted offset points at the hole on "
+              f"{np.mean(c > 0):.0%} of frames (median cos {np.median(c):+.2f}), {np.mean(ep > 0):.0%} of episodes")
+    if corr:
+        cl, cc, om = (np.array(x) for x in zip(*corr, strict=True))
+        doc["corrections"] = {"n": len(cl), "labelled_toward": float(np.mean(cl > 0)),
+                              "commanded_toward": float(np.mean(cc > 0)), "offset_mm_median": float(np.median(om))}
+        print(f"{len(cl)} kept corrections, {np.median(om):.1f} mm from the hole at the anchor: the x/y move of "
+              f"their action labels points at it in {np.mean(cl > 0):.0%} (median cos {np.median(cl):+.2f}), "
+              f"the commanded one in {np.mean(cc > 0):.0%} (median cos {np.median(cc):+.2f})")
+    if a.out:
+        Path(a.out).write_text(json.dumps(doc, indent=2))
+
+
+def cmd_candidates(a) -> None:
+    from scipy.stats import mannwhitneyu
+
+    import tacodata.dataset as td
+    from tacodata.backends.sim import SimGenerator
+    from tacodata.sim.env import restore_frame
+    from tacodata.sim.tasks.insert import INSERT_DEPTH, INSERT_TOL
+
+    def inserted(m):
+        return m["peg_bottom"] < INSERT_DEPTH + m["hole_z"] and m["hole_error"] < INSERT_TOL
+
+    def auc(x, ok):
+        return mannwhitneyu(x[ok], x[~ok]).statistic / (ok.sum() * (~ok).sum())
+
+    every = []
+    for it in a.iter:
+        anc, cands, kept = (td.open(Path(it) / n) for n in ("anchored", "candidates", "kept"))
+        chosen = {(r["parent_episode"], r["anchor_frame"], r["seed"]) for r in kept.episodes_sidecar.to_pylist()}
+        p = np.asarray(cands.column("progress_pred"))
+        rows = []
+        for i, r in enumerate(cands.episodes_sidecar.to_pylist()):
+            env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
+            sl = cands.episode_slice(i)
+            _, mets = SimGenerator().run(env, r["seed"], sl.stop - sl.start - 1, lambda e: e.metrics())
+            env.close()
+            rows.append((inserted(mets[-1]), r["gain"], p[sl][-1],
+                         (r["parent_episode"], r["anchor_frame"], r["seed"]) in chosen))
+        rr = np.array(rows, float)
+        ok, k = rr[:, 0] > 0, rr[:, 3] > 0
+        print(f"{it}: {len(rr)} candidates, {ok.mean():.0%} end inserted; the {k.sum()} kept {ok[k].mean():.0%}, "
+              f"the rest {ok[~k].mean():.0%}; AUC of the gain {auc(rr[:, 1], ok):.2f}, "
+              f"of the last p̂ {auc(rr[:, 2], ok):.2f}")
+        every.append(rr)
+    rr = np.concatenate(every)
+    ok, k = rr[:, 0] > 0, rr[:, 3] > 0
+    print(f"all: {len(rr)} candidates, {ok.mean():.0%} end inserted; the {k.sum()} kept {ok[k].mean():.0%}")
+    for name, col, cuts in (("gain", 1, (0.1, 0.2, 0.3)), ("last p̂", 2, (0.5, 0.7, 0.9))):
+        print(f"  kept with {name} ≥ " + ", ".join(f"{c}: {int((k & (rr[:, col] >= c)).sum())} "
+                                                 f"({ok[k & (rr[:, col] >= c)].mean():.0%} inserted)" for c in cuts))
+
+
 def cmd_grip_dips(a) -> None:
     """Where a tactile π₀ opens the hand after its close, and what its tactile input looks like there."""
     from collections import Counter
@@ -824,8 +949,14 @@ def main() -> None:
     ie.add_argument("iter", help="a loop iteration directory whose kept corrections carry action.commanded")
     ie.add_argument("out", help="where the models' predictions are written")
     ie.add_argument("model", nargs="+", help="IDVM checkpoint directories")
+    jo = sub.add_parser("jam-offset")
+    jo.add_argument("iter", nargs="+", help="insert loop iteration directories (ITER/anchored, ITER/kept)")
+    jo.add_argument("--out", default=None, help="also write the result here (JSON)")
+    ca = sub.add_parser("candidates")
+    ca.add_argument("iter", nargs="+", help="insert loop iteration directories (anchored, candidates, kept)")
     a = ap.parse_args()
-    {"bounds": cmd_bounds, "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
+    {"bounds": cmd_bounds, "jam-offset": cmd_jam_offset, "candidates": cmd_candidates,
+     "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
      "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
      "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,
