@@ -7,13 +7,14 @@
                                                [--data DIR] [--option K=V ...]
         π₀ alone: DEMOS expert demos, label, train_policy (1500 steps, batch 64), held-out breakdown
     uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND ...] [--drop-failures KIND ...]
-                                               [--anchors LO:HI] [--oracle-onset]
+                                               [--anchors LO:HI] [--oracle-onset] [--inserted-only ITER]
                                                [--labels-one] [--binary-grip T] [--bc] [--option K=V ...]
         post-train from INIT on DATA (800 steps, the loop's warm start), optionally without some kinds of
         episode (annotated, imagined, policy) or their failures, or of the corrections anchored outside
         [LO, HI), with failed rollouts labelled at the simulator's onset instead of t*, with every
         label 1, with the policy rollouts' grip set to what a binary hand with threshold T executed,
-        or as BC, then the held-out breakdown
+        without ITER/kept's corrections that do not end inserted (insert; re-simulated), or as BC, then
+        the held-out breakdown
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W] [--noise-scale S]
         a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
@@ -164,6 +165,30 @@ def _kind(r: dict) -> str:
     return r["source"]
 
 
+def _insert_outcomes(it) -> list[tuple[dict, bool]]:
+    """ITER/kept's corrections re-simulated from their anchors and seeds: (sidecar row, ends inserted)."""
+    import tacodata.dataset as td
+    from tacodata.backends.sim import SimGenerator
+    from tacodata.sim.env import restore_frame
+    from tacodata.sim.tasks.insert import INSERT_DEPTH, INSERT_TOL
+
+    anc, kept = td.open(Path(it) / "anchored"), td.open(Path(it) / "kept")
+    out = []
+    for i, r in enumerate(kept.episodes_sidecar.to_pylist()):
+        env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
+        sl = kept.episode_slice(i)
+        _, mets = SimGenerator().run(env, r["seed"], sl.stop - sl.start - 1, lambda e: e.metrics())
+        env.close()
+        m = mets[-1]
+        out.append((r, bool(m["peg_bottom"] < INSERT_DEPTH + m["hole_z"] and m["hole_error"] < INSERT_TOL)))
+    return out
+
+
+def _not_inserted(it) -> set[int]:
+    """The generator seeds of ITER/kept's corrections that do not end inserted (a simulator-only check)."""
+    return {r["seed"] for r, ok in _insert_outcomes(it) if not ok}
+
+
 def cmd_post(a) -> None:
     import torch
 
@@ -178,9 +203,13 @@ def cmd_post(a) -> None:
     drop = set(a.drop)
     rows = data.episodes_sidecar.to_pylist()
     lo, hi = (int(x) for x in a.anchors.split(":")) if a.anchors else (0, 10**9)
+    missed = _not_inserted(a.inserted_only) if a.inserted_only else set()
     keep = [r["episode_index"] for r in rows if _kind(r) not in drop
             and not (r["outcome"] == "failure" and _kind(r) in a.drop_failures)
-            and not (_kind(r) == "imagined" and not lo <= r["anchor_frame"] < hi)]
+            and not (_kind(r) == "imagined" and not lo <= r["anchor_frame"] < hi)
+            and not (_kind(r) == "imagined" and r["seed"] in missed)]
+    if a.inserted_only:
+        print(f"{len(missed)} of {a.inserted_only}'s kept corrections do not end inserted (re-simulated): left out")
     if len(keep) < data.num_episodes:
         print(f"without {sorted(drop)}, the failures of {a.drop_failures} and corrections anchored "
               f"outside [{lo}, {hi}): {len(keep)} of {data.num_episodes} episodes")
@@ -872,6 +901,9 @@ def main() -> None:
                    help="keep only the corrections whose anchor frame is in [LO, HI)")
     p.add_argument("--oracle-onset", action="store_true",
                    help="label failed policy rollouts at the simulator's onset (eval_failure_onset), not t*")
+    p.add_argument("--inserted-only", default=None, metavar="ITER",
+                   help="insert only: leave out the corrections of ITER/kept that do not end inserted when "
+                        "re-simulated (a diagnostic the simulator allows, not a method)")
     p.add_argument("--labels-one", action="store_true", help="every advantage label set to 1")
     p.add_argument("--failures-zero", action="store_true",
                    help="y = 0 on every frame of a failed policy rollout (not only from t* on)")
