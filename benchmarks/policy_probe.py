@@ -165,28 +165,31 @@ def _kind(r: dict) -> str:
     return r["source"]
 
 
-def _insert_outcomes(it) -> list[tuple[dict, bool]]:
-    """ITER/kept's corrections re-simulated from their anchors and seeds: (sidecar row, ends inserted)."""
-    import tacodata.dataset as td
+def _ends_inserted(anc, segs) -> list[bool]:
+    """Each imagined segment of ``segs`` (candidates or kept) re-simulated from its anchor in ``anc``
+    and its generator seed: whether the peg ends in the hole (insert's depth and tolerance)."""
     from tacodata.backends.sim import SimGenerator
     from tacodata.sim.env import restore_frame
     from tacodata.sim.tasks.insert import INSERT_DEPTH, INSERT_TOL
 
-    anc, kept = td.open(Path(it) / "anchored"), td.open(Path(it) / "kept")
     out = []
-    for i, r in enumerate(kept.episodes_sidecar.to_pylist()):
+    for i, r in enumerate(segs.episodes_sidecar.to_pylist()):
         env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
-        sl = kept.episode_slice(i)
+        sl = segs.episode_slice(i)
         _, mets = SimGenerator().run(env, r["seed"], sl.stop - sl.start - 1, lambda e: e.metrics())
         env.close()
         m = mets[-1]
-        out.append((r, bool(m["peg_bottom"] < INSERT_DEPTH + m["hole_z"] and m["hole_error"] < INSERT_TOL)))
+        out.append(bool(m["peg_bottom"] < INSERT_DEPTH + m["hole_z"] and m["hole_error"] < INSERT_TOL))
     return out
 
 
 def _not_inserted(it) -> set[int]:
     """The generator seeds of ITER/kept's corrections that do not end inserted (a simulator-only check)."""
-    return {r["seed"] for r, ok in _insert_outcomes(it) if not ok}
+    import tacodata.dataset as td
+
+    anc, kept = td.open(Path(it) / "anchored"), td.open(Path(it) / "kept")
+    rows = kept.episodes_sidecar.to_pylist()
+    return {r["seed"] for r, ok in zip(rows, _ends_inserted(anc, kept), strict=True) if not ok}
 
 
 def cmd_post(a) -> None:
@@ -773,12 +776,6 @@ def cmd_candidates(a) -> None:
     from scipy.stats import mannwhitneyu
 
     import tacodata.dataset as td
-    from tacodata.backends.sim import SimGenerator
-    from tacodata.sim.env import restore_frame
-    from tacodata.sim.tasks.insert import INSERT_DEPTH, INSERT_TOL
-
-    def inserted(m):
-        return m["peg_bottom"] < INSERT_DEPTH + m["hole_z"] and m["hole_error"] < INSERT_TOL
 
     def auc(x, ok):
         return mannwhitneyu(x[ok], x[~ok]).statistic / (ok.sum() * (~ok).sum())
@@ -788,14 +785,10 @@ def cmd_candidates(a) -> None:
         anc, cands, kept = (td.open(Path(it) / n) for n in ("anchored", "candidates", "kept"))
         chosen = {(r["parent_episode"], r["anchor_frame"], r["seed"]) for r in kept.episodes_sidecar.to_pylist()}
         p = np.asarray(cands.column("progress_pred"))
-        rows = []
-        for i, r in enumerate(cands.episodes_sidecar.to_pylist()):
-            env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
-            sl = cands.episode_slice(i)
-            _, mets = SimGenerator().run(env, r["seed"], sl.stop - sl.start - 1, lambda e: e.metrics())
-            env.close()
-            rows.append((inserted(mets[-1]), r["gain"], p[sl][-1],
-                         (r["parent_episode"], r["anchor_frame"], r["seed"]) in chosen))
+        side = cands.episodes_sidecar.to_pylist()
+        rows = [(ok, r["gain"], p[cands.episode_slice(i)][-1],
+                 (r["parent_episode"], r["anchor_frame"], r["seed"]) in chosen)
+                for i, (r, ok) in enumerate(zip(side, _ends_inserted(anc, cands), strict=True))]
         rr = np.array(rows, float)
         ok, k = rr[:, 0] > 0, rr[:, 3] > 0
         print(f"{it}: {len(rr)} candidates, {ok.mean():.0%} end inserted; the {k.sum()} kept {ok[k].mean():.0%}, "
