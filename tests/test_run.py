@@ -151,6 +151,15 @@ def test_rerun_with_only_threads_or_name_changed_resumes(two_iterations):
     assert not [line for line in res.stderr.splitlines() if re.search(r": \d+\.\d s →", line)]
 
 
+def test_damaged_recipe_json_is_an_error_not_a_fresh_start(tmp_path):
+    (tmp_path / "tiny.yaml").write_text(RECIPE)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "recipe.json").write_text("{not json")
+    res = run("run", tmp_path / "tiny.yaml", "-o", tmp_path / "out", "--check")
+    assert_user_error(res, "recipe.json: not valid JSON")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["recipe.json"]
+
+
 def test_recipe_changes_lets_the_rollouts_grow_only_at_the_end():
     from tacodata.recipe import DEFAULTS, merge_recipe, recipe_changes
 
