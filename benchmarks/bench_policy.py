@@ -40,14 +40,13 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``label.before_onset: 0``: y = 0 on every frame of a failed rollout, not only from t* on;
   iteration 1's curation is taco-sim's; ``demo-fail-zero``: the same with ``d_train.start: demos``;
   ``demo-fail-commanded``: ``demo-fail-zero`` with the commanded row's corrections, exact actions,
-  from taco-sim's anchors),
-  ``clean`` (a diagnostic: the
-  commanded row with the sim generator's offset std 1 mm and no per-frame noise; ``clean-retry``: the same with
-  ``sim:retry``), ``taco-retry`` and ``commanded-retry`` (TACO (sim) and the commanded row with ``sim:retry``,
-  the generator's default spread), ``aim`` and ``aim-commanded``
-  (TACO (sim) and the commanded row with ``sim:aim``: the sim generator aims a correction's grasp at
-  the object, with no offset before the close and a re-approach from the arm's height), ``notac``
-  (TACO data, policy without tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
+  from taco-sim's anchors), ``clean`` (a diagnostic: the commanded row with the sim generator's
+  offset std 1 mm and no per-frame noise; ``clean-retry``: the same with ``sim:retry``),
+  ``taco-retry`` and ``commanded-retry`` (TACO (sim) and the commanded row with ``sim:retry``, the
+  generator's default spread), ``aim`` and ``aim-commanded`` (TACO (sim) and the commanded row
+  with ``sim:aim``: the sim generator aims a correction's grasp at the object, with no offset
+  before the close and a re-approach from the arm's height), ``notac`` (TACO data, policy without
+  tactile), and ``w`` (TACO's final π₂ evaluated at w in {1, 1.5, 2, 3}: inference only, the
   policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
   (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
   evaluation-only ``eval_failure_onset``; it measures what the value model's anchors cost).
@@ -89,6 +88,9 @@ MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
                  "demo-fail-commanded", "notac", "w", "oracle",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
+# rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
+FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded")
+DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded")
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
@@ -166,10 +168,9 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
         "filter": {"k2": prof["k2"]},
         "label": {**({"ratio": prof["ratio"]} if prof.get("ratio") else {}),
                   # fail-zero: y = 0 on every frame of a failed rollout, not only from t* on
-                  **({"before_onset": 0} if row in ("fail-zero", "demo-fail-zero", "demo-fail-commanded") else {})},
+                  **({"before_onset": 0} if row in FAIL_ZERO_ROWS else {})},
         # RFT and DreamGen train on the demos + their own data; demo-start is TACO from D_demo
-        **({"d_train": {"start": "demos"}}
-           if row in ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded") else {}),
+        **({"d_train": {"start": "demos"}} if row in DEMO_START_ROWS else {}),
         "backends": {
             "value": {
                 "type": "idvm",
