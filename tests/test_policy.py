@@ -587,3 +587,32 @@ def test_tactile_input_is_clipped_where_the_training_data_never_went(label_ds, t
     del saved["tactile_clip"]
     (out / "config.json").write_text(json.dumps(saved))
     assert load_config(out).tactile_clip is None
+
+
+def test_label_lr_gives_the_label_embedding_its_own_rate(label_ds, tmp_path):
+    """``label_lr`` puts c_y in its own AdamW group, and a warm start at POST_LR then moves c_y(0)
+    away from the null label's copy further than the run without it (the same seed and data)."""
+    from safetensors.torch import load_file
+
+    import tacodata.dataset as td
+    from tacodata.policy import train_policy
+    from tacodata.policy.modeling_taco import TacoPolicy
+
+    ds = td.open(label_ds.root)
+    ones = td.with_columns(ds, {"advantage": np.ones_like(ds.column("advantage"))}, tmp_path / "ones", stage="test")
+    pi0 = train_policy(ones, tmp_path / "pi0", steps=10, batch_size=16, threads=1)
+    policy = TacoPolicy.from_pretrained(pi0)
+    policy.config.label_lr = 0.05
+    groups = policy.get_optim_params()
+    assert [g.get("lr") for g in groups] == [None, 0.05]
+    assert groups[1]["params"] == [policy.model.label_embed.weight]
+    assert sum(len(g["params"]) for g in groups) == sum(1 for p in policy.parameters() if p.requires_grad)
+
+    def moved(out, **opts):
+        train_policy(label_ds, out, steps=15, batch_size=16, threads=1, init=pi0, options=opts)
+        emb = load_file(out / "model.safetensors")["model.label_embed.weight"]
+        return float((emb[0] - emb[2]).norm())
+
+    slow, fast = moved(tmp_path / "slow"), moved(tmp_path / "fast", label_lr=0.05)
+    assert fast > 5 * slow
+    _refused(label_ds, tmp_path, "label_lr", 0.0)

@@ -124,6 +124,10 @@ class TacoConfig(PreTrainedConfig):
     # init). None: the last iterate is saved.
     ema_power: float | None = None
     ema_max_decay: float = 0.9999
+    # The label embedding c_y's own learning rate (its own AdamW group); None: optimizer_lr. Why: π₀
+    # never sees y = 0, so post-training starts c_y(0) as the null label's copy, and at POST_LR it
+    # barely leaves it (RESULTS-policy.md, session 22).
+    label_lr: float | None = None
 
     def __post_init__(self):
         super().__post_init__()
@@ -155,6 +159,8 @@ class TacoConfig(PreTrainedConfig):
             raise ValueError(f"ema_power must be > 0 (or null: no average), got {self.ema_power}")
         if not 0 <= self.ema_max_decay < 1:
             raise ValueError(f"ema_max_decay must be in [0, 1), got {self.ema_max_decay}")
+        if self.label_lr is not None and not self.label_lr > 0:
+            raise ValueError(f"label_lr must be > 0 (or null: optimizer_lr), got {self.label_lr}")
 
     # ---- lerobot's hooks ---------------------------------------------------------------------
     def get_optimizer_preset(self) -> AdamWConfig:

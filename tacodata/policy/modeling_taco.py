@@ -298,7 +298,12 @@ class TacoPolicy(PreTrainedPolicy):
         return self
 
     def get_optim_params(self) -> list:
-        return [p for p in self.parameters() if p.requires_grad]
+        live = [p for p in self.parameters() if p.requires_grad]
+        if self.config.label_lr is None:
+            return live
+        label = {id(p) for p in self.model.label_embed.parameters()}
+        return [{"params": [p for p in live if id(p) not in label]},
+                {"params": [p for p in live if id(p) in label], "lr": self.config.label_lr}]
 
     # ---- weight average -------------------------------------------------------------------------
     @torch.no_grad()

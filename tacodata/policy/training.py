@@ -244,6 +244,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
     bank = FrameBank(ds, cfg.image_size, cfg.chunk_size, cfg.tactile_history, cfg.use_advantage)
     optim_cfg = cfg.get_optimizer_preset()
     optimizer = optim_cfg.build(policy.get_optim_params())
+    live = [p for p in policy.parameters() if p.requires_grad]
     sched_cfg = cfg.get_scheduler_preset()
     scheduler = sched_cfg.build(optimizer, steps) if sched_cfg is not None else None
     losses = []
@@ -255,7 +256,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
         loss, _ = policy.forward(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.get_optim_params(), optim_cfg.grad_clip_norm)
+        torch.nn.utils.clip_grad_norm_(live, optim_cfg.grad_clip_norm)
         optimizer.step()
         policy.update()
         if scheduler is not None:
@@ -282,7 +283,7 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
                "frozen": ["model.trunk"] if cfg.freeze_trunk else [],
                "labels_trained": policy.config.labels_trained, "labels_set_to_null": settled,
                "parameters": sum(p.numel() for p in policy.parameters()),
-               "trainable_parameters": sum(p.numel() for p in policy.get_optim_params()),
+               "trainable_parameters": sum(p.numel() for p in live),
                "frames": int(ds.num_frames), "episodes": int(ds.num_episodes),
                "lr": cfg.optimizer_lr, "decay_lr": cfg.optimizer_decay_lr,
                "weights": "average" if averaged else "last",
