@@ -2,8 +2,12 @@
 iterations against the base policy, RFT, a DreamGen-like baseline and vision-only TACO.
 
     uv run python benchmarks/bench_policy.py --quick                    # <= 10 min on 2 cores
-    uv run python benchmarks/bench_policy.py --tasks wipe_whiteboard --seeds 0   # one piece of the main rows
-    uv run python benchmarks/bench_policy.py --ablations --tasks insert --seeds 0
+    uv run python benchmarks/bench_policy.py --tasks insert_grip_hold --seeds 0   # one piece of the main rows
+    uv run python benchmarks/bench_policy.py --ablations --tasks wipe_whiteboard_servo --seeds 0
+
+The default tasks are ``wipe_whiteboard_servo`` and ``insert_grip_hold`` (:data:`DEFAULT_TASKS`) and the
+main profile's annotated set has 48 scripted episodes; commands of sessions 1-19 in
+RESULTS-policy.md ran with 12 and reproduce with ``--annotated 12``.
 
 Every row is ``tacodata.loop.Loop`` run from the task's recipe (``recipes/<task>_sim.yaml``) with a
 ``policy`` section, one output directory per task / seed / row under ``--out``, so a rerun
@@ -71,6 +75,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 TASKS = ("wipe_whiteboard", "insert")
+# What the bench runs unless --tasks says otherwise: the variants whose base policy fails by contact
+# (issue 16 item 4; benchmarks/RESULTS-policy.md, sessions 9 and 18). Until session 22 the default was
+# TASKS themselves, whose base policies do not (wipe_whiteboard fails off the mark, insert never grasps).
+DEFAULT_TASKS = ("wipe_whiteboard_servo", "insert_grip_hold")
 # A variant task (any other registered simulator task, e.g. wipe_whiteboard_spring: the board of hidden
 # stiffness, issue 16 item 4; docs/sim.md) runs its original's recipe with data.sim.task set.
 
@@ -125,7 +133,9 @@ PROFILES = {
         "seeds": [0, 1],
         "episodes": 200,
         "demos": 6,
-        "annotated": 12,
+        # 48 scripted episodes halve the IDVM's label error against 12 (session 20); sessions 1-19 ran
+        # with 12, so their commands reproduce with --annotated 12
+        "annotated": 48,
         "rollouts": 16,
         "size": 64,
         "warm_steps": 1500,
@@ -1046,14 +1056,14 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="tiny sizes, 10 episodes per row (<= 10 min)")
     ap.add_argument("--ablations", action="store_true", help="the ablation rows instead of the main rows")
     ap.add_argument("--rows", default=None, help="comma-separated rows (default: the main rows, or the ablations)")
-    ap.add_argument("--tasks", default=",".join(TASKS))
+    ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     ap.add_argument("--seeds", default=None, help="comma-separated training seeds (default: the profile's)")
     ap.add_argument("--episodes", type=int, default=None, help="held-out evaluation episodes per row")
     ap.add_argument("--warm-steps", type=int, default=None, help="π₀ training steps (profile's by default)")
     ap.add_argument("--steps", type=int, default=None, help="post-training steps per iteration")
     ap.add_argument("--demos", type=int, default=None, help="demonstrations in the annotated set")
     ap.add_argument("--annotated", type=int, default=None,
-                    help="scripted (teleoperation-like) episodes in the annotated set besides the demos (12)")
+                    help="scripted (teleoperation-like) episodes in the annotated set besides the demos (48)")
     ap.add_argument("--rollouts", type=int, default=None, help="policy rollouts per iteration (16)")
     ap.add_argument("--iterations", type=int, default=None, help="iterations per row (2)")
     ap.add_argument("--batch-size", type=int, default=None, help="policy batch size")

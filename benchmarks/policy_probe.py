@@ -780,7 +780,7 @@ def cmd_candidates(a) -> None:
     def auc(x, ok):
         return mannwhitneyu(x[ok], x[~ok]).statistic / (ok.sum() * (~ok).sum())
 
-    every = []
+    every, ends = [], []
     for it in a.iter:
         anc, cands, kept = (td.open(Path(it) / n) for n in ("anchored", "candidates", "kept"))
         chosen = {(r["parent_episode"], r["anchor_frame"], r["seed"]) for r in kept.episodes_sidecar.to_pylist()}
@@ -795,12 +795,47 @@ def cmd_candidates(a) -> None:
               f"the rest {ok[~k].mean():.0%}; AUC of the gain {auc(rr[:, 1], ok):.2f}, "
               f"of the last p̂ {auc(rr[:, 2], ok):.2f}")
         every.append(rr)
+        if a.features:
+            ends.append(_last_frames(it, cands, p))
     rr = np.concatenate(every)
+    if a.features:
+        print(f"AUC, all {len(rr)}: the gain {auc(rr[:, 1], rr[:, 0] > 0):.2f}, the last p̂ {auc(rr[:, 2], rr[:, 0] > 0):.2f}")
+        _feature_aucs(rr[:, 0] > 0, ends, auc)
     ok, k = rr[:, 0] > 0, rr[:, 3] > 0
     print(f"all: {len(rr)} candidates, {ok.mean():.0%} end inserted; the {k.sum()} kept {ok[k].mean():.0%}")
     for name, col, cuts in (("gain", 1, (0.1, 0.2, 0.3)), ("last p̂", 2, (0.5, 0.7, 0.9))):
         print(f"  kept with {name} ≥ " + ", ".join(f"{c}: {int((k & (rr[:, col] >= c)).sum())} "
                                                  f"({ok[k & (rr[:, col] >= c)].mean():.0%} inserted)" for c in cuts))
+
+
+def _last_frames(it, cands, p) -> dict:
+    """Each candidate's last frame: U's p̂ (last, mean of the last 3 and 5), tactile, joint state,
+    TCP height, and the parent rollout it was imagined from (the group a fit leaves out)."""
+    from tacodata.robot import fk
+
+    st, tac = np.asarray(cands.column("observation.state"), float), np.asarray(cands.column("observation.tactile"), float)
+    out = {k: [] for k in ("mean3", "mean5", "tcp_z", "tactile", "state", "group")}
+    for i, r in enumerate(cands.episodes_sidecar.to_pylist()):
+        sl = cands.episode_slice(i)
+        out["mean3"].append(p[sl][-3:].mean())
+        out["mean5"].append(p[sl][-5:].mean())
+        out["tcp_z"].append(fk(st[sl.stop - 1])[2, 3])
+        out["tactile"].append(tac[sl.stop - 1])
+        out["state"].append(st[sl.stop - 1])
+        out["group"].append(f"{it}:{r['parent_episode']}")
+    return out
+
+
+def _feature_aucs(ok, ends, auc) -> None:
+    """How well other last-frame scores than U's tell the candidates that insert: smoothed p̂, the
+    arm's height, and ridge fits on tactile / state, leaving one parent rollout out."""
+    cat = {k: np.concatenate([np.asarray(e[k]) for e in ends]) for k in ends[0]}
+    print(f"  mean of the last 3 p̂ {auc(cat['mean3'], ok):.2f}, of the last 5 "
+          f"{auc(cat['mean5'], ok):.2f}; -TCP height {auc(-cat['tcp_z'], ok):.2f}")
+    for name, feats in (("tactile", cat["tactile"]), ("state", cat["state"]),
+                        ("tactile + state", np.c_[cat["tactile"], cat["state"]])):
+        pred = _ridge_loeo(feats, ok.astype(float), cat["group"])
+        print(f"  ridge on the last frame's {name}, one parent rollout left out: AUC {auc(pred, ok):.2f}")
 
 
 def cmd_grip_dips(a) -> None:
@@ -979,6 +1014,8 @@ def main() -> None:
     jo.add_argument("--out", default=None, help="also write the result here (JSON)")
     ca = sub.add_parser("candidates")
     ca.add_argument("iter", nargs="+", help="insert loop iteration directories (anchored, candidates, kept)")
+    ca.add_argument("--features", action="store_true",
+                    help="also the AUC of other last-frame scores (smoothed p̂, TCP height, ridge on tactile / state)")
     a = ap.parse_args()
     {"bounds": cmd_bounds, "jam-offset": cmd_jam_offset, "candidates": cmd_candidates,
      "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
