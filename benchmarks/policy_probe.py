@@ -211,6 +211,18 @@ def cmd_post(a) -> None:
             and not (r["outcome"] == "failure" and _kind(r) in a.drop_failures)
             and not (_kind(r) == "imagined" and not lo <= r["anchor_frame"] < hi)
             and not (_kind(r) == "imagined" and r["seed"] in missed)]
+    if a.ratio is not None:
+        # the label stage's --ratio 1:N over D_train's rollouts: whole corrections, a seeded permutation
+        from tacodata.stages.label import cap_corrections
+
+        lengths = np.asarray(data.lengths)
+        kinds = {r["episode_index"]: _kind(r) for r in rows}
+        imagined = [e for e in keep if kinds[e] == "imagined"]
+        rollout_frames = int(sum(lengths[e] for e in keep if kinds[e] == "policy"))
+        chosen = {imagined[i] for i in cap_corrections(lengths[imagined], rollout_frames, a.ratio, a.seed)}
+        print(f"--ratio 1:{a.ratio}: {len(chosen)} of {len(imagined)} corrections "
+              f"({int(sum(lengths[e] for e in chosen))} frames against {rollout_frames} rollout frames)")
+        keep = [e for e in keep if kinds[e] != "imagined" or e in chosen]
     if a.inserted_only:
         print(f"{len(missed)} of {a.inserted_only}'s kept corrections do not end inserted (re-simulated): left out")
     if len(keep) < data.num_episodes:
@@ -799,8 +811,9 @@ def cmd_candidates(a) -> None:
             ends.append(_last_frames(it, cands, p))
     rr = np.concatenate(every)
     if a.features:
-        print(f"AUC, all {len(rr)}: the gain {auc(rr[:, 1], rr[:, 0] > 0):.2f}, the last p̂ {auc(rr[:, 2], rr[:, 0] > 0):.2f}")
-        _feature_aucs(rr[:, 0] > 0, ends, auc)
+        ins = rr[:, 0] > 0
+        print(f"AUC, all {len(rr)}: the gain {auc(rr[:, 1], ins):.2f}, the last p̂ {auc(rr[:, 2], ins):.2f}")
+        _feature_aucs(ins, ends, auc)
     ok, k = rr[:, 0] > 0, rr[:, 3] > 0
     print(f"all: {len(rr)} candidates, {ok.mean():.0%} end inserted; the {k.sum()} kept {ok[k].mean():.0%}")
     for name, col, cuts in (("gain", 1, (0.1, 0.2, 0.3)), ("last p̂", 2, (0.5, 0.7, 0.9))):
@@ -813,7 +826,8 @@ def _last_frames(it, cands, p) -> dict:
     TCP height, and the parent rollout it was imagined from (the group a fit leaves out)."""
     from tacodata.robot import fk
 
-    st, tac = np.asarray(cands.column("observation.state"), float), np.asarray(cands.column("observation.tactile"), float)
+    st = np.asarray(cands.column("observation.state"), float)
+    tac = np.asarray(cands.column("observation.tactile"), float)
     out = {k: [] for k in ("mean3", "mean5", "tcp_z", "tactile", "state", "group")}
     for i, r in enumerate(cands.episodes_sidecar.to_pylist()):
         sl = cands.episode_slice(i)
@@ -925,6 +939,8 @@ def main() -> None:
                    help="leave out every episode of this kind (repeatable)")
     p.add_argument("--drop-failures", action="append", default=[], choices=("annotated", "policy"),
                    help="leave out the failed episodes of this kind (repeatable)")
+    p.add_argument("--ratio", type=float, default=None, metavar="N",
+                   help="keep whole corrections (seeded by --seed) while their frames are <= N x the rollouts' frames")
     p.add_argument("--anchors", default=None, metavar="LO:HI",
                    help="keep only the corrections whose anchor frame is in [LO, HI)")
     p.add_argument("--oracle-onset", action="store_true",
