@@ -822,8 +822,8 @@ def cmd_candidates(a) -> None:
 
 
 def _last_frames(it, cands, p) -> dict:
-    """Each candidate's last frame: U's p̂ (last, mean of the last 3 and 5), tactile, joint state,
-    TCP height, and the parent rollout it was imagined from (the group a fit leaves out)."""
+    """Each candidate's end: the mean of U's last 3 and last 5 p̂, and at its last frame the tactile
+    reading, joint state and TCP height; and its parent rollout (the group a fit leaves out)."""
     from tacodata.robot import fk
 
     st = np.asarray(cands.column("observation.state"), float)
