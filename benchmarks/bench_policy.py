@@ -1056,7 +1056,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="tiny sizes, 10 episodes per row (<= 10 min)")
     ap.add_argument("--ablations", action="store_true", help="the ablation rows instead of the main rows")
     ap.add_argument("--rows", default=None, help="comma-separated rows (default: the main rows, or the ablations)")
-    ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
+    ap.add_argument("--tasks", default=",".join(DEFAULT_TASKS),
+                    help=f"comma-separated simulator tasks (default: {','.join(DEFAULT_TASKS)})")
     ap.add_argument("--seeds", default=None, help="comma-separated training seeds (default: the profile's)")
     ap.add_argument("--episodes", type=int, default=None, help="held-out evaluation episodes per row")
     ap.add_argument("--warm-steps", type=int, default=None, help="π₀ training steps (profile's by default)")
