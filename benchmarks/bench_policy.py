@@ -1064,8 +1064,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None, help="post-training steps per iteration")
     ap.add_argument("--demos", type=int, default=None, help="demonstrations in the annotated set")
     ap.add_argument("--annotated", type=int, default=None,
-                    help="scripted (teleoperation-like) episodes in the annotated set besides the demos (48)")
-    ap.add_argument("--rollouts", type=int, default=None, help="policy rollouts per iteration (16)")
+                    help="scripted (teleoperation-like) episodes in the annotated set besides the demos (main: 48)")
+    ap.add_argument("--rollouts", type=int, default=None, help="policy rollouts per iteration (main: 16)")
     ap.add_argument("--iterations", type=int, default=None, help="iterations per row (2)")
     ap.add_argument("--batch-size", type=int, default=None, help="policy batch size")
     ap.add_argument("--idvm-steps", type=int, default=None, help="IDVM (value model) training steps")

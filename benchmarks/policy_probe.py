@@ -7,14 +7,15 @@
                                                [--data DIR] [--option K=V ...]
         π₀ alone: DEMOS expert demos, label, train_policy (1500 steps, batch 64), held-out breakdown
     uv run python benchmarks/policy_probe.py post DATA INIT OUT [--drop KIND ...] [--drop-failures KIND ...]
-                                               [--anchors LO:HI] [--oracle-onset] [--inserted-only ITER]
+                                               [--anchors LO:HI] [--oracle-onset] [--inserted-only ITER] [--ratio N]
                                                [--labels-one] [--binary-grip T] [--bc] [--option K=V ...]
         post-train from INIT on DATA (800 steps, the loop's warm start), optionally without some kinds of
         episode (annotated, imagined, policy) or their failures, or of the corrections anchored outside
         [LO, HI), with failed rollouts labelled at the simulator's onset instead of t*, with every
         label 1, with the policy rollouts' grip set to what a binary hand with threshold T executed,
-        without ITER/kept's corrections that do not end inserted (insert; re-simulated), or as BC, then
-        the held-out breakdown
+        without ITER/kept's corrections that do not end inserted (insert; re-simulated), with the corrections
+        capped at N x the rollouts' frames (the label stage's --ratio 1:N), or as BC, then the held-out
+        breakdown
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W] [--noise-scale S]
         a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
@@ -57,7 +58,9 @@
     uv run python benchmarks/policy_probe.py candidates ITER ...
         insert only: every imagined candidate of ITER re-simulated from its anchor and seed; the share that ends
         inserted, among all, the kept and the rest; how well the filter's gain and U's last p̂ tell them apart
-        (AUC); and the kept share inserted above thresholds on the gain and on the last p̂
+        (AUC); and the kept share inserted above thresholds on the gain and on the last p̂. With --features,
+        also the AUC of the mean of the last 3 / 5 p̂, the TCP height and ridge fits on the last frame's
+        tactile and joint state (one parent rollout left out)
 
 Every evaluation uses ``bench_policy.evaluate_breakdown`` on ``eval_seeds(0, N)``, the benchmark's scenes.
 """
@@ -170,7 +173,6 @@ def _ends_inserted(anc, segs) -> list[bool]:
     and its generator seed: whether the peg ends in the hole (insert's depth and tolerance)."""
     from tacodata.backends.sim import SimGenerator
     from tacodata.sim.env import restore_frame
-    from tacodata.sim.tasks.insert import INSERT_DEPTH, INSERT_TOL
 
     out = []
     for i, r in enumerate(segs.episodes_sidecar.to_pylist()):
@@ -178,8 +180,7 @@ def _ends_inserted(anc, segs) -> list[bool]:
         sl = segs.episode_slice(i)
         _, mets = SimGenerator().run(env, r["seed"], sl.stop - sl.start - 1, lambda e: e.metrics())
         env.close()
-        m = mets[-1]
-        out.append(bool(m["peg_bottom"] < INSERT_DEPTH + m["hole_z"] and m["hole_error"] < INSERT_TOL))
+        out.append(bool(env.spec.done(mets[-1])))     # the task's own success test
     return out
 
 
