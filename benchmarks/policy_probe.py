@@ -61,6 +61,10 @@
         (AUC); and the kept share inserted above thresholds on the gain and on the last p̂. With --features,
         also the AUC of the mean of the last 3 / 5 p̂, the TCP height and ridge fits on the last frame's
         tactile and joint state (one parent rollout left out)
+    uv run python benchmarks/policy_probe.py horizon ITER ... [--horizons 12,24,36]
+        insert only: every imagined candidate of ITER re-simulated from its anchor and seed for H steps, for
+        each H: the share that ends inserted and that is inserted at some frame (does a longer correction
+        finish the insertion?)
 
 Every evaluation uses ``bench_policy.evaluate_breakdown`` on ``eval_seeds(0, N)``, the benchmark's scenes.
 """
@@ -171,6 +175,12 @@ def _kind(r: dict) -> str:
 def _ends_inserted(anc, segs) -> list[bool]:
     """Each imagined segment of ``segs`` (candidates or kept) re-simulated from its anchor in ``anc``
     and its generator seed: whether the peg ends in the hole (insert's depth and tolerance)."""
+    return [d[-1] for d in _inserted_frames(anc, segs)]
+
+
+def _inserted_frames(anc, segs, horizon: int | None = None) -> list[list[bool]]:
+    """Each segment of ``segs`` re-simulated from its anchor and generator seed for ``horizon``
+    steps (None: its own length): at every frame, whether the task's ``done`` holds."""
     from tacodata.backends.sim import SimGenerator
     from tacodata.sim.env import restore_frame
 
@@ -178,10 +188,25 @@ def _ends_inserted(anc, segs) -> list[bool]:
     for i, r in enumerate(segs.episodes_sidecar.to_pylist()):
         env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
         sl = segs.episode_slice(i)
-        _, mets = SimGenerator().run(env, r["seed"], sl.stop - sl.start - 1, lambda e: e.metrics())
+        steps = sl.stop - sl.start - 1 if horizon is None else horizon
+        _, mets = SimGenerator().run(env, r["seed"], steps, lambda e: e.metrics())
         env.close()
-        out.append(bool(env.spec.done(mets[-1])))     # the task's own success test
+        out.append([bool(env.spec.done(m)) for m in mets])     # the task's own success test
     return out
+
+
+def cmd_horizon(a) -> None:
+    import tacodata.dataset as td
+
+    for h in a.horizons:
+        ends, ever = [], []
+        for it in a.iter:
+            anc, cands = td.open(Path(it) / "anchored"), td.open(Path(it) / "candidates")
+            done = _inserted_frames(anc, cands, h)
+            ends += [d[-1] for d in done]
+            ever += [any(d) for d in done]
+        print(f"H = {h}: {len(ends)} candidates, {np.mean(ends):.0%} end inserted, {np.mean(ever):.0%} inserted "
+              f"at some frame")
 
 
 def _not_inserted(it) -> set[int]:
@@ -1033,8 +1058,12 @@ def main() -> None:
     ca.add_argument("iter", nargs="+", help="insert loop iteration directories (anchored, candidates, kept)")
     ca.add_argument("--features", action="store_true",
                     help="also the AUC of other last-frame scores (smoothed p̂, TCP height, ridge on tactile / state)")
+    hz = sub.add_parser("horizon")
+    hz.add_argument("iter", nargs="+", help="insert loop iteration directories (anchored, candidates)")
+    hz.add_argument("--horizons", type=lambda v: [int(x) for x in v.split(",")], default=[12, 24, 36],
+                    help="comma-separated horizons H to re-simulate each candidate for (default 12,24,36)")
     a = ap.parse_args()
-    {"bounds": cmd_bounds, "jam-offset": cmd_jam_offset, "candidates": cmd_candidates,
+    {"bounds": cmd_bounds, "horizon": cmd_horizon, "jam-offset": cmd_jam_offset, "candidates": cmd_candidates,
      "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
      "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
      "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
