@@ -198,15 +198,14 @@ def _inserted_frames(anc, segs, horizon: int | None = None) -> list[list[bool]]:
 def cmd_horizon(a) -> None:
     import tacodata.dataset as td
 
+    # One re-simulation at the longest horizon: a candidate's first H steps do not depend on how many
+    # follow (the seeded offset and noise are drawn in step order), so frame H of it is horizon H's end.
+    done = []
+    for it in a.iter:
+        done += _inserted_frames(td.open(Path(it) / "anchored"), td.open(Path(it) / "candidates"), max(a.horizons))
     for h in a.horizons:
-        ends, ever = [], []
-        for it in a.iter:
-            anc, cands = td.open(Path(it) / "anchored"), td.open(Path(it) / "candidates")
-            done = _inserted_frames(anc, cands, h)
-            ends += [d[-1] for d in done]
-            ever += [any(d) for d in done]
-        print(f"H = {h}: {len(ends)} candidates, {np.mean(ends):.0%} end inserted, {np.mean(ever):.0%} inserted "
-              f"at some frame")
+        print(f"H = {h}: {len(done)} candidates, {np.mean([d[h] for d in done]):.0%} end inserted, "
+              f"{np.mean([any(d[:h + 1]) for d in done]):.0%} inserted at some frame")
 
 
 def _not_inserted(it) -> set[int]:
