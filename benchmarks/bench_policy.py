@@ -94,11 +94,14 @@ def recipe_task(task: str) -> str | None:
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
-                 "demo-fail-commanded", "notac", "w", "oracle",
+                 "demo-fail-zero-reg", "demo-fail-commanded", "notac", "w", "oracle",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
-FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded")
-DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded")
+FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-zero-reg", "demo-fail-commanded")
+DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-zero-reg", "demo-fail-commanded")
+# rows whose post-training keeps π₀'s tactile dropout and noise (TacoConfig's defaults) instead of
+# training.POST_TACTILE_DROPOUT / POST_TACTILE_NOISE (0: the channel whole)
+TACTILE_REG_ROWS = ("demo-fail-zero-reg",)
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
@@ -217,12 +220,22 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
             "threads": threads,
             "use_tactile": not notac,
             "use_advantage": True,
+            **({"options": tactile_regularisation()} if row in TACTILE_REG_ROWS else {}),
         },
         "warm_start_steps": prof["warm_steps"],
         "eval": {"episodes": prof["episodes"], "seed": 0},
     }
     r["name"] = f"{task}-{row}-seed{seed}"
     return r
+
+
+def tactile_regularisation() -> dict:
+    """π₀'s tactile dropout and noise (``TacoConfig``'s defaults), as ``policy.train.options``:
+    the warm start trains with them anyway, and post-training then keeps them."""
+    from tacodata.policy.configuration_taco import TacoConfig
+
+    fields = TacoConfig.__dataclass_fields__
+    return {k: fields[k].default for k in ("tactile_dropout", "tactile_noise")}
 
 
 def open_bounds(bounds: dict) -> dict:
@@ -844,7 +857,7 @@ def run_task_seed(
         "bounds.json", "candidates", "kept", "replay.json", "refit")}}
     if "demo-start" in want:  # D_train(0) = D_demo: its labelled rollouts are taco-sim's, its D_train is not
         go("demo-start", links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
-    for row in ("fail-zero", "demo-fail-zero"):  # the failed rollouts' labels differ
+    for row in ("fail-zero", "demo-fail-zero", "demo-fail-zero-reg"):  # the failed rollouts' labels differ
         if row in want:
             go(row, links=same_curation)
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
@@ -966,6 +979,7 @@ def table(results: dict, episodes: int) -> str:
         "demo-start": "ablation: D_train(0) = the demos (Algorithm 1)",
         "fail-zero": "ablation: failed rollouts y = 0 on every frame",
         "demo-fail-zero": "ablation: D_train(0) = the demos, failed rollouts y = 0 on every frame",
+        "demo-fail-zero-reg": "ablation: demo-fail-zero, post-training with π₀'s tactile dropout and noise",
         "demo-fail-commanded": "ablation: demo-fail-zero with commanded actions",
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",

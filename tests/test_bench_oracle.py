@@ -68,3 +68,22 @@ def test_a_drop_after_contact_is_a_contact_failure():
     assert cls(lift=18, lost=30, contact={28}) == "dropped at contact (contact)"
     assert cls(lift=18, lost=30, contact={35}) == "dropped"          # the contact came after the loss
     assert cls(True, lift=18, lost=30, contact={28}) == "success"
+
+
+def test_the_regularised_row_differs_from_demo_fail_zero_only_in_its_post_training_options():
+    """``demo-fail-zero-reg`` is ``demo-fail-zero`` with π₀'s tactile dropout and noise kept in
+    post-training: the same data, labels and D_train(0); its policy options are TacoConfig's."""
+    from bench_policy import PROFILES, recipe_for
+
+    from tacodata.policy.configuration_taco import TacoConfig
+
+    plain = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-zero")
+    reg = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-zero-reg")
+    cfg = TacoConfig()
+    assert reg["policy"]["train"].pop("options") == {"tactile_dropout": cfg.tactile_dropout,
+                                                      "tactile_noise": cfg.tactile_noise}
+    assert cfg.tactile_dropout > 0 and cfg.tactile_noise > 0
+    assert "options" not in plain["policy"]["train"]
+    assert reg["label"]["before_onset"] == 0 and reg["d_train"]["start"] == "demos"
+    reg["name"] = plain["name"]
+    assert reg == plain
