@@ -306,12 +306,13 @@ def test_train_bad_inputs(sim_train, tmp_path):
 
 def test_policy_eval_is_reproducible(sim_train, tmp_path):
     """The CLI in a fresh process and the Python API give the same result for the same seed, on
-    held-out scenes (scene seeds >= 2**32, never a training scene)."""
+    held-out scenes (scene seeds >= 2**32, never a training scene). Without --size the CLI
+    simulates at the policy's training image size (32 px here)."""
     from tacodata.policy import load_sim_policy, train_policy
     from tacodata.sim.deploy import evaluate
 
     pi = train_policy(sim_train, tmp_path / "pi", steps=20, batch_size=8, threads=1)
-    res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "2", "--seed", "7", "--size", "32",
+    res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "2", "--seed", "7",
               "--length", "20", "-o", tmp_path / "r.json")
     assert res.returncode == 0, res.stderr[-2000:]
     printed = json.loads(res.stdout)
@@ -329,6 +330,29 @@ def test_policy_eval_is_reproducible(sim_train, tmp_path):
     assert res.returncode == 2 and res.stderr.startswith("error:") and "already exists" in res.stderr
     res = cli("policy", "eval", tmp_path, "--task", "wipe_whiteboard", "--episodes", "1")
     assert res.returncode == 2 and res.stderr.startswith("error:") and "not a trained policy" in res.stderr
+
+
+def test_a_policy_refuses_images_of_another_size(sim_train, tmp_path):
+    """A CNN with a spatial softmax runs on any image size, so a policy trained at 32 px and
+    deployed at 96 px would only score worse, silently. The adapter and the CLI refuse it."""
+    from tacodata.errors import TacoError
+    from tacodata.policy import load_sim_policy, train_policy
+    from tacodata.sim.deploy import evaluate
+
+    pi = train_policy(sim_train, tmp_path / "pi", steps=2, batch_size=8, threads=1)
+    policy = load_sim_policy(pi)
+    assert policy.image_size == (32, 32) and policy.deploy_size(None) == 32 and policy.deploy_size(32) == 32
+    with pytest.raises(TacoError, match="trained on 32×32"):
+        policy.deploy_size(48)
+    with pytest.raises(TacoError, match="48×48 px; the policy was trained on 32×32"):
+        evaluate("wipe_whiteboard", policy, episodes=1, seed=0, size=48, length=20)
+    res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "1", "--size", "48",
+              "-o", tmp_path / "r.json")
+    assert res.returncode == 2 and res.stderr.startswith("error:") and len(res.stderr.strip().splitlines()) == 1
+    assert "--size 48" in res.stderr and not (tmp_path / "r.json").exists()
+    res = cli("sim", "wipe_whiteboard", "--policy", pi, "--rollouts", "1", "--size", "48", "-o", tmp_path / "d")
+    assert res.returncode == 2 and res.stderr.startswith("error:") and "--size 48" in res.stderr
+    assert not (tmp_path / "d").exists()
 
 
 def _lerobot_train(root, out, *args, timeout=900):

@@ -213,7 +213,7 @@ def test_cli_deploys_a_trained_policy(tmp_path):
                       threads=1)
     out = tmp_path / "rollouts"
     res = subprocess.run([sys.executable, "-m", "tacodata.cli", "sim", "wipe_whiteboard", "--policy", str(pi),
-                          "--rollouts", "2", "--size", "32", "--length", "20", "-o", str(out)],
+                          "--rollouts", "2", "--length", "20", "-o", str(out)],   # --size: the policy's
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     import tacodata.dataset as td
@@ -222,3 +222,4 @@ def test_cli_deploys_a_trained_policy(tmp_path):
     rows = got.episodes_sidecar.to_pylist()
     assert got.num_episodes == 2 and all(r["source"] == "rollout" and r["keyframes"] == [] for r in rows)
     assert got.lineage["params"]["outcome_only"] and "eval_task_score" in rows[0]
+    assert got.features["observation.images.front"]["shape"][:2] == [32, 32]

@@ -83,12 +83,14 @@ def train(
 def evaluate(
     policy_dir: Annotated[Path, typer.Argument(metavar="DIR", help="A trained policy directory.",
                                                show_default=False)],
-    task: Annotated[str, typer.Option(help="Simulator task: wipe_whiteboard or insert.", show_default=False)],
+    task: Annotated[str, typer.Option(help="Simulator task, as in `tacodata sim` (wipe_whiteboard, insert or a "
+                                           "variant; docs/sim.md).", show_default=False)],
     episodes: Annotated[int, typer.Option(help="Held-out episodes to run.")] = 30,
     seed: Annotated[int, typer.Option(help="Seed of the episodes (and of the flow's noise).")] = 1000,
     guidance: Annotated[float | None, typer.Option(help="Override the policy's guidance weight w.",
                                                    show_default=False)] = None,
-    size: Annotated[int, typer.Option(help="Camera image size in px (as in the training data).")] = 96,
+    size: Annotated[int | None, typer.Option(help="Camera image size in px (default: the policy's training "
+                                             "images'; another size is an error).", show_default=False)] = None,
     length: Annotated[int | None, typer.Option(help="Frames per episode (default: the task's).",
                                                show_default=False)] = None,
     out: Annotated[Path | None, typer.Option("-o", "--out", help="Also write the JSON result here (must not "
@@ -110,7 +112,7 @@ def evaluate(
     from tacodata.sim.deploy import evaluate as run
 
     policy = load_sim_policy(policy_dir, seed=seed, guidance=guidance)
-    result = run(task, policy, episodes=episodes, seed=seed, size=size, length=length)
+    result = run(task, policy, episodes=episodes, seed=seed, size=policy.deploy_size(size), length=length)
     doc = {"policy": str(policy_dir), "task": task, "episodes": episodes, "seed": seed,
            "guidance": (policy.config.guidance if guidance is None else guidance) if policy.config.use_advantage
            else None, **_jsonable(result)}

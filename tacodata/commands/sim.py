@@ -20,7 +20,8 @@ def sim(
                                               "--outcome-only or --policy).", show_default=False)] = None,
     rollouts: Annotated[int, typer.Option(help="Perturbed base-policy rollouts (roughly half fail).")] = 8,
     seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same episodes.")] = 0,
-    size: Annotated[int, typer.Option(help="Front camera image size in pixels (square).")] = 96,
+    size: Annotated[int | None, typer.Option(help="Front camera image size in pixels (square; default 96, with "
+                                             "--policy the policy's training images').", show_default=False)] = None,
     length: Annotated[int | None, typer.Option(help="Frames per episode at 10 fps (default: the task's "
                                                "schedule, 45 frames; insert_grip_hold 60).",
                                                show_default=False)] = None,
@@ -68,8 +69,8 @@ def sim(
     else:
         if demos is None:
             demos = 0 if outcome_only else 4
-        ds = generate(task, out, demos=demos, rollouts=rollouts, seed=seed, size=size, length=length,
-                      workers=workers, keyframes=keyframes, outcome_only=outcome_only)
+        ds = generate(task, out, demos=demos, rollouts=rollouts, seed=seed, size=96 if size is None else size,
+                      length=length, workers=workers, keyframes=keyframes, outcome_only=outcome_only)
     if preview is not None:
         write_previews(ds, task, preview)
     side = ds.episodes_sidecar
@@ -85,7 +86,7 @@ def deploy(task: str, policy_dir: Path, out: Path, **kw):
     from tacodata.sim.deploy import record
     from tacodata.sim.record import check_args, check_target
 
-    check_args(task, kw["size"], kw["length"])
+    check_args(task, 96 if kw["size"] is None else kw["size"], kw["length"])
     check_target(out)
     if not policy_dir.is_dir():
         raise TacoError(f"--policy {policy_dir}: not a directory (a trained policy, from `tacodata policy train`)")
@@ -93,7 +94,10 @@ def deploy(task: str, policy_dir: Path, out: Path, **kw):
         from tacodata.policy import load_sim_policy
     except (ImportError, AttributeError) as exc:
         raise TacoError(f"--policy: the policy module is not available ({exc})") from None
-    return record(task, load_sim_policy(policy_dir), out, progress=True, **kw)
+    policy = load_sim_policy(policy_dir)
+    kw["size"] = policy.deploy_size(kw["size"])
+    check_args(task, kw["size"], kw["length"])
+    return record(task, policy, out, progress=True, **kw)
 
 
 def write_previews(ds, task: str, folder: Path) -> None:

@@ -66,6 +66,27 @@ class SimPolicyAdapter:
     def config(self):
         return self.policy.config
 
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        """(H, W) of the camera images the policy was trained on; None for a policy without a
+        camera. A CNN with a spatial softmax runs on any size, so a mismatch would not fail by
+        itself: it would only score worse."""
+        for key in self.policy.camera_keys:
+            shape = self.policy.config.input_features[key].shape
+            return int(shape[-2]), int(shape[-1])
+        return None
+
+    def deploy_size(self, size: int | None) -> int | None:
+        """The square camera size to simulate for this policy: its training images' when ``size``
+        is None, else ``size``, which must match them."""
+        trained = self.image_size
+        if trained is None or size is None:
+            return size if trained is None else trained[0]
+        if (size, size) != trained:
+            raise TacoError(f"policy {self.path}: trained on {trained[0]}×{trained[1]} px images; "
+                            f"--size {size} would feed it {size}×{size} (leave --size out to use {trained[0]})")
+        return size
+
     def reset(self) -> None:
         """New episode: empty tactile history and action queue, and the flow's noise for episode
         i seeded by ``SeedSequence([seed, i])``: reproducible for a seed, and independent of what
@@ -94,6 +115,9 @@ class SimPolicyAdapter:
             img = np.asarray(obs[key])
             if img.ndim != 3 or img.shape[-1] != 3:
                 raise TacoError(f"policy: {key} must be (H, W, 3) uint8, got shape {img.shape}")
+            if self.image_size is not None and img.shape[:2] != self.image_size:
+                raise TacoError(f"policy: {key} is {img.shape[0]}×{img.shape[1]} px; the policy was trained on "
+                                f"{self.image_size[0]}×{self.image_size[1]}")
             batch[key] = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float().div_(255.0)
         batch["observation.state"] = torch.as_tensor(np.asarray(obs["observation.state"], np.float32))[None]
         if cfg.use_tactile:
