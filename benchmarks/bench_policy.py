@@ -94,14 +94,14 @@ def recipe_task(task: str) -> str | None:
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
-                 "demo-fail-zero-reg", "demo-fail-commanded", "notac", "w", "oracle",
+                 "demo-fail-zero-reg", "rft-reg", "taco-sim-reg", "demo-fail-commanded", "notac", "w", "oracle",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
-FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-zero-reg", "demo-fail-commanded")
-DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-zero-reg", "demo-fail-commanded")
-# rows whose post-training keeps π₀'s tactile dropout and noise (TacoConfig's defaults) instead of
-# training.POST_TACTILE_DROPOUT / POST_TACTILE_NOISE (0: the channel whole)
-TACTILE_REG_ROWS = ("demo-fail-zero-reg",)
+FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded")
+DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded")
+# ROW + REG: ROW whose post-training keeps π₀'s tactile dropout and noise (TacoConfig's defaults)
+# instead of training.POST_TACTILE_DROPOUT / POST_TACTILE_NOISE (0: the channel whole)
+REG = "-reg"
 # the zoffset row's sim generator offset std (m, x / y / z): the default is 6 mm on every axis
 ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
@@ -162,6 +162,8 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
     """The task's recipe with the profile's sizes and a policy section; ``row`` sets what differs."""
     from tacodata.recipe import load_recipe, merge_recipe
 
+    name, reg = row, row.endswith(REG)
+    row = row.removesuffix(REG)
     r = load_recipe(ROOT / "recipes" / f"{recipe_task(task)}_sim.yaml")
     notac = row in ("vision", "notac")
     over = {
@@ -220,12 +222,12 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
             "threads": threads,
             "use_tactile": not notac,
             "use_advantage": True,
-            **({"options": tactile_regularisation()} if row in TACTILE_REG_ROWS else {}),
+            **({"options": tactile_regularisation()} if reg else {}),
         },
         "warm_start_steps": prof["warm_steps"],
         "eval": {"episodes": prof["episodes"], "seed": 0},
     }
-    r["name"] = f"{task}-{row}-seed{seed}"
+    r["name"] = f"{task}-{name}-seed{seed}"
     return r
 
 
@@ -790,7 +792,7 @@ def run_task_seed(
         if (d / "base" / "eval.json").exists():
             ev = json.loads((d / "base" / "eval.json").read_text())
             doc["base_breakdown"] = ev.get("classes")
-        doc["diagnostics"] = diagnose(d, task) if row not in ("rft",) else []
+        doc["diagnostics"] = diagnose(d, task) if row.removesuffix(REG) != "rft" else []
         res[row] = doc
         save(res)
         return d
@@ -805,8 +807,9 @@ def run_task_seed(
         return res
     if want & (set(MAIN_ROWS + ABLATION_ROWS) - {"vision"}):   # every row but vision builds on taco-sim's
         go("taco-sim")
-    if "rft" in want:
-        go("rft", "rft", links={**shared_base, **pi0, **it1})
+    for row in ("rft", "rft" + REG):
+        if row in want:
+            go(row, "rft", links={**shared_base, **pi0, **it1})
     vis = base / "vision"
     if want & {"vision", "dreamgen", "notac"}:
         go("vision", links=shared_base, open_filter=True)
@@ -857,9 +860,11 @@ def run_task_seed(
         "bounds.json", "candidates", "kept", "replay.json", "refit")}}
     if "demo-start" in want:  # D_train(0) = D_demo: its labelled rollouts are taco-sim's, its D_train is not
         go("demo-start", links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
-    for row in ("fail-zero", "demo-fail-zero", "demo-fail-zero-reg"):  # the failed rollouts' labels differ
+    for row in ("fail-zero", "demo-fail-zero", "demo-fail-zero" + REG):  # the failed rollouts' labels differ
         if row in want:
             go(row, links=same_curation)
+    if "taco-sim" + REG in want:  # iteration 1's D_train is taco-sim's; its π₁ is not
+        go("taco-sim" + REG, links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
         go("pair", links={**shared_base, **pi0, **it1})
     if "oracle" in want:
@@ -980,6 +985,8 @@ def table(results: dict, episodes: int) -> str:
         "fail-zero": "ablation: failed rollouts y = 0 on every frame",
         "demo-fail-zero": "ablation: D_train(0) = the demos, failed rollouts y = 0 on every frame",
         "demo-fail-zero-reg": "ablation: demo-fail-zero, post-training with π₀'s tactile dropout and noise",
+        "rft-reg": "ablation: RFT, post-training with π₀'s tactile dropout and noise",
+        "taco-sim-reg": "ablation: TACO (sim), post-training with π₀'s tactile dropout and noise",
         "demo-fail-commanded": "ablation: demo-fail-zero with commanded actions",
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",

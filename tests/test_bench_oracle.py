@@ -70,20 +70,21 @@ def test_a_drop_after_contact_is_a_contact_failure():
     assert cls(True, lift=18, lost=30, contact={28}) == "success"
 
 
-def test_the_regularised_row_differs_from_demo_fail_zero_only_in_its_post_training_options():
-    """``demo-fail-zero-reg`` is ``demo-fail-zero`` with π₀'s tactile dropout and noise kept in
-    post-training: the same data, labels and D_train(0); its policy options are TacoConfig's."""
+@pytest.mark.parametrize("row", ["demo-fail-zero", "rft", "taco-sim"])
+def test_a_regularised_row_differs_from_its_row_only_in_its_post_training_options(row):
+    """ROW-reg is ROW with π₀'s tactile dropout and noise kept in post-training: the same data,
+    labels and D_train(0); its policy options are TacoConfig's."""
     from bench_policy import PROFILES, recipe_for
 
     from tacodata.policy.configuration_taco import TacoConfig
 
-    plain = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-zero")
-    reg = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-zero-reg")
+    plain = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row=row)
+    reg = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row=row + "-reg")
     cfg = TacoConfig()
     assert reg["policy"]["train"].pop("options") == {"tactile_dropout": cfg.tactile_dropout,
                                                       "tactile_noise": cfg.tactile_noise}
     assert cfg.tactile_dropout > 0 and cfg.tactile_noise > 0
     assert "options" not in plain["policy"]["train"]
-    assert reg["label"]["before_onset"] == 0 and reg["d_train"]["start"] == "demos"
+    assert reg["name"] == plain["name"].replace(row, row + "-reg")
     reg["name"] = plain["name"]
     assert reg == plain
