@@ -54,6 +54,10 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
   (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
   evaluation-only ``eval_failure_onset``; it measures what the value model's anchors cost).
+  ``rft-reg``, ``taco-sim-reg``, ``demo-fail-zero-reg``: those rows with π₀'s tactile dropout
+  and noise (``TacoConfig``'s defaults) kept in post-training, through ``policy.train.options``,
+  where the loop otherwise sees the tactile channel whole after the warm start; each shares its
+  row's π₀ and iteration-1 data (RESULTS-policy.md, session 24).
 
 Output: ``OUT/results.json`` (every row, seed and iteration, with the base policy's failure
 breakdown and TACO's diagnostics: anchors against the simulator's true onsets, the filter's
