@@ -76,12 +76,15 @@ class SimPolicyAdapter:
             return int(shape[-2]), int(shape[-1])
         return None
 
-    def deploy_size(self, size: int | None) -> int | None:
+    def deploy_size(self, size: int | None) -> int:
         """The square camera size to simulate for this policy: its training images' when ``size``
-        is None, else ``size``, which must match them."""
+        is None, else ``size``, which must match them (the simulator's 96 for a policy without
+        a camera)."""
         trained = self.image_size
-        if trained is None or size is None:
-            return size if trained is None else trained[0]
+        if trained is None:
+            return 96 if size is None else size
+        if size is None:
+            return trained[0]
         if (size, size) != trained:
             raise TacoError(f"policy {self.path}: trained on {trained[0]}×{trained[1]} px images; "
                             f"--size {size} would feed it {size}×{size} (leave --size out to use {trained[0]})")
