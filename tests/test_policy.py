@@ -350,8 +350,10 @@ def test_a_policy_refuses_images_of_another_size(sim_train, tmp_path):
               "-o", tmp_path / "r.json")
     assert res.returncode == 2 and res.stderr.startswith("error:") and len(res.stderr.strip().splitlines()) == 1
     assert "--size 48" in res.stderr and not (tmp_path / "r.json").exists()
-    res = cli("sim", "wipe_whiteboard", "--policy", pi, "--rollouts", "1", "--size", "48", "-o", tmp_path / "d")
-    assert res.returncode == 2 and res.stderr.startswith("error:") and "--size 48" in res.stderr
+    from tacodata.commands.sim import deploy  # `tacodata sim --policy` (in-process: one CLI start is enough)
+
+    with pytest.raises(TacoError, match="--size 48"):
+        deploy("wipe_whiteboard", pi, tmp_path / "d", rollouts=1, seed=0, size=48, length=20)
     assert not (tmp_path / "d").exists()
 
 
