@@ -60,21 +60,16 @@ class SimPolicyAdapter:
         self.guidance = guidance
         self._torch = torch
         self.episode, self._acted = -1, False
+        # (H, W) of the camera images the policy was trained on (None without a camera), read once:
+        # act() checks every image against it. A CNN with a spatial softmax runs on any size, so a
+        # mismatch would not fail by itself: it would only score worse.
+        cams = [policy.config.input_features[k].shape for k in policy.camera_keys]
+        self.image_size = (int(cams[0][-2]), int(cams[0][-1])) if cams else None
         self.reset()
 
     @property
     def config(self):
         return self.policy.config
-
-    @property
-    def image_size(self) -> tuple[int, int] | None:
-        """(H, W) of the camera images the policy was trained on; None for a policy without a
-        camera. A CNN with a spatial softmax runs on any size, so a mismatch would not fail by
-        itself: it would only score worse."""
-        for key in self.policy.camera_keys:
-            shape = self.policy.config.input_features[key].shape
-            return int(shape[-2]), int(shape[-1])
-        return None
 
     def deploy_size(self, size: int | None) -> int:
         """The square camera size to simulate for this policy: its training images' when ``size``
