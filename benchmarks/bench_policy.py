@@ -54,10 +54,11 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   policies and the rollouts are those of ``taco-sim``, trained at the recipe's w), and ``oracle``
   (a diagnostic, not a method: TACO (sim) with t* at the simulator's true failure onset, from the
   evaluation-only ``eval_failure_onset``; it measures what the value model's anchors cost).
-  ``rft-reg``, ``taco-sim-reg``, ``demo-fail-zero-reg``: those rows with π₀'s tactile dropout
+  ``rft-reg``, ``taco-sim-reg``, ``demo-start-reg``, ``demo-fail-zero-reg``: those rows with π₀'s tactile dropout
   and noise (``TacoConfig``'s defaults) kept in post-training, through ``policy.train.options``,
   where the loop otherwise sees the tactile channel whole after the warm start; each shares its
-  row's π₀ and iteration-1 data (RESULTS-policy.md, session 24).
+  row's π₀ and iteration-1 data (RESULTS-policy.md, sessions 24–25). ``demo-start-reg`` is
+  Algorithm 1's D_train and labels to the letter with that training option.
 
 Output: ``OUT/results.json`` (every row, seed and iteration, with the base policy's failure
 breakdown and TACO's diagnostics: anchors against the simulator's true onsets, the filter's
@@ -98,7 +99,7 @@ def recipe_task(task: str) -> str | None:
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
-                 "demo-fail-zero-reg", "rft-reg", "taco-sim-reg", "demo-fail-commanded", "notac", "w", "oracle",
+                 "demo-fail-zero-reg", "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w", "oracle",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
 FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded")
@@ -862,8 +863,9 @@ def run_task_seed(
     # rows whose iteration-1 curation is taco-sim's (everything up to the kept corrections)
     same_curation = {**same_anchors, **{f"iter-1/{p}": ts / "iter-1" / p for p in (
         "bounds.json", "candidates", "kept", "replay.json", "refit")}}
-    if "demo-start" in want:  # D_train(0) = D_demo: its labelled rollouts are taco-sim's, its D_train is not
-        go("demo-start", links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
+    for row in ("demo-start", "demo-start" + REG):  # D_train(0) = D_demo: the labelled rollouts are taco-sim's
+        if row in want:
+            go(row, links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
     for row in ("fail-zero", "demo-fail-zero", "demo-fail-zero" + REG):  # the failed rollouts' labels differ
         if row in want:
             go(row, links=same_curation)
@@ -991,6 +993,7 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-zero-reg": "ablation: demo-fail-zero, post-training with π₀'s tactile dropout and noise",
         "rft-reg": "ablation: RFT, post-training with π₀'s tactile dropout and noise",
         "taco-sim-reg": "ablation: TACO (sim), post-training with π₀'s tactile dropout and noise",
+        "demo-start-reg": "ablation: demo-start (Algorithm 1's D_train and labels), post-training with π₀'s tactile dropout and noise",
         "demo-fail-commanded": "ablation: demo-fail-zero with commanded actions",
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",

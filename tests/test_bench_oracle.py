@@ -70,7 +70,7 @@ def test_a_drop_after_contact_is_a_contact_failure():
     assert cls(True, lift=18, lost=30, contact={28}) == "success"
 
 
-@pytest.mark.parametrize("row", ["demo-fail-zero", "rft", "taco-sim"])
+@pytest.mark.parametrize("row", ["demo-fail-zero", "rft", "taco-sim", "demo-start"])
 def test_a_regularised_row_differs_from_its_row_only_in_its_post_training_options(row):
     """ROW-reg is ROW with π₀'s tactile dropout and noise kept in post-training: the same data,
     labels and D_train(0); its policy options are TacoConfig's."""
