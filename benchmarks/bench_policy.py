@@ -99,11 +99,16 @@ def recipe_task(task: str) -> str | None:
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
-                 "demo-fail-zero-reg", "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w", "oracle",
+                 "demo-fail-zero-reg", "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
+                 "oracle",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
 FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded")
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded")
+# --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
+# π₀, the annotated set, U₀ and iteration 1's curation are draw 0's (linked). Rows that make their own π₀ have none.
+DRAW_SEED_STEP = 100
+NO_DRAW_ROWS = ("base", "taco-sim", "vision", "notac", "w")
 # ROW + REG: ROW whose post-training keeps π₀'s tactile dropout and noise (TacoConfig's defaults)
 # instead of training.POST_TACTILE_DROPOUT / POST_TACTILE_NOISE (0: the channel whole)
 REG = "-reg"
@@ -163,8 +168,9 @@ OPEN = 1e12  # an open tactile bound
 
 
 # ---- recipes ----------------------------------------------------------------------------------------------
-def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> dict:
-    """The task's recipe with the profile's sizes and a policy section; ``row`` sets what differs."""
+def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw: int = 0) -> dict:
+    """The task's recipe with the profile's sizes and a policy section; ``row`` sets what differs,
+    ``draw`` the post-training seed (another training draw of π_k, k >= 1)."""
     from tacodata.recipe import load_recipe, merge_recipe
 
     name, reg = row, row.endswith(REG)
@@ -223,7 +229,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
         "train": {
             "steps": prof["steps"],
             "batch_size": prof["batch_size"],
-            "seed": seed,
+            "seed": seed + DRAW_SEED_STEP * draw,
             "threads": threads,
             "use_tactile": not notac,
             "use_advantage": True,
@@ -232,7 +238,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str) -> d
         "warm_start_steps": prof["warm_steps"],
         "eval": {"episodes": prof["episodes"], "seed": 0},
     }
-    r["name"] = f"{task}-{name}-seed{seed}"
+    r["name"] = f"{task}-{name}-seed{seed}" + (f"-draw{draw}" if draw else "")
     return r
 
 
@@ -770,25 +776,29 @@ def diagnose(row_dir: Path, task: str) -> list[dict]:
 
 # ---- driver ------------------------------------------------------------------------------------------------------
 def run_task_seed(
-    task: str, seed: int, prof: dict, out: Path, rows: list[str], threads: int, log, save=lambda res: None
+    task: str, seed: int, prof: dict, out: Path, rows: list[str], threads: int, log, save=lambda res: None,
+    draw: int = 0,
 ) -> dict:
     """The rows of one (task, seed), in an order that lets each reuse what the rows before it made;
-    ``save(res)`` after each row, so an interrupted piece keeps what finished."""
+    ``save(res)`` after each row, so an interrupted piece keeps what finished. With ``draw`` K > 0
+    the requested rows go to ``ROW.drawK`` (another training draw; the rows they build on stay draw 0's)."""
     classes = _loop_classes()
     base = out / task / f"seed-{seed}"
     res: dict = {}
 
     def go(row, cls="bench", links=(), iterations=None, **kw):
-        d = base / row
+        k = draw if row in want else 0  # a prerequisite (taco-sim for the others) stays draw 0's
+        name = f"{row}.draw{k}" if k else row
+        d = base / name
         t0 = time.perf_counter()
-        recipe = recipe_for(task, seed, prof, threads=threads, row=row)
+        recipe = recipe_for(task, seed, prof, threads=threads, row=row, draw=k)
         if iterations is not None:
             recipe["iterations"] = iterations
         loop = classes[cls](
             recipe,
             d,
             links=links,
-            log=lambda m: log(f"[{task} s{seed} {row}] {m}"),
+            log=lambda m: log(f"[{task} s{seed} {name}] {m}"),
             **kw,
         )
         loop.run()
@@ -798,7 +808,7 @@ def run_task_seed(
             ev = json.loads((d / "base" / "eval.json").read_text())
             doc["base_breakdown"] = ev.get("classes")
         doc["diagnostics"] = diagnose(d, task) if row.removesuffix(REG) != "rft" else []
-        res[row] = doc
+        res[name] = doc
         save(res)
         return d
 
@@ -922,7 +932,7 @@ def collect(out: Path) -> dict:
         for seed_dir in sorted(task_dir.glob("seed-*")):
             seed = seed_dir.name.removeprefix("seed-")
             for row_dir in sorted(p for p in seed_dir.iterdir() if p.is_dir()):
-                if row_dir.name not in MAIN_ROWS + ABLATION_ROWS:
+                if row_dir.name.split(".draw")[0] not in MAIN_ROWS + ABLATION_ROWS:
                     continue
                 doc: dict = {"iterations": [], "partial": True}
                 b = row_dir / "base" / "eval.json"
@@ -934,7 +944,8 @@ def collect(out: Path) -> dict:
                     e = row_dir / f"iter-{k}" / "eval.json"
                     if e.exists():
                         doc["iterations"].append({"iteration": k, **_summary_of(json.loads(e.read_text()))})
-                doc["diagnostics"] = diagnose(row_dir, task_dir.name) if row_dir.name != "rft" else []
+                doc["diagnostics"] = (diagnose(row_dir, task_dir.name)
+                                      if row_dir.name.split(".draw")[0].removesuffix(REG) != "rft" else [])
                 res.setdefault(task_dir.name, {}).setdefault(seed, {})[row_dir.name] = doc
             w_dir = seed_dir / "taco-sim" / "ablation-w"
             for w in W_GRID:
@@ -993,7 +1004,8 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-zero-reg": "ablation: demo-fail-zero, post-training with π₀'s tactile dropout and noise",
         "rft-reg": "ablation: RFT, post-training with π₀'s tactile dropout and noise",
         "taco-sim-reg": "ablation: TACO (sim), post-training with π₀'s tactile dropout and noise",
-        "demo-start-reg": "ablation: demo-start (Algorithm 1's D_train and labels), post-training with π₀'s tactile dropout and noise",
+        "demo-start-reg": "ablation: demo-start (Algorithm 1's D_train and labels), post-training with π₀'s "
+                          "tactile dropout and noise",
         "demo-fail-commanded": "ablation: demo-fail-zero with commanded actions",
         "oracle": "diagnostic: anchors at the true onset",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
@@ -1042,12 +1054,15 @@ def table(results: dict, episodes: int) -> str:
                 c = cell(evs)
                 name = names["base"] if label == "base" else label
                 lines.append(f"| {task} | {name} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
-        for row in TABLE_ROWS:
+        drawn = sorted({key for s in seeds.values() for key in s if ".draw" in key})
+        for row in [*TABLE_ROWS, *drawn]:
+            plain, _, k = row.partition(".draw")
+            label = names[plain] + (f" (training draw {k})" if k else "")
             for it in (1, 2):
                 evs = gather(row, it)
                 if evs:
                     c = cell(evs)
-                    lines.append(f"| {task} | {names[row]} | {it} | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
+                    lines.append(f"| {task} | {label} | {it} | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
         for w in W_GRID:
             evs = [
                 {
@@ -1103,6 +1118,9 @@ def main() -> None:
                     help="label ratio real:imagined, 1:N (the recipe's 1:1; the paper's Table 4 runs 1:2 to 1:16)")
     ap.add_argument("--max-anchors", type=int, default=None,
                     help="anchors imagined from per failed rollout (profile's 3; the paper's 10)")
+    ap.add_argument("--draw", type=int, default=0,
+                    help=f"another training draw K of the rows' post-trained policies (seed S + {DRAW_SEED_STEP}·K) "
+                         "into ROW.drawK, on taco-sim's π₀ and iteration-1 curation")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
@@ -1132,6 +1150,8 @@ def main() -> None:
         ap.error(f"unknown row {bad[0]!r}; rows: {', '.join(ONLY_ROWS + MAIN_ROWS + ABLATION_ROWS)}")
     if "base" in rows and len(rows) > 1:
         ap.error("--rows base runs π₀ alone; every other row includes it")
+    if args.draw < 0 or (args.draw and set(rows) & set(NO_DRAW_ROWS)):
+        ap.error(f"--draw takes K >= 0, and rows that build on taco-sim's π₀ (not {', '.join(NO_DRAW_ROWS)})")
     tasks = args.tasks.split(",")
     bad = [t for t in tasks if recipe_task(t) is None]
     if bad:
@@ -1183,7 +1203,7 @@ def main() -> None:
                 raw.clear()
                 raw.update(doc)
 
-            run_task_seed(task, seed, prof, out, rows, args.threads, log, save)
+            run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw)
     raw = json.loads(raw_path.read_text())
     md = table(raw["results"], prof["episodes"])
     (out / "table.md").write_text(md + "\n")

@@ -88,3 +88,28 @@ def test_a_regularised_row_differs_from_its_row_only_in_its_post_training_option
     assert reg["name"] == plain["name"].replace(row, row + "-reg")
     reg["name"] = plain["name"]
     assert reg == plain
+
+
+def test_a_training_draw_differs_from_its_row_only_in_the_post_training_seed():
+    """--draw K: the same data and labels, π_k trained with seed S + DRAW_SEED_STEP·K."""
+    from bench_policy import DRAW_SEED_STEP, PROFILES, recipe_for
+
+    plain = recipe_for("insert_grip_hold", 2, PROFILES["main"], threads=1, row="demo-fail-zero-reg")
+    drawn = recipe_for("insert_grip_hold", 2, PROFILES["main"], threads=1, row="demo-fail-zero-reg", draw=3)
+    assert plain["policy"]["train"]["seed"] == 2
+    assert drawn["policy"]["train"].pop("seed") == 2 + 3 * DRAW_SEED_STEP
+    assert drawn["name"] == plain["name"] + "-draw3"
+    plain["policy"]["train"].pop("seed")
+    drawn["name"] = plain["name"]
+    assert drawn == plain
+
+
+def test_a_draw_of_a_row_that_makes_its_own_base_policy_is_refused(tmp_path):
+    """taco-sim and vision train π₀ themselves: another draw of them would not share π₀."""
+    import subprocess
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_policy.py"
+    cmd = [sys.executable, str(bench), "--draw", "1", "--rows", "taco-sim", "--out", str(tmp_path / "out")]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "--draw" in res.stderr.splitlines()[-1]
+    assert not (tmp_path / "out").exists()
