@@ -1135,9 +1135,6 @@ def main() -> None:
     # per frame on a busy 2-core machine (0.42 against 1.04 s per 45-frame evaluation episode)
     os.environ.setdefault("LP_NUM_THREADS", "0")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    import torch
-
-    torch.set_num_threads(args.threads)
     prof = dict(PROFILES["quick" if args.quick else "main"])
     for key in ("episodes", "warm_steps", "steps", "demos", "annotated", "rollouts", "iterations", "batch_size",
                 "idvm_steps", "k1", "k2", "max_anchors", "ratio"):
@@ -1156,6 +1153,9 @@ def main() -> None:
     bad = [t for t in tasks if recipe_task(t) is None]
     if bad:
         ap.error(f"unknown task {bad[0]!r}: a simulator task whose name starts with one of {', '.join(TASKS)}")
+    import torch  # after the argument checks: a bad command line fails in a second
+
+    torch.set_num_threads(args.threads)
     out = args.out or ROOT / "benchmarks" / "out" / ("policy-quick" if args.quick else "policy")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
