@@ -60,6 +60,11 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   row's π₀ and iteration-1 data (RESULTS-policy.md, sessions 24–25). ``demo-start-reg`` is
   Algorithm 1's D_train and labels to the letter with that training option.
 
+``--draw K`` (K >= 1) trains the requested rows' post-trained policies (π_k, k >= 1) again with seed
+S + 100·K into ``ROW.drawK``, on taco-sim's π₀ and iteration-1 curation: another training draw of
+the same row, so a row's lift can be told from one lucky draw (one moves a row by up to 0.19,
+RESULTS-policy.md, session 21). Rows that train their own π₀ (taco-sim, vision, notac) are refused.
+
 Output: ``OUT/results.json`` (every row, seed and iteration, with the base policy's failure
 breakdown and TACO's diagnostics: anchors against the simulator's true onsets, the filter's
 rejections, IDVM action error against the commanded actions, imagined/real frames) and the
