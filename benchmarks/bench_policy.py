@@ -59,6 +59,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   where the loop otherwise sees the tactile channel whole after the warm start; each shares its
   row's π₀ and iteration-1 data (RESULTS-policy.md, sessions 24–25). ``demo-start-reg`` is
   Algorithm 1's D_train and labels to the letter with that training option.
+  ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
+  with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
 ``--draw K`` (K >= 1) trains the requested rows' post-trained policies (π_k, k >= 1) again with seed
 S + 100·K into ``ROW.drawK``, on taco-sim's π₀ and iteration-1 curation: another training draw of
@@ -105,11 +107,13 @@ ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
                  "demo-fail-zero-reg", "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
-                 "oracle",
+                 "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
-FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded")
-DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded")
+FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero")
+DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero")
+# rows without tactile: IDVM, filter and policy (π₀ included)
+VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
 # π₀, the annotated set, U₀ and iteration 1's curation are draw 0's (linked). Rows that make their own π₀ have none.
 DRAW_SEED_STEP = 100
@@ -181,7 +185,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
     name, reg = row, row.endswith(REG)
     row = row.removesuffix(REG)
     r = load_recipe(ROOT / "recipes" / f"{recipe_task(task)}_sim.yaml")
-    notac = row in ("vision", "notac")
+    notac = row in (*VISION_ROWS, "notac")
     over = {
         "iterations": prof.get("iterations", 2),
         "data": {
@@ -212,7 +216,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
                     "image_size": 64,
                     "seed": seed,
                     "threads": threads,
-                    "use_tactile": row not in ("vision", "dreamgen"),
+                    "use_tactile": row not in (*VISION_ROWS, "dreamgen"),
                     **({"frames": 2} if row == "pair" else {}),
                 },
             },
@@ -831,8 +835,13 @@ def run_task_seed(
         if row in want:
             go(row, "rft", links={**shared_base, **pi0, **it1})
     vis = base / "vision"
-    if want & {"vision", "dreamgen", "notac"}:
+    if want & {"vision", "dreamgen", "notac", "vision-demo-fail-zero"}:
         go("vision", links=shared_base, open_filter=True)
+    if "vision-demo-fail-zero" in want:  # vision's π₀, U₀ and iteration-1 curation; demo-fail-zero's D_train, labels
+        go("vision-demo-fail-zero", open_filter=True, links={
+            **shared_base, **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json", "idvm")},
+            **{f"iter-1/{p}": vis / "iter-1" / p for p in (
+                "source", "progress", "anchored", "bounds.json", "candidates", "kept", "replay.json", "refit")}})
     if "dreamgen" in want:
         go(
             "dreamgen",
@@ -1013,6 +1022,7 @@ def table(results: dict, episodes: int) -> str:
                           "tactile dropout and noise",
         "demo-fail-commanded": "ablation: demo-fail-zero with commanded actions",
         "oracle": "diagnostic: anchors at the true onset",
+        "vision-demo-fail-zero": "ablation: vision-only TACO with demo-fail-zero's D_train and labels",
         "zoffset": "diagnostic: sim generator z offset 1.5 mm",
         "retry": "diagnostic: z offset 1.5 mm + expert re-timed (retry)",
         "clean": "diagnostic: commanded actions, generator offset 1 mm, no noise",

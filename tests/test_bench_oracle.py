@@ -113,3 +113,19 @@ def test_a_draw_of_a_row_that_makes_its_own_base_policy_is_refused(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and "--draw" in res.stderr.splitlines()[-1]
     assert not (tmp_path / "out").exists()
+
+
+def test_the_vision_counterpart_of_demo_fail_zero_has_no_tactile_and_its_labels():
+    """vision-demo-fail-zero: the vision row's recipe (no tactile in the IDVM or the policy) with
+    demo-fail-zero's D_train(0) and failure labels, nothing else."""
+    from bench_policy import PROFILES, recipe_for
+
+    vision = recipe_for("insert_grip_hold", 0, PROFILES["main"], threads=1, row="vision")
+    row = recipe_for("insert_grip_hold", 0, PROFILES["main"], threads=1, row="vision-demo-fail-zero")
+    assert row["backends"]["value"]["train"]["use_tactile"] is False
+    assert row["policy"]["train"]["use_tactile"] is False
+    assert row["d_train"] == {"start": "demos"} != vision.get("d_train")
+    assert row["label"]["before_onset"] == 0 != vision["label"].get("before_onset", 1)
+    row["d_train"], row["label"]["before_onset"] = vision.get("d_train"), vision["label"].get("before_onset", 1)
+    row["name"] = vision["name"]
+    assert row == vision
