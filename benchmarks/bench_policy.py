@@ -63,9 +63,10 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
 ``--draw K`` (K >= 1) trains the requested rows' post-trained policies (π_k, k >= 1) again with seed
-S + 100·K into ``ROW.drawK``, on taco-sim's π₀ and iteration-1 curation: another training draw of
-the same row, so a row's lift can be told from one lucky draw (one moves a row by up to 0.19,
-RESULTS-policy.md, session 21). Rows that train their own π₀ (taco-sim, vision, notac) are refused.
+S + 100·K into ``ROW.drawK``, on the π₀ and iteration-1 curation the row links (taco-sim's, or
+vision's for the vision rows): another training draw of the same row, so a row's lift can be told
+from one lucky draw (one moves a row by up to 0.19, RESULTS-policy.md, session 21). The rows that
+train π₀ themselves (taco-sim, vision) and the inference-only ``w`` are refused.
 
 Output: ``OUT/results.json`` (every row, seed and iteration, with the base policy's failure
 breakdown and TACO's diagnostics: anchors against the simulator's true onsets, the filter's
@@ -117,7 +118,7 @@ VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
 # π₀, the annotated set, U₀ and iteration 1's curation are draw 0's (linked). Rows that make their own π₀ have none.
 DRAW_SEED_STEP = 100
-NO_DRAW_ROWS = ("base", "taco-sim", "vision", "notac", "w")
+NO_DRAW_ROWS = ("base", "taco-sim", "vision", "w")
 # ROW + REG: ROW whose post-training keeps π₀'s tactile dropout and noise (TacoConfig's defaults)
 # instead of training.POST_TACTILE_DROPOUT / POST_TACTILE_NOISE (0: the channel whole)
 REG = "-reg"
@@ -1135,7 +1136,7 @@ def main() -> None:
                     help="anchors imagined from per failed rollout (profile's 3; the paper's 10)")
     ap.add_argument("--draw", type=int, default=0,
                     help=f"another training draw K of the rows' post-trained policies (seed S + {DRAW_SEED_STEP}·K) "
-                         "into ROW.drawK, on taco-sim's π₀ and iteration-1 curation")
+                         "into ROW.drawK, on the π₀ and iteration-1 curation the row links (taco-sim's or vision's)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
@@ -1163,7 +1164,7 @@ def main() -> None:
     if "base" in rows and len(rows) > 1:
         ap.error("--rows base runs π₀ alone; every other row includes it")
     if args.draw < 0 or (args.draw and set(rows) & set(NO_DRAW_ROWS)):
-        ap.error(f"--draw takes K >= 0, and rows that build on taco-sim's π₀ (not {', '.join(NO_DRAW_ROWS)})")
+        ap.error(f"--draw takes K >= 0, and rows that link their π₀ (not {', '.join(NO_DRAW_ROWS)})")
     tasks = args.tasks.split(",")
     bad = [t for t in tasks if recipe_task(t) is None]
     if bad:
