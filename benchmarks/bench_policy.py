@@ -118,6 +118,20 @@ VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
 # π₀, the annotated set, U₀ and iteration 1's curation are draw 0's (linked). Rows that make their own π₀ have none.
 DRAW_SEED_STEP = 100
+DRAW = ".draw"
+
+
+def draw_dir(row: str, draw: int) -> str:
+    """The directory (and results key) of ``row``'s training draw ``draw``: ``row`` itself for 0."""
+    return f"{row}{DRAW}{draw}" if draw else row
+
+
+def split_draw(name: str) -> tuple[str, int]:
+    """(row, draw) of a row directory or results key (:func:`draw_dir` inverted)."""
+    row, _, k = name.partition(DRAW)
+    return row, int(k or 0)
+
+
 NO_DRAW_ROWS = ("base", "taco-sim", "vision", "w")
 # ROW + REG: ROW whose post-training keeps π₀'s tactile dropout and noise (TacoConfig's defaults)
 # instead of training.POST_TACTILE_DROPOUT / POST_TACTILE_NOISE (0: the channel whole)
@@ -709,6 +723,11 @@ def _loop_classes():
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
+def is_rft(name: str) -> bool:
+    """An RFT row (any draw, with or without -reg): no anchors or corrections to diagnose."""
+    return split_draw(name)[0].removesuffix(REG) == "rft"
+
+
 def diagnose(row_dir: Path, task: str) -> list[dict]:
     """Per iteration: anchors against the simulator's true onsets, the filter's rejections, the
     IDVM's action error against the commanded actions, imagined/real frames in D_train."""
@@ -798,7 +817,7 @@ def run_task_seed(
 
     def go(row, cls="bench", links=(), iterations=None, **kw):
         k = draw if row in want else 0  # a prerequisite (taco-sim for the others) stays draw 0's
-        name = f"{row}.draw{k}" if k else row
+        name = draw_dir(row, k)
         d = base / name
         t0 = time.perf_counter()
         recipe = recipe_for(task, seed, prof, threads=threads, row=row, draw=k)
@@ -817,7 +836,7 @@ def run_task_seed(
         if (d / "base" / "eval.json").exists():
             ev = json.loads((d / "base" / "eval.json").read_text())
             doc["base_breakdown"] = ev.get("classes")
-        doc["diagnostics"] = diagnose(d, task) if row.removesuffix(REG) != "rft" else []
+        doc["diagnostics"] = diagnose(d, task) if not is_rft(row) else []
         res[name] = doc
         save(res)
         return d
@@ -947,7 +966,7 @@ def collect(out: Path) -> dict:
         for seed_dir in sorted(task_dir.glob("seed-*")):
             seed = seed_dir.name.removeprefix("seed-")
             for row_dir in sorted(p for p in seed_dir.iterdir() if p.is_dir()):
-                if row_dir.name.split(".draw")[0] not in MAIN_ROWS + ABLATION_ROWS:
+                if split_draw(row_dir.name)[0] not in MAIN_ROWS + ABLATION_ROWS:
                     continue
                 doc: dict = {"iterations": [], "partial": True}
                 b = row_dir / "base" / "eval.json"
@@ -959,8 +978,7 @@ def collect(out: Path) -> dict:
                     e = row_dir / f"iter-{k}" / "eval.json"
                     if e.exists():
                         doc["iterations"].append({"iteration": k, **_summary_of(json.loads(e.read_text()))})
-                doc["diagnostics"] = (diagnose(row_dir, task_dir.name)
-                                      if row_dir.name.split(".draw")[0].removesuffix(REG) != "rft" else [])
+                doc["diagnostics"] = diagnose(row_dir, task_dir.name) if not is_rft(row_dir.name) else []
                 res.setdefault(task_dir.name, {}).setdefault(seed, {})[row_dir.name] = doc
             w_dir = seed_dir / "taco-sim" / "ablation-w"
             for w in W_GRID:
@@ -1070,9 +1088,9 @@ def table(results: dict, episodes: int) -> str:
                 c = cell(evs)
                 name = names["base"] if label == "base" else label
                 lines.append(f"| {task} | {name} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
-        drawn = sorted({key for s in seeds.values() for key in s if ".draw" in key})
+        drawn = sorted({key for s in seeds.values() for key in s if split_draw(key)[1]})
         for row in [*TABLE_ROWS, *drawn]:
-            plain, _, k = row.partition(".draw")
+            plain, k = split_draw(row)
             label = names[plain] + (f" (training draw {k})" if k else "")
             for it in (1, 2):
                 evs = gather(row, it)
