@@ -141,6 +141,19 @@ ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
 CLEAN_SPREAD = (0.001, 0.0)
 W_GRID = (1.0, 1.5, 2.0, 3.0)
+W_FIELDS = ("success_rate", "wilson95", "task_score", "episodes", "classes")  # of each w grid evaluation kept
+
+
+def w_key(row_dir: str) -> str:
+    """The results key of the w grid over ``row_dir``'s π₂ (``--w-of``): "w" for taco-sim's, as before."""
+    return "w" if row_dir == "taco-sim" else f"w:{row_dir}"
+
+
+def is_w_key(key: str) -> bool:
+    """A results key of a w grid (:func:`w_key`), not of a row."""
+    return key == "w" or key.startswith("w:")
+
+
 # the order of the table's post-trained rows (w is a grid over taco-sim's π₂, tabled apart)
 TABLE_ROWS = ("rft", "dreamgen", "vision", "taco-sim", "taco-vtdit") + tuple(r for r in ABLATION_ROWS if r != "w")
 
@@ -806,11 +819,12 @@ def diagnose(row_dir: Path, task: str) -> list[dict]:
 # ---- driver ------------------------------------------------------------------------------------------------------
 def run_task_seed(
     task: str, seed: int, prof: dict, out: Path, rows: list[str], threads: int, log, save=lambda res: None,
-    draw: int = 0,
+    draw: int = 0, w_of: tuple[str, ...] = ("taco-sim",),
 ) -> dict:
     """The rows of one (task, seed), in an order that lets each reuse what the rows before it made;
     ``save(res)`` after each row, so an interrupted piece keeps what finished. With ``draw`` K > 0
-    the requested rows go to ``ROW.drawK`` (another training draw; the rows they build on stay draw 0's)."""
+    the requested rows go to ``ROW.drawK`` (another training draw; the rows they build on stay draw 0's).
+    The w row evaluates the π₂ of each row directory in ``w_of`` at every w of W_GRID."""
     classes = _loop_classes()
     base = out / task / f"seed-{seed}"
     res: dict = {}
@@ -935,26 +949,34 @@ def run_task_seed(
 
         r = recipe_for(task, seed, prof, threads=threads, row="taco-sim")
         sim, ev = r["data"]["sim"], r["policy"]["eval"]
-        (ts / "ablation-w").mkdir(exist_ok=True)
-        res["w"] = {}
-        for w in W_GRID:
-            p = ts / "ablation-w" / f"w{w}.json"
-            if not p.exists():
-                t0 = time.perf_counter()
-                doc = evaluate_breakdown(
-                    task,
-                    load_sim_policy(ts / "iter-2/policy", seed=ev["seed"], guidance=w),
-                    episodes=ev["episodes"],
-                    seed=ev["seed"],
-                    size=sim["size"],
-                    length=sim["length"],
-                )
-                doc["seconds"] = round(time.perf_counter() - t0, 1)
-                atomic_write_text(p, json.dumps(doc, indent=2))
-                log(f"[{task} s{seed} w={w}] success {doc['success_rate']:.0%}")
-            doc = json.loads(p.read_text())
-            res["w"][str(w)] = {k: doc[k] for k in ("success_rate", "wilson95", "task_score", "episodes", "classes")}
-        save(res)
+        for name in w_of:
+            d = base / name
+            trained = json.loads((d / "iter-2" / "policy" / "config.json").read_text())["guidance"]
+            (d / "ablation-w").mkdir(exist_ok=True)
+            grid = res.setdefault(w_key(name), {})
+            for w in W_GRID:
+                p = d / "ablation-w" / f"w{w}.json"
+                if not p.exists() and w == trained and (d / "iter-2" / "eval.json").exists():
+                    # the row's own evaluation is this one: the same policy, scenes, noise and w
+                    doc = json.loads((d / "iter-2" / "eval.json").read_text())
+                    doc["reused"] = str(d / "iter-2" / "eval.json")
+                    atomic_write_text(p, json.dumps(doc, indent=2))
+                if not p.exists():
+                    t0 = time.perf_counter()
+                    doc = evaluate_breakdown(
+                        task,
+                        load_sim_policy(d / "iter-2" / "policy", seed=ev["seed"], guidance=w),
+                        episodes=ev["episodes"],
+                        seed=ev["seed"],
+                        size=sim["size"],
+                        length=sim["length"],
+                    )
+                    doc["seconds"] = round(time.perf_counter() - t0, 1)
+                    atomic_write_text(p, json.dumps(doc, indent=2))
+                    log(f"[{task} s{seed} {name} w={w}] success {doc['success_rate']:.0%}")
+                doc = json.loads(p.read_text())
+                grid[str(w)] = {k: doc[k] for k in W_FIELDS}
+            save(res)
     return res
 
 
@@ -980,14 +1002,15 @@ def collect(out: Path) -> dict:
                         doc["iterations"].append({"iteration": k, **_summary_of(json.loads(e.read_text()))})
                 doc["diagnostics"] = diagnose(row_dir, task_dir.name) if not is_rft(row_dir.name) else []
                 res.setdefault(task_dir.name, {}).setdefault(seed, {})[row_dir.name] = doc
-            w_dir = seed_dir / "taco-sim" / "ablation-w"
-            for w in W_GRID:
-                f = w_dir / f"w{w}.json"
-                if f.exists():
-                    ev = json.loads(f.read_text())
-                    res.setdefault(task_dir.name, {}).setdefault(seed, {}).setdefault("w", {})[str(w)] = {
-                        k: ev[k] for k in ("success_rate", "wilson95", "task_score", "episodes", "classes")
-                    }
+            for w_dir in sorted(seed_dir.glob("*/ablation-w")):
+                for w in W_GRID:
+                    f = w_dir / f"w{w}.json"
+                    if f.exists():
+                        ev = json.loads(f.read_text())
+                        grid = res.setdefault(task_dir.name, {}).setdefault(seed, {}).setdefault(
+                            w_key(w_dir.parent.name), {}
+                        )
+                        grid[str(w)] = {k: ev[k] for k in W_FIELDS}
     return res
 
 
@@ -1088,7 +1111,7 @@ def table(results: dict, episodes: int) -> str:
                 c = cell(evs)
                 name = names["base"] if label == "base" else label
                 lines.append(f"| {task} | {name} | 0 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
-        drawn = sorted({key for s in seeds.values() for key in s if split_draw(key)[1]})
+        drawn = sorted({key for s in seeds.values() for key in s if split_draw(key)[1] and not is_w_key(key)})
         for row in [*TABLE_ROWS, *drawn]:
             plain, k = split_draw(row)
             label = names[plain] + (f" (training draw {k})" if k else "")
@@ -1097,19 +1120,23 @@ def table(results: dict, episodes: int) -> str:
                 if evs:
                     c = cell(evs)
                     lines.append(f"| {task} | {label} | {it} | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
-        for w in W_GRID:
-            evs = [
-                {
-                    "success": s["w"][str(w)]["success_rate"],
-                    "ts": s["w"][str(w)]["task_score"],
-                    "n": s["w"][str(w)]["episodes"],
-                }
-                for s in seeds.values()
-                if "w" in s
-            ]
-            if evs:
-                c = cell(evs)
-                lines.append(f"| {task} | ablation: TACO (sim) π₂ at w = {w} | 2 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
+        for key in sorted({k for s in seeds.values() for k in s if is_w_key(k)}):
+            plain, k = split_draw(key.removeprefix("w:") if key != "w" else "taco-sim")
+            label = ("TACO (sim)" if plain == "taco-sim" else f"`{plain}`") + (f" (training draw {k})" if k else "")
+            for w in W_GRID:
+                evs = [
+                    {
+                        "success": s[key][str(w)]["success_rate"],
+                        "ts": s[key][str(w)]["task_score"],
+                        "n": s[key][str(w)]["episodes"],
+                    }
+                    for s in seeds.values()
+                    if str(w) in s.get(key, {})
+                ]
+                if evs:
+                    c = cell(evs)
+                    row = f"ablation: {label} π₂ at w = {w}"
+                    lines.append(f"| {task} | {row} | 2 | {c[0]} | {c[1]} | {c[2]} | {c[3]} |")
     lines += [
         "",
         "Failures of π₀ on the held-out episodes (classes from the simulator's metrics: `failure_class`):",
@@ -1155,6 +1182,9 @@ def main() -> None:
     ap.add_argument("--draw", type=int, default=0,
                     help=f"another training draw K of the rows' post-trained policies (seed S + {DRAW_SEED_STEP}·K) "
                          "into ROW.drawK, on the π₀ and iteration-1 curation the row links (taco-sim's or vision's)")
+    ap.add_argument("--w-of", default="taco-sim",
+                    help="with --rows w: comma-separated row directories (ROW or ROW.drawK) whose π₂ the w grid "
+                         f"({', '.join(map(str, W_GRID))}) evaluates, into ROW/ablation-w (default: taco-sim)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
@@ -1187,10 +1217,21 @@ def main() -> None:
     bad = [t for t in tasks if recipe_task(t) is None]
     if bad:
         ap.error(f"unknown task {bad[0]!r}: a simulator task whose name starts with one of {', '.join(TASKS)}")
+    out = args.out or ROOT / "benchmarks" / "out" / ("policy-quick" if args.quick else "policy")
+    w_of = tuple(args.w_of.split(","))
+    if w_of != ("taco-sim",):
+        if "w" not in rows:
+            ap.error("--w-of names the rows whose π₂ the w row evaluates: add w to --rows")
+        bad = [n for n in w_of if split_draw(n)[0] not in TABLE_ROWS or is_rft(n)]
+        if bad:
+            ap.error(f"--w-of {bad[0]!r}: not a CFG-RL row (a row of the table, not RFT)")
+        missing = [p for t in tasks for s in seeds for n in w_of
+                   if not (p := out / t / f"seed-{s}" / n / "iter-2" / "policy").exists()]
+        if missing:
+            ap.error(f"--w-of: no π₂ at {missing[0]} (run its row first)")
     import torch  # after the argument checks: a bad command line fails in a second
 
     torch.set_num_threads(args.threads)
-    out = args.out or ROOT / "benchmarks" / "out" / ("policy-quick" if args.quick else "policy")
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     if args.collect:
@@ -1237,7 +1278,7 @@ def main() -> None:
                 raw.clear()
                 raw.update(doc)
 
-            run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw)
+            run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw, w_of=w_of)
     raw = json.loads(raw_path.read_text())
     md = table(raw["results"], prof["episodes"])
     (out / "table.md").write_text(md + "\n")

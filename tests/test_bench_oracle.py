@@ -129,3 +129,44 @@ def test_the_vision_counterpart_of_demo_fail_zero_has_no_tactile_and_its_labels(
     row["d_train"], row["label"]["before_onset"] = vision.get("d_train"), vision["label"].get("before_onset", 1)
     row["name"] = vision["name"]
     assert row == vision
+
+
+def test_w_of_refuses_a_row_without_a_pi2_and_writes_nothing(tmp_path):
+    """--w-of names row directories whose π₂ exists: a missing one (or --w-of without the w row) is
+    one error line before any work."""
+    import subprocess
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_policy.py"
+    out = tmp_path / "out"
+    for extra in (
+        ["--rows", "w", "--w-of", "demo-fail-zero-reg.draw1"],   # no π₂ there
+        ["--rows", "taco-sim", "--w-of", "demo-fail-zero"],      # no w row
+        ["--rows", "w", "--w-of", "rft-reg"],                    # no label to guide
+    ):
+        res = subprocess.run([sys.executable, str(bench), *extra, "--tasks", "insert_grip_hold", "--seeds", "0",
+                              "--out", str(out)], capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2 and "--w-of" in res.stderr.splitlines()[-1], res.stderr
+    assert not out.exists()
+
+
+def test_a_w_grid_over_any_row_is_collected_and_tabled_under_that_row(tmp_path):
+    """--w-of ROW.drawK writes ROW.drawK/ablation-w/wW.json; --collect reads it back under its own
+    key and the table names the row and its draw, apart from taco-sim's grid."""
+    import json
+
+    from bench_policy import W_FIELDS, W_GRID, collect, table
+
+    seed_dir = tmp_path / "insert_grip_hold" / "seed-0"
+    for row, rate in (("taco-sim", 0.2), ("demo-fail-zero-reg.draw1", 0.5)):
+        (seed_dir / row / "ablation-w").mkdir(parents=True)
+        for w in W_GRID:
+            doc = {"success_rate": rate + w / 100, "wilson95": [0.0, 1.0], "task_score": rate, "episodes": 200,
+                   "classes": {"success": 100}}
+            assert set(doc) == set(W_FIELDS)
+            (seed_dir / row / "ablation-w" / f"w{w}.json").write_text(json.dumps(doc))
+    res = collect(tmp_path)["insert_grip_hold"]["0"]
+    assert res["w"]["3.0"]["success_rate"] == pytest.approx(0.23)
+    assert res["w:demo-fail-zero-reg.draw1"]["1.0"]["success_rate"] == pytest.approx(0.51)
+    md = table({"insert_grip_hold": {"0": res}}, 200)
+    assert "| ablation: TACO (sim) π₂ at w = 3.0 | 2 | 0.230" in md
+    assert "| ablation: `demo-fail-zero-reg` (training draw 1) π₂ at w = 1.0 | 2 | 0.510" in md
