@@ -78,6 +78,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -819,12 +820,12 @@ def diagnose(row_dir: Path, task: str) -> list[dict]:
 # ---- driver ------------------------------------------------------------------------------------------------------
 def run_task_seed(
     task: str, seed: int, prof: dict, out: Path, rows: list[str], threads: int, log, save=lambda res: None,
-    draw: int = 0, w_of: tuple[str, ...] = ("taco-sim",),
+    draw: int = 0, w_of: tuple[str, ...] = ("taco-sim",), w_grid: tuple[float, ...] = W_GRID,
 ) -> dict:
     """The rows of one (task, seed), in an order that lets each reuse what the rows before it made;
     ``save(res)`` after each row, so an interrupted piece keeps what finished. With ``draw`` K > 0
     the requested rows go to ``ROW.drawK`` (another training draw; the rows they build on stay draw 0's).
-    The w row evaluates the π₂ of each row directory in ``w_of`` at every w of W_GRID."""
+    The w row evaluates the π₂ of each row directory in ``w_of`` at every w of ``w_grid``."""
     classes = _loop_classes()
     base = out / task / f"seed-{seed}"
     res: dict = {}
@@ -954,7 +955,7 @@ def run_task_seed(
             trained = json.loads((d / "iter-2" / "policy" / "config.json").read_text())["guidance"]
             (d / "ablation-w").mkdir(exist_ok=True)
             grid = res.setdefault(w_key(name), {})
-            for w in W_GRID:
+            for w in w_grid:
                 p = d / "ablation-w" / f"w{w}.json"
                 if not p.exists() and w == trained and (d / "iter-2" / "eval.json").exists():
                     # the row's own evaluation is this one: the same policy, scenes, noise and w
@@ -1003,14 +1004,12 @@ def collect(out: Path) -> dict:
                 doc["diagnostics"] = diagnose(row_dir, task_dir.name) if not is_rft(row_dir.name) else []
                 res.setdefault(task_dir.name, {}).setdefault(seed, {})[row_dir.name] = doc
             for w_dir in sorted(seed_dir.glob("*/ablation-w")):
-                for w in W_GRID:
-                    f = w_dir / f"w{w}.json"
-                    if f.exists():
-                        ev = json.loads(f.read_text())
-                        grid = res.setdefault(task_dir.name, {}).setdefault(seed, {}).setdefault(
-                            w_key(w_dir.parent.name), {}
-                        )
-                        grid[str(w)] = {k: ev[k] for k in W_FIELDS}
+                for f in sorted(w_dir.glob("w*.json"), key=lambda f: float(f.stem[1:])):
+                    ev = json.loads(f.read_text())
+                    grid = res.setdefault(task_dir.name, {}).setdefault(seed, {}).setdefault(
+                        w_key(w_dir.parent.name), {}
+                    )
+                    grid[str(float(f.stem[1:]))] = {k: ev[k] for k in W_FIELDS}
     return res
 
 
@@ -1123,7 +1122,7 @@ def table(results: dict, episodes: int) -> str:
         for key in sorted({k for s in seeds.values() for k in s if is_w_key(k)}):
             plain, k = split_draw(key.removeprefix("w:") if key != "w" else "taco-sim")
             label = ("TACO (sim)" if plain == "taco-sim" else f"`{plain}`") + (f" (training draw {k})" if k else "")
-            for w in W_GRID:
+            for w in sorted({float(w) for s in seeds.values() for w in s.get(key, {})}):
                 evs = [
                     {
                         "success": s[key][str(w)]["success_rate"],
@@ -1184,7 +1183,9 @@ def main() -> None:
                          "into ROW.drawK, on the π₀ and iteration-1 curation the row links (taco-sim's or vision's)")
     ap.add_argument("--w-of", default="taco-sim",
                     help="with --rows w: comma-separated row directories (ROW or ROW.drawK) whose π₂ the w grid "
-                         f"({', '.join(map(str, W_GRID))}) evaluates, into ROW/ablation-w (default: taco-sim)")
+                         "evaluates, into ROW/ablation-w (default: taco-sim)")
+    ap.add_argument("--w-grid", default=",".join(map(str, W_GRID)),
+                    help="with --rows w: the guidance weights to evaluate (default: the issue's %(default)s)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
@@ -1219,6 +1220,14 @@ def main() -> None:
         ap.error(f"unknown task {bad[0]!r}: a simulator task whose name starts with one of {', '.join(TASKS)}")
     out = args.out or ROOT / "benchmarks" / "out" / ("policy-quick" if args.quick else "policy")
     w_of = tuple(args.w_of.split(","))
+    try:
+        w_grid = tuple(float(w) for w in args.w_grid.split(","))
+    except ValueError:
+        w_grid = ()
+    if not w_grid or not all(math.isfinite(w) and w >= 0 for w in w_grid):
+        ap.error(f"--w-grid takes comma-separated numbers >= 0, got {args.w_grid!r}")
+    if w_grid != W_GRID and "w" not in rows:
+        ap.error("--w-grid sets the w row's guidance weights: add w to --rows")
     if w_of != ("taco-sim",):
         if "w" not in rows:
             ap.error("--w-of names the rows whose π₂ the w row evaluates: add w to --rows")
@@ -1278,7 +1287,8 @@ def main() -> None:
                 raw.clear()
                 raw.update(doc)
 
-            run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw, w_of=w_of)
+            run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw, w_of=w_of,
+                          w_grid=w_grid)
     raw = json.loads(raw_path.read_text())
     md = table(raw["results"], prof["episodes"])
     (out / "table.md").write_text(md + "\n")

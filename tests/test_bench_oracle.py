@@ -131,9 +131,9 @@ def test_the_vision_counterpart_of_demo_fail_zero_has_no_tactile_and_its_labels(
     assert row == vision
 
 
-def test_w_of_refuses_a_row_without_a_pi2_and_writes_nothing(tmp_path):
-    """--w-of names row directories whose π₂ exists: a missing one (or --w-of without the w row) is
-    one error line before any work."""
+def test_w_of_and_w_grid_refuse_bad_input_and_write_nothing(tmp_path):
+    """--w-of names row directories whose π₂ exists and --w-grid numbers: a missing row, a bad
+    number, or either without the w row is one error line before any work."""
     import subprocess
 
     bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_policy.py"
@@ -142,10 +142,12 @@ def test_w_of_refuses_a_row_without_a_pi2_and_writes_nothing(tmp_path):
         ["--rows", "w", "--w-of", "demo-fail-zero-reg.draw1"],   # no π₂ there
         ["--rows", "taco-sim", "--w-of", "demo-fail-zero"],      # no w row
         ["--rows", "w", "--w-of", "rft-reg"],                    # no label to guide
+        ["--rows", "w", "--w-grid", "2,x"],                      # not a number
+        ["--rows", "taco-sim", "--w-grid", "4"],                 # no w row
     ):
         res = subprocess.run([sys.executable, str(bench), *extra, "--tasks", "insert_grip_hold", "--seeds", "0",
                               "--out", str(out)], capture_output=True, text=True, timeout=120)
-        assert res.returncode == 2 and "--w-of" in res.stderr.splitlines()[-1], res.stderr
+        assert res.returncode == 2 and "--w-" in res.stderr.splitlines()[-1], res.stderr
     assert not out.exists()
 
 
@@ -159,7 +161,7 @@ def test_a_w_grid_over_any_row_is_collected_and_tabled_under_that_row(tmp_path):
     seed_dir = tmp_path / "insert_grip_hold" / "seed-0"
     for row, rate in (("taco-sim", 0.2), ("demo-fail-zero-reg.draw1", 0.5)):
         (seed_dir / row / "ablation-w").mkdir(parents=True)
-        for w in W_GRID:
+        for w in (*W_GRID, 4.0):  # --w-grid may go past the issue's grid
             doc = {"success_rate": rate + w / 100, "wilson95": [0.0, 1.0], "task_score": rate, "episodes": 200,
                    "classes": {"success": 100}}
             assert set(doc) == set(W_FIELDS)
@@ -170,3 +172,4 @@ def test_a_w_grid_over_any_row_is_collected_and_tabled_under_that_row(tmp_path):
     md = table({"insert_grip_hold": {"0": res}}, 200)
     assert "| ablation: TACO (sim) π₂ at w = 3.0 | 2 | 0.230" in md
     assert "| ablation: `demo-fail-zero-reg` (training draw 1) π₂ at w = 1.0 | 2 | 0.510" in md
+    assert md.index("w = 3.0 | 2 | 0.530") < md.index("w = 4.0 | 2 | 0.540")
