@@ -313,7 +313,7 @@ def test_policy_eval_is_reproducible(sim_train, tmp_path):
 
     pi = train_policy(sim_train, tmp_path / "pi", steps=20, batch_size=8, threads=1)
     res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "2", "--seed", "7",
-              "--length", "20", "-o", tmp_path / "r.json")
+              "--length", "20", "--threads", "1", "-o", tmp_path / "r.json")
     assert res.returncode == 0, res.stderr[-2000:]
     printed = json.loads(res.stdout)
     written = json.loads((tmp_path / "r.json").read_text())
@@ -325,9 +325,13 @@ def test_policy_eval_is_reproducible(sim_train, tmp_path):
     assert again["per_episode"] == written["per_episode"] and again["task_score"] == written["task_score"]
     other = evaluate("wipe_whiteboard", load_sim_policy(pi, seed=8), episodes=2, seed=8, size=32, length=20)
     assert other["seeds"] != written["seeds"]
-    # bad inputs: an existing result file, a directory that is not a policy
+    # bad inputs: an existing result file, no thread, a directory that is not a policy
     res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "1", "-o", tmp_path / "r.json")
     assert res.returncode == 2 and res.stderr.startswith("error:") and "already exists" in res.stderr
+    res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "1", "--threads", "0",
+              "-o", tmp_path / "r0.json")
+    assert res.returncode == 2 and res.stderr.startswith("error:") and "--threads" in res.stderr
+    assert not (tmp_path / "r0.json").exists()
     res = cli("policy", "eval", tmp_path, "--task", "wipe_whiteboard", "--episodes", "1")
     assert res.returncode == 2 and res.stderr.startswith("error:") and "not a trained policy" in res.stderr
 

@@ -95,6 +95,8 @@ def evaluate(
                                                show_default=False)] = None,
     out: Annotated[Path | None, typer.Option("-o", "--out", help="Also write the JSON result here (must not "
                                              "exist).", show_default=False)] = None,
+    threads: Annotated[int | None, typer.Option(help="torch CPU threads (default: one per core; 1 when other "
+                                                "jobs share the machine).", show_default=False)] = None,
 ) -> None:
     """Success rate (Wilson 95% interval), task score and completion steps in the simulator; prints JSON.
 
@@ -105,12 +107,18 @@ def evaluate(
 
     if episodes < 1:
         raise TacoError(f"--episodes must be >= 1, got {episodes}")
+    if threads is not None and threads < 1:
+        raise TacoError(f"--threads must be >= 1, got {threads}")
     if out is not None and out.exists():
         raise TacoError(f"{out}: already exists")
     if out is not None and not out.parent.exists():
         raise TacoError(f"{out.parent}: parent directory does not exist")
     from tacodata.sim.deploy import evaluate as run
 
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)  # two 200-episode evaluations on two cores: 2 min 40 s each at 1, > 6 min at 2
     policy = load_sim_policy(policy_dir, seed=seed, guidance=guidance)
     result = run(task, policy, episodes=episodes, seed=seed, size=policy.deploy_size(size), length=length)
     doc = {"policy": str(policy_dir), "task": task, "episodes": episodes, "seed": seed,
