@@ -1231,9 +1231,9 @@ def main() -> None:
     if w_of != ("taco-sim",):
         if "w" not in rows:
             ap.error("--w-of names the rows whose π₂ the w row evaluates: add w to --rows")
-        bad = [n for n in w_of if split_draw(n)[0] not in TABLE_ROWS or is_rft(n)]
+        bad = [n for n in w_of if split_draw(n)[0] not in TABLE_ROWS]
         if bad:
-            ap.error(f"--w-of {bad[0]!r}: not a CFG-RL row (a row of the table, not RFT)")
+            ap.error(f"--w-of {bad[0]!r}: not a post-trained row ({', '.join(TABLE_ROWS)}, or ROW{DRAW}K)")
         missing = [p for t in tasks for s in seeds for n in w_of
                    if not (p := out / t / f"seed-{s}" / n / "iter-2" / "policy").exists()]
         if missing:

@@ -141,7 +141,7 @@ def test_w_of_and_w_grid_refuse_bad_input_and_write_nothing(tmp_path):
     for extra in (
         ["--rows", "w", "--w-of", "demo-fail-zero-reg.draw1"],   # no π₂ there
         ["--rows", "taco-sim", "--w-of", "demo-fail-zero"],      # no w row
-        ["--rows", "w", "--w-of", "rft-reg"],                    # no label to guide
+        ["--rows", "w", "--w-of", "base"],                       # π₀ has no π₂
         ["--rows", "w", "--w-grid", "2,x"],                      # not a number
         ["--rows", "taco-sim", "--w-grid", "4"],                 # no w row
     ):
