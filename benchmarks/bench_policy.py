@@ -410,6 +410,25 @@ def evaluate_breakdown(task: str, policy, *, episodes: int, seed: int, size: int
     }
 
 
+def timed_breakdown(recipe: dict, policy_dir, guidance: float | None = None) -> dict:
+    """:func:`evaluate_breakdown` of ``policy_dir`` on the recipe's held-out scenes (its
+    ``policy.eval`` seed and episodes, its simulator task, size and length), with the wall time."""
+    from tacodata.policy import load_sim_policy
+
+    sim, ev = recipe["data"]["sim"], recipe["policy"]["eval"]
+    t0 = time.perf_counter()
+    doc = evaluate_breakdown(
+        sim["task"],
+        load_sim_policy(policy_dir, seed=ev["seed"], guidance=guidance),
+        episodes=ev["episodes"],
+        seed=ev["seed"],
+        size=sim["size"],
+        length=sim["length"],
+    )
+    doc["seconds"] = round(time.perf_counter() - t0, 1)
+    return doc
+
+
 # ---- the loops -----------------------------------------------------------------------------------------------
 def _loop_classes():
 
@@ -462,20 +481,9 @@ def _loop_classes():
 
         def _evaluate(self, policy, path):
             from tacodata.dataset import atomic_write_text
-            from tacodata.policy import load_sim_policy
 
             if not path.exists():
-                sim, ev = self.r["data"]["sim"], self.r["policy"]["eval"]
-                t0 = time.perf_counter()
-                res = evaluate_breakdown(
-                    sim["task"],
-                    load_sim_policy(policy, seed=ev["seed"], guidance=self.guidance),
-                    episodes=ev["episodes"],
-                    seed=ev["seed"],
-                    size=sim["size"],
-                    length=sim["length"],
-                )
-                res["seconds"] = round(time.perf_counter() - t0, 1)
+                res = timed_breakdown(self.r, policy, guidance=self.guidance)
                 atomic_write_text(path, json.dumps(res, indent=2))
                 self.log(f"policy eval: {res['seconds']} s → {path} (success {res['success_rate']:.0%})")
             res = json.loads(path.read_text())
@@ -946,10 +954,8 @@ def run_task_seed(
         )
     if "w" in want:
         from tacodata.dataset import atomic_write_text
-        from tacodata.policy import load_sim_policy
 
-        r = recipe_for(task, seed, prof, threads=threads, row="taco-sim")
-        sim, ev = r["data"]["sim"], r["policy"]["eval"]
+        r = recipe_for(task, seed, prof, threads=threads, row="taco-sim")  # the held-out scenes every row is scored on
         for name in w_of:
             d = base / name
             trained = json.loads((d / "iter-2" / "policy" / "config.json").read_text())["guidance"]
@@ -963,16 +969,7 @@ def run_task_seed(
                     doc["reused"] = str(d / "iter-2" / "eval.json")
                     atomic_write_text(p, json.dumps(doc, indent=2))
                 if not p.exists():
-                    t0 = time.perf_counter()
-                    doc = evaluate_breakdown(
-                        task,
-                        load_sim_policy(d / "iter-2" / "policy", seed=ev["seed"], guidance=w),
-                        episodes=ev["episodes"],
-                        seed=ev["seed"],
-                        size=sim["size"],
-                        length=sim["length"],
-                    )
-                    doc["seconds"] = round(time.perf_counter() - t0, 1)
+                    doc = timed_breakdown(r, d / "iter-2" / "policy", guidance=w)
                     atomic_write_text(p, json.dumps(doc, indent=2))
                     log(f"[{task} s{seed} {name} w={w}] success {doc['success_rate']:.0%}")
                 doc = json.loads(p.read_text())
