@@ -1001,12 +1001,12 @@ def collect(out: Path) -> dict:
                 doc["diagnostics"] = diagnose(row_dir, task_dir.name) if not is_rft(row_dir.name) else []
                 res.setdefault(task_dir.name, {}).setdefault(seed, {})[row_dir.name] = doc
             for w_dir in sorted(seed_dir.glob("*/ablation-w")):
+                grid = {}
                 for f in sorted(w_dir.glob("w*.json"), key=lambda f: float(f.stem[1:])):
                     ev = json.loads(f.read_text())
-                    grid = res.setdefault(task_dir.name, {}).setdefault(seed, {}).setdefault(
-                        w_key(w_dir.parent.name), {}
-                    )
                     grid[str(float(f.stem[1:]))] = {k: ev[k] for k in W_FIELDS}
+                if grid:
+                    res.setdefault(task_dir.name, {}).setdefault(seed, {})[w_key(w_dir.parent.name)] = grid
     return res
 
 
