@@ -68,6 +68,12 @@ vision's for the vision rows): another training draw of the same row, so a row's
 from one lucky draw (one moves a row by up to 0.19, RESULTS-policy.md, session 21). The rows that
 train π₀ themselves (taco-sim, vision) and the inference-only ``w`` are refused.
 
+``--guidance W`` trains every policy of the run with w = W in its config (default the recipe's
+1.5): the weight each π_k is deployed at to collect iteration k+1's rollouts and evaluated at.
+Training itself does not read w, so the weights are those of a run at 1.5; only the rollouts
+(and so iteration 2's data) and the evaluations change. A π₀ a row links from another output
+directory keeps the w it was trained with.
+
 Output: ``OUT/results.json`` (every row, seed and iteration, with the base policy's failure
 breakdown and TACO's diagnostics: anchors against the simulator's true onsets, the filter's
 rejections, IDVM action error against the commanded actions, imagined/real frames) and the
@@ -271,6 +277,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
             "threads": threads,
             "use_tactile": not notac,
             "use_advantage": True,
+            **({"guidance": prof["guidance"]} if prof.get("guidance") is not None else {}),
             **({"options": tactile_regularisation()} if reg else {}),
         },
         "warm_start_steps": prof["warm_steps"],
@@ -1183,6 +1190,9 @@ def main() -> None:
                          "evaluates, into ROW/ablation-w (default: taco-sim)")
     ap.add_argument("--w-grid", default=",".join(map(str, W_GRID)),
                     help="with --rows w: the guidance weights to evaluate (default: the issue's %(default)s)")
+    ap.add_argument("--guidance", type=float, default=None,
+                    help="w in every trained policy's config: what each π_k collects rollouts and is evaluated at "
+                         "(default: train_policy's 1.5)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
@@ -1199,7 +1209,7 @@ def main() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     prof = dict(PROFILES["quick" if args.quick else "main"])
     for key in ("episodes", "warm_steps", "steps", "demos", "annotated", "rollouts", "iterations", "batch_size",
-                "idvm_steps", "k1", "k2", "max_anchors", "ratio"):
+                "idvm_steps", "k1", "k2", "max_anchors", "ratio", "guidance"):
         if getattr(args, key) is not None:
             prof[key] = getattr(args, key)
     seeds = [int(s) for s in args.seeds.split(",")] if args.seeds else prof["seeds"]
@@ -1211,6 +1221,8 @@ def main() -> None:
         ap.error("--rows base runs π₀ alone; every other row includes it")
     if args.draw < 0 or (args.draw and set(rows) & set(NO_DRAW_ROWS)):
         ap.error(f"--draw takes K >= 0, and rows that link their π₀ (not {', '.join(NO_DRAW_ROWS)})")
+    if args.guidance is not None and not (math.isfinite(args.guidance) and args.guidance >= 1):
+        ap.error(f"--guidance takes w >= 1 (u = u_null + w (u_1 - u_null)), got {args.guidance}")
     tasks = args.tasks.split(",")
     bad = [t for t in tasks if recipe_task(t) is None]
     if bad:

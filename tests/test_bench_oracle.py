@@ -104,6 +104,36 @@ def test_a_training_draw_differs_from_its_row_only_in_the_post_training_seed():
     assert drawn == plain
 
 
+def test_guidance_sets_the_w_every_policy_is_trained_with_and_nothing_else(tmp_path):
+    """--guidance W: the recipe's policy.train.guidance (what π_k is deployed and evaluated at), a
+    recipe the validator accepts; without it the recipe is unchanged; w < 1 is refused, nothing written."""
+    import json
+    import subprocess
+
+    import yaml
+    from bench_policy import PROFILES, recipe_for
+
+    from tacodata.recipe import load_recipe
+
+    plain = recipe_for("insert_grip_hold", 0, PROFILES["main"], threads=1, row="demo-fail-zero-reg")
+    guided = recipe_for("insert_grip_hold", 0, {**PROFILES["main"], "guidance": 2.0}, threads=1,
+                        row="demo-fail-zero-reg")
+    guided_full = json.loads(json.dumps(guided))
+    guided_full["data"].pop("rollouts")  # complete()'s default, not a file's key
+    assert "guidance" not in plain["policy"]["train"]
+    assert guided["policy"]["train"].pop("guidance") == 2.0
+    assert guided == plain
+    path = tmp_path / "guided.yaml"
+    path.write_text(yaml.safe_dump({k: v for k, v in guided_full.items() if not k.startswith("_")}))
+    assert load_recipe(path)["policy"]["train"]["guidance"] == 2.0
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_policy.py"
+    cmd = [sys.executable, str(bench), "--guidance", "0.5", "--rows", "taco-sim", "--out", str(tmp_path / "out")]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "--guidance" in res.stderr.splitlines()[-1]
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_draw_of_a_row_that_makes_its_own_base_policy_is_refused(tmp_path):
     """taco-sim and vision train π₀ themselves: another draw of them would not share π₀."""
     import subprocess
