@@ -68,11 +68,13 @@ vision's for the vision rows): another training draw of the same row, so a row's
 from one lucky draw (one moves a row by up to 0.19, RESULTS-policy.md, session 21). The rows that
 train π₀ themselves (taco-sim, vision) and the inference-only ``w`` are refused.
 
-``--guidance W`` trains every policy of the run with w = W in its config (default the recipe's
+``--guidance W`` trains every policy of the run with w = W in its config (default train_policy's
 1.5): the weight each π_k is deployed at to collect iteration k+1's rollouts and evaluated at.
 Training itself does not read w, so the weights are those of a run at 1.5; only the rollouts
 (and so iteration 2's data) and the evaluations change. A π₀ a row links from another output
-directory keeps the w it was trained with.
+directory keeps the w it was trained with. A later command on the same ``--out`` (the w row
+included) takes the same ``--guidance``, ``--steps`` and sizes: the rows' recipe check refuses a
+changed recipe with one error line.
 
 Output: ``OUT/results.json`` (every row, seed and iteration, with the base policy's failure
 breakdown and TACO's diagnostics: anchors against the simulator's true onsets, the filter's
