@@ -1265,6 +1265,8 @@ def main() -> None:
     def log(msg):
         print(f"{time.perf_counter() - t_start:7.1f}s {msg}", file=sys.stderr, flush=True)
 
+    from tacodata.errors import TacoError
+
     raw_path = out / "results.json"
     raw: dict = {"results": {}}
     for task in tasks:
@@ -1298,8 +1300,12 @@ def main() -> None:
                 raw.clear()
                 raw.update(doc)
 
-            run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw, w_of=w_of,
-                          w_grid=w_grid)
+            try:
+                run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw, w_of=w_of,
+                              w_grid=w_grid)
+            except TacoError as exc:  # e.g. a rerun with another recipe: one line, what finished stays
+                print(f"error: {exc}", file=sys.stderr)
+                raise SystemExit(2) from None
     raw = json.loads(raw_path.read_text())
     md = table(raw["results"], prof["episodes"])
     (out / "table.md").write_text(md + "\n")

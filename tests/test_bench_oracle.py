@@ -134,6 +134,32 @@ def test_guidance_sets_the_w_every_policy_is_trained_with_and_nothing_else(tmp_p
     assert not (tmp_path / "out").exists()
 
 
+def test_a_rerun_with_another_recipe_is_one_error_line_and_changes_nothing(tmp_path):
+    """A later command on an --out made with other options (here --steps) stops at the rows'
+    recipe check: one error line, exit 2, the row's recipe.json as it was, no results.json."""
+    import json
+    import subprocess
+
+    from bench_policy import PROFILES, recipe_for
+
+    out = tmp_path / "out"
+    row = out / "insert_grip_hold" / "seed-0" / "taco-sim"
+    row.mkdir(parents=True)
+    made = recipe_for("insert_grip_hold", 0, PROFILES["main"], threads=1, row="taco-sim")
+    (row / "recipe.json").write_text(json.dumps(made, indent=2))
+    before = (row / "recipe.json").read_bytes()
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_policy.py"
+    cmd = [sys.executable, str(bench), "--rows", "taco-sim", "--steps", "3200", "--tasks", "insert_grip_hold",
+           "--seeds", "0", "--out", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    last = res.stderr.strip().splitlines()[-1]
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert last.startswith("error: ") and "policy.train.steps: 800 → 3200" in last, last
+    assert "Traceback" not in res.stderr
+    assert (row / "recipe.json").read_bytes() == before
+    assert not (out / "results.json").exists()
+
+
 def test_a_draw_of_a_row_that_makes_its_own_base_policy_is_refused(tmp_path):
     """taco-sim and vision train π₀ themselves: another draw of them would not share π₀."""
     import subprocess
