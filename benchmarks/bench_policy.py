@@ -1304,7 +1304,8 @@ def main() -> None:
                 run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw, w_of=w_of,
                               w_grid=w_grid)
             except TacoError as exc:  # e.g. a rerun with another recipe: one line, what finished stays
-                print(f"error: {exc}", file=sys.stderr)
+                hint = " (here: give the options that --out was made with, e.g. --steps, --guidance, --demos)"
+                print(f"error: {exc}" + (hint if "another recipe" in str(exc) else ""), file=sys.stderr)
                 raise SystemExit(2) from None
     raw = json.loads(raw_path.read_text())
     md = table(raw["results"], prof["episodes"])
