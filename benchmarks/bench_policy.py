@@ -1265,7 +1265,7 @@ def main() -> None:
     def log(msg):
         print(f"{time.perf_counter() - t_start:7.1f}s {msg}", file=sys.stderr, flush=True)
 
-    from tacodata.errors import TacoError
+    from tacodata.errors import RecipeChanged, TacoError
 
     raw_path = out / "results.json"
     raw: dict = {"results": {}}
@@ -1304,8 +1304,9 @@ def main() -> None:
                 run_task_seed(task, seed, prof, out, rows, args.threads, log, save, draw=args.draw, w_of=w_of,
                               w_grid=w_grid)
             except TacoError as exc:  # e.g. a rerun with another recipe: one line, what finished stays
-                hint = " (here: give the options that --out was made with, e.g. --steps, --guidance, --demos)"
-                print(f"error: {exc}" + (hint if "another recipe" in str(exc) else ""), file=sys.stderr)
+                hint = (" (here: give the options that --out was made with, e.g. --steps, --guidance, --demos)"
+                        if isinstance(exc, RecipeChanged) else "")
+                print(f"error: {exc}{hint}", file=sys.stderr)
                 raise SystemExit(2) from None
     raw = json.loads(raw_path.read_text())
     md = table(raw["results"], prof["episodes"])

@@ -39,6 +39,10 @@ class OutputExists(TacoError):
     """The output path of a new version (or file) already exists; versions are never overwritten."""
 
 
+class RecipeChanged(TacoError):
+    """A rerun into a run directory gives another recipe than the one it was made with."""
+
+
 class NothingKept(TacoError):
     """A stage selected no episodes; ``reasons`` counts why each was dropped (reason -> episodes)."""
 

@@ -9,7 +9,7 @@ import os
 from pathlib import Path
 
 import tacodata.dataset as td
-from tacodata.errors import TacoError
+from tacodata.errors import RecipeChanged, TacoError
 
 
 def _defaults() -> dict:
@@ -210,7 +210,7 @@ def check_same_recipe(recipe: dict, out: Path) -> None:
     changes = recipe_changes(old, recipe)
     if changes:
         more = f" (and {len(changes) - 1} more)" if len(changes) > 1 else ""
-        raise TacoError(f"{out} was made with another recipe: {changes[0]}{more}. A rerun reuses its finished "
+        raise RecipeChanged(f"{out} was made with another recipe: {changes[0]}{more}. A rerun reuses its finished "
                         f"versions as they are; rerun with the recipe in {prev}, or write to a new -o")
 
 
