@@ -59,6 +59,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   where the loop otherwise sees the tactile channel whole after the warm start; each shares its
   row's π₀ and iteration-1 data (RESULTS-policy.md, sessions 24–25). ``demo-start-reg`` is
   Algorithm 1's D_train and labels to the letter with that training option.
+  ``demo-fail-zero-retry`` (and ``-reg``): ``demo-fail-zero`` with its own iteration-1 curation from
+  taco-sim's anchors by ``sim:retry`` (from a jam the expert lifts back over the hole and descends
+  again): corrections that recover from the jams the best row still fails by (session 28).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -116,12 +119,14 @@ def recipe_task(task: str) -> str | None:
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
-                 "demo-fail-zero-reg", "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
+                 "demo-fail-zero-reg", "demo-fail-zero-retry", "demo-fail-zero-retry-reg",
+                 "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
-FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero")
-DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero")
+FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry")
+DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero",
+                   "demo-fail-zero-retry")
 # rows without tactile: IDVM, filter and policy (π₀ included)
 VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
@@ -263,7 +268,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
                 # the aim rows: the sim generator aims a correction's grasp (docs/imagine.md)
                 else {"type": "sim", "arg": "aim"} if row in ("aim", "aim-commanded")
                 # the retry rows: the sim generator's expert re-timed from a jam or a lapse (docs/imagine.md)
-                else {"type": "sim", "arg": "retry"} if row in ("taco-retry", "commanded-retry")
+                else {"type": "sim", "arg": "retry"} if row in ("taco-retry", "commanded-retry", "demo-fail-zero-retry")
                 else {"type": "sim"}
             ),
         },
@@ -933,7 +938,7 @@ def run_task_seed(
                 "demo-fail-commanded"):
         if row in want:
             go(row, row, links=same_anchors)
-    for row in ("aim", "taco-retry"):
+    for row in ("aim", "taco-retry", "demo-fail-zero-retry", "demo-fail-zero-retry" + REG):
         if row in want:
             go(row, links=same_anchors)
     # rows whose iteration-1 curation is taco-sim's (everything up to the kept corrections)
@@ -1063,6 +1068,9 @@ def table(results: dict, episodes: int) -> str:
         "fail-zero": "ablation: failed rollouts y = 0 on every frame",
         "demo-fail-zero": "ablation: D_train(0) = the demos, failed rollouts y = 0 on every frame",
         "demo-fail-zero-reg": "ablation: demo-fail-zero, post-training with π₀'s tactile dropout and noise",
+        "demo-fail-zero-retry": "ablation: demo-fail-zero with sim:retry corrections (lift off a jam, re-insert)",
+        "demo-fail-zero-retry-reg": "ablation: demo-fail-zero-retry, post-training with π₀'s tactile dropout "
+                                    "and noise",
         "rft-reg": "ablation: RFT, post-training with π₀'s tactile dropout and noise",
         "taco-sim-reg": "ablation: TACO (sim), post-training with π₀'s tactile dropout and noise",
         "demo-start-reg": "ablation: demo-start (Algorithm 1's D_train and labels), post-training with π₀'s "

@@ -70,7 +70,7 @@ def test_a_drop_after_contact_is_a_contact_failure():
     assert cls(True, lift=18, lost=30, contact={28}) == "success"
 
 
-@pytest.mark.parametrize("row", ["demo-fail-zero", "rft", "taco-sim", "demo-start"])
+@pytest.mark.parametrize("row", ["demo-fail-zero", "rft", "taco-sim", "demo-start", "demo-fail-zero-retry"])
 def test_a_regularised_row_differs_from_its_row_only_in_its_post_training_options(row):
     """ROW-reg is ROW with π₀'s tactile dropout and noise kept in post-training: the same data,
     labels and D_train(0); its policy options are TacoConfig's."""
@@ -185,6 +185,23 @@ def test_the_vision_counterpart_of_demo_fail_zero_has_no_tactile_and_its_labels(
     row["d_train"], row["label"]["before_onset"] = vision.get("d_train"), vision["label"].get("before_onset", 1)
     row["name"] = vision["name"]
     assert row == vision
+
+
+def test_the_retry_row_is_demo_fail_zero_with_the_re_timed_expert_and_nothing_else():
+    """demo-fail-zero-retry: demo-fail-zero's D_train(0), labels and training, its corrections
+    imagined by sim:retry (the expert lifts off a jam and re-inserts), a generator the backend
+    registry builds with retry on."""
+    from bench_policy import PROFILES, recipe_for
+
+    from tacodata.recipe import build_backend
+
+    plain = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row="demo-fail-zero-reg")
+    retry = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row="demo-fail-zero-retry-reg")
+    assert retry["backends"]["generator"].pop("arg") == "retry" and "arg" not in plain["backends"]["generator"]
+    assert build_backend({**retry["backends"]["generator"], "arg": "retry"}).retry is True
+    assert build_backend(plain["backends"]["generator"]).retry is False
+    retry["name"] = plain["name"]
+    assert retry == plain
 
 
 def test_w_of_and_w_grid_refuse_bad_input_and_write_nothing(tmp_path):
