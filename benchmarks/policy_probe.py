@@ -178,18 +178,36 @@ def _ends_inserted(anc, segs) -> list[bool]:
     return [d[-1] for d in _inserted_frames(anc, segs)]
 
 
+def _imagined_with(segs):
+    """The sim generator ``segs`` (candidates, or kept corrections filtered from them) was imagined
+    with, from the imagine stage's lineage (``sim:retry`` re-times the expert): re-simulating with
+    another one would count other segments' ends."""
+    import tacodata.dataset as td
+    from tacodata.backends import resolve
+    from tacodata.backends.sim import SimGenerator
+
+    lin = segs.lineage or {}
+    while lin.get("stage") not in (None, "imagine"):   # kept: the filter's parent holds the spec
+        lin = td.open(lin["parents"][0]["path"]).lineage or {}
+    spec = lin.get("params", {}).get("generator", "sim")
+    gen = resolve(spec)
+    if not isinstance(gen, SimGenerator):
+        raise SystemExit(f"error: {segs.root} was imagined with {spec!r}, not the sim generator")
+    return gen
+
+
 def _inserted_frames(anc, segs, horizon: int | None = None) -> list[list[bool]]:
     """Each segment of ``segs`` re-simulated from its anchor and generator seed for ``horizon``
     steps (None: its own length): at every frame, whether the task's ``done`` holds."""
-    from tacodata.backends.sim import SimGenerator
     from tacodata.sim.env import restore_frame
 
+    gen = _imagined_with(segs)
     out = []
     for i, r in enumerate(segs.episodes_sidecar.to_pylist()):
         env = restore_frame(anc, int(anc.from_index[r["parent_episode"]]) + int(r["anchor_frame"]), render=False)
         sl = segs.episode_slice(i)
         steps = sl.stop - sl.start - 1 if horizon is None else horizon
-        _, mets = SimGenerator().run(env, r["seed"], steps, lambda e: e.metrics())
+        _, mets = gen.run(env, r["seed"], steps, lambda e: e.metrics())
         env.close()
         out.append([bool(env.spec.done(m)) for m in mets])     # the task's own success test
     return out
