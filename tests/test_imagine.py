@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -193,3 +194,22 @@ def test_imagine_gives_the_sim_generator_the_recorded_task(anchored):
         assert recorded_task(anc) is None
     finally:
         (anc.root / "sim.json.away").rename(anc.sidecar_path("sim.json"))
+
+
+def test_the_probe_re_simulates_with_the_generator_the_segments_were_imagined_with(anchored, tmp_path):
+    """benchmarks/policy_probe.py counts a correction's end by re-simulating it: with the spec in
+    the imagine stage's lineage (sim:retry re-times the expert), also for a version filtered from
+    the candidates. Before session 28 it always re-ran the plain sim generator."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from policy_probe import _imagined_with
+
+    from tacodata.backends import resolve
+    from tacodata.stages.imagine import imagine
+
+    made = {}
+    for spec in ("sim:retry", "sim"):
+        made[spec] = imagine(anchored["anchored"], resolve(spec), resolve(anchored["model"]), out=tmp_path / spec,
+                             k1=1, horizon=3, seed=1, generator_spec=spec, model_spec=anchored["model"])
+        assert _imagined_with(made[spec]).retry is (spec == "sim:retry")
+    kept = td.select_episodes(made["sim:retry"], [0], tmp_path / "kept", stage="filter")
+    assert kept.lineage["stage"] == "filter" and _imagined_with(kept).retry is True
