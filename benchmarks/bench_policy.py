@@ -62,6 +62,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``demo-fail-zero-retry`` (and ``-reg``): ``demo-fail-zero`` with its own iteration-1 curation from
   taco-sim's anchors by ``sim:retry`` (from a jam the expert lifts back over the hole and descends
   again): corrections that recover from the jams the best row still fails by (session 28).
+  ``demo-fail-clean-retry`` (and ``-reg``), a diagnostic: the same with the ``clean-retry`` row's
+  corrections (the generator's offset std 1 mm, no per-frame noise, the simulator's commanded
+  actions): what near-exact jam recoveries would give the best row.
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -120,13 +123,15 @@ ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
                  "demo-fail-zero-reg", "demo-fail-zero-retry", "demo-fail-zero-retry-reg",
+                 "demo-fail-clean-retry", "demo-fail-clean-retry-reg",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
-FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry")
+FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
+                  "demo-fail-clean-retry")
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero",
-                   "demo-fail-zero-retry")
+                   "demo-fail-zero-retry", "demo-fail-clean-retry")
 # rows without tactile: IDVM, filter and policy (π₀ included)
 VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
@@ -755,7 +760,7 @@ def _loop_classes():
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
             "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop,
             "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop, "commanded-retry": CommandedLoop,
-            "demo-fail-commanded": CommandedLoop}
+            "demo-fail-commanded": CommandedLoop, "demo-fail-clean-retry": CleanRetryLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -938,6 +943,9 @@ def run_task_seed(
                 "demo-fail-commanded"):
         if row in want:
             go(row, row, links=same_anchors)
+    for row in ("demo-fail-clean-retry", "demo-fail-clean-retry" + REG):  # a diagnostic: exact jam recoveries
+        if row in want:
+            go(row, "demo-fail-clean-retry", links=same_anchors)
     for row in ("aim", "taco-retry", "demo-fail-zero-retry", "demo-fail-zero-retry" + REG):
         if row in want:
             go(row, links=same_anchors)
@@ -1071,6 +1079,9 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-zero-retry": "ablation: demo-fail-zero with sim:retry corrections (lift off a jam, re-insert)",
         "demo-fail-zero-retry-reg": "ablation: demo-fail-zero-retry, post-training with π₀'s tactile dropout "
                                     "and noise",
+        "demo-fail-clean-retry": "diagnostic: demo-fail-zero with the clean-retry row's corrections",
+        "demo-fail-clean-retry-reg": "diagnostic: demo-fail-clean-retry, post-training with π₀'s tactile dropout "
+                                     "and noise",
         "rft-reg": "ablation: RFT, post-training with π₀'s tactile dropout and noise",
         "taco-sim-reg": "ablation: TACO (sim), post-training with π₀'s tactile dropout and noise",
         "demo-start-reg": "ablation: demo-start (Algorithm 1's D_train and labels), post-training with π₀'s "

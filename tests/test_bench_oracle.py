@@ -246,3 +246,19 @@ def test_a_w_grid_over_any_row_is_collected_and_tabled_under_that_row(tmp_path):
     assert "| ablation: TACO (sim) π₂ at w = 3.0 | 2 | 0.230" in md
     assert "| ablation: `demo-fail-zero-reg` (training draw 1) π₂ at w = 1.0 | 2 | 0.510" in md
     assert md.index("w = 3.0 | 2 | 0.530") < md.index("w = 4.0 | 2 | 0.540")
+
+
+def test_the_clean_retry_diagnostic_on_the_best_row_changes_the_corrections_alone():
+    """demo-fail-clean-retry: demo-fail-zero's recipe (D_train(0), labels, training) to the letter;
+    its loop imagines the clean-retry row's corrections: the expert re-timed, the generator's spread
+    nearly removed, the commanded actions as labels."""
+    from bench_policy import CLEAN_SPREAD, PROFILES, _loop_classes, recipe_for
+
+    plain = recipe_for("insert_grip_hold", 2, PROFILES["main"], threads=1, row="demo-fail-zero-reg")
+    clean = recipe_for("insert_grip_hold", 2, PROFILES["main"], threads=1, row="demo-fail-clean-retry-reg")
+    clean["name"] = plain["name"]
+    assert clean == plain
+    classes = _loop_classes()
+    cls = classes["demo-fail-clean-retry"]
+    assert cls is classes["clean-retry"] and cls.retry is True
+    assert issubclass(cls, classes["commanded"]) and CLEAN_SPREAD[0] < 0.006
