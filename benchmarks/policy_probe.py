@@ -185,14 +185,18 @@ def _imagined_with(segs):
     import tacodata.dataset as td
     from tacodata.backends import resolve
     from tacodata.backends.sim import SimGenerator
+    from tacodata.errors import TacoError
 
     lin = segs.lineage or {}
-    while lin.get("stage") not in (None, "imagine"):   # kept: the filter's parent holds the spec
+    while lin.get("stage") not in (None, "imagine") and lin.get("parents"):  # kept: the filter's parent
         lin = td.open(lin["parents"][0]["path"]).lineage or {}
     spec = lin.get("params", {}).get("generator", "sim")
-    gen = resolve(spec)
+    try:  # a bench loop's own generator (e.g. clean's spread) is recorded as a description, not a spec
+        gen = resolve(spec)
+    except TacoError:
+        gen = None
     if not isinstance(gen, SimGenerator):
-        raise SystemExit(f"error: {segs.root} was imagined with {spec!r}, not the sim generator")
+        raise SystemExit(f"error: {segs.root} was imagined with {spec!r}, not a sim generator spec this probe rebuilds")
     return gen
 
 

@@ -213,3 +213,7 @@ def test_the_probe_re_simulates_with_the_generator_the_segments_were_imagined_wi
         assert _imagined_with(made[spec]).retry is (spec == "sim:retry")
     kept = td.select_episodes(made["sim:retry"], [0], tmp_path / "kept", stage="filter")
     assert kept.lineage["stage"] == "filter" and _imagined_with(kept).retry is True
+    described = td.select_episodes(made["sim"], [0], tmp_path / "described", stage="imagine",
+                                   params={"generator": "sim (retry, offset std 0.001 m, noise std 0.0 m)"})
+    with pytest.raises(SystemExit, match="not a sim generator spec"):   # a bench loop's own generator
+        _imagined_with(described)
