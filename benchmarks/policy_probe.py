@@ -196,7 +196,9 @@ def _imagined_with(segs):
     except TacoError:
         gen = None
     if not isinstance(gen, SimGenerator):
-        raise SystemExit(f"error: {segs.root} was imagined with {spec!r}, not a sim generator spec this probe rebuilds")
+        print(f"error: {segs.root} was imagined with {spec!r}, not a sim generator spec this probe rebuilds",
+              file=sys.stderr)
+        raise SystemExit(2)
     return gen
 
 

@@ -196,7 +196,7 @@ def test_imagine_gives_the_sim_generator_the_recorded_task(anchored):
         (anc.root / "sim.json.away").rename(anc.sidecar_path("sim.json"))
 
 
-def test_the_probe_re_simulates_with_the_generator_the_segments_were_imagined_with(anchored, tmp_path):
+def test_the_probe_re_simulates_with_the_generator_the_segments_were_imagined_with(anchored, tmp_path, capsys):
     """benchmarks/policy_probe.py counts a correction's end by re-simulating it: with the spec in
     the imagine stage's lineage (sim:retry re-times the expert), also for a version filtered from
     the candidates. Before session 28 it always re-ran the plain sim generator."""
@@ -215,5 +215,6 @@ def test_the_probe_re_simulates_with_the_generator_the_segments_were_imagined_wi
     assert kept.lineage["stage"] == "filter" and _imagined_with(kept).retry is True
     described = td.select_episodes(made["sim"], [0], tmp_path / "described", stage="imagine",
                                    params={"generator": "sim (retry, offset std 0.001 m, noise std 0.0 m)"})
-    with pytest.raises(SystemExit, match="not a sim generator spec"):   # a bench loop's own generator
+    with pytest.raises(SystemExit) as refused:   # a bench loop's own generator: one error line, exit 2
         _imagined_with(described)
+    assert refused.value.code == 2 and "not a sim generator spec" in capsys.readouterr().err
