@@ -940,12 +940,9 @@ def run_task_seed(
     same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
     for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "commanded-retry", "aim-commanded",
-                "demo-fail-commanded"):
-        if row in want:
-            go(row, row, links=same_anchors)
-    for row in ("demo-fail-clean-retry", "demo-fail-clean-retry" + REG):  # a diagnostic: exact jam recoveries
-        if row in want:
-            go(row, "demo-fail-clean-retry", links=same_anchors)
+                "demo-fail-commanded", "demo-fail-clean-retry", "demo-fail-clean-retry" + REG):
+        if row in want:  # the loop class is the row's (-reg changes the training options alone)
+            go(row, row.removesuffix(REG), links=same_anchors)
     for row in ("aim", "taco-retry", "demo-fail-zero-retry", "demo-fail-zero-retry" + REG):
         if row in want:
             go(row, links=same_anchors)
