@@ -64,7 +64,10 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   again): corrections that recover from the jams the best row still fails by (session 28).
   ``demo-fail-clean-retry`` (and ``-reg``), a diagnostic: the same with the ``clean-retry`` row's
   corrections (the generator's offset std 1 mm, no per-frame noise, the simulator's commanded
-  actions): what near-exact jam recoveries would give the best row.
+  actions): what near-exact jam recoveries would give the best row. Its two halves:
+  ``demo-fail-narrow-retry`` (and ``-reg``; the clean-retry spread, the IDVM's action labels) and
+  ``demo-fail-commanded-retry`` (and ``-reg``; ``sim:retry`` at the generator's default spread, the
+  commanded actions) say which of the spread and the labels is the lever (session 29).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -123,15 +126,17 @@ ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
                  "demo-fail-zero-reg", "demo-fail-zero-retry", "demo-fail-zero-retry-reg",
-                 "demo-fail-clean-retry", "demo-fail-clean-retry-reg",
+                 "demo-fail-clean-retry", "demo-fail-clean-retry-reg", "demo-fail-narrow-retry",
+                 "demo-fail-narrow-retry-reg", "demo-fail-commanded-retry", "demo-fail-commanded-retry-reg",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
 FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
-                  "demo-fail-clean-retry")
+                  "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry")
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero",
-                   "demo-fail-zero-retry", "demo-fail-clean-retry")
+                   "demo-fail-zero-retry", "demo-fail-clean-retry", "demo-fail-narrow-retry",
+                   "demo-fail-commanded-retry")
 # rows without tactile: IDVM, filter and policy (π₀ included)
 VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
@@ -273,7 +278,8 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
                 # the aim rows: the sim generator aims a correction's grasp (docs/imagine.md)
                 else {"type": "sim", "arg": "aim"} if row in ("aim", "aim-commanded")
                 # the retry rows: the sim generator's expert re-timed from a jam or a lapse (docs/imagine.md)
-                else {"type": "sim", "arg": "retry"} if row in ("taco-retry", "commanded-retry", "demo-fail-zero-retry")
+                else {"type": "sim", "arg": "retry"} if row in ("taco-retry", "commanded-retry", "demo-fail-zero-retry",
+                                                                "demo-fail-commanded-retry")
                 else {"type": "sim"}
             ),
         },
@@ -735,10 +741,10 @@ def _loop_classes():
 
         retry = True
 
-    class CleanLoop(CommandedLoop):
-        """Diagnostic: the commanded row with the sim generator's spread nearly removed (offset std
-        1 mm, no per-frame noise, ``CLEAN_SPREAD``): exact actions on near-expert corrections. It
-        asks whether the generator's offsets and noise are what makes exact corrections cost."""
+    class NarrowLoop(BenchLoop):
+        """The sim generator's spread nearly removed (offset std 1 mm, no per-frame noise,
+        ``CLEAN_SPREAD``), the IDVM's action labels kept: near-expert corrections as the labelling
+        model sees them."""
 
         retry = False
 
@@ -750,6 +756,17 @@ def _loop_classes():
             return (f"sim ({what}offset std {offset} m, noise std {noise} m)",
                     SimGenerator(offset_std=offset, noise_std=noise, retry=self.retry))
 
+    class NarrowRetryLoop(NarrowLoop):
+        """Diagnostic: the narrow spread with the expert re-timed (``sim:retry``) and the IDVM's
+        labels: the clean-retry row's corrections without its commanded actions."""
+
+        retry = True
+
+    class CleanLoop(NarrowLoop, CommandedLoop):
+        """Diagnostic: the commanded row with the sim generator's spread nearly removed (offset std
+        1 mm, no per-frame noise, ``CLEAN_SPREAD``): exact actions on near-expert corrections. It
+        asks whether the generator's offsets and noise are what makes exact corrections cost."""
+
     class CleanRetryLoop(CleanLoop):
         """Diagnostic: the clean row with the expert re-timed (``sim:retry``). On insert_grip a
         correction from past the landmark 2 cm above the hole, with the peg not inserted, goes back
@@ -760,7 +777,8 @@ def _loop_classes():
     return {"bench": BenchLoop, "rft": RFTLoop, "dreamgen": DreamGenLoop, "commanded": CommandedLoop,
             "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop,
             "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop, "commanded-retry": CommandedLoop,
-            "demo-fail-commanded": CommandedLoop, "demo-fail-clean-retry": CleanRetryLoop}
+            "demo-fail-commanded": CommandedLoop, "demo-fail-clean-retry": CleanRetryLoop,
+            "demo-fail-narrow-retry": NarrowRetryLoop, "demo-fail-commanded-retry": CommandedLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -940,7 +958,8 @@ def run_task_seed(
     same_anchors = {**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm",
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
     for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "commanded-retry", "aim-commanded",
-                "demo-fail-commanded", "demo-fail-clean-retry", "demo-fail-clean-retry" + REG):
+                "demo-fail-commanded", *(r + sfx for r in ("demo-fail-clean-retry", "demo-fail-narrow-retry",
+                                                           "demo-fail-commanded-retry") for sfx in ("", REG))):
         if row in want:  # the loop class is the row's (-reg changes the training options alone)
             go(row, row.removesuffix(REG), links=same_anchors)
     for row in ("aim", "taco-retry", "demo-fail-zero-retry", "demo-fail-zero-retry" + REG):
@@ -1079,6 +1098,12 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-clean-retry": "diagnostic: demo-fail-zero with the clean-retry row's corrections",
         "demo-fail-clean-retry-reg": "diagnostic: demo-fail-clean-retry, post-training with π₀'s tactile dropout "
                                      "and noise",
+        "demo-fail-narrow-retry": "diagnostic: demo-fail-clean-retry with the IDVM's action labels",
+        "demo-fail-narrow-retry-reg": "diagnostic: demo-fail-narrow-retry, post-training with π₀'s tactile dropout "
+                                      "and noise",
+        "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
+        "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
+                                         "dropout and noise",
         "rft-reg": "ablation: RFT, post-training with π₀'s tactile dropout and noise",
         "taco-sim-reg": "ablation: TACO (sim), post-training with π₀'s tactile dropout and noise",
         "demo-start-reg": "ablation: demo-start (Algorithm 1's D_train and labels), post-training with π₀'s "

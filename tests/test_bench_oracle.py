@@ -262,3 +262,26 @@ def test_the_clean_retry_diagnostic_on_the_best_row_changes_the_corrections_alon
     cls = classes["demo-fail-clean-retry"]
     assert cls is classes["clean-retry"] and cls.retry is True
     assert issubclass(cls, classes["commanded"]) and CLEAN_SPREAD[0] < 0.006
+
+
+def test_the_clean_diagnostics_halves_each_keep_one_of_its_two_changes():
+    """demo-fail-narrow-retry: the clean-retry spread with the IDVM's action labels (its loop is
+    not a commanded one); demo-fail-commanded-retry: sim:retry at the generator's default spread
+    with the commanded actions. Both keep demo-fail-zero's recipe otherwise; the clean row is both."""
+    from bench_policy import PROFILES, _loop_classes, recipe_for
+
+    plain = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-zero-reg")
+    retry = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-zero-retry-reg")
+    narrow = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-narrow-retry-reg")
+    commanded = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-commanded-retry-reg")
+    narrow["name"], commanded["name"], retry["name"] = plain["name"], plain["name"], plain["name"]
+    assert narrow == plain and commanded == retry
+    classes = _loop_classes()
+    half, labels = classes["demo-fail-narrow-retry"], classes["demo-fail-commanded-retry"]
+    clean = classes["clean-retry"]
+    assert half.retry is True and not issubclass(half, classes["commanded"])
+    assert labels is classes["commanded"] and "_generator" not in vars(labels)
+    assert issubclass(clean, half.__mro__[1]) and issubclass(clean, labels)
+    # the narrow loop's generator is the clean row's: same spread, same retry (no loop state needed)
+    a, b = half._generator(object.__new__(half), None, None), clean._generator(object.__new__(clean), None, None)
+    assert a[0] == b[0] and (a[1].offset_std, a[1].noise_std, a[1].retry) == (b[1].offset_std, b[1].noise_std, True)
