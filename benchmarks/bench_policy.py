@@ -68,6 +68,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``demo-fail-narrow-retry`` (and ``-reg``; the clean-retry spread, the IDVM's action labels) and
   ``demo-fail-commanded-retry`` (and ``-reg``; ``sim:retry`` at the generator's default spread, the
   commanded actions) say which of the spread and the labels is the lever (session 29).
+  ``demo-fail-zero-retry-k32`` (and ``-reg``): ``demo-fail-zero-retry`` with Algorithm 1's K1 = 32
+  candidates per anchor instead of the profile's 8, K2 unchanged: the filter's ranking picks its
+  K2 from four times as many (session 29).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -128,15 +131,21 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-zero-reg", "demo-fail-zero-retry", "demo-fail-zero-retry-reg",
                  "demo-fail-clean-retry", "demo-fail-clean-retry-reg", "demo-fail-narrow-retry",
                  "demo-fail-narrow-retry-reg", "demo-fail-commanded-retry", "demo-fail-commanded-retry-reg",
+                 "demo-fail-zero-retry-k32", "demo-fail-zero-retry-k32-reg",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
 FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
-                  "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry")
+                  "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
+                  "demo-fail-zero-retry-k32")
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero",
                    "demo-fail-zero-retry", "demo-fail-clean-retry", "demo-fail-narrow-retry",
-                   "demo-fail-commanded-retry")
+                   "demo-fail-commanded-retry", "demo-fail-zero-retry-k32")
+# rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
+# ranking chooses its K2 from four times as many (RESULTS-policy.md, session 29)
+PAPER_K1 = 32
+PAPER_K1_ROWS = ("demo-fail-zero-retry-k32",)
 # rows without tactile: IDVM, filter and policy (π₀ included)
 VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
@@ -251,7 +260,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
             }
         },
         "anchor": {"max_anchors": prof["max_anchors"]},
-        "imagine": {"k1": prof["k1"], "horizon": prof["horizon"], "seed": seed},
+        "imagine": {"k1": PAPER_K1 if row in PAPER_K1_ROWS else prof["k1"], "horizon": prof["horizon"], "seed": seed},
         "filter": {"k2": prof["k2"]},
         "label": {**({"ratio": prof["ratio"]} if prof.get("ratio") else {}),
                   # fail-zero: y = 0 on every frame of a failed rollout, not only from t* on
@@ -279,7 +288,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
                 else {"type": "sim", "arg": "aim"} if row in ("aim", "aim-commanded")
                 # the retry rows: the sim generator's expert re-timed from a jam or a lapse (docs/imagine.md)
                 else {"type": "sim", "arg": "retry"} if row in ("taco-retry", "commanded-retry", "demo-fail-zero-retry",
-                                                                "demo-fail-commanded-retry")
+                                                                "demo-fail-commanded-retry", *PAPER_K1_ROWS)
                 else {"type": "sim"}
             ),
         },
@@ -962,7 +971,7 @@ def run_task_seed(
                                                            "demo-fail-commanded-retry") for sfx in ("", REG))):
         if row in want:  # the loop class is the row's (-reg changes the training options alone)
             go(row, row.removesuffix(REG), links=same_anchors)
-    for row in ("aim", "taco-retry", "demo-fail-zero-retry", "demo-fail-zero-retry" + REG):
+    for row in ("aim", "taco-retry", *(r + sfx for r in ("demo-fail-zero-retry", *PAPER_K1_ROWS) for sfx in ("", REG))):
         if row in want:
             go(row, links=same_anchors)
     # rows whose iteration-1 curation is taco-sim's (everything up to the kept corrections)
@@ -1104,6 +1113,9 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
         "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
                                          "dropout and noise",
+        "demo-fail-zero-retry-k32": "ablation: demo-fail-zero-retry with K1 = 32 candidates per anchor",
+        "demo-fail-zero-retry-k32-reg": "ablation: demo-fail-zero-retry-k32, post-training with π₀'s tactile "
+                                        "dropout and noise",
         "rft-reg": "ablation: RFT, post-training with π₀'s tactile dropout and noise",
         "taco-sim-reg": "ablation: TACO (sim), post-training with π₀'s tactile dropout and noise",
         "demo-start-reg": "ablation: demo-start (Algorithm 1's D_train and labels), post-training with π₀'s "

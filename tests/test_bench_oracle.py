@@ -285,3 +285,16 @@ def test_the_clean_diagnostics_halves_each_keep_one_of_its_two_changes():
     # the narrow loop's generator is the clean row's: same spread, same retry (no loop state needed)
     a, b = half._generator(object.__new__(half), None, None), clean._generator(object.__new__(clean), None, None)
     assert a[0] == b[0] and (a[1].offset_std, a[1].noise_std, a[1].retry) == (b[1].offset_std, b[1].noise_std, True)
+
+
+def test_the_k32_row_is_the_retry_row_with_algorithm_1s_k1_and_nothing_else():
+    """demo-fail-zero-retry-k32: demo-fail-zero-retry's recipe with K1 = 32 candidates per anchor
+    (the paper's), K2 as the profile's: the filter ranks four times as many per anchor."""
+    from bench_policy import PAPER_K1, PROFILES, recipe_for
+
+    retry = recipe_for("insert_grip_hold", 2, PROFILES["main"], threads=1, row="demo-fail-zero-retry-reg")
+    wide = recipe_for("insert_grip_hold", 2, PROFILES["main"], threads=1, row="demo-fail-zero-retry-k32-reg")
+    assert wide["imagine"].pop("k1") == PAPER_K1 == 4 * retry["imagine"].pop("k1")
+    assert wide["filter"]["k2"] == PROFILES["main"]["k2"]
+    wide["name"] = retry["name"]
+    assert wide == retry
