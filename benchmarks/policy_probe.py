@@ -74,6 +74,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -178,10 +179,16 @@ def _ends_inserted(anc, segs) -> list[bool]:
     return [d[-1] for d in _inserted_frames(anc, segs)]
 
 
+# how bench_policy.py's own loops (the clean, narrow and zoffset rows) record their sim generator
+# in the imagine lineage: a description, e.g. "sim (retry, offset std 0.001 m, noise std 0.0 m)"
+DESCRIBED_SIM = re.compile(r"sim \((?P<retry>retry, )?offset std (?P<offset>\([^)]*\)|[-+0-9.e]+) m"
+                           r"(?:, noise std (?P<noise>[-+0-9.e]+) m)?\)")
+
+
 def _imagined_with(segs):
     """The sim generator ``segs`` (candidates, or kept corrections filtered from them) was imagined
-    with, from the imagine stage's lineage (``sim:retry`` re-times the expert): re-simulating with
-    another one would count other segments' ends."""
+    with, from the imagine stage's lineage (``sim:retry`` re-times the expert; a bench loop's
+    description gives its spread): re-simulating with another one would count other segments' ends."""
     import tacodata.dataset as td
     from tacodata.backends import resolve
     from tacodata.backends.sim import SimGenerator
@@ -190,13 +197,19 @@ def _imagined_with(segs):
     lin = segs.lineage or {}
     while lin.get("stage") not in (None, "imagine") and lin.get("parents"):  # kept: the filter's parent
         lin = td.open(lin["parents"][0]["path"]).lineage or {}
-    spec = lin.get("params", {}).get("generator", "sim")
-    try:  # a bench loop's own generator (e.g. clean's spread) is recorded as a description, not a spec
+    spec = str(lin.get("params", {}).get("generator", "sim"))
+    described = DESCRIBED_SIM.fullmatch(spec)
+    if described:
+        offset = np.array(described["offset"].strip("()").split(","), dtype=float)
+        noise = {} if described["noise"] is None else {"noise_std": float(described["noise"])}
+        return SimGenerator(offset_std=offset if offset.size > 1 else float(offset[0]), retry=bool(described["retry"]),
+                            **noise)
+    try:
         gen = resolve(spec)
     except TacoError:
         gen = None
     if not isinstance(gen, SimGenerator):
-        print(f"error: {segs.root} was imagined with {spec!r}, not a sim generator spec this probe rebuilds",
+        print(f"error: {segs.root} was imagined with {spec!r}, not a sim generator this probe rebuilds",
               file=sys.stderr)
         raise SystemExit(2)
     return gen

@@ -213,8 +213,16 @@ def test_the_probe_re_simulates_with_the_generator_the_segments_were_imagined_wi
         assert _imagined_with(made[spec]).retry is (spec == "sim:retry")
     kept = td.select_episodes(made["sim:retry"], [0], tmp_path / "kept", stage="filter")
     assert kept.lineage["stage"] == "filter" and _imagined_with(kept).retry is True
-    described = td.select_episodes(made["sim"], [0], tmp_path / "described", stage="imagine",
-                                   params={"generator": "sim (retry, offset std 0.001 m, noise std 0.0 m)"})
-    with pytest.raises(SystemExit) as refused:   # a bench loop's own generator: one error line, exit 2
-        _imagined_with(described)
-    assert refused.value.code == 2 and "not a sim generator spec" in capsys.readouterr().err
+    # a bench loop's own generator is recorded as a description of its spread: rebuilt from it
+    for i, (text, want) in enumerate((("sim (retry, offset std 0.001 m, noise std 0.0 m)", (True, [0.001], 0.0)),
+                       ("sim (offset std 0.001 m, noise std 0.0 m)", (False, [0.001], 0.0)),
+                       ("sim (offset std (0.006, 0.006, 0.0015) m)", (False, [0.006, 0.006, 0.0015], 0.0015)))):
+        described = td.select_episodes(made["sim"], [0], tmp_path / f"described{i}", stage="imagine",
+                                       params={"generator": text})
+        gen = _imagined_with(described)
+        assert (gen.retry, np.atleast_1d(gen.offset_std).tolist(), gen.noise_std) == want
+    unknown = td.select_episodes(made["sim"], [0], tmp_path / "unknown", stage="imagine",
+                                 params={"generator": "sim (aimed by hand)"})
+    with pytest.raises(SystemExit) as refused:   # a generator it cannot rebuild: one error line, exit 2
+        _imagined_with(unknown)
+    assert refused.value.code == 2 and "not a sim generator this probe rebuilds" in capsys.readouterr().err
