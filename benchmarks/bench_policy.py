@@ -101,6 +101,7 @@ import json
 import math
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -135,13 +136,13 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
-# rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos
-FAIL_ZERO_ROWS = ("fail-zero", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
+# rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos;
+# the demo-fail rows (demo-fail-zero and its variants, with the vision counterpart) are both
+DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
                   "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
                   "demo-fail-zero-retry-k32")
-DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", "demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero",
-                   "demo-fail-zero-retry", "demo-fail-clean-retry", "demo-fail-narrow-retry",
-                   "demo-fail-commanded-retry", "demo-fail-zero-retry-k32")
+FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
+DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
 # ranking chooses its K2 from four times as many (RESULTS-policy.md, session 29)
 PAPER_K1 = 32
@@ -174,6 +175,36 @@ ZOFFSET_STD = (0.006, 0.006, 0.0015)
 # the clean row's sim generator: offset std and per-frame action noise std (m); default 6 and 1.5 mm
 CLEAN_SPREAD = (0.001, 0.0)
 W_GRID = (1.0, 1.5, 2.0, 3.0)
+# how the bench's own sim generators (the zoffset, retry, clean and narrow rows' spread) are recorded in
+# the imagine lineage; policy_probe.py rebuilds them from it (described_sim)
+DESCRIBED_SIM = re.compile(r"sim \((?P<retry>retry, )?offset std (?P<offset>\([^)]*\)|[-+0-9.e]+) m"
+                           r"(?:, noise std (?P<noise>[-+0-9.e]+) m)?\)")
+
+
+def described_generator(offset, noise=None, *, retry: bool):
+    """(description, SimGenerator) of a bench loop's sim generator with offset std ``offset`` (m, a
+    number or per axis) and per-frame noise std ``noise`` (None: the generator's default)."""
+    import numpy as np
+
+    from tacodata.backends.sim import SimGenerator
+
+    noise_text = "" if noise is None else f", noise std {noise} m"
+    text = f"sim ({'retry, ' if retry else ''}offset std {offset} m{noise_text})"
+    std = np.array(offset) if isinstance(offset, tuple) else offset
+    return text, SimGenerator(offset_std=std, retry=retry, **({} if noise is None else {"noise_std": noise}))
+
+
+def described_sim(text: str):
+    """The SimGenerator a :func:`described_generator` description stands for; None for any other text."""
+    import numpy as np
+
+    m = DESCRIBED_SIM.fullmatch(text)
+    if m is None:
+        return None
+    offset = np.array(m["offset"].strip("()").split(","), dtype=float)
+    noise = None if m["noise"] is None else float(m["noise"])
+    return described_generator(tuple(offset.tolist()) if offset.size > 1 else float(offset[0]), noise,
+                               retry=bool(m["retry"]))[1]
 W_FIELDS = ("success_rate", "wilson95", "task_score", "episodes", "classes")  # of each w grid evaluation kept
 
 
@@ -735,13 +766,7 @@ def _loop_classes():
         retry = False
 
         def _generator(self, base, real):
-            import numpy as np
-
-            from tacodata.backends.sim import SimGenerator
-
-            what = "retry, " if self.retry else ""
-            return (f"sim ({what}offset std {ZOFFSET_STD} m)",
-                    SimGenerator(offset_std=np.array(ZOFFSET_STD), retry=self.retry))
+            return described_generator(ZOFFSET_STD, retry=self.retry)
 
     class RetryLoop(ZOffsetLoop):
         """Diagnostic: the zoffset row with the sim generator's expert re-timed (``retry``): from an
@@ -758,12 +783,7 @@ def _loop_classes():
         retry = False
 
         def _generator(self, base, real):
-            from tacodata.backends.sim import SimGenerator
-
-            offset, noise = CLEAN_SPREAD
-            what = "retry, " if self.retry else ""
-            return (f"sim ({what}offset std {offset} m, noise std {noise} m)",
-                    SimGenerator(offset_std=offset, noise_std=noise, retry=self.retry))
+            return described_generator(*CLEAN_SPREAD, retry=self.retry)
 
     class NarrowRetryLoop(NarrowLoop):
         """Diagnostic: the narrow spread with the expert re-timed (``sim:retry``) and the IDVM's

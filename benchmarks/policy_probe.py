@@ -74,7 +74,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import sys
 from pathlib import Path
 
@@ -179,16 +178,12 @@ def _ends_inserted(anc, segs) -> list[bool]:
     return [d[-1] for d in _inserted_frames(anc, segs)]
 
 
-# how bench_policy.py's own loops (the clean, narrow and zoffset rows) record their sim generator
-# in the imagine lineage: a description, e.g. "sim (retry, offset std 0.001 m, noise std 0.0 m)"
-DESCRIBED_SIM = re.compile(r"sim \((?P<retry>retry, )?offset std (?P<offset>\([^)]*\)|[-+0-9.e]+) m"
-                           r"(?:, noise std (?P<noise>[-+0-9.e]+) m)?\)")
-
-
 def _imagined_with(segs):
     """The sim generator ``segs`` (candidates, or kept corrections filtered from them) was imagined
     with, from the imagine stage's lineage (``sim:retry`` re-times the expert; a bench loop's
     description gives its spread): re-simulating with another one would count other segments' ends."""
+    from bench_policy import described_sim
+
     import tacodata.dataset as td
     from tacodata.backends import resolve
     from tacodata.backends.sim import SimGenerator
@@ -198,12 +193,9 @@ def _imagined_with(segs):
     while lin.get("stage") not in (None, "imagine") and lin.get("parents"):  # kept: the filter's parent
         lin = td.open(lin["parents"][0]["path"]).lineage or {}
     spec = str(lin.get("params", {}).get("generator", "sim"))
-    described = DESCRIBED_SIM.fullmatch(spec)
-    if described:
-        offset = np.array(described["offset"].strip("()").split(","), dtype=float)
-        noise = {} if described["noise"] is None else {"noise_std": float(described["noise"])}
-        return SimGenerator(offset_std=offset if offset.size > 1 else float(offset[0]), retry=bool(described["retry"]),
-                            **noise)
+    described = described_sim(spec)
+    if described is not None:
+        return described
     try:
         gen = resolve(spec)
     except TacoError:
