@@ -71,6 +71,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``demo-fail-zero-retry-k32`` (and ``-reg``): ``demo-fail-zero-retry`` with Algorithm 1's K1 = 32
   candidates per anchor instead of the profile's 8, K2 unchanged: the filter's ranking picks its
   K2 from four times as many (session 29).
+  ``demo-fail-narrow-retry-pair`` (and ``-reg``): ``demo-fail-narrow-retry`` with the two-frame IDVM
+  (``frames: 2``, as the ``pair`` row): its own U₀, anchors and action labels; does a labelling model
+  that sees the motion close the narrow row's gap to the clean one (session 30).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -133,6 +136,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-clean-retry", "demo-fail-clean-retry-reg", "demo-fail-narrow-retry",
                  "demo-fail-narrow-retry-reg", "demo-fail-commanded-retry", "demo-fail-commanded-retry-reg",
                  "demo-fail-zero-retry-k32", "demo-fail-zero-retry-k32-reg",
+                 "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-pair-reg",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
@@ -140,13 +144,16 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
 # the demo-fail rows (demo-fail-zero and its variants, with the vision counterpart) are both
 DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
                   "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
-                  "demo-fail-zero-retry-k32")
+                  "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair")
 FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
 # ranking chooses its K2 from four times as many (RESULTS-policy.md, session 29)
 PAPER_K1 = 32
 PAPER_K1_ROWS = ("demo-fail-zero-retry-k32",)
+# rows whose IDVM sees two frames, U(I_t, I_t+1, F_t, F_t+1) (docs/contract.md §10.4): their own U₀,
+# anchors and action labels from iteration 1 on
+PAIR_ROWS = ("pair", "demo-fail-narrow-retry-pair")
 # rows without tactile: IDVM, filter and policy (π₀ included)
 VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
@@ -309,7 +316,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
                     "seed": seed,
                     "threads": threads,
                     "use_tactile": row not in (*VISION_ROWS, "dreamgen"),
-                    **({"frames": 2} if row == "pair" else {}),
+                    **({"frames": 2} if row in PAIR_ROWS else {}),
                 },
             },
             "generator": (
@@ -807,7 +814,8 @@ def _loop_classes():
             "oracle": OracleAnchorLoop, "zoffset": ZOffsetLoop, "retry": RetryLoop, "clean": CleanLoop,
             "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop, "commanded-retry": CommandedLoop,
             "demo-fail-commanded": CommandedLoop, "demo-fail-clean-retry": CleanRetryLoop,
-            "demo-fail-narrow-retry": NarrowRetryLoop, "demo-fail-commanded-retry": CommandedLoop}
+            "demo-fail-narrow-retry": NarrowRetryLoop, "demo-fail-commanded-retry": CommandedLoop,
+            "demo-fail-narrow-retry-pair": NarrowRetryLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -1007,6 +1015,9 @@ def run_task_seed(
         go("taco-sim" + REG, links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
         go("pair", links={**shared_base, **pi0, **it1})
+    for row in ("demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-pair" + REG):  # the same, narrow's loop
+        if row in want:
+            go(row, row.removesuffix(REG), links={**shared_base, **pi0, **it1})
     if "oracle" in want:
         go("oracle", "oracle", links={**shared_base, **pi0, **it1, "base/idvm": ts / "base/idvm"})
     if "notac" in want:
@@ -1130,6 +1141,9 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-narrow-retry": "diagnostic: demo-fail-clean-retry with the IDVM's action labels",
         "demo-fail-narrow-retry-reg": "diagnostic: demo-fail-narrow-retry, post-training with π₀'s tactile dropout "
                                       "and noise",
+        "demo-fail-narrow-retry-pair": "ablation: demo-fail-narrow-retry with the two-frame IDVM",
+        "demo-fail-narrow-retry-pair-reg": "ablation: demo-fail-narrow-retry-pair, post-training with π₀'s tactile "
+                                           "dropout and noise",
         "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
         "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
                                          "dropout and noise",

@@ -715,7 +715,6 @@ def cmd_idvm_size(a) -> None:
     from collections import defaultdict
 
     import tacodata.dataset as td
-    from tacodata.backends.sim import SimGenerator
     from tacodata.models.idvm import load_checkpoint, predict_arrays
     from tacodata.sim.env import restore_frame
 
@@ -724,7 +723,7 @@ def cmd_idvm_size(a) -> None:
     task = json.loads(anc.sidecar_path("sim.json").read_text())["task"]
     rows = kept.episodes_sidecar.to_pylist()
     cmd_all = kept.column("action.commanded")
-    gen = SimGenerator()
+    gen = _imagined_with(kept)   # the loop's own generator (its spread, sim:retry), or the check below fails
     cli = [sys.executable, "-m", "tacodata.cli"]
     for size in a.sizes:
         ann, model = out / f"annotated-{size}", out / f"idvm-{size}-f{a.frames}"

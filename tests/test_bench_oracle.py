@@ -298,3 +298,18 @@ def test_the_k32_row_is_the_retry_row_with_algorithm_1s_k1_and_nothing_else():
     assert wide["filter"]["k2"] == PROFILES["main"]["k2"]
     wide["name"] = retry["name"]
     assert wide == retry
+
+
+def test_the_narrow_pair_row_is_the_narrow_row_with_a_two_frame_idvm_and_nothing_else():
+    """demo-fail-narrow-retry-pair: demo-fail-narrow-retry's recipe and loop (the narrow spread, sim:retry,
+    the IDVM's labels) with ``frames: 2`` for U, the one change; the plain narrow row keeps one frame."""
+    from bench_policy import PROFILES, _loop_classes, recipe_for
+
+    narrow = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row="demo-fail-narrow-retry-reg")
+    pair = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row="demo-fail-narrow-retry-pair-reg")
+    assert pair["backends"]["value"]["train"].pop("frames") == 2
+    assert "frames" not in narrow["backends"]["value"]["train"]
+    pair["name"] = narrow["name"]
+    assert pair == narrow
+    classes = _loop_classes()
+    assert classes["demo-fail-narrow-retry-pair"] is classes["demo-fail-narrow-retry"]
