@@ -74,6 +74,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``demo-fail-narrow-retry-pair`` (and ``-reg``): ``demo-fail-narrow-retry`` with the two-frame IDVM
   (``frames: 2``, as the ``pair`` row): its own U₀, anchors and action labels; does a labelling model
   that sees the motion close the narrow row's gap to the clean one (session 30).
+  ``demo-fail-narrow-retry-idvm2`` (and ``-reg``), a diagnostic: the narrow row with its anchors and
+  U's progress held (taco-sim's), its corrections labelled by a second IDVM trained for the actions
+  (``LABEL_IDVM``): what a smaller learned label error buys (session 30).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -137,6 +140,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-narrow-retry-reg", "demo-fail-commanded-retry", "demo-fail-commanded-retry-reg",
                  "demo-fail-zero-retry-k32", "demo-fail-zero-retry-k32-reg",
                  "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-pair-reg",
+                 "demo-fail-narrow-retry-idvm2", "demo-fail-narrow-retry-idvm2-reg",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
@@ -144,7 +148,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
 # the demo-fail rows (demo-fail-zero and its variants, with the vision counterpart) are both
 DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
                   "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
-                  "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair")
+                  "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-idvm2")
 FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
@@ -154,6 +158,9 @@ PAPER_K1_ROWS = ("demo-fail-zero-retry-k32",)
 # rows whose IDVM sees two frames, U(I_t, I_t+1, F_t, F_t+1) (docs/contract.md §10.4): their own U₀,
 # anchors and action labels from iteration 1 on
 PAIR_ROWS = ("pair", "demo-fail-narrow-retry-pair")
+# the demo-fail-narrow-retry-idvm2 rows' labelling IDVM (TrainOptions): the probe's best on the narrow
+# row's corrections (policy_probe.py idvm-size; RESULTS-policy.md, session 30)
+LABEL_IDVM = {"frames": 2, "steps": 1200, "val_fraction": 0.0}
 # rows without tactile: IDVM, filter and policy (π₀ included)
 VISION_ROWS = ("vision", "vision-demo-fail-zero")
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
@@ -199,6 +206,25 @@ def described_generator(offset, noise=None, *, retry: bool):
     text = f"sim ({'retry, ' if retry else ''}offset std {offset} m{noise_text})"
     std = np.array(offset) if isinstance(offset, tuple) else offset
     return text, SimGenerator(offset_std=std, retry=retry, **({} if noise is None else {"noise_std": noise}))
+
+
+class SplitLabels:
+    """U's progress everywhere, and for imagined segments the actions of a second IDVM
+    (``labels``): the corrections' action labels change while the anchors and the filter's
+    ranking stay U's."""
+
+    def __init__(self, inner, labels):
+        self.inner, self.labels = inner, labels
+        self.name = f"{inner.name}+actions:{labels.name}"
+
+    def predict(self, episode):
+        a, p = self.inner.predict(episode)
+        if type(episode).__name__ == "SegmentInput":
+            a = self.labels.predict(episode)[0]
+        return a, p
+
+    def __getattr__(self, k):
+        return getattr(self.inner, k)
 
 
 def described_sim(text: str):
@@ -798,6 +824,33 @@ def _loop_classes():
 
         retry = True
 
+    class LabelIDVMLoop(NarrowRetryLoop):
+        """Diagnostic: the narrow row (its anchors, U's progress and ranking, linked from taco-sim)
+        whose corrections are labelled by an IDVM trained for the actions (``LABEL_IDVM``: two
+        frames, 1200 steps, no held-out selection) on U's own training data each time U is trained:
+        what a learned labelling model's smaller error buys with the anchors held fixed."""
+
+        def _label_model(self, path, data):
+            from tacodata.backends import resolve
+            from tacodata.loop import IDVM_TRAIN_DEFAULTS
+            from tacodata.models.train import TrainOptions, train
+
+            opts = {**IDVM_TRAIN_DEFAULTS, **self.r["backends"]["value"].get("train", {}), **LABEL_IDVM}
+            self._fit("label idvm train", path, lambda ds, tmp: train(ds, tmp, TrainOptions(**opts)), data)
+            return resolve(f"idvm:{path}")
+
+        def _value_model(self, base, annotated):
+            spec, model = super()._value_model(base, annotated)
+            labels = self._label_model(base / "label-idvm", annotated)
+            return f"{spec}+actions:{labels.name}", SplitLabels(model, labels)
+
+        def _train_idvm(self, path, data):
+            spec, model = super()._train_idvm(path, data)
+            if path.parent.name != "refit":   # U₀: _value_model adds its label model
+                return spec, model
+            labels = self._label_model(path.parent / "label-idvm", data)
+            return f"{spec}+actions:{labels.name}", SplitLabels(model, labels)
+
     class CleanLoop(NarrowLoop, CommandedLoop):
         """Diagnostic: the commanded row with the sim generator's spread nearly removed (offset std
         1 mm, no per-frame noise, ``CLEAN_SPREAD``): exact actions on near-expert corrections. It
@@ -815,7 +868,7 @@ def _loop_classes():
             "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop, "commanded-retry": CommandedLoop,
             "demo-fail-commanded": CommandedLoop, "demo-fail-clean-retry": CleanRetryLoop,
             "demo-fail-narrow-retry": NarrowRetryLoop, "demo-fail-commanded-retry": CommandedLoop,
-            "demo-fail-narrow-retry-pair": NarrowRetryLoop}
+            "demo-fail-narrow-retry-pair": NarrowRetryLoop, "demo-fail-narrow-retry-idvm2": LabelIDVMLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -996,7 +1049,8 @@ def run_task_seed(
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
     for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "commanded-retry", "aim-commanded",
                 "demo-fail-commanded", *(r + sfx for r in ("demo-fail-clean-retry", "demo-fail-narrow-retry",
-                                                           "demo-fail-commanded-retry") for sfx in ("", REG))):
+                                                           "demo-fail-commanded-retry", "demo-fail-narrow-retry-idvm2")
+                                         for sfx in ("", REG))):
         if row in want:  # the loop class is the row's (-reg changes the training options alone)
             go(row, row.removesuffix(REG), links=same_anchors)
     for row in ("aim", "taco-retry", *(r + sfx for r in ("demo-fail-zero-retry", *PAPER_K1_ROWS) for sfx in ("", REG))):
@@ -1144,6 +1198,10 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-narrow-retry-pair": "ablation: demo-fail-narrow-retry with the two-frame IDVM",
         "demo-fail-narrow-retry-pair-reg": "ablation: demo-fail-narrow-retry-pair, post-training with π₀'s tactile "
                                            "dropout and noise",
+        "demo-fail-narrow-retry-idvm2": "diagnostic: demo-fail-narrow-retry, its corrections labelled by a "
+                                        "two-frame IDVM trained for the actions",
+        "demo-fail-narrow-retry-idvm2-reg": "diagnostic: demo-fail-narrow-retry-idvm2, post-training with π₀'s "
+                                            "tactile dropout and noise",
         "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
         "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
                                          "dropout and noise",

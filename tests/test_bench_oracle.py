@@ -313,3 +313,39 @@ def test_the_narrow_pair_row_is_the_narrow_row_with_a_two_frame_idvm_and_nothing
     assert pair == narrow
     classes = _loop_classes()
     assert classes["demo-fail-narrow-retry-pair"] is classes["demo-fail-narrow-retry"]
+
+
+def test_the_idvm2_row_holds_narrows_recipe_and_labels_segments_with_its_second_idvm(tmp_path):
+    """demo-fail-narrow-retry-idvm2: the narrow row's recipe and anchors; imagined segments take
+    their actions from the second (two-frame) IDVM and their progress from U."""
+    import numpy as np
+    from bench_policy import LABEL_IDVM, PROFILES, SplitLabels, _loop_classes, recipe_for
+
+    from tacodata.backends.idvm import IDVMProgress
+    from tacodata.models.idvm import IDVM, IDVMConfig, save_checkpoint
+    from tacodata.stages.imagine import SegmentInput
+
+    narrow = recipe_for("insert_grip_hold", 0, PROFILES["main"], threads=1, row="demo-fail-narrow-retry-reg")
+    split = recipe_for("insert_grip_hold", 0, PROFILES["main"], threads=1, row="demo-fail-narrow-retry-idvm2-reg")
+    split["name"] = narrow["name"]
+    assert split == narrow and LABEL_IDVM["frames"] == 2
+    classes = _loop_classes()
+    cls = classes["demo-fail-narrow-retry-idvm2"]
+    assert issubclass(cls, classes["demo-fail-narrow-retry"]) and cls.retry is True
+
+    import torch
+
+    def tiny(frames, seed):
+        torch.manual_seed(seed)
+        cfg = IDVMConfig(frames=frames, cnn_width=32, decoder_width=32, visual_dim=16, tactile_hidden=8,
+                         tactile_dim=8, action_hidden=16, progress_hidden=8, image_size=16)
+        return IDVMProgress(str(save_checkpoint(IDVM(cfg), tmp_path / f"f{frames}")))
+
+    u, labels = tiny(1, 0), tiny(2, 1)
+    rng = np.random.default_rng(0)
+    seg = SegmentInput(rng.integers(0, 255, (5, 16, 16, 3), dtype=np.uint8),
+                       rng.normal(size=(5, 12)).astype(np.float32), None, 10)
+    a, p = SplitLabels(u, labels).predict(seg)
+    a_u, p_u = u.predict(seg)
+    a_l, _ = labels.predict(seg)
+    assert np.array_equal(a, a_l) and np.array_equal(p, p_u) and not np.allclose(a, a_u)
