@@ -77,6 +77,9 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``demo-fail-narrow-retry-idvm2`` (and ``-reg``), a diagnostic: the narrow row with its anchors and
   U's progress held (taco-sim's), its corrections labelled by a second IDVM trained for the actions
   (``LABEL_IDVM``): what a smaller learned label error buys (session 30).
+  ``demo-fail-narrow-retry-a0`` (and ``-reg``), a diagnostic: the narrow row's kept corrections with
+  the anchor frame's action label (the failure state each starts from) commanded, frames 1..H the
+  IDVM's: whether that one label is what the IDVM gets wrong that matters (session 30).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -141,6 +144,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-zero-retry-k32", "demo-fail-zero-retry-k32-reg",
                  "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-pair-reg",
                  "demo-fail-narrow-retry-idvm2", "demo-fail-narrow-retry-idvm2-reg",
+                 "demo-fail-narrow-retry-a0", "demo-fail-narrow-retry-a0-reg",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
@@ -148,7 +152,8 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
 # the demo-fail rows (demo-fail-zero and its variants, with the vision counterpart) are both
 DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
                   "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
-                  "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-idvm2")
+                  "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-idvm2",
+                  "demo-fail-narrow-retry-a0")
 FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
@@ -851,6 +856,31 @@ def _loop_classes():
             labels = self._label_model(path.parent / "label-idvm", data)
             return f"{spec}+actions:{labels.name}", SplitLabels(model, labels)
 
+    class AnchorCommandedLoop(NarrowRetryLoop):
+        """Diagnostic: the narrow row's kept corrections with the anchor frame's action label (frame
+        0, the real failure state the correction starts from) set to the simulator's commanded
+        action; frames 1..H keep the IDVM's. The filter runs on the IDVM's labels, as the narrow
+        row's (``kept-idvm``), so iteration 1's kept corrections are the same ones."""
+
+        def _step(self, name, path, make, section=None):
+            if name != "filter":
+                return super()._step(name, path, make, section)
+
+            def exact_first(p):
+                import numpy as np
+
+                import tacodata.dataset as td
+                from tacodata.recipe import INDEX_COLUMNS
+
+                kept = make(p.parent / "kept-idvm")
+                action, first = np.array(kept.column("action")), np.asarray(kept.column("frame_index")) == 0
+                action[first] = np.asarray(kept.column("action.commanded"))[first]
+                keep = [k for k, f in kept.features.items() if f["dtype"] != "video" and k not in INDEX_COLUMNS]
+                return td.concatenate([(kept, {"action": action})], p, stage="filter", keep=keep,
+                                      params=dict(kept.lineage["params"]), parents=[kept])
+
+            return super()._step(name, path, exact_first, section)
+
     class CleanLoop(NarrowLoop, CommandedLoop):
         """Diagnostic: the commanded row with the sim generator's spread nearly removed (offset std
         1 mm, no per-frame noise, ``CLEAN_SPREAD``): exact actions on near-expert corrections. It
@@ -868,7 +898,8 @@ def _loop_classes():
             "clean-retry": CleanRetryLoop, "aim-commanded": CommandedLoop, "commanded-retry": CommandedLoop,
             "demo-fail-commanded": CommandedLoop, "demo-fail-clean-retry": CleanRetryLoop,
             "demo-fail-narrow-retry": NarrowRetryLoop, "demo-fail-commanded-retry": CommandedLoop,
-            "demo-fail-narrow-retry-pair": NarrowRetryLoop, "demo-fail-narrow-retry-idvm2": LabelIDVMLoop}
+            "demo-fail-narrow-retry-pair": NarrowRetryLoop, "demo-fail-narrow-retry-idvm2": LabelIDVMLoop,
+            "demo-fail-narrow-retry-a0": AnchorCommandedLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -1049,7 +1080,8 @@ def run_task_seed(
                     **{f"iter-1/{p}": ts / "iter-1" / p for p in ("progress", "anchored")}}
     for row in ("commanded", "zoffset", "retry", "clean", "clean-retry", "commanded-retry", "aim-commanded",
                 "demo-fail-commanded", *(r + sfx for r in ("demo-fail-clean-retry", "demo-fail-narrow-retry",
-                                                           "demo-fail-commanded-retry", "demo-fail-narrow-retry-idvm2")
+                                                           "demo-fail-commanded-retry", "demo-fail-narrow-retry-idvm2",
+                                                           "demo-fail-narrow-retry-a0")
                                          for sfx in ("", REG))):
         if row in want:  # the loop class is the row's (-reg changes the training options alone)
             go(row, row.removesuffix(REG), links=same_anchors)
@@ -1202,6 +1234,10 @@ def table(results: dict, episodes: int) -> str:
                                         "two-frame IDVM trained for the actions",
         "demo-fail-narrow-retry-idvm2-reg": "diagnostic: demo-fail-narrow-retry-idvm2, post-training with π₀'s "
                                             "tactile dropout and noise",
+        "demo-fail-narrow-retry-a0": "diagnostic: demo-fail-narrow-retry with the anchor frame's action label "
+                                     "commanded",
+        "demo-fail-narrow-retry-a0-reg": "diagnostic: demo-fail-narrow-retry-a0, post-training with π₀'s tactile "
+                                         "dropout and noise",
         "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
         "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
                                          "dropout and noise",

@@ -753,13 +753,30 @@ def cmd_idvm_size(a) -> None:
                 if not np.allclose(np.array(acts, np.float32), cmd, atol=1e-5):
                     raise SystemExit(f"correction {i}: the re-simulated actions differ from the recorded ones")
                 frames, tactile = (np.stack(x) for x in zip(*seen, strict=True))
-                pred, _ = predict_arrays(net, frames.astype(np.uint8), tactile.astype(np.float32))
+                frames = frames.astype(np.uint8)
+                if a.round_trip:   # what training sees: the frames through the dataset's video codec
+                    frames = _codec_round_trip(frames, anc.fps, out / "round-trip.mp4")
+                pred, _ = predict_arrays(net, frames, tactile.astype(np.float32))
                 err.append(np.abs(pred[:, :3] - cmd[:, :3]))
                 motion.append(np.abs(cmd[:, :3]))
             env.close()
         e, m = np.concatenate(err), np.concatenate(motion)
+        first = np.concatenate([x[:1] for x in err])
+        print(f"{size} px, {a.frames} frame(s){', codec round trip' if a.round_trip else ''}: at the anchor frame "
+              f"{np.round(1000 * first.mean(0), 1)} mm, at the others "
+              f"{np.round(1000 * np.concatenate([x[1:] for x in err]).mean(0), 1)} mm")
         print(f"{size} px, {a.frames} frame(s): IDVM action error x/y/z {np.round(1000 * e.mean(0), 1)} mm per frame "
               f"on {len(rows)} corrections (commanded |motion| {np.round(1000 * m.mean(0), 1)} mm)", flush=True)
+
+
+def _codec_round_trip(frames: np.ndarray, fps: int, path: Path) -> np.ndarray:
+    """``frames`` encoded with the dataset's default video settings and decoded again."""
+    from tacodata.dataset.video import VideoWriter, decode_range
+
+    w = VideoWriter(path, fps, frames.shape[2], frames.shape[1], None)
+    start, stop = w.write(frames)
+    w.close()
+    return decode_range(path, start, stop, fps)
 
 
 def _ridge_loeo(feats, y, groups, lam: float = 1.0):
@@ -1074,6 +1091,8 @@ def main() -> None:
     isz.add_argument("--data-seed", type=int, default=0, help="the annotated set's simulation seed")
     isz.add_argument("--demos", type=int, default=6)
     isz.add_argument("--annotated", type=int, default=12)
+    isz.add_argument("--round-trip", action="store_true",
+                     help="label the re-simulated frames after the video codec's encode and decode (what training saw)")
     ie = sub.add_parser("idvm-error")
     ie.add_argument("iter", help="a loop iteration directory whose kept corrections carry action.commanded")
     ie.add_argument("out", help="where the models' predictions are written")

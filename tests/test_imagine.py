@@ -226,3 +226,35 @@ def test_the_probe_re_simulates_with_the_generator_the_segments_were_imagined_wi
     with pytest.raises(SystemExit) as refused:   # a generator it cannot rebuild: one error line, exit 2
         _imagined_with(unknown)
     assert refused.value.code == 2 and "not a sim generator this probe rebuilds" in capsys.readouterr().err
+
+
+def test_the_a0_bench_loop_makes_only_the_anchor_frames_label_the_commanded_action(anchored, tmp_path):
+    """bench_policy's demo-fail-narrow-retry-a0 diagnostic: the filter's kept corrections (kept
+    aside as ``kept-idvm``) with frame 0's action set to ``action.commanded`` and every other frame,
+    column and sidecar row unchanged; the other steps are the loop's own."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_policy import _loop_classes
+
+    from tacodata.backends import resolve
+    from tacodata.stages.imagine import imagine
+
+    cls = _loop_classes()["demo-fail-narrow-retry-a0"]
+    loop = object.__new__(cls)
+    loop.log = lambda m: None
+
+    def make(p):
+        return imagine(anchored["anchored"], resolve("sim:retry"), resolve(anchored["model"]), out=p, k1=2, horizon=4,
+                       seed=1, generator_spec="sim:retry", model_spec=anchored["model"])
+
+    kept = loop._step("filter", tmp_path / "kept", make)
+    first_try = td.open(tmp_path / "kept-idvm")
+    f = kept.column("frame_index")
+    a, a_idvm, cmd = kept.column("action"), first_try.column("action"), kept.column("action.commanded")
+    np.testing.assert_array_equal(a[f == 0], cmd[f == 0])
+    np.testing.assert_array_equal(a[f > 0], a_idvm[f > 0])
+    assert not np.array_equal(a_idvm[f == 0], cmd[f == 0])   # the IDVM's first labels were not already these
+    assert kept.episodes_sidecar.to_pylist() == first_try.episodes_sidecar.to_pylist()
+    np.testing.assert_array_equal(kept.column("progress_pred"), first_try.column("progress_pred"))
+    # any other step is the loop's: it does not touch what it makes
+    other = loop._step("label", tmp_path / "other", lambda p: td.select_episodes(first_try, [0], p, stage="label"))
+    np.testing.assert_array_equal(other.column("action"), a_idvm[:other.num_frames])
