@@ -80,6 +80,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``demo-fail-narrow-retry-a0`` (and ``-reg``), a diagnostic: the narrow row's kept corrections with
   the anchor frame's action label (the failure state each starts from) commanded, frames 1..H the
   IDVM's: whether that one label is what the IDVM gets wrong that matters (session 30).
+  ``demo-fail-nocorr`` (and ``-reg``): ``demo-fail-zero`` with no correction kept, D_train(k) the demos
+  and the labelled rollouts alone: what the corrections add to the failures labelled 0 (session 30).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -145,6 +147,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-pair-reg",
                  "demo-fail-narrow-retry-idvm2", "demo-fail-narrow-retry-idvm2-reg",
                  "demo-fail-narrow-retry-a0", "demo-fail-narrow-retry-a0-reg",
+                 "demo-fail-nocorr", "demo-fail-nocorr-reg",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
@@ -153,7 +156,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
 DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
                   "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
                   "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-idvm2",
-                  "demo-fail-narrow-retry-a0")
+                  "demo-fail-narrow-retry-a0", "demo-fail-nocorr")
 FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
@@ -881,6 +884,18 @@ def _loop_classes():
 
             return super()._step(name, path, exact_first, section)
 
+    class NoCorrectionsLoop(BenchLoop):
+        """Ablation: the loop with no correction kept (the filter keeps nothing, as when every
+        candidate is rejected): D_train(k) is the demos and the labelled rollouts alone, CFG-RL
+        as in the other rows. What the corrections add to the failures labelled 0."""
+
+        def _step(self, name, path, make, section=None):
+            if name == "filter":
+                from tacodata.errors import NothingKept
+
+                raise NothingKept("the no-corrections row keeps no candidate", {"no corrections (ablation)": 0})
+            return super()._step(name, path, make, section)
+
     class CleanLoop(NarrowLoop, CommandedLoop):
         """Diagnostic: the commanded row with the sim generator's spread nearly removed (offset std
         1 mm, no per-frame noise, ``CLEAN_SPREAD``): exact actions on near-expert corrections. It
@@ -899,7 +914,7 @@ def _loop_classes():
             "demo-fail-commanded": CommandedLoop, "demo-fail-clean-retry": CleanRetryLoop,
             "demo-fail-narrow-retry": NarrowRetryLoop, "demo-fail-commanded-retry": CommandedLoop,
             "demo-fail-narrow-retry-pair": NarrowRetryLoop, "demo-fail-narrow-retry-idvm2": LabelIDVMLoop,
-            "demo-fail-narrow-retry-a0": AnchorCommandedLoop}
+            "demo-fail-narrow-retry-a0": AnchorCommandedLoop, "demo-fail-nocorr": NoCorrectionsLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -1097,6 +1112,9 @@ def run_task_seed(
     for row in ("fail-zero", "demo-fail-zero", "demo-fail-zero" + REG):  # the failed rollouts' labels differ
         if row in want:
             go(row, links=same_curation)
+    for row in ("demo-fail-nocorr", "demo-fail-nocorr" + REG):  # taco-sim's candidates, none of them kept
+        if row in want:
+            go(row, row.removesuffix(REG), links={**same_anchors, "iter-1/candidates": ts / "iter-1" / "candidates"})
     if "taco-sim" + REG in want:  # iteration 1's D_train is taco-sim's; its π₁ is not
         go("taco-sim" + REG, links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
@@ -1238,6 +1256,8 @@ def table(results: dict, episodes: int) -> str:
                                      "commanded",
         "demo-fail-narrow-retry-a0-reg": "diagnostic: demo-fail-narrow-retry-a0, post-training with π₀'s tactile "
                                          "dropout and noise",
+        "demo-fail-nocorr": "ablation: demo-fail-zero without corrections (the demos and the labelled rollouts)",
+        "demo-fail-nocorr-reg": "ablation: demo-fail-nocorr, post-training with π₀'s tactile dropout and noise",
         "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
         "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
                                          "dropout and noise",

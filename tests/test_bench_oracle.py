@@ -349,3 +349,20 @@ def test_the_idvm2_row_holds_narrows_recipe_and_labels_segments_with_its_second_
     a_u, p_u = u.predict(seg)
     a_l, _ = labels.predict(seg)
     assert np.array_equal(a, a_l) and np.array_equal(p, p_u) and not np.allclose(a, a_u)
+
+
+def test_the_nocorr_row_is_demo_fail_zero_whose_filter_keeps_nothing():
+    """demo-fail-nocorr: demo-fail-zero's recipe; its loop's filter step keeps no candidate (the
+    loop's own NothingKept path: D_train(k) without corrections), every other step the loop's."""
+    import pytest
+    from bench_policy import PROFILES, _loop_classes, recipe_for
+
+    from tacodata.errors import NothingKept
+
+    plain = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-zero-reg")
+    none = recipe_for("insert_grip_hold", 1, PROFILES["main"], threads=1, row="demo-fail-nocorr-reg")
+    none["name"] = plain["name"]
+    assert none == plain
+    loop = object.__new__(_loop_classes()["demo-fail-nocorr"])
+    with pytest.raises(NothingKept):
+        loop._step("filter", None, lambda p: 1 / 0)
