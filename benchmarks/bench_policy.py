@@ -875,7 +875,8 @@ def _loop_classes():
                 import tacodata.dataset as td
                 from tacodata.recipe import INDEX_COLUMNS
 
-                kept = make(p.parent / "kept-idvm")
+                first_try = p.parent / "kept-idvm"   # an interrupted run's is reused, as _step reuses a stage's
+                kept = td.open(first_try) if td.is_dataset(first_try) else make(first_try)
                 action, first = np.array(kept.column("action")), np.asarray(kept.column("frame_index")) == 0
                 action[first] = np.asarray(kept.column("action.commanded"))[first]
                 keep = [k for k, f in kept.features.items() if f["dtype"] != "video" and k not in INDEX_COLUMNS]
@@ -887,7 +888,8 @@ def _loop_classes():
     class NoCorrectionsLoop(BenchLoop):
         """Ablation: the loop with no correction kept (the filter keeps nothing, as when every
         candidate is rejected): D_train(k) is the demos and the labelled rollouts alone, CFG-RL
-        as in the other rows. What the corrections add to the failures labelled 0."""
+        as in the other rows. What the corrections add to the failures labelled 0. (Iteration 2
+        still imagines its candidates, to no use: the loop reports their count.)"""
 
         def _step(self, name, path, make, section=None):
             if name == "filter":

@@ -723,6 +723,7 @@ def cmd_idvm_size(a) -> None:
     task = json.loads(anc.sidecar_path("sim.json").read_text())["task"]
     rows = kept.episodes_sidecar.to_pylist()
     cmd_all = kept.column("action.commanded")
+    video_info = anc.features[anc.camera_keys[0]].get("info")   # the codec settings the loop's videos have
     gen = _imagined_with(kept)   # the loop's own generator (its spread, sim:retry), or the check below fails
     cli = [sys.executable, "-m", "tacodata.cli"]
     for size in a.sizes:
@@ -755,7 +756,7 @@ def cmd_idvm_size(a) -> None:
                 frames, tactile = (np.stack(x) for x in zip(*seen, strict=True))
                 frames = frames.astype(np.uint8)
                 if a.round_trip:   # what training sees: the frames through the dataset's video codec
-                    frames = _codec_round_trip(frames, anc.fps, out / "round-trip.mp4")
+                    frames = _codec_round_trip(frames, anc.fps, out / "round-trip.mp4", video_info)
                 pred, _ = predict_arrays(net, frames, tactile.astype(np.float32))
                 err.append(np.abs(pred[:, :3] - cmd[:, :3]))
                 motion.append(np.abs(cmd[:, :3]))
@@ -769,11 +770,11 @@ def cmd_idvm_size(a) -> None:
               f"on {len(rows)} corrections (commanded |motion| {np.round(1000 * m.mean(0), 1)} mm)", flush=True)
 
 
-def _codec_round_trip(frames: np.ndarray, fps: int, path: Path) -> np.ndarray:
-    """``frames`` encoded with the dataset's default video settings and decoded again."""
+def _codec_round_trip(frames: np.ndarray, fps: int, path: Path, video_info: dict | None) -> np.ndarray:
+    """``frames`` encoded with a dataset's video settings (``info`` of its camera feature) and decoded again."""
     from tacodata.dataset.video import VideoWriter, decode_range
 
-    w = VideoWriter(path, fps, frames.shape[2], frames.shape[1], None)
+    w = VideoWriter(path, fps, frames.shape[2], frames.shape[1], video_info)
     start, stop = w.write(frames)
     w.close()
     return decode_range(path, start, stop, fps)

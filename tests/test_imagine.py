@@ -255,6 +255,12 @@ def test_the_a0_bench_loop_makes_only_the_anchor_frames_label_the_commanded_acti
     assert not np.array_equal(a_idvm[f == 0], cmd[f == 0])   # the IDVM's first labels were not already these
     assert kept.episodes_sidecar.to_pylist() == first_try.episodes_sidecar.to_pylist()
     np.testing.assert_array_equal(kept.column("progress_pred"), first_try.column("progress_pred"))
+    # an interrupted run (kept-idvm written, kept not) is finished from kept-idvm, not filtered again
+    import shutil
+
+    shutil.rmtree(tmp_path / "kept")
+    again = loop._step("filter", tmp_path / "kept", lambda p: 1 / 0)
+    np.testing.assert_array_equal(again.column("action"), a)
     # any other step is the loop's: it does not touch what it makes
     other = loop._step("label", tmp_path / "other", lambda p: td.select_episodes(first_try, [0], p, stage="label"))
     np.testing.assert_array_equal(other.column("action"), a_idvm[:other.num_frames])
