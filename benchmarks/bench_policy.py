@@ -217,18 +217,19 @@ def described_generator(offset, noise=None, *, retry: bool):
 
 
 class SplitLabels:
-    """U's progress everywhere, and for imagined segments the actions of a second IDVM
-    (``labels``): the corrections' action labels change while the anchors and the filter's
-    ranking stay U's."""
+    """U's progress everywhere, and for imagined segments the actions of another model: a second
+    IDVM (``labels``), or with ``labels`` None no actions, so imagine takes the generator's
+    commanded ones (``action.commanded``). The corrections' action labels change while the
+    anchors and the filter's ranking stay U's."""
 
-    def __init__(self, inner, labels):
+    def __init__(self, inner, labels=None):
         self.inner, self.labels = inner, labels
-        self.name = f"{inner.name}+actions:{labels.name}"
+        self.name = f"{inner.name}+commanded" if labels is None else f"{inner.name}+actions:{labels.name}"
 
     def predict(self, episode):
         a, p = self.inner.predict(episode)
         if type(episode).__name__ == "SegmentInput":
-            a = self.labels.predict(episode)[0]
+            a = None if self.labels is None else self.labels.predict(episode)[0]
         return a, p
 
     def __getattr__(self, k):
@@ -745,28 +746,14 @@ def _loop_classes():
             summary.update(train_episodes=train.num_episodes, train_frames=train.num_frames, train=str(train.root))
             return anc, train, summary
 
-    class CommandedLabels:
-        """The IDVM's progress, but no actions for imagined segments: imagine then takes the
-        generator's commanded actions (``action.commanded``)."""
-
-        def __init__(self, inner):
-            self.inner, self.name = inner, f"{inner.name}+commanded"
-
-        def predict(self, episode):
-            a, p = self.inner.predict(episode)
-            return (None, p) if type(episode).__name__ == "SegmentInput" else (a, p)
-
-        def __getattr__(self, k):
-            return getattr(self.inner, k)
-
     class CommandedLoop(BenchLoop):
         def _value_model(self, base, annotated):
             spec, model = super()._value_model(base, annotated)
-            return f"{spec}+commanded", CommandedLabels(model)
+            return f"{spec}+commanded", SplitLabels(model)
 
         def _train_idvm(self, path, data):
             spec, model = super()._train_idvm(path, data)
-            return f"{spec}+commanded", CommandedLabels(model)
+            return f"{spec}+commanded", SplitLabels(model)
 
     class OracleAnchorLoop(BenchLoop):
         """Diagnostic: TACO (sim) with t* at the simulator's true onset. The progress column the
@@ -847,15 +834,8 @@ def _loop_classes():
             self._fit("label idvm train", path, lambda ds, tmp: train(ds, tmp, TrainOptions(**opts)), data)
             return resolve(f"idvm:{path}")
 
-        def _value_model(self, base, annotated):
-            spec, model = super()._value_model(base, annotated)
-            labels = self._label_model(base / "label-idvm", annotated)
-            return f"{spec}+actions:{labels.name}", SplitLabels(model, labels)
-
-        def _train_idvm(self, path, data):
+        def _train_idvm(self, path, data):   # U₀ (base/idvm, through _value_model) and each refit
             spec, model = super()._train_idvm(path, data)
-            if path.parent.name != "refit":   # U₀: _value_model adds its label model
-                return spec, model
             labels = self._label_model(path.parent / "label-idvm", data)
             return f"{spec}+actions:{labels.name}", SplitLabels(model, labels)
 
