@@ -38,6 +38,7 @@
         the share of each iteration's candidates that passes the tactile checks, with the annotated
         set's bounds and with bounds recalibrated on the annotated set plus rollouts 1..k
     uv run python benchmarks/policy_probe.py idvm-error ITER OUT MODEL ...
+    uv run python benchmarks/policy_probe.py label-error ITER ...
         each IDVM's action error on ITER's kept corrections, against the simulator's commanded actions
     uv run python benchmarks/policy_probe.py idvm-size ITER OUT SIZE ... [--frames 1|2] [--steps 300]
         the IDVM's action error on ITER's kept corrections with its frames (annotated set, training,
@@ -683,6 +684,24 @@ def cmd_bounds(a) -> None:
                   f"{[kv for kv in u.most_common(4) if kv[0] != 'pass']}")
 
 
+def cmd_label_error(a) -> None:
+    """Where the kept corrections' action labels differ from the commanded actions (mm, x / y / z):
+    the anchor frame apart from the rest, the mean label and command at the anchor frame (signed),
+    and the label error summed over frames 1..H (where the labels say the arm ends up)."""
+    import tacodata.dataset as td
+
+    for it in a.iter:
+        kept = td.open(Path(it) / "kept")
+        act, cmd = (1000 * np.asarray(kept.column(c), float)[:, :3] for c in ("action", "action.commanded"))
+        first = np.asarray(kept.column("frame_index")) == 0
+        err = np.abs(act - cmd)
+        summed = [np.linalg.norm((act - cmd)[kept.episode_slice(e)][1:].sum(0)[:2]) for e in range(kept.num_episodes)]
+        print(f"{it}: {kept.num_episodes} corrections; error at the anchor frame {np.round(err[first].mean(0), 1)}, "
+              f"after it {np.round(err[~first].mean(0), 1)}; at the anchor frame mean label "
+              f"{np.round(act[first].mean(0), 1)}, command {np.round(cmd[first].mean(0), 1)}; x/y error summed over "
+              f"frames 1..H median {np.median(summed):.1f} mm")
+
+
 def cmd_idvm_error(a) -> None:
     import tacodata.dataset as td
     from tacodata.backends import resolve
@@ -1094,6 +1113,8 @@ def main() -> None:
     isz.add_argument("--annotated", type=int, default=12)
     isz.add_argument("--round-trip", action="store_true",
                      help="label the re-simulated frames after the video codec's encode and decode (what training saw)")
+    le = sub.add_parser("label-error")
+    le.add_argument("iter", nargs="+", help="loop iteration directories whose kept corrections carry action.commanded")
     ie = sub.add_parser("idvm-error")
     ie.add_argument("iter", help="a loop iteration directory whose kept corrections carry action.commanded")
     ie.add_argument("out", help="where the models' predictions are written")
@@ -1112,6 +1133,7 @@ def main() -> None:
     a = ap.parse_args()
     {"bounds": cmd_bounds, "horizon": cmd_horizon, "jam-offset": cmd_jam_offset, "candidates": cmd_candidates,
      "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
+     "label-error": cmd_label_error,
      "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
      "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,
