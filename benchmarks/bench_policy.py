@@ -1028,7 +1028,9 @@ def run_task_seed(
         go("taco-sim", iterations=0)
         return res
     if want & (set(MAIN_ROWS + ABLATION_ROWS) - {"vision"}):   # every row but vision builds on taco-sim's
-        go("taco-sim")
+        # base and iteration 1; as a prerequisite alone it stops at the bench's two iterations, so
+        # --iterations 3 on another row does not run a third iteration of taco-sim too
+        go("taco-sim", iterations=None if "taco-sim" in want else min(2, prof.get("iterations", 2)))
     for row in ("rft", "rft" + REG):
         if row in want:
             go(row, "rft", links={**shared_base, **pi0, **it1})
