@@ -137,6 +137,7 @@ def recipe_task(task: str) -> str | None:
     if task not in REGISTRY:
         return None
     return next((t for t in TASKS if task == t or task.startswith(t + "_")), None)
+ITERATIONS = 2  # Table 1's two TACO iterations per row (--iterations changes it)
 ONLY_ROWS = ("base",)  # π₀ alone (the taco-sim row's base/), e.g. to measure the base policy
 MAIN_ROWS = ("taco-sim", "taco-vtdit", "rft", "vision", "dreamgen")
 ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "demo-fail-zero",
@@ -321,7 +322,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
     r = load_recipe(ROOT / "recipes" / f"{recipe_task(task)}_sim.yaml")
     notac = row in (*VISION_ROWS, "notac")
     over = {
-        "iterations": prof.get("iterations", 2),
+        "iterations": prof.get("iterations", ITERATIONS),
         "data": {
             "sim": {
                 "task": task,
@@ -1030,7 +1031,7 @@ def run_task_seed(
     if want & (set(MAIN_ROWS + ABLATION_ROWS) - {"vision"}):   # every row but vision builds on taco-sim's
         # base and iteration 1; as a prerequisite alone it stops at the bench's two iterations, so
         # --iterations 3 on another row does not run a third iteration of taco-sim too
-        go("taco-sim", iterations=None if "taco-sim" in want else min(2, prof.get("iterations", 2)))
+        go("taco-sim", iterations=None if "taco-sim" in want else min(ITERATIONS, prof.get("iterations", ITERATIONS)))
     for row in ("rft", "rft" + REG):
         if row in want:
             go(row, "rft", links={**shared_base, **pi0, **it1})
@@ -1360,7 +1361,7 @@ def main() -> None:
     ap.add_argument("--annotated", type=int, default=None,
                     help="scripted (teleoperation-like) episodes in the annotated set besides the demos (main: 48)")
     ap.add_argument("--rollouts", type=int, default=None, help="policy rollouts per iteration (main: 16)")
-    ap.add_argument("--iterations", type=int, default=None, help="iterations per row (2)")
+    ap.add_argument("--iterations", type=int, default=None, help=f"iterations per row ({ITERATIONS})")
     ap.add_argument("--batch-size", type=int, default=None, help="policy batch size")
     ap.add_argument("--idvm-steps", type=int, default=None, help="IDVM (value model) training steps")
     ap.add_argument("--k1", type=int, default=None, help="segments imagined per anchor (profile's 8; the paper's 32)")

@@ -38,8 +38,10 @@
         the share of each iteration's candidates that passes the tactile checks, with the annotated
         set's bounds and with bounds recalibrated on the annotated set plus rollouts 1..k
     uv run python benchmarks/policy_probe.py idvm-error ITER OUT MODEL ...
-    uv run python benchmarks/policy_probe.py label-error ITER ...
         each IDVM's action error on ITER's kept corrections, against the simulator's commanded actions
+    uv run python benchmarks/policy_probe.py label-error ITER ...
+        the kept corrections' stored action labels against the commanded actions: at the anchor frame,
+        after it, and summed over a correction
     uv run python benchmarks/policy_probe.py idvm-size ITER OUT SIZE ... [--frames 1|2] [--steps 300]
         the IDVM's action error on ITER's kept corrections with its frames (annotated set, training,
         the corrections re-simulated) at each SIZE px
