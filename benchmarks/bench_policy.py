@@ -82,6 +82,11 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   IDVM's: whether that one label is what the IDVM gets wrong that matters (session 30).
   ``demo-fail-nocorr`` (and ``-reg``): ``demo-fail-zero`` with no correction kept, D_train(k) the demos
   and the labelled rollouts alone: what the corrections add to the failures labelled 0 (session 30).
+  ``demo-fail-nocorr-x4`` (and ``-reg``): the same loop deploying four times the profile's rollouts per
+  iteration (its own, from taco-sim's π₀, with taco-sim's U₀): whether more of the policy's own
+  labelled rollouts lift it further (session 32).
+  ``vision-demo-fail-nocorr``: the vision row's π₀, U₀, rollouts and anchors with ``demo-fail-nocorr``'s
+  D_train and labels: the vision-only counterpart of the no-correction row (session 32).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -148,7 +153,8 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-pair-reg",
                  "demo-fail-narrow-retry-idvm2", "demo-fail-narrow-retry-idvm2-reg",
                  "demo-fail-narrow-retry-a0", "demo-fail-narrow-retry-a0-reg",
-                 "demo-fail-nocorr", "demo-fail-nocorr-reg",
+                 "demo-fail-nocorr", "demo-fail-nocorr-reg", "demo-fail-nocorr-x4", "demo-fail-nocorr-x4-reg",
+                 "vision-demo-fail-nocorr",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
@@ -157,7 +163,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
 DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
                   "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
                   "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-idvm2",
-                  "demo-fail-narrow-retry-a0", "demo-fail-nocorr")
+                  "demo-fail-narrow-retry-a0", "demo-fail-nocorr", "demo-fail-nocorr-x4", "vision-demo-fail-nocorr")
 FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
@@ -171,7 +177,11 @@ PAIR_ROWS = ("pair", "demo-fail-narrow-retry-pair")
 # row's corrections (policy_probe.py idvm-size; RESULTS-policy.md, session 30)
 LABEL_IDVM = {"frames": 2, "steps": 1200, "val_fraction": 0.0}
 # rows without tactile: IDVM, filter and policy (π₀ included)
-VISION_ROWS = ("vision", "vision-demo-fail-zero")
+VISION_ROWS = ("vision", "vision-demo-fail-zero", "vision-demo-fail-nocorr")
+# rows that deploy MORE_ROLLOUTS times the profile's rollouts per iteration (their own iteration-1 rollouts
+# from the linked π₀): does more of the policy's own labelled data lift the no-correction row (session 32)
+MORE_ROLLOUTS = 4
+MORE_ROLLOUT_ROWS = ("demo-fail-nocorr-x4",)
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
 # π₀, the annotated set, U₀ and iteration 1's curation are draw 0's (linked). Rows that make their own π₀ have none.
 DRAW_SEED_STEP = 100
@@ -328,7 +338,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
                 "task": task,
                 "demos": prof["demos"],
                 "annotated": prof["annotated"],
-                "rollouts": prof["rollouts"],
+                "rollouts": prof["rollouts"] * (MORE_ROLLOUTS if row in MORE_ROLLOUT_ROWS else 1),
                 "size": prof["size"],
                 "seed": seed,
             }
@@ -897,7 +907,8 @@ def _loop_classes():
             "demo-fail-commanded": CommandedLoop, "demo-fail-clean-retry": CleanRetryLoop,
             "demo-fail-narrow-retry": NarrowRetryLoop, "demo-fail-commanded-retry": CommandedLoop,
             "demo-fail-narrow-retry-pair": NarrowRetryLoop, "demo-fail-narrow-retry-idvm2": LabelIDVMLoop,
-            "demo-fail-narrow-retry-a0": AnchorCommandedLoop, "demo-fail-nocorr": NoCorrectionsLoop}
+            "demo-fail-narrow-retry-a0": AnchorCommandedLoop, "demo-fail-nocorr": NoCorrectionsLoop,
+            "demo-fail-nocorr-x4": NoCorrectionsLoop, "vision-demo-fail-nocorr": NoCorrectionsLoop}
 
 
 # ---- diagnostics -----------------------------------------------------------------------------------------------
@@ -1036,13 +1047,17 @@ def run_task_seed(
         if row in want:
             go(row, "rft", links={**shared_base, **pi0, **it1})
     vis = base / "vision"
-    if want & {"vision", "dreamgen", "notac", "vision-demo-fail-zero"}:
+    if want & {"vision", "dreamgen", "notac", "vision-demo-fail-zero", "vision-demo-fail-nocorr"}:
         go("vision", links=shared_base, open_filter=True)
     if "vision-demo-fail-zero" in want:  # vision's π₀, U₀ and iteration-1 curation; demo-fail-zero's D_train, labels
         go("vision-demo-fail-zero", open_filter=True, links={
             **shared_base, **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json", "idvm")},
             **{f"iter-1/{p}": vis / "iter-1" / p for p in (
                 "source", "progress", "anchored", "bounds.json", "candidates", "kept", "replay.json", "refit")}})
+    if "vision-demo-fail-nocorr" in want:  # vision's π₀, U₀, rollouts and anchors; no correction kept
+        go("vision-demo-fail-nocorr", "vision-demo-fail-nocorr", open_filter=True, links={
+            **shared_base, **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json", "idvm")},
+            **{f"iter-1/{p}": vis / "iter-1" / p for p in ("source", "progress", "anchored", "candidates")}})
     if "dreamgen" in want:
         go(
             "dreamgen",
@@ -1100,6 +1115,9 @@ def run_task_seed(
     for row in ("demo-fail-nocorr", "demo-fail-nocorr" + REG):  # taco-sim's candidates, none of them kept
         if row in want:
             go(row, row.removesuffix(REG), links={**same_anchors, "iter-1/candidates": ts / "iter-1" / "candidates"})
+    for row in ("demo-fail-nocorr-x4", "demo-fail-nocorr-x4" + REG):  # π₀ and U₀ taco-sim's; its own rollouts
+        if row in want:
+            go(row, row.removesuffix(REG), links={**shared_base, **pi0, "base/idvm": ts / "base/idvm"})
     if "taco-sim" + REG in want:  # iteration 1's D_train is taco-sim's; its π₁ is not
         go("taco-sim" + REG, links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
@@ -1243,6 +1261,9 @@ def table(results: dict, episodes: int) -> str:
                                          "dropout and noise",
         "demo-fail-nocorr": "ablation: demo-fail-zero without corrections (the demos and the labelled rollouts)",
         "demo-fail-nocorr-reg": "ablation: demo-fail-nocorr, post-training with π₀'s tactile dropout and noise",
+        "demo-fail-nocorr-x4": "ablation: demo-fail-nocorr with four times the rollouts per iteration",
+        "demo-fail-nocorr-x4-reg": "ablation: demo-fail-nocorr-x4, post-training with π₀'s tactile dropout and noise",
+        "vision-demo-fail-nocorr": "ablation: vision-only TACO with demo-fail-nocorr's D_train and labels",
         "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
         "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
                                          "dropout and noise",

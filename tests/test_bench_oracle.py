@@ -366,3 +366,40 @@ def test_the_nocorr_row_is_demo_fail_zero_whose_filter_keeps_nothing():
     loop = object.__new__(_loop_classes()["demo-fail-nocorr"])
     with pytest.raises(NothingKept):
         loop._step("filter", None, lambda p: 1 / 0)
+
+
+def test_the_x4_row_is_the_nocorr_row_with_four_times_the_rollouts():
+    """demo-fail-nocorr-x4: the no-correction row's recipe with MORE_ROLLOUTS times the rollouts per
+    iteration and nothing else; its loop keeps no candidate either."""
+    import pytest
+    from bench_policy import MORE_ROLLOUTS, PROFILES, _loop_classes, recipe_for
+
+    from tacodata.errors import NothingKept
+
+    plain = recipe_for("insert_grip_hold", 2, PROFILES["main"], threads=1, row="demo-fail-nocorr-reg")
+    more = recipe_for("insert_grip_hold", 2, PROFILES["main"], threads=1, row="demo-fail-nocorr-x4-reg")
+    assert MORE_ROLLOUTS > 1
+    assert more["data"]["sim"]["rollouts"] == MORE_ROLLOUTS * plain["data"]["sim"]["rollouts"]
+    more["data"]["sim"]["rollouts"], more["name"] = plain["data"]["sim"]["rollouts"], plain["name"]
+    assert more == plain
+    loop = object.__new__(_loop_classes()["demo-fail-nocorr-x4"])
+    with pytest.raises(NothingKept):
+        loop._step("filter", None, lambda p: 1 / 0)
+
+
+def test_the_vision_counterpart_of_the_nocorr_row_is_vision_demo_fail_zero_keeping_nothing():
+    """vision-demo-fail-nocorr: vision-demo-fail-zero's recipe (no tactile anywhere, the failures
+    labelled 0 from the demos on), its loop the no-correction one."""
+    import pytest
+    from bench_policy import PROFILES, _loop_classes, recipe_for
+
+    from tacodata.errors import NothingKept
+
+    zero = recipe_for("insert_grip_hold", 0, PROFILES["main"], threads=1, row="vision-demo-fail-zero")
+    none = recipe_for("insert_grip_hold", 0, PROFILES["main"], threads=1, row="vision-demo-fail-nocorr")
+    assert none["policy"]["train"]["use_tactile"] is False
+    none["name"] = zero["name"]
+    assert none == zero
+    loop = object.__new__(_loop_classes()["vision-demo-fail-nocorr"])
+    with pytest.raises(NothingKept):
+        loop._step("filter", None, lambda p: 1 / 0)
