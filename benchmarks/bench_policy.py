@@ -84,7 +84,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   and the labelled rollouts alone: what the corrections add to the failures labelled 0 (session 30).
   ``demo-fail-nocorr-x4`` (and ``-reg``): the same loop deploying four times the profile's rollouts per
   iteration (its own, from taco-sim's π₀, with taco-sim's U₀): whether more of the policy's own
-  labelled rollouts lift it further (session 32).
+  labelled rollouts lift it further (session 32). Its ``--draw K`` deploys iteration 1 again rather
+  than linking draw 0's.
   ``vision-demo-fail-nocorr``: the vision row's π₀, U₀, rollouts and anchors with ``demo-fail-nocorr``'s
   D_train and labels: the vision-only counterpart of the no-correction row (session 32).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
