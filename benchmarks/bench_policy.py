@@ -1050,14 +1050,13 @@ def run_task_seed(
     vis = base / "vision"
     if want & {"vision", "dreamgen", "notac", "vision-demo-fail-zero", "vision-demo-fail-nocorr"}:
         go("vision", links=shared_base, open_filter=True)
+    vis_base = {**shared_base, **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json", "idvm")}}
     if "vision-demo-fail-zero" in want:  # vision's π₀, U₀ and iteration-1 curation; demo-fail-zero's D_train, labels
-        go("vision-demo-fail-zero", open_filter=True, links={
-            **shared_base, **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json", "idvm")},
-            **{f"iter-1/{p}": vis / "iter-1" / p for p in (
-                "source", "progress", "anchored", "bounds.json", "candidates", "kept", "replay.json", "refit")}})
+        go("vision-demo-fail-zero", open_filter=True, links={**vis_base, **{f"iter-1/{p}": vis / "iter-1" / p for p in (
+            "source", "progress", "anchored", "bounds.json", "candidates", "kept", "replay.json", "refit")}})
     if "vision-demo-fail-nocorr" in want:  # vision's π₀, U₀, rollouts and anchors; no correction kept
         go("vision-demo-fail-nocorr", "vision-demo-fail-nocorr", open_filter=True, links={
-            **shared_base, **{f"base/{p}": vis / "base" / p for p in ("policy", "eval.json", "idvm")},
+            **vis_base,
             **{f"iter-1/{p}": vis / "iter-1" / p for p in ("source", "progress", "anchored", "candidates")}})
     if "dreamgen" in want:
         go(
