@@ -88,6 +88,10 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   than linking draw 0's.
   ``vision-demo-fail-nocorr``: the vision row's π₀, U₀, rollouts and anchors with ``demo-fail-nocorr``'s
   D_train and labels: the vision-only counterpart of the no-correction row (session 32).
+  ``demo-fail-nocorr-d08`` (and ``-reg``, which keeps 0.8 in post-training): the no-correction loop from
+  its own tactile π₀, warm-started with tactile dropout 0.8 instead of 0.5 (``PI0_OPTIONS``), U₀
+  taco-sim's: whether the loop lifts the better tactile π₀ the probe found (session 33). Its
+  ``--draw K`` links draw 0's π₀, rollouts and anchors (and makes draw 0 first if it is missing).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -155,6 +159,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-narrow-retry-idvm2", "demo-fail-narrow-retry-idvm2-reg",
                  "demo-fail-narrow-retry-a0", "demo-fail-narrow-retry-a0-reg",
                  "demo-fail-nocorr", "demo-fail-nocorr-reg", "demo-fail-nocorr-x4", "demo-fail-nocorr-x4-reg",
+                 "demo-fail-nocorr-d08", "demo-fail-nocorr-d08-reg",
                  "vision-demo-fail-nocorr",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
@@ -164,7 +169,8 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
 DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zero", "demo-fail-zero-retry",
                   "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
                   "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-idvm2",
-                  "demo-fail-narrow-retry-a0", "demo-fail-nocorr", "demo-fail-nocorr-x4", "vision-demo-fail-nocorr")
+                  "demo-fail-narrow-retry-a0", "demo-fail-nocorr", "demo-fail-nocorr-x4", "demo-fail-nocorr-d08",
+                  "vision-demo-fail-nocorr")
 FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
@@ -183,6 +189,11 @@ VISION_ROWS = ("vision", "vision-demo-fail-zero", "vision-demo-fail-nocorr")
 # from the linked π₀): does more of the policy's own labelled data lift the no-correction row (session 32)
 MORE_ROLLOUTS = 4
 MORE_ROLLOUT_ROWS = ("demo-fail-nocorr-x4",)
+# rows with their own π₀, warm-started with PI0_OPTIONS (policy.warm_start_options; their -reg keeps these in
+# post-training, as -reg keeps π₀'s): tactile dropout 0.8 lifts the tactile π₀ on insert (policy_probe.py base,
+# session 32). A --draw K of them links draw 0's π₀ and iteration 1 (made first if missing).
+PI0_OPTIONS = {"tactile_dropout": 0.8}
+PI0_ROWS = ("demo-fail-nocorr-d08",)
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
 # π₀, the annotated set, U₀ and iteration 1's curation are draw 0's (linked). Rows that make their own π₀ have none.
 DRAW_SEED_STEP = 100
@@ -390,9 +401,10 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
             "use_tactile": not notac,
             "use_advantage": True,
             **({"guidance": prof["guidance"]} if prof.get("guidance") is not None else {}),
-            **({"options": tactile_regularisation()} if reg else {}),
+            **({"options": {**tactile_regularisation(), **(PI0_OPTIONS if row in PI0_ROWS else {})}} if reg else {}),
         },
         "warm_start_steps": prof["warm_steps"],
+        **({"warm_start_options": dict(PI0_OPTIONS)} if row in PI0_ROWS else {}),
         "eval": {"episodes": prof["episodes"], "seed": 0},
     }
     r["name"] = f"{task}-{name}-seed{seed}" + (f"-draw{draw}" if draw else "")
@@ -1006,8 +1018,9 @@ def run_task_seed(
     base = out / task / f"seed-{seed}"
     res: dict = {}
 
-    def go(row, cls="bench", links=(), iterations=None, **kw):
-        k = draw if row in want else 0  # a prerequisite (taco-sim for the others) stays draw 0's
+    def go(row, cls="bench", links=(), iterations=None, prerequisite=False, **kw):
+        # a prerequisite (taco-sim for the others, draw 0 of a PI0_ROWS row) stays draw 0's
+        k = draw if row in want and not prerequisite else 0
         name = draw_dir(row, k)
         d = base / name
         t0 = time.perf_counter()
@@ -1118,6 +1131,14 @@ def run_task_seed(
     for row in ("demo-fail-nocorr-x4", "demo-fail-nocorr-x4" + REG):  # π₀ and U₀ taco-sim's; its own rollouts
         if row in want:
             go(row, row.removesuffix(REG), links={**shared_base, **pi0, "base/idvm": ts / "base/idvm"})
+    for row in (r + sfx for r in PI0_ROWS for sfx in ("", REG)):  # U₀ taco-sim's; its own π₀ and rollouts
+        if row in want:
+            links = {**shared_base, "base/idvm": ts / "base/idvm"}
+            if draw:  # another draw of π_k, k >= 1: π₀ and iteration 1's rollouts and anchors are draw 0's
+                own = go(row, "demo-fail-nocorr", links=links, prerequisite=True)
+                links = {**links, **{f"base/{p}": own / "base" / p for p in ("policy", "eval.json")},
+                         **{f"iter-1/{p}": own / "iter-1" / p for p in ("source", "progress", "anchored", "candidates")}}
+            go(row, "demo-fail-nocorr", links=links)
     if "taco-sim" + REG in want:  # iteration 1's D_train is taco-sim's; its π₁ is not
         go("taco-sim" + REG, links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
     if "pair" in want:  # its own IDVM: U₀, the anchors and the labels differ from iteration 1 on
@@ -1264,6 +1285,9 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-nocorr-x4": "ablation: demo-fail-nocorr with four times the rollouts per iteration",
         "demo-fail-nocorr-x4-reg": "ablation: demo-fail-nocorr-x4, post-training with π₀'s tactile dropout and noise",
         "vision-demo-fail-nocorr": "ablation: vision-only TACO with demo-fail-nocorr's D_train and labels",
+        "demo-fail-nocorr-d08": "ablation: demo-fail-nocorr from its own π₀, warm-started with tactile dropout 0.8",
+        "demo-fail-nocorr-d08-reg": "ablation: demo-fail-nocorr-d08, post-training with its π₀'s tactile dropout "
+                                    "(0.8) and noise",
         "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
         "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
                                          "dropout and noise",

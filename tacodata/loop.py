@@ -449,13 +449,17 @@ class Loop:
         return {"replay_pass": doc["rate"], "replayed": doc["n"], "replay_failures": doc["failures"]}
 
     # ---- the policy (CFG-RL) ----------------------------------------------------------------------
-    def _policy(self, name: str, path: Path, data, init: Path | None, steps: int | None = None) -> Path:
+    def _policy(self, name: str, path: Path, data, init: Path | None, steps: int | None = None,
+                options: dict | None = None) -> Path:
         """π trained on ``data`` into ``path`` (warm-started from ``init``: knowledge insulation
-        freezes its image trunk), then evaluated on held-out scenes in simulation."""
+        freezes its image trunk), then evaluated on held-out scenes in simulation. ``options``:
+        ``TacoConfig`` fields over ``policy.train.options`` for this run alone."""
         from tacodata.policy import train_policy
 
         p = self.r["policy"]
         opts = {**p["train"], **({"steps": steps} if steps else {})}
+        if options:
+            opts["options"] = {**(opts.get("options") or {}), **options}
         self._step(name, path, lambda out: train_policy(data() if callable(data) else data, out, init=init,
                                                         **opts))
         return path
@@ -500,7 +504,8 @@ class Loop:
         """π₀ on the demonstrations (y = 1), Algorithm 1's warm start."""
         data = self._demos(labelled, "policy: π₀'s warm start")
         p = self.r["policy"]
-        return self._policy("policy warm start", self.out / "base" / "policy", data, None, p.get("warm_start_steps"))
+        return self._policy("policy warm start", self.out / "base" / "policy", data, None, p.get("warm_start_steps"),
+                            p.get("warm_start_options"))
 
     @staticmethod
     def _close(generator) -> None:

@@ -104,6 +104,14 @@ def load_recipe(path: Path) -> dict:
         unknown = sorted(set(recipe["policy"]["train"]) - known)
         if unknown:
             raise TacoError(f"{path}: policy.train: unknown option {unknown[0]!r}; known: {', '.join(sorted(known))}")
+        from tacodata.policy.configuration_taco import TacoConfig
+
+        fields = set(TacoConfig.__dataclass_fields__) - {"input_features", "output_features"}
+        for key, opts in (("policy.train.options", recipe["policy"]["train"].get("options")),
+                          ("policy.warm_start_options", recipe["policy"].get("warm_start_options"))):
+            bad = sorted(set(opts or {}) - fields)
+            if bad:
+                raise TacoError(f"{path}: {key}: unknown policy option {bad[0]!r} (a TacoConfig field)")
     for b in ("value", "generator"):
         spec = recipe["backends"][b]
         if spec.get("checkpoint"):

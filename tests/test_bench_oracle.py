@@ -387,6 +387,29 @@ def test_the_x4_row_is_the_nocorr_row_with_four_times_the_rollouts():
         loop._step("filter", None, lambda p: 1 / 0)
 
 
+def test_the_d08_row_is_the_nocorr_row_whose_warm_start_has_tactile_dropout_0_8():
+    """demo-fail-nocorr-d08: the no-correction row's recipe with π₀'s warm-start options alone
+    changed (its -reg keeps them in post-training, as -reg keeps π₀'s), its loop the no-correction one."""
+    import pytest
+    from bench_policy import PI0_OPTIONS, PROFILES, _loop_classes, recipe_for, tactile_regularisation
+
+    from tacodata.errors import NothingKept
+
+    assert PI0_OPTIONS["tactile_dropout"] != tactile_regularisation()["tactile_dropout"]
+    for sfx in ("", "-reg"):
+        plain = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row="demo-fail-nocorr" + sfx)
+        d08 = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row="demo-fail-nocorr-d08" + sfx)
+        assert d08["policy"].pop("warm_start_options") == PI0_OPTIONS
+        if sfx:
+            assert d08["policy"]["train"]["options"] == {**tactile_regularisation(), **PI0_OPTIONS}
+            d08["policy"]["train"]["options"] = plain["policy"]["train"]["options"]
+        d08["name"] = plain["name"]
+        assert d08 == plain
+    loop = object.__new__(_loop_classes()["demo-fail-nocorr"])
+    with pytest.raises(NothingKept):
+        loop._step("filter", None, lambda p: 1 / 0)
+
+
 def test_the_vision_counterpart_of_the_nocorr_row_is_vision_demo_fail_zero_keeping_nothing():
     """vision-demo-fail-nocorr: vision-demo-fail-zero's recipe (no tactile anywhere, the failures
     labelled 0 from the demos on), its loop the no-correction one."""

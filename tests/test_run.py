@@ -315,7 +315,8 @@ def test_policy_loop_closes(tmp_path):
     k's rollouts, π_k trained by CFG-RL on D_train(k) from π_{k−1}, every π evaluated on held-out
     scenes; the summary holds the success per iteration."""
     recipe = tmp_path / "p.yaml"
-    policy = "policy: {train: {steps: 3, batch_size: 8}, eval: {episodes: 2}}\n"
+    policy = ("policy: {train: {steps: 3, batch_size: 8}, warm_start_options: {tactile_dropout: 0.8}, "
+              "eval: {episodes: 2}}\n")
     recipe.write_text(RECIPE.replace("backends:", policy + "backends:")
                       .replace("type: idvm, train:", "type: idvm, refit: none, train:"))
     res = run("run", recipe, "-o", tmp_path / "out")
@@ -336,3 +337,18 @@ def test_policy_loop_closes(tmp_path):
     demos = td.open(out / "base/demos")
     assert set(demos.episodes_sidecar["source"].to_pylist()) == {"demo"} and demos.column("advantage").all()
     assert "π₀ (warm start on the demos)" in res.stdout and "π_k success" in res.stdout
+    # warm_start_options are π₀'s alone: post-training sees the tactile channel whole
+    config = {p: json.loads((out / p / "policy/config.json").read_text()) for p in ("base", "iter-1")}
+    assert config["base"]["tactile_dropout"] == 0.8 and config["iter-1"]["tactile_dropout"] == 0.0
+
+
+def test_policy_options_are_checked_before_any_work(tmp_path):
+    """An unknown policy option in policy.train.options or policy.warm_start_options is a recipe
+    error (one line, exit 2) before the loop writes anything."""
+    for section in ("train: {steps: 3, options: {tactile_dropot: 0.8}}", "warm_start_options: {tactile_dropot: 0.8}"):
+        recipe = tmp_path / "p.yaml"
+        recipe.write_text(RECIPE.replace("backends:", f"policy: {{{section}}}\n" + "backends:"))
+        out = tmp_path / "out"
+        assert_user_error(run("run", recipe, "-o", out), "unknown policy option 'tactile_dropot'",
+                          "warm_start_options" if "warm" in section else "policy.train.options")
+        assert not out.exists()
