@@ -1137,7 +1137,8 @@ def run_task_seed(
             if draw:  # another draw of π_k, k >= 1: π₀ and iteration 1's rollouts and anchors are draw 0's
                 own = go(row, "demo-fail-nocorr", links=links, prerequisite=True)
                 links = {**links, **{f"base/{p}": own / "base" / p for p in ("policy", "eval.json")},
-                         **{f"iter-1/{p}": own / "iter-1" / p for p in ("source", "progress", "anchored", "candidates")}}
+                         **{f"iter-1/{p}": own / "iter-1" / p
+                            for p in ("source", "progress", "anchored", "candidates")}}
             go(row, "demo-fail-nocorr", links=links)
     if "taco-sim" + REG in want:  # iteration 1's D_train is taco-sim's; its π₁ is not
         go("taco-sim" + REG, links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})
