@@ -91,7 +91,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``demo-fail-nocorr-d08`` (and ``-reg``, which keeps 0.8 in post-training): the no-correction loop from
   its own tactile π₀, warm-started with tactile dropout 0.8 instead of 0.5 (``PI0_OPTIONS``), U₀
   taco-sim's: whether the loop lifts the better tactile π₀ the probe found (session 33). Its
-  ``--draw K`` links draw 0's π₀, rollouts and anchors (and makes draw 0 first if it is missing).
+  ``--draw K`` links draw 0's π₀, rollouts and anchors (and makes draw 0 first if it is missing);
+  the row and its ``-reg`` share one π₀ and iteration 1 (whichever is made second links the other's).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -1131,14 +1132,19 @@ def run_task_seed(
     for row in ("demo-fail-nocorr-x4", "demo-fail-nocorr-x4" + REG):  # π₀ and U₀ taco-sim's; its own rollouts
         if row in want:
             go(row, row.removesuffix(REG), links={**shared_base, **pi0, "base/idvm": ts / "base/idvm"})
+    def own_pi0(d: Path) -> dict:
+        """A PI0_ROWS row's π₀ and iteration 1 up to its candidates, in row directory ``d``."""
+        return {**{f"base/{p}": d / "base" / p for p in ("policy", "eval.json")},
+                **{f"iter-1/{p}": d / "iter-1" / p for p in ("source", "progress", "anchored", "candidates")}}
+
     for row in (r + sfx for r in PI0_ROWS for sfx in ("", REG)):  # U₀ taco-sim's; its own π₀ and rollouts
         if row in want:
-            links = {**shared_base, "base/idvm": ts / "base/idvm"}
+            # ROW and ROW-reg warm-start π₀ alike: one links the other's π₀ and iteration 1 if made
+            kin = base / (row.removesuffix(REG) if row.endswith(REG) else row + REG)
+            links = {**shared_base, "base/idvm": ts / "base/idvm",
+                     **(own_pi0(kin) if (kin / "base" / "policy").exists() else {})}
             if draw:  # another draw of π_k, k >= 1: π₀ and iteration 1's rollouts and anchors are draw 0's
-                own = go(row, "demo-fail-nocorr", links=links, prerequisite=True)
-                links = {**links, **{f"base/{p}": own / "base" / p for p in ("policy", "eval.json")},
-                         **{f"iter-1/{p}": own / "iter-1" / p
-                            for p in ("source", "progress", "anchored", "candidates")}}
+                links = {**links, **own_pi0(go(row, "demo-fail-nocorr", links=links, prerequisite=True))}
             go(row, "demo-fail-nocorr", links=links)
     if "taco-sim" + REG in want:  # iteration 1's D_train is taco-sim's; its π₁ is not
         go("taco-sim" + REG, links={**same_curation, "iter-1/labelled": ts / "iter-1" / "labelled"})

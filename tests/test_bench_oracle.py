@@ -410,6 +410,50 @@ def test_the_d08_row_is_the_nocorr_row_whose_warm_start_has_tactile_dropout_0_8(
         loop._step("filter", None, lambda p: 1 / 0)
 
 
+def test_the_d08_rows_share_one_pi0_and_a_draw_links_draw_0s(tmp_path, monkeypatch):
+    """The bench's links for the rows with their own π₀ (the loops stood in by a recorder: what is
+    checked is which directory each row takes its π₀ and iteration 1 from). The first of
+    demo-fail-nocorr-d08[-reg] makes π₀, the second links it; a --draw 1 links its row's draw 0."""
+    import bench_policy as bp
+
+    made = {}
+
+    class Recorder:
+        def __init__(self, recipe, out, *, links=(), log=None, **kw):
+            self.out, self.links = Path(out), dict(links)
+
+        def run(self):
+            made[self.out.name] = self.links
+            self.out.mkdir(parents=True, exist_ok=True)
+            if "base/policy" not in self.links:       # its own π₀, as the loop makes it
+                (self.out / "base" / "policy").mkdir(parents=True, exist_ok=True)
+            (self.out / "summary.json").write_text("{}")
+
+    class Classes(dict):
+        def __missing__(self, key):
+            return Recorder
+
+    monkeypatch.setattr(bp, "_loop_classes", Classes)
+    monkeypatch.setattr(bp, "diagnose", lambda d, task: [])
+    prof, base = bp.PROFILES["quick"], tmp_path / "insert_grip_hold" / "seed-0"
+
+    def rows(*names, draw=0):
+        return bp.run_task_seed("insert_grip_hold", 0, prof, tmp_path, list(names), 1, lambda m: None, draw=draw)
+
+    rows("demo-fail-nocorr-d08-reg")
+    assert "base/policy" not in made["demo-fail-nocorr-d08-reg"]
+    assert made["demo-fail-nocorr-d08-reg"]["base/idvm"] == base / "taco-sim" / "base/idvm"
+    rows("demo-fail-nocorr-d08")
+    for part in ("base/policy", "base/eval.json", "iter-1/source", "iter-1/candidates"):
+        assert made["demo-fail-nocorr-d08"][part] == base / "demo-fail-nocorr-d08-reg" / part
+    assert "iter-1/labelled" not in made["demo-fail-nocorr-d08"]     # its labels and D_train are its own
+    rows("demo-fail-nocorr-d08", draw=1)
+    draw1 = made["demo-fail-nocorr-d08.draw1"]
+    assert draw1["base/policy"] == base / "demo-fail-nocorr-d08" / "base/policy"
+    assert draw1["iter-1/anchored"] == base / "demo-fail-nocorr-d08" / "iter-1/anchored"
+    assert not (base / "demo-fail-nocorr-d08.draw1" / "base" / "policy").exists()
+
+
 def test_the_vision_counterpart_of_the_nocorr_row_is_vision_demo_fail_zero_keeping_nothing():
     """vision-demo-fail-nocorr: vision-demo-fail-zero's recipe (no tactile anywhere, the failures
     labelled 0 from the demos on), its loop the no-correction one."""
