@@ -1132,6 +1132,7 @@ def run_task_seed(
     for row in ("demo-fail-nocorr-x4", "demo-fail-nocorr-x4" + REG):  # π₀ and U₀ taco-sim's; its own rollouts
         if row in want:
             go(row, row.removesuffix(REG), links={**shared_base, **pi0, "base/idvm": ts / "base/idvm"})
+
     def own_pi0(d: Path) -> dict:
         """A PI0_ROWS row's π₀ and iteration 1 up to its candidates, in row directory ``d``."""
         return {**{f"base/{p}": d / "base" / p for p in ("policy", "eval.json")},

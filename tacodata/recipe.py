@@ -107,11 +107,17 @@ def load_recipe(path: Path) -> dict:
         from tacodata.policy.configuration_taco import TacoConfig
 
         fields = set(TacoConfig.__dataclass_fields__) - {"input_features", "output_features"}
-        for key, opts in (("policy.train.options", recipe["policy"]["train"].get("options")),
-                          ("policy.warm_start_options", recipe["policy"].get("warm_start_options"))):
-            bad = sorted(set(opts or {}) - fields)
+        train_opts = recipe["policy"]["train"].get("options") or {}
+        for key, opts, seen in (("policy.train.options", train_opts, train_opts),
+                                ("policy.warm_start_options", recipe["policy"].get("warm_start_options") or {},
+                                 {**train_opts, **(recipe["policy"].get("warm_start_options") or {})})):
+            bad = sorted(set(opts) - fields)
             if bad:
                 raise TacoError(f"{path}: {key}: unknown policy option {bad[0]!r} (a TacoConfig field)")
+            try:  # the values too (what the run's TacoConfig would refuse after the annotated set is made)
+                TacoConfig(device="cpu", push_to_hub=False, **seen)
+            except (TypeError, ValueError) as exc:
+                raise TacoError(f"{path}: {key}: {exc}") from None
     for b in ("value", "generator"):
         spec = recipe["backends"][b]
         if spec.get("checkpoint"):
@@ -310,7 +316,8 @@ def plan(recipe: dict, out: Path, iterations: int | None = None) -> list[str]:
         stages += " → policy train (CFG-RL, from π_{k−1})"
         where = (f"deployed in simulation; each π_k evaluated on {pol['eval']['episodes']} held-out scenes"
                  if "sim" in data else "deploy π_k on your robot to collect the next rollouts")
-        lines.append(f"policy: π₀ warm-started on the demos; {where}")
+        warm = ", ".join(f"{k}={v}" for k, v in (pol.get("warm_start_options") or {}).items())
+        lines.append(f"policy: π₀ warm-started on the demos{f' ({warm})' if warm else ''}; {where}")
     lines.append(f"stages per iteration: {stages}")
     return lines
 

@@ -337,7 +337,8 @@ def test_policy_loop_closes(tmp_path):
     demos = td.open(out / "base/demos")
     assert set(demos.episodes_sidecar["source"].to_pylist()) == {"demo"} and demos.column("advantage").all()
     assert "π₀ (warm start on the demos)" in res.stdout and "π_k success" in res.stdout
-    # warm_start_options are π₀'s alone: post-training sees the tactile channel whole
+    # warm_start_options are π₀'s alone (the plan says so): post-training sees the tactile channel whole
+    assert "π₀ warm-started on the demos (tactile_dropout=0.8)" in res.stderr + res.stdout
     config = {p: json.loads((out / p / "policy/config.json").read_text()) for p in ("base", "iter-1")}
     assert config["base"]["tactile_dropout"] == 0.8 and config["iter-1"]["tactile_dropout"] == 0.0
 
@@ -345,10 +346,14 @@ def test_policy_loop_closes(tmp_path):
 def test_policy_options_are_checked_before_any_work(tmp_path):
     """An unknown policy option in policy.train.options or policy.warm_start_options is a recipe
     error (one line, exit 2) before the loop writes anything."""
-    for section in ("train: {steps: 3, options: {tactile_dropot: 0.8}}", "warm_start_options: {tactile_dropot: 0.8}"):
+    cases = [("train: {steps: 3, options: {tactile_dropot: 0.8}}", "unknown policy option 'tactile_dropot'"),
+             ("warm_start_options: {tactile_dropot: 0.8}", "unknown policy option 'tactile_dropot'"),
+             ("warm_start_options: {tactile_dropout: 1.5}", "tactile_dropout must be in [0, 1], got 1.5"),
+             ("train: {options: {tactile_noise: -1}}", "tactile_noise must be >= 0")]
+    for section, message in cases:
         recipe = tmp_path / "p.yaml"
         recipe.write_text(RECIPE.replace("backends:", f"policy: {{{section}}}\n" + "backends:"))
         out = tmp_path / "out"
-        assert_user_error(run("run", recipe, "-o", out), "unknown policy option 'tactile_dropot'",
+        assert_user_error(run("run", recipe, "-o", out), message,
                           "warm_start_options" if "warm" in section else "policy.train.options")
         assert not out.exists()
