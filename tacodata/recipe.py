@@ -98,25 +98,19 @@ def load_recipe(path: Path) -> dict:
     if recipe.get("policy") is not None:
         from inspect import signature
 
-        from tacodata.policy.training import train_policy
+        from tacodata.policy.training import check_policy_options, train_policy
 
         known = set(signature(train_policy).parameters) - {"dataset", "out", "init", "progress"}
         unknown = sorted(set(recipe["policy"]["train"]) - known)
         if unknown:
             raise TacoError(f"{path}: policy.train: unknown option {unknown[0]!r}; known: {', '.join(sorted(known))}")
-        from tacodata.policy.configuration_taco import TacoConfig
-
-        fields = set(TacoConfig.__dataclass_fields__) - {"input_features", "output_features"}
-        train_opts = recipe["policy"]["train"].get("options") or {}
-        for key, opts, seen in (("policy.train.options", train_opts, train_opts),
-                                ("policy.warm_start_options", recipe["policy"].get("warm_start_options") or {},
-                                 {**train_opts, **(recipe["policy"].get("warm_start_options") or {})})):
-            bad = sorted(set(opts) - fields)
-            if bad:
-                raise TacoError(f"{path}: {key}: unknown policy option {bad[0]!r} (a TacoConfig field)")
-            try:  # the values too (what the run's TacoConfig would refuse after the annotated set is made)
-                TacoConfig(device="cpu", push_to_hub=False, **seen)
-            except (TypeError, ValueError) as exc:
+        train = recipe["policy"]["train"]
+        given = {k: train[k] for k in ("chunk_size", "n_action_steps", "flow_steps") if train.get(k) is not None}
+        train_opts, warm = train.get("options") or {}, recipe["policy"].get("warm_start_options") or {}
+        for key, opts in (("policy.train.options", train_opts), ("policy.warm_start_options", {**train_opts, **warm})):
+            try:  # names and values (π₀'s fields) now, not after the annotated set is made
+                check_policy_options(opts, values_with=given)
+            except TacoError as exc:
                 raise TacoError(f"{path}: {key}: {exc}") from None
     for b in ("value", "generator"):
         spec = recipe["backends"][b]

@@ -159,6 +159,23 @@ def _metadata(root: Path):
     return LeRobotDatasetMetadata("local/taco", root=root)
 
 
+def check_policy_options(options: dict | None, values_with: dict | None = None) -> None:
+    """``options`` name ``TacoConfig`` fields (not the features, which the dataset sets), else a
+    TacoError. With ``values_with`` (the run's other ``TacoConfig`` fields, e.g. ``chunk_size``)
+    the values are checked too, by ``TacoConfig``'s own checks: what a recipe's policy section does
+    at load, before any work."""
+    from tacodata.policy.configuration_taco import TacoConfig
+
+    for name in options or {}:
+        if name not in TacoConfig.__dataclass_fields__ or name in ("input_features", "output_features"):
+            raise TacoError(f"unknown policy option {name!r} (a TacoConfig field)")
+    if values_with is not None:
+        try:
+            TacoConfig(device="cpu", push_to_hub=False, **{**values_with, **(options or {})})
+        except (TypeError, ValueError) as exc:
+            raise TacoError(str(exc)) from None
+
+
 def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_advantage: bool = True,
                  use_tactile: bool = True, init=None, seed: int = 0, batch_size: int = 64,
                  chunk_size: int | None = None, n_action_steps: int | None = None, flow_steps: int | None = None,
@@ -218,9 +235,11 @@ def train_policy(dataset, out, *, steps: int = 2000, guidance: float = 1.5, use_
             if init is not None and name == "chunk_size" and value != cfg.chunk_size:
                 raise TacoError(f"{init}: chunk_size {cfg.chunk_size} is fixed by the warm start")
             setattr(cfg, name, value)
+    try:
+        check_policy_options(options)
+    except TacoError as exc:
+        raise TacoError(f"policy train: {exc}") from None
     for name, value in (options or {}).items():
-        if name not in TacoConfig.__dataclass_fields__ or name in ("input_features", "output_features"):
-            raise TacoError(f"policy train: unknown policy option {name!r}")
         setattr(cfg, name, value)
     if cfg.optimizer_decay_lr is not None:
         cfg.scheduler_decay_steps = steps       # the decay spans this run
