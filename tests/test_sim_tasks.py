@@ -439,6 +439,30 @@ def test_press_variant_is_the_servo_board_with_the_eraser_near_one_place():
         assert side["outcome"] == "success"
 
 
+def test_narrow_board_is_the_servo_board_streaking_above_40_newtons():
+    """``wipe_whiteboard_narrow`` is the servo board with the erasing window 15–40 N instead of
+    15–45 N: the same seed gives the same physics and actions (the mark does not push back), a
+    press between 40 and 45 N erases on the servo board and streaks on the narrow one, so a base
+    rollout that presses that hard erases less there, and the servo expert still succeeds."""
+    from tacodata.sim.tasks.wipe_whiteboard_narrow import NARROW_MAX_FORCE
+    from tacodata.sim.tasks.wipe_whiteboard_spring import MAX_FORCE
+
+    narrow, servo = registry.get("wipe_whiteboard_narrow"), registry.get("wipe_whiteboard_servo")
+    assert narrow.instruction == servo.instruction and NARROW_MAX_FORCE < MAX_FORCE
+    assert servo.erases(42.0) and not narrow.erases(42.0) and narrow.erases(33.0) and not narrow.erases(14.0)
+    less = 0
+    for seed in (0, 2, 4):
+        a, b = (simulate(t, seed, source="rollout", render=False) for t in ("wipe_whiteboard_servo", "wipe_whiteboard_narrow"))
+        assert np.array_equal(np.asarray(a[0]["action"]), np.asarray(b[0]["action"]))
+        assert b[2][-1]["erased"] <= a[2][-1]["erased"] + 1e-9
+        less += b[2][-1]["erased"] < a[2][-1]["erased"] - 0.03
+        assert max(m["normal_force"] for m in a[2]) > NARROW_MAX_FORCE    # these seeds overshoot 40 N
+    assert less == 3
+    for seed in (0, 5):
+        _, side, _ = simulate("wipe_whiteboard_narrow", seed, source="demo", render=False)
+        assert side["outcome"] == "success"
+
+
 def test_insert_grip_hold_is_insert_grip_with_time_after_the_insertion():
     """insert_grip_hold's expert is insert_grip's frame for frame, then holds the peg for 15 frames
     (60 by default, its landmarks where insert_grip's are). From a jam at frame 40, which on

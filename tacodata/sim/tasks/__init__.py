@@ -15,6 +15,7 @@ from tacodata.sim.tasks.insert_grip_hold import InsertGripHold
 from tacodata.sim.tasks.insert_press import InsertPress
 from tacodata.sim.tasks.insert_touch import InsertTouch
 from tacodata.sim.tasks.wipe_whiteboard import WipeWhiteboard
+from tacodata.sim.tasks.wipe_whiteboard_narrow import WipeWhiteboardNarrow
 from tacodata.sim.tasks.wipe_whiteboard_press import WipeWhiteboardPress
 from tacodata.sim.tasks.wipe_whiteboard_servo import WipeWhiteboardServo
 from tacodata.sim.tasks.wipe_whiteboard_spring import WipeWhiteboardSpring
@@ -50,6 +51,7 @@ register(WipeWhiteboardHeight())
 register(WipeWhiteboardSpring())
 register(WipeWhiteboardServo())   # the spring board with an expert that servoes on force
 register(WipeWhiteboardPress())   # the servo board with the eraser within ± 5 mm: the grasp needs no aim
+register(WipeWhiteboardNarrow())  # the servo board erasing only at 15–40 N: π₀ in issue 16's 25–50 %
 register(InsertPress())           # insert_touch with the peg and the hole within ± 5 mm
 register(InsertGrip())            # insert_press grasped 34 mm below the top: the grasp survives a close 20 mm high
 register(InsertGripHold())        # insert_grip with 15 frames after the insertion: time for a correction from a jam

@@ -26,6 +26,7 @@ class WipeWhiteboardSpring(WipeWhiteboardTouch):
     instruction = "pick up the eraser and wipe the blue mark off the whiteboard, pressing firmly but not too hard"
     height_range = (0.0, 0.0)
     wipe_threshold = 15.0
+    max_force = MAX_FORCE             # N; a variant may narrow the window from above
 
     def objects_xml(self) -> str:
         """The original scene with the board and its mark in a body on a vertical spring. The
@@ -67,8 +68,8 @@ class WipeWhiteboardSpring(WipeWhiteboardTouch):
         return [(f, x, y, z - extra, g) if i in press else (f, x, y, z, g) for i, (f, x, y, z, g) in enumerate(plan)]
 
     def erases(self, force: float) -> bool:
-        """Within the window: above MAX_FORCE the felt streaks instead."""
-        return self.wipe_threshold <= force <= MAX_FORCE
+        """Within the window: above ``max_force`` the felt streaks instead."""
+        return self.wipe_threshold <= force <= self.max_force
 
     def failure_mode(self, rng, length, phases, params):
         """Plans for a board of middle stiffness: too hard on a stiff board, too light on a soft one."""
