@@ -452,7 +452,8 @@ def test_narrow_board_is_the_servo_board_streaking_above_40_newtons():
     assert servo.erases(42.0) and not narrow.erases(42.0) and narrow.erases(33.0) and not narrow.erases(14.0)
     less = 0
     for seed in (0, 2, 4):
-        a, b = (simulate(t, seed, source="rollout", render=False) for t in ("wipe_whiteboard_servo", "wipe_whiteboard_narrow"))
+        a, b = (simulate(t, seed, source="rollout", render=False)
+                for t in ("wipe_whiteboard_servo", "wipe_whiteboard_narrow"))
         assert np.array_equal(np.asarray(a[0]["action"]), np.asarray(b[0]["action"]))
         assert b[2][-1]["erased"] <= a[2][-1]["erased"] + 1e-9
         less += b[2][-1]["erased"] < a[2][-1]["erased"] - 0.03

@@ -11,8 +11,8 @@ import typer
 def sim(
     task: Annotated[str, typer.Argument(help="wipe_whiteboard, insert, or a variant: wipe_whiteboard_spring, "
                                              "wipe_whiteboard_servo, wipe_whiteboard_narrow, wipe_whiteboard_press, "
-                                             "wipe_whiteboard_touch, wipe_whiteboard_height, insert_touch, insert_press, "
-                                             "insert_grip, insert_grip_hold "
+                                             "wipe_whiteboard_touch, wipe_whiteboard_height, insert_touch, "
+                                             "insert_press, insert_grip, insert_grip_hold "
                                              "(docs/sim.md).",
                                     show_default=False)],
     out: Annotated[Path, typer.Option("-o", "--out", help="New dataset directory (must not exist).",
