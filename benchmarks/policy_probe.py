@@ -17,7 +17,9 @@
         capped at N x the rollouts' frames (the label stage's --ratio 1:N), or as BC, then the held-out
         breakdown
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W] [--noise-scale S]
-        a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S
+                                                  [--n-action-steps K]
+        a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S,
+        re-planning every K actions (trained: 4)
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
         one held-out episode, frame by frame: TCP, object, gripper command, dz, the board's normal force
     uv run python benchmarks/policy_probe.py reach TASK POLICY|expert [--episodes 40] [--out F]
@@ -105,23 +107,25 @@ def hidden(task: str, seed: int) -> float | None:
 
 
 def cmd_sim(a) -> None:
-    from tacodata.sim.episodes import simulate
+    from tacodata.sim.episodes import simulate, task_score
     from tacodata.sim.record import episode_seeds
 
     for src in ("demo", "rollout"):
-        rows = []
+        rows, scores = [], []
         for s, p in episode_seeds(a.seed, a.n):
             _, side, mets = simulate(a.task, s, source=src, size=64, render=False, policy_seed=p)
-            f = [m["normal_force"] for m in mets if m.get("contact")]
+            scores.append(task_score(a.task, mets))
+            f = [m.get("normal_force", 0.0) for m in mets if m.get("contact")]   # 0 on insert: no press
             rows.append((hidden(a.task, s), side["outcome"], round(mets[-1].get("erased", 0.0), 2),
                          round(float(np.mean(f)), 1) if f else 0.0, round(max(f), 1) if f else 0.0))
-        print(f"{src}: {sum(r[1] == 'success' for r in rows)} / {len(rows)} succeed")
+        print(f"{src}: {sum(r[1] == 'success' for r in rows)} / {len(rows)} succeed, "
+              f"mean task score {np.mean(scores):.3f}")
         for r in sorted(rows, key=lambda r: r[0] if r[0] is not None else 0):
             print(f"  hidden {r[0]}  {r[1]}  erased {r[2]}  mean force {r[3]} N  peak {r[4]} N")
 
 
 def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None,
-              noise_scale: float | None = None) -> None:
+              noise_scale: float | None = None, n_action_steps: int | None = None) -> None:
     from bench_policy import evaluate_breakdown
 
     from tacodata.policy.sim_adapter import load_sim_policy
@@ -130,7 +134,10 @@ def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: f
     pol = load_sim_policy(policy_dir, seed=0, guidance=guidance)
     if noise_scale is not None:
         pol.config.noise_scale = float(noise_scale)
-        pol.config.__post_init__()
+    if n_action_steps is not None:      # inference alone: training's loss is over the whole chunk either way
+        pol.config.n_action_steps = int(n_action_steps)
+    if noise_scale is not None or n_action_steps is not None:
+        pol.config.__post_init__()      # TacoConfig's checks on the new values
     r = evaluate_breakdown(task, pol, episodes=episodes, seed=0, size=64, length=None)
     (out / "eval.json").write_text(json.dumps(r))
     print(json.dumps({k: r[k] for k in ("success_rate", "wilson95", "task_score", "classes")}))
@@ -344,7 +351,7 @@ def cmd_eval(a) -> None:
     import torch
 
     torch.set_num_threads(1)        # one core per probe: two run side by side on the two-core machine
-    _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale)
+    _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale, a.n_action_steps)
 
 
 def cmd_trace(a) -> None:
@@ -1058,6 +1065,9 @@ def main() -> None:
     e.add_argument("--guidance", type=float, default=None)
     e.add_argument("--noise-scale", type=float, default=None,
                    help="the flow's starting noise std (TacoConfig.noise_scale)")
+    e.add_argument("--n-action-steps", type=int, default=None,
+                   help="actions of each sampled chunk executed before re-planning (TacoConfig.n_action_steps; "
+                        "trained: 4)")
     t = sub.add_parser("trace")
     t.add_argument("task")
     t.add_argument("policy")
