@@ -3,10 +3,11 @@ iterations against the base policy, RFT, a DreamGen-like baseline and vision-onl
 
     uv run python benchmarks/bench_policy.py --quick                    # <= 10 min on 2 cores
     uv run python benchmarks/bench_policy.py --tasks insert_grip_hold --seeds 0   # one piece of the main rows
-    uv run python benchmarks/bench_policy.py --ablations --tasks wipe_whiteboard_servo --seeds 0
+    uv run python benchmarks/bench_policy.py --ablations --tasks wipe_whiteboard_narrow --seeds 0
 
-The default tasks are ``wipe_whiteboard_servo`` and ``insert_grip_hold`` (:data:`DEFAULT_TASKS`) and the
-main profile's annotated set has 48 scripted episodes; commands of sessions 1-19 in
+The default tasks are ``wipe_whiteboard_narrow`` and ``insert_grip_hold`` (:data:`DEFAULT_TASKS`; until
+session 34 ``wipe_whiteboard_servo``, whose π₀ leaves less than the goal's 0.30 of task score to gain)
+and the main profile's annotated set has 48 scripted episodes; commands of sessions 1-19 in
 RESULTS-policy.md ran with 12 and reproduce with ``--annotated 12``.
 
 Every row is ``tacodata.loop.Loop`` run from the task's recipe (``recipes/<task>_sim.yaml``) with a
@@ -135,7 +136,7 @@ TASKS = ("wipe_whiteboard", "insert")
 # What the bench runs unless --tasks says otherwise: the variants whose base policy fails by contact
 # (issue 16 item 4; benchmarks/RESULTS-policy.md, sessions 9 and 18). Until session 22 the default was
 # TASKS themselves, whose base policies do not (wipe_whiteboard fails off the mark, insert never grasps).
-DEFAULT_TASKS = ("wipe_whiteboard_servo", "insert_grip_hold")
+DEFAULT_TASKS = ("wipe_whiteboard_narrow", "insert_grip_hold")
 # A variant task (any other registered simulator task, e.g. wipe_whiteboard_spring: the board of hidden
 # stiffness, issue 16 item 4; docs/sim.md) runs its original's recipe with data.sim.task set.
 
