@@ -17,9 +17,9 @@
         capped at N x the rollouts' frames (the label stage's --ratio 1:N), or as BC, then the held-out
         breakdown
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W] [--noise-scale S]
-                                                  [--n-action-steps K]
+                                                  [--n-action-steps K] [--contact-steps K [--contact-force F]]
         a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S,
-        re-planning every K actions (trained: 4)
+        re-planning every K actions (trained: 4), or at most every K while the fingertips press
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
         one held-out episode, frame by frame: TCP, object, gripper command, dz, the board's normal force
     uv run python benchmarks/policy_probe.py reach TASK POLICY|expert [--episodes 40] [--out F]
@@ -124,8 +124,30 @@ def cmd_sim(a) -> None:
             print(f"  hidden {r[0]}  {r[1]}  erased {r[2]}  mean force {r[3]} N  peak {r[4]} N")
 
 
+def _replan_in_contact(pol, every: int, force: float) -> None:
+    """Make ``pol`` (a SimPolicyAdapter) re-plan at most every ``every`` actions while its
+    fingertips press (the pads' force along the finger above ``force`` N), and every
+    ``n_action_steps`` otherwise: a chunk sampled afresh each frame keeps the press in feedback,
+    and away from contact the trained re-planning keeps the approach and grasp smooth."""
+    from tacodata.sim import normal_force
+
+    act, since = pol.act, [0]
+
+    def replanning_act(obs):
+        queue = pol.policy._queue
+        if queue and since[0] >= every and float(normal_force(np.asarray(obs["observation.tactile"]))) > force:
+            queue.clear()
+        if not queue:
+            since[0] = 0
+        since[0] += 1
+        return act(obs)
+
+    pol.act = replanning_act
+
+
 def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None,
-              noise_scale: float | None = None, n_action_steps: int | None = None) -> None:
+              noise_scale: float | None = None, n_action_steps: int | None = None,
+              contact_steps: int | None = None, contact_force: float = 3.0) -> None:
     from bench_policy import evaluate_breakdown
 
     from tacodata.policy.sim_adapter import load_sim_policy
@@ -138,6 +160,8 @@ def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: f
         pol.config.n_action_steps = int(n_action_steps)
     if noise_scale is not None or n_action_steps is not None:
         pol.config.__post_init__()      # TacoConfig's checks on the new values
+    if contact_steps is not None:
+        _replan_in_contact(pol, contact_steps, contact_force)
     r = evaluate_breakdown(task, pol, episodes=episodes, seed=0, size=64, length=None)
     (out / "eval.json").write_text(json.dumps(r))
     print(json.dumps({k: r[k] for k in ("success_rate", "wilson95", "task_score", "classes")}))
@@ -351,7 +375,8 @@ def cmd_eval(a) -> None:
     import torch
 
     torch.set_num_threads(1)        # one core per probe: two run side by side on the two-core machine
-    _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale, a.n_action_steps)
+    _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale, a.n_action_steps,
+              a.contact_steps, a.contact_force)
 
 
 def cmd_trace(a) -> None:
@@ -1068,6 +1093,10 @@ def main() -> None:
     e.add_argument("--n-action-steps", type=int, default=None,
                    help="actions of each sampled chunk executed before re-planning (TacoConfig.n_action_steps; "
                         "trained: 4)")
+    e.add_argument("--contact-steps", type=int, default=None,
+                   help="re-plan at most every K actions while the fingertips press (above --contact-force)")
+    e.add_argument("--contact-force", type=float, default=3.0,
+                   help="N of press (left + right pad force along the finger) that counts as contact")
     t = sub.add_parser("trace")
     t.add_argument("task")
     t.add_argument("policy")
