@@ -124,18 +124,19 @@ def cmd_sim(a) -> None:
             print(f"  hidden {r[0]}  {r[1]}  erased {r[2]}  mean force {r[3]} N  peak {r[4]} N")
 
 
-def _replan_in_contact(pol, every: int, force: float) -> None:
+def _replan_in_contact(pol, every: int, force: float | None = None) -> None:
     """Make ``pol`` (a SimPolicyAdapter) re-plan at most every ``every`` actions while its
-    fingertips press (the pads' force along the finger above ``force`` N), and every
-    ``n_action_steps`` otherwise: a chunk sampled afresh each frame keeps the press in feedback,
-    and away from contact the trained re-planning keeps the approach and grasp smooth."""
-    from tacodata.sim import normal_force
+    fingertips press (the servo expert's ``press_force`` above ``force`` N, by default its own
+    ``CONTACT_FORCE``), and every ``n_action_steps`` otherwise: a chunk sampled afresh each frame
+    keeps the press in feedback, and away from contact the trained re-planning keeps the approach
+    and grasp smooth."""
+    from tacodata.sim.tasks.wipe_whiteboard_servo import CONTACT_FORCE, press_force
 
-    act, since = pol.act, [0]
+    act, since, force = pol.act, [0], CONTACT_FORCE if force is None else force
 
     def replanning_act(obs):
         queue = pol.policy._queue
-        if queue and since[0] >= every and float(normal_force(np.asarray(obs["observation.tactile"]))) > force:
+        if queue and since[0] >= every and press_force(np.asarray(obs["observation.tactile"])) > force:
             queue.clear()
         if not queue:
             since[0] = 0
@@ -147,7 +148,7 @@ def _replan_in_contact(pol, every: int, force: float) -> None:
 
 def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None,
               noise_scale: float | None = None, n_action_steps: int | None = None,
-              contact_steps: int | None = None, contact_force: float = 3.0) -> None:
+              contact_steps: int | None = None, contact_force: float | None = None) -> None:
     from bench_policy import evaluate_breakdown
 
     from tacodata.policy.sim_adapter import load_sim_policy
@@ -1095,8 +1096,9 @@ def main() -> None:
                         "trained: 4)")
     e.add_argument("--contact-steps", type=int, default=None,
                    help="re-plan at most every K actions while the fingertips press (above --contact-force)")
-    e.add_argument("--contact-force", type=float, default=3.0,
-                   help="N of press (left + right pad force along the finger) that counts as contact")
+    e.add_argument("--contact-force", type=float, default=None,
+                   help="N of press (left + right pad force along the finger) that counts as contact "
+                        "(default: the servo expert's CONTACT_FORCE, 3 N)")
     t = sub.add_parser("trace")
     t.add_argument("task")
     t.add_argument("policy")
