@@ -124,28 +124,6 @@ def cmd_sim(a) -> None:
             print(f"  hidden {r[0]}  {r[1]}  erased {r[2]}  mean force {r[3]} N  peak {r[4]} N")
 
 
-def _replan_in_contact(pol, every: int, force: float | None = None) -> None:
-    """Make ``pol`` (a SimPolicyAdapter) re-plan at most every ``every`` actions while its
-    fingertips press (the servo expert's ``press_force`` above ``force`` N, by default its own
-    ``CONTACT_FORCE``), and every ``n_action_steps`` otherwise: a chunk sampled afresh each frame
-    keeps the press in feedback, and away from contact the trained re-planning keeps the approach
-    and grasp smooth."""
-    from tacodata.sim.tasks.wipe_whiteboard_servo import CONTACT_FORCE, press_force
-
-    act, since, force = pol.act, [0], CONTACT_FORCE if force is None else force
-
-    def replanning_act(obs):
-        queue = pol.policy._queue
-        if queue and since[0] >= every and press_force(np.asarray(obs["observation.tactile"])) > force:
-            queue.clear()
-        if not queue:
-            since[0] = 0
-        since[0] += 1
-        return act(obs)
-
-    pol.act = replanning_act
-
-
 def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None,
               noise_scale: float | None = None, n_action_steps: int | None = None,
               contact_steps: int | None = None, contact_force: float | None = None) -> None:
@@ -159,10 +137,12 @@ def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: f
         pol.config.noise_scale = float(noise_scale)
     if n_action_steps is not None:      # inference alone: training's loss is over the whole chunk either way
         pol.config.n_action_steps = int(n_action_steps)
-    if noise_scale is not None or n_action_steps is not None:
+    if contact_steps is not None:       # TacoConfig.contact_action_steps (inference only)
+        pol.config.contact_action_steps = int(contact_steps)
+    if contact_force is not None:
+        pol.config.contact_force = float(contact_force)
+    if (noise_scale, n_action_steps, contact_steps, contact_force) != (None,) * 4:
         pol.config.__post_init__()      # TacoConfig's checks on the new values
-    if contact_steps is not None:
-        _replan_in_contact(pol, contact_steps, contact_force)
     r = evaluate_breakdown(task, pol, episodes=episodes, seed=0, size=64, length=None)
     (out / "eval.json").write_text(json.dumps(r))
     print(json.dumps({k: r[k] for k in ("success_rate", "wilson95", "task_score", "classes")}))

@@ -646,3 +646,70 @@ def test_label_lr_gives_the_label_embedding_its_own_rate(label_ds, tmp_path):
     slow, fast = moved(tmp_path / "slow"), moved(tmp_path / "fast", label_lr=0.05)
     assert fast > 5 * slow
     _refused(label_ds, tmp_path, "label_lr", 0.0)
+
+
+def test_contact_action_steps_replan_while_the_fingertips_press(label_ds, tmp_path):
+    """With ``contact_action_steps`` K the policy samples a new chunk after at most K actions while
+    the press (left.fx + right.fx of the raw tactile, which the taco preprocessor adds in N before
+    normalising) is above ``contact_force``, and keeps its ``n_action_steps`` otherwise. A policy
+    saved without the press step gets it at load; without it the option is an error, not a no-op."""
+    from tacodata.policy.configuration_taco import PRESS_KEY
+    from tacodata.policy.processor_taco import TactilePressStep, with_press_step
+    from tacodata.policy.sim_adapter import load_policy
+    from tacodata.policy.training import FrameBank
+
+    _refused(label_ds, tmp_path, "contact_action_steps", 0)
+    _refused(label_ds, tmp_path, "contact_action_steps", 5)           # above n_action_steps = 4
+    _refused(label_ds, tmp_path, "contact_force", float("nan"))
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+
+    with pytest.raises(TacoError, match="use_tactile"):
+        train_policy(label_ds, tmp_path / "bad", steps=1, use_tactile=False, options={"contact_action_steps": 1})
+    out = train_policy(label_ds, tmp_path / "pi", steps=5, batch_size=8, threads=1,
+                       options={"contact_action_steps": 1, "contact_force": 4.0})
+    saved = (out / "policy_preprocessor.json").read_text()
+    assert "TactilePressStep" in saved
+    policy, pre, _ = _load(out)
+    assert policy.config.contact_action_steps == 1 and policy.config.contact_force == 4.0
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, _ = bank.batch(torch.arange(0, 1))
+    raw = {k: (v[:, -1] if k == "observation.tactile" else v) for k, v in obs.items() if k.startswith("observation.")}
+
+    def plans(press: float, every, pre=pre, actions: int = 8) -> int:
+        policy.config.contact_action_steps = every
+        policy.reset()
+        calls = [0]
+        inner = policy.predict_action_chunk
+
+        def counted(*a, **k):
+            calls[0] += 1
+            return inner(*a, **k)
+
+        policy.predict_action_chunk = counted
+        try:
+            for _ in range(actions):
+                t = raw["observation.tactile"].clone()
+                t[:, 0], t[:, 6] = press / 2, press / 2
+                batch = pre({**raw, "observation.tactile": t})
+                assert torch.allclose(batch[PRESS_KEY], torch.tensor([press]))    # in N, not normalised
+                policy.select_action(batch)
+        finally:
+            del policy.predict_action_chunk
+        return calls[0]
+
+    assert plans(0.0, 1) == 2 and plans(3.9, 1) == 2           # below contact_force: every 4 actions
+    assert plans(10.0, 1) == 8 and plans(10.0, 2) == 4         # pressing: every K
+    assert plans(10.0, None) == 2                              # the option off
+
+    # a preprocessor saved before the press step: the option refuses it; load_policy adds the step
+    bare = type(pre)(steps=[s for s in pre.steps if not isinstance(s, TactilePressStep)], name=pre.name)
+    policy.config.contact_action_steps = 1
+    policy.reset()
+    policy.select_action(bare(raw))
+    with pytest.raises(ValueError, match=PRESS_KEY):
+        policy.select_action(bare(raw))
+    assert plans(10.0, 1, pre=with_press_step(bare)) == 8
+    assert sum(isinstance(s, TactilePressStep) for s in with_press_step(with_press_step(bare)).steps) == 1
+    assert any(isinstance(s, TactilePressStep) for s in load_policy(out)[1].steps)

@@ -18,6 +18,9 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 STATE_KEY = "observation.state"
 TACTILE_KEY = "observation.tactile"
 LABEL_KEY = "advantage"
+# The fingertips' press (N), added by the taco preprocessor from the raw tactile before normalisation
+# (``processor_taco.TactilePressStep``): what ``contact_action_steps`` decides by.
+PRESS_KEY = "observation.press"
 
 
 def load_config(path) -> TacoConfig:
@@ -45,6 +48,15 @@ class TacoConfig(PreTrainedConfig):
     # Inputs and outputs.
     chunk_size: int = 8                 # actions predicted per chunk
     n_action_steps: int = 4             # of which this many are executed before re-planning
+    # Re-planning in contact (inference only): while the fingertips press, the chunk is re-planned
+    # after at most ``contact_action_steps`` actions instead of ``n_action_steps``; None: off. The
+    # press is the two pads' force along the finger (tactile channels left.fx + right.fx, N, before
+    # normalisation), in contact above ``contact_force``. Why: a 4-action open-loop chunk cannot
+    # follow the force, and re-planning every action everywhere breaks the grasp (narrow board:
+    # π₀ 0.398 as trained, 0.007 re-planning every action, 0.440 re-planning every action only in
+    # contact; RESULTS-policy.md, session 34).
+    contact_action_steps: int | None = None
+    contact_force: float = 3.0
     tactile_history: int = 8            # tactile frames (current and the 7 before) behind c_f
     image_size: int = 64                # images are resized to this before the CNN
     use_tactile: bool = True            # False: c_f is left out (lambda_f = 0)
@@ -133,6 +145,14 @@ class TacoConfig(PreTrainedConfig):
         super().__post_init__()
         if self.n_action_steps < 1 or self.n_action_steps > self.chunk_size:
             raise ValueError(f"n_action_steps must be in [1, chunk_size={self.chunk_size}], got {self.n_action_steps}")
+        if self.contact_action_steps is not None:
+            if not 1 <= self.contact_action_steps <= self.n_action_steps:
+                raise ValueError(f"contact_action_steps must be in [1, n_action_steps={self.n_action_steps}] "
+                                 f"(or null: off), got {self.contact_action_steps}")
+            if not self.use_tactile:
+                raise ValueError("contact_action_steps reads the fingertips' press: it needs use_tactile")
+        if not (math.isfinite(self.contact_force) and self.contact_force >= 0):
+            raise ValueError(f"contact_force must be a number of N >= 0, got {self.contact_force}")
         if self.tactile_history < 1:
             raise ValueError(f"tactile_history must be >= 1, got {self.tactile_history}")
         if self.flow_steps < 1:

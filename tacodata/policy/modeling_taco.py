@@ -26,7 +26,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
 import tacodata.dataset as td
-from tacodata.policy.configuration_taco import LABEL_KEY, STATE_KEY, TACTILE_KEY, TacoConfig
+from tacodata.policy.configuration_taco import LABEL_KEY, PRESS_KEY, STATE_KEY, TACTILE_KEY, TacoConfig
 
 NULL_LABEL = 2  # index of the learned null label in the label embedding (0: y = 0, 1: y = 1)
 FRACTION_KEY = "frame_fraction"  # optional batch key: frame index / episode length, shape (B,)
@@ -467,11 +467,14 @@ class TacoPolicy(PreTrainedPolicy):
         self._tactile_hist: deque = deque(maxlen=self.config.tactile_history)
         self._queue: deque = deque()
         self._step = 0
+        self._since_plan = 0                 # actions taken from the current chunk
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """One action (B, A), re-planning a chunk every ``n_action_steps`` calls; keeps the
-        tactile history since the last ``reset()`` (the first frame repeated before it)."""
+        """One action (B, A), re-planning a chunk every ``n_action_steps`` calls, or after
+        ``contact_action_steps`` while the press (``observation.press``) is above ``contact_force``
+        in any batch row; keeps the tactile history since the last ``reset()`` (the first frame
+        repeated before it)."""
         self.eval()
         if self.config.use_tactile:
             t = batch[TACTILE_KEY]
@@ -481,13 +484,23 @@ class TacoPolicy(PreTrainedPolicy):
                     self._tactile_hist.append(t)
             else:
                 self._tactile_hist.append(t)
+        every = self.config.contact_action_steps
+        if every is not None and self._queue and self._since_plan >= every:
+            press = batch.get(PRESS_KEY)
+            if press is None:
+                raise ValueError(f"taco: contact_action_steps needs {PRESS_KEY!r}, which the taco preprocessor "
+                                 "adds from the raw tactile (processor_taco.TactilePressStep)")
+            if bool((torch.as_tensor(press) > self.config.contact_force).any()):
+                self._queue.clear()          # in contact: a fresh chunk from this frame's touch
         if not self._queue:
+            self._since_plan = 0
             batch = dict(batch)
             if self.config.use_tactile:
                 batch[TACTILE_KEY] = torch.stack(list(self._tactile_hist), dim=1)
             chunk = self.predict_action_chunk(batch, **kwargs)
             self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
         self._step += 1
+        self._since_plan += 1
         return self._queue.popleft()
 
 

@@ -37,6 +37,7 @@ def load_policy(path, *, device: str = "cpu"):
 
     from tacodata.policy.configuration_taco import load_config
     from tacodata.policy.modeling_taco import TacoPolicy
+    from tacodata.policy.processor_taco import with_press_step
 
     cfg = load_config(path)
     cfg.device = device
@@ -44,7 +45,7 @@ def load_policy(path, *, device: str = "cpu"):
         policy = TacoPolicy.from_pretrained(path, config=cfg)
     pre, post = make_pre_post_processors(cfg, pretrained_path=str(path),
                                          preprocessor_overrides={"device_processor": {"device": device}})
-    return policy, pre, post
+    return policy, with_press_step(pre), post
 
 
 class SimPolicyAdapter:
