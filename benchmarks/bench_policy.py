@@ -90,10 +90,14 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   ``vision-demo-fail-nocorr``: the vision row's π₀, U₀, rollouts and anchors with ``demo-fail-nocorr``'s
   D_train and labels: the vision-only counterpart of the no-correction row (session 32).
   ``demo-fail-nocorr-d08`` (and ``-reg``, which keeps 0.8 in post-training): the no-correction loop from
-  its own tactile π₀, warm-started with tactile dropout 0.8 instead of 0.5 (``PI0_OPTIONS``), U₀
+  its own tactile π₀, warm-started with tactile dropout 0.8 instead of 0.5 (its ``PI0_OPTIONS``), U₀
   taco-sim's: whether the loop lifts the better tactile π₀ the probe found (session 33). Its
   ``--draw K`` links draw 0's π₀, rollouts and anchors (and makes draw 0 first if it is missing);
   the row and its ``-reg`` share one π₀ and iteration 1 (whichever is made second links the other's).
+  ``demo-fail-nocorr-c1`` (and ``-reg``): the same construction with ``contact_action_steps`` 1 as its
+  π₀'s option (training as taco-sim's π₀; its PI0_OPTIONS): every policy of the loop re-plans the chunk
+  after each action while the fingertips press, so the rollouts the loop deploys, its evaluations and
+  π₁, π₂ all do (session 35; the probe's --contact-steps 1 measured it at inference only, session 34).
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -161,7 +165,7 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-narrow-retry-idvm2", "demo-fail-narrow-retry-idvm2-reg",
                  "demo-fail-narrow-retry-a0", "demo-fail-narrow-retry-a0-reg",
                  "demo-fail-nocorr", "demo-fail-nocorr-reg", "demo-fail-nocorr-x4", "demo-fail-nocorr-x4-reg",
-                 "demo-fail-nocorr-d08", "demo-fail-nocorr-d08-reg",
+                 "demo-fail-nocorr-d08", "demo-fail-nocorr-d08-reg", "demo-fail-nocorr-c1", "demo-fail-nocorr-c1-reg",
                  "vision-demo-fail-nocorr",
                  "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
                  "oracle", "vision-demo-fail-zero",
@@ -172,7 +176,7 @@ DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zer
                   "demo-fail-clean-retry", "demo-fail-narrow-retry", "demo-fail-commanded-retry",
                   "demo-fail-zero-retry-k32", "demo-fail-narrow-retry-pair", "demo-fail-narrow-retry-idvm2",
                   "demo-fail-narrow-retry-a0", "demo-fail-nocorr", "demo-fail-nocorr-x4", "demo-fail-nocorr-d08",
-                  "vision-demo-fail-nocorr")
+                  "demo-fail-nocorr-c1", "vision-demo-fail-nocorr")
 FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
 DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
@@ -191,11 +195,14 @@ VISION_ROWS = ("vision", "vision-demo-fail-zero", "vision-demo-fail-nocorr")
 # from the linked π₀): does more of the policy's own labelled data lift the no-correction row (session 32)
 MORE_ROLLOUTS = 4
 MORE_ROLLOUT_ROWS = ("demo-fail-nocorr-x4",)
-# rows with their own π₀, warm-started with PI0_OPTIONS (policy.warm_start_options; their -reg keeps these in
+# rows with their own π₀, warm-started with their PI0_OPTIONS (policy.warm_start_options; their -reg keeps these in
 # post-training, as -reg keeps π₀'s): tactile dropout 0.8 lifts the tactile π₀ on insert (policy_probe.py base,
 # session 32). A --draw K of them links draw 0's π₀ and iteration 1 (made first if missing).
-PI0_OPTIONS = {"tactile_dropout": 0.8}
-PI0_ROWS = ("demo-fail-nocorr-d08",)
+# Contact re-planning (contact_action_steps 1: a fresh chunk every action while the fingertips press) is an
+# inference option: that row's π₀ trains as taco-sim's (the same seed and data), and its rollouts, evaluations and
+# post-trained policies re-plan in contact (session 35).
+PI0_OPTIONS = {"demo-fail-nocorr-d08": {"tactile_dropout": 0.8}, "demo-fail-nocorr-c1": {"contact_action_steps": 1}}
+PI0_ROWS = tuple(PI0_OPTIONS)
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
 # π₀, the annotated set, U₀ and iteration 1's curation are draw 0's (linked). Rows that make their own π₀ have none.
 DRAW_SEED_STEP = 100
@@ -403,10 +410,10 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
             "use_tactile": not notac,
             "use_advantage": True,
             **({"guidance": prof["guidance"]} if prof.get("guidance") is not None else {}),
-            **({"options": {**tactile_regularisation(), **(PI0_OPTIONS if row in PI0_ROWS else {})}} if reg else {}),
+            **({"options": {**tactile_regularisation(), **PI0_OPTIONS.get(row, {})}} if reg else {}),
         },
         "warm_start_steps": prof["warm_steps"],
-        **({"warm_start_options": dict(PI0_OPTIONS)} if row in PI0_ROWS else {}),
+        **({"warm_start_options": dict(PI0_OPTIONS[row])} if row in PI0_ROWS else {}),
         "eval": {"episodes": prof["episodes"], "seed": 0},
     }
     r["name"] = f"{task}-{name}-seed{seed}" + (f"-draw{draw}" if draw else "")
@@ -1297,6 +1304,9 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-nocorr-d08": "ablation: demo-fail-nocorr from its own π₀, warm-started with tactile dropout 0.8",
         "demo-fail-nocorr-d08-reg": "ablation: demo-fail-nocorr-d08, post-training with its π₀'s tactile dropout "
                                     "(0.8) and noise",
+        "demo-fail-nocorr-c1": "ablation: demo-fail-nocorr re-planning every action while the fingertips press "
+                               "(rollouts, evaluations, π_k)",
+        "demo-fail-nocorr-c1-reg": "ablation: demo-fail-nocorr-c1, post-training with π₀'s tactile dropout and noise",
         "demo-fail-commanded-retry": "ablation: demo-fail-zero-retry with commanded actions",
         "demo-fail-commanded-retry-reg": "ablation: demo-fail-commanded-retry, post-training with π₀'s tactile "
                                          "dropout and noise",

@@ -334,6 +334,21 @@ def test_policy_eval_is_reproducible(sim_train, tmp_path):
     assert not (tmp_path / "r0.json").exists()
     res = cli("policy", "eval", tmp_path, "--task", "wipe_whiteboard", "--episodes", "1")
     assert res.returncode == 2 and res.stderr.startswith("error:") and "not a trained policy" in res.stderr
+    # re-planning in contact: off as trained, set by --contact-steps; a bad value is refused
+    assert written["contact_action_steps"] is None
+    assert load_sim_policy(pi, contact_steps=2).config.contact_action_steps == 2
+    assert load_sim_policy(pi, contact_steps=0).config.contact_action_steps is None
+    for bad in ("-1", "5"):                     # 5: above the 4 actions executed per chunk
+        res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "1", "--contact-steps", bad,
+                  "-o", tmp_path / "rc.json")
+        assert res.returncode == 2 and res.stderr.startswith("error:") and "contact" in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "rc.json").exists()
+    res = cli("policy", "train", sim_train.root, "-o", tmp_path / "pc", "--steps", "1", "--contact-steps", "5")
+    assert res.returncode == 2 and res.stderr.startswith("error:") and "--contact-steps" in res.stderr
+    assert not (tmp_path / "pc").exists()
+    res = cli("policy", "train", sim_train.root, "-o", tmp_path / "pc", "--steps", "1", "--contact-steps", "2")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads((tmp_path / "pc" / "config.json").read_text())["contact_action_steps"] == 2
 
 
 def test_a_policy_refuses_images_of_another_size(sim_train, tmp_path):

@@ -39,6 +39,9 @@ def train(
     lr: Annotated[float | None, typer.Option(help="Learning rate (default 1e-3, or 1e-4 with --init).",
                                              show_default=False)] = None,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads (1 is faster on a busy machine).")] = None,
+    contact_steps: Annotated[int | None, typer.Option(
+        "--contact-steps", help="Stored for inference: while the fingertips press (above 3 N), re-plan the "
+        "chunk after at most this many actions (1 to 4; default: every 4 everywhere).", show_default=False)] = None,
 ) -> None:
     """Train the [bold]taco[/bold] policy; the directory loads with lerobot's from_pretrained.
 
@@ -56,6 +59,10 @@ def train(
         raise TacoError(f"--chunk must be >= 1, got {chunk}")
     if flow_steps is not None and flow_steps < 1:
         raise TacoError(f"--flow-steps must be >= 1, got {flow_steps}")
+    n_action = None if chunk is None else max(1, min(4, chunk))
+    if contact_steps is not None and not 1 <= contact_steps <= (n_action or 4):
+        raise TacoError(f"--contact-steps must be in [1, {n_action or 4}] (the actions executed per chunk), "
+                        f"got {contact_steps}")
     cols = (TextColumn("training"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
             TimeElapsedColumn())
     with Progress(*cols, console=Console(stderr=True), transient=True) as prog:
@@ -66,8 +73,9 @@ def train(
 
         path = train_policy(dataset, out, steps=steps, guidance=guidance, use_advantage=not no_advantage,
                             use_tactile=not no_tactile, init=init, seed=seed, batch_size=batch_size,
-                            chunk_size=chunk, n_action_steps=None if chunk is None else max(1, min(4, chunk)),
-                            flow_steps=flow_steps, lr=lr, threads=threads, progress=on_step)
+                            chunk_size=chunk, n_action_steps=n_action, flow_steps=flow_steps, lr=lr,
+                            threads=threads, progress=on_step,
+                            options=None if contact_steps is None else {"contact_action_steps": contact_steps})
     rec = json.loads((path / "training.json").read_text())
     rows = [("policy", str(path)), ("dataset", f"{rec['dataset']} ({rec['episodes']} episodes, {rec['frames']} "
                                                "frames)"),
@@ -97,6 +105,9 @@ def evaluate(
                                              "exist).", show_default=False)] = None,
     threads: Annotated[int | None, typer.Option(help="torch CPU threads (default: one per core; 1 when other "
                                                 "jobs share the machine).", show_default=False)] = None,
+    contact_steps: Annotated[int | None, typer.Option(
+        "--contact-steps", help="Override the policy's re-planning in contact: after at most this many actions "
+        "while the fingertips press (0: off).", show_default=False)] = None,
 ) -> None:
     """Success rate (Wilson 95% interval), task score and completion steps in the simulator; prints JSON.
 
@@ -119,11 +130,13 @@ def evaluate(
         import torch
 
         torch.set_num_threads(threads)  # two 200-episode evaluations on two cores: 2 min 40 s each at 1, > 6 min at 2
-    policy = load_sim_policy(policy_dir, seed=seed, guidance=guidance)
+    if contact_steps is not None and contact_steps < 0:
+        raise TacoError(f"--contact-steps must be >= 0 (0: off), got {contact_steps}")
+    policy = load_sim_policy(policy_dir, seed=seed, guidance=guidance, contact_steps=contact_steps)
     result = run(task, policy, episodes=episodes, seed=seed, size=policy.deploy_size(size), length=length)
     doc = {"policy": str(policy_dir), "task": task, "episodes": episodes, "seed": seed,
            "guidance": (policy.config.guidance if guidance is None else guidance) if policy.config.use_advantage
-           else None, **_jsonable(result)}
+           else None, "contact_action_steps": policy.config.contact_action_steps, **_jsonable(result)}
     text = json.dumps(doc, indent=2, allow_nan=False)
     if out is not None:
         import tacodata.dataset as td

@@ -132,9 +132,19 @@ class SimPolicyAdapter:
         return action[0].detach().cpu().numpy().astype(np.float32)
 
 
-def load_sim_policy(path, *, seed: int = 0, guidance: float | None = None, device: str = "cpu") -> SimPolicyAdapter:
-    """A trained policy directory as a ``SimPolicy``. ``guidance`` overrides the trained w."""
+def load_sim_policy(path, *, seed: int = 0, guidance: float | None = None, contact_steps: int | None = None,
+                    device: str = "cpu") -> SimPolicyAdapter:
+    """A trained policy directory as a ``SimPolicy``. ``guidance`` overrides the trained w;
+    ``contact_steps`` the trained ``contact_action_steps`` (0: no re-planning in contact)."""
     if guidance is not None and (not np.isfinite(guidance) or guidance < 1.0):
         raise TacoError(f"policy: guidance must be >= 1, got {guidance}")
     policy, pre, post = load_policy(path, device=device)
+    if contact_steps is not None:
+        if contact_steps < 0:
+            raise TacoError(f"policy: contact steps must be >= 0 (0: off), got {contact_steps}")
+        policy.config.contact_action_steps = int(contact_steps) or None
+        try:
+            policy.config.__post_init__()
+        except ValueError as exc:
+            raise TacoError(f"policy {path}: {exc}") from None
     return SimPolicyAdapter(policy, pre, post, seed=seed, guidance=guidance, path=path)
