@@ -98,6 +98,8 @@ on the same held-out scenes, ``evaluate(seed=0)``, scene seeds >= 2**32 that no 
   π₀'s option (training as taco-sim's π₀; its PI0_OPTIONS): every policy of the loop re-plans the chunk
   after each action while the fingertips press, so the rollouts the loop deploys, its evaluations and
   π₁, π₂ all do (session 35; the probe's --contact-steps 1 measured it at inference only, session 34).
+  ``rft-c1`` (and ``-reg``): RFT from that row's π₀ (linked with its iteration-1 rollouts when made,
+  else its own with the same option), so the RFT baseline re-plans in contact too.
   ``vision-demo-fail-zero``: the vision row's π₀, U₀ and iteration-1 curation (no tactile anywhere)
   with ``demo-fail-zero``'s D_train(0) and labels: the vision-only counterpart of that row.
 
@@ -167,7 +169,8 @@ ABLATION_ROWS = ("nofilter", "commanded", "pair", "demo-start", "fail-zero", "de
                  "demo-fail-nocorr", "demo-fail-nocorr-reg", "demo-fail-nocorr-x4", "demo-fail-nocorr-x4-reg",
                  "demo-fail-nocorr-d08", "demo-fail-nocorr-d08-reg", "demo-fail-nocorr-c1", "demo-fail-nocorr-c1-reg",
                  "vision-demo-fail-nocorr",
-                 "rft-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac", "w",
+                 "rft-reg", "rft-c1", "rft-c1-reg", "taco-sim-reg", "demo-start-reg", "demo-fail-commanded", "notac",
+                 "w",
                  "oracle", "vision-demo-fail-zero",
                  "zoffset", "retry", "clean", "clean-retry", "taco-retry", "commanded-retry", "aim", "aim-commanded")
 # rows that label every frame of a failed rollout 0 (label.before_onset), and rows whose D_train(0) is the demos;
@@ -178,7 +181,7 @@ DEMO_FAIL_ROWS = ("demo-fail-zero", "demo-fail-commanded", "vision-demo-fail-zer
                   "demo-fail-narrow-retry-a0", "demo-fail-nocorr", "demo-fail-nocorr-x4", "demo-fail-nocorr-d08",
                   "demo-fail-nocorr-c1", "vision-demo-fail-nocorr")
 FAIL_ZERO_ROWS = ("fail-zero", *DEMO_FAIL_ROWS)
-DEMO_START_ROWS = ("rft", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
+DEMO_START_ROWS = ("rft", "rft-c1", "dreamgen", "demo-start", *DEMO_FAIL_ROWS)
 # rows that imagine Algorithm 1's K1 = 32 candidates per anchor (the profile's K2 kept): the filter's
 # ranking chooses its K2 from four times as many (RESULTS-policy.md, session 29)
 PAPER_K1 = 32
@@ -203,6 +206,9 @@ MORE_ROLLOUT_ROWS = ("demo-fail-nocorr-x4",)
 # post-trained policies re-plan in contact (session 35).
 PI0_OPTIONS = {"demo-fail-nocorr-d08": {"tactile_dropout": 0.8}, "demo-fail-nocorr-c1": {"contact_action_steps": 1}}
 PI0_ROWS = tuple(PI0_OPTIONS)
+# RFT rows whose π₀ is a PI0_ROWS row's (its options; linked, with its iteration-1 rollouts, when that row has
+# made them): RFT re-planning in contact, the fair baseline of demo-fail-nocorr-c1
+PI0_RFT_ROWS = {"rft-c1": "demo-fail-nocorr-c1"}
 # --draw K: ROW.drawK is ROW with its post-trained policies (π_k, k >= 1) trained with seed S + DRAW_SEED_STEP·K;
 # π₀, the annotated set, U₀ and iteration 1's curation are draw 0's (linked). Rows that make their own π₀ have none.
 DRAW_SEED_STEP = 100
@@ -410,10 +416,12 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
             "use_tactile": not notac,
             "use_advantage": True,
             **({"guidance": prof["guidance"]} if prof.get("guidance") is not None else {}),
-            **({"options": {**tactile_regularisation(), **PI0_OPTIONS.get(row, {})}} if reg else {}),
+            **({"options": {**tactile_regularisation(), **PI0_OPTIONS.get(PI0_RFT_ROWS.get(row, row), {})}}
+               if reg else {}),
         },
         "warm_start_steps": prof["warm_steps"],
-        **({"warm_start_options": dict(PI0_OPTIONS[row])} if row in PI0_ROWS else {}),
+        **({"warm_start_options": dict(PI0_OPTIONS[PI0_RFT_ROWS.get(row, row)])}
+           if PI0_RFT_ROWS.get(row, row) in PI0_ROWS else {}),
         "eval": {"episodes": prof["episodes"], "seed": 0},
     }
     r["name"] = f"{task}-{name}-seed{seed}" + (f"-draw{draw}" if draw else "")
@@ -936,7 +944,7 @@ def _loop_classes():
 # ---- diagnostics -----------------------------------------------------------------------------------------------
 def is_rft(name: str) -> bool:
     """An RFT row (any draw, with or without -reg): no anchors or corrections to diagnose."""
-    return split_draw(name)[0].removesuffix(REG) == "rft"
+    return split_draw(name)[0].removesuffix(REG) in ("rft", *PI0_RFT_ROWS)
 
 
 def diagnose(row_dir: Path, task: str) -> list[dict]:
@@ -1069,6 +1077,14 @@ def run_task_seed(
     for row in ("rft", "rft" + REG):
         if row in want:
             go(row, "rft", links={**shared_base, **pi0, **it1})
+    for row in (r + sfx for r in PI0_RFT_ROWS for sfx in ("", REG)):  # π₀ and its rollouts the PI0_ROWS row's
+        if row in want:
+            kin = next((base / n for n in (PI0_RFT_ROWS[row.removesuffix(REG)] + sfx for sfx in (REG, ""))
+                        if (base / n / "base" / "policy").exists()), None)
+            made = {} if kin is None else {k: v for k, v in {
+                "base/policy": kin / "base" / "policy", "base/eval.json": kin / "base" / "eval.json",
+                "iter-1/source": kin / "iter-1" / "source"}.items() if v.exists()}
+            go(row, "rft", links={**shared_base, **made})
     vis = base / "vision"
     if want & {"vision", "dreamgen", "notac", "vision-demo-fail-zero", "vision-demo-fail-nocorr"}:
         go("vision", links=shared_base, open_filter=True)
@@ -1314,6 +1330,8 @@ def table(results: dict, episodes: int) -> str:
         "demo-fail-zero-retry-k32-reg": "ablation: demo-fail-zero-retry-k32, post-training with π₀'s tactile "
                                         "dropout and noise",
         "rft-reg": "ablation: RFT, post-training with π₀'s tactile dropout and noise",
+        "rft-c1": "ablation: RFT re-planning every action while the fingertips press (demo-fail-nocorr-c1's π₀)",
+        "rft-c1-reg": "ablation: rft-c1, post-training with π₀'s tactile dropout and noise",
         "taco-sim-reg": "ablation: TACO (sim), post-training with π₀'s tactile dropout and noise",
         "demo-start-reg": "ablation: demo-start (Algorithm 1's D_train and labels), post-training with π₀'s "
                           "tactile dropout and noise",

@@ -387,24 +387,30 @@ def test_the_x4_row_is_the_nocorr_row_with_four_times_the_rollouts():
         loop._step("filter", None, lambda p: 1 / 0)
 
 
-def test_the_d08_row_is_the_nocorr_row_whose_warm_start_has_tactile_dropout_0_8():
-    """demo-fail-nocorr-d08: the no-correction row's recipe with π₀'s warm-start options alone
-    changed (its -reg keeps them in post-training, as -reg keeps π₀'s), its loop the no-correction one."""
+@pytest.mark.parametrize("row, options", [("demo-fail-nocorr-d08", {"tactile_dropout": 0.8}),
+                                          ("demo-fail-nocorr-c1", {"contact_action_steps": 1}),
+                                          ("rft-c1", {"contact_action_steps": 1})])
+def test_the_own_pi0_rows_change_only_their_warm_start_options(row, options):
+    """demo-fail-nocorr-d08 and -c1 (and rft-c1): the no-correction (RFT) row's recipe with π₀'s
+    warm-start options alone changed (their -reg keeps them in post-training, as -reg keeps π₀'s),
+    the loop the no-correction one."""
     import pytest
-    from bench_policy import PI0_OPTIONS, PROFILES, _loop_classes, recipe_for, tactile_regularisation
+    from bench_policy import PI0_OPTIONS, PI0_RFT_ROWS, PROFILES, _loop_classes, recipe_for, tactile_regularisation
 
     from tacodata.errors import NothingKept
 
-    assert PI0_OPTIONS["tactile_dropout"] != tactile_regularisation()["tactile_dropout"]
+    assert PI0_OPTIONS[PI0_RFT_ROWS.get(row, row)] == options
+    assert PI0_OPTIONS["demo-fail-nocorr-d08"]["tactile_dropout"] != tactile_regularisation()["tactile_dropout"]
     for sfx in ("", "-reg"):
-        plain = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row="demo-fail-nocorr" + sfx)
-        d08 = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row="demo-fail-nocorr-d08" + sfx)
-        assert d08["policy"].pop("warm_start_options") == PI0_OPTIONS
+        plain_row = "rft" if row in PI0_RFT_ROWS else "demo-fail-nocorr"
+        plain = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row=plain_row + sfx)
+        own = recipe_for("insert_grip_hold", 3, PROFILES["main"], threads=1, row=row + sfx)
+        assert own["policy"].pop("warm_start_options") == options
         if sfx:
-            assert d08["policy"]["train"]["options"] == {**tactile_regularisation(), **PI0_OPTIONS}
-            d08["policy"]["train"]["options"] = plain["policy"]["train"]["options"]
-        d08["name"] = plain["name"]
-        assert d08 == plain
+            assert own["policy"]["train"]["options"] == {**tactile_regularisation(), **options}
+            own["policy"]["train"]["options"] = plain["policy"]["train"]["options"]
+        own["name"] = plain["name"]
+        assert own == plain
     loop = object.__new__(_loop_classes()["demo-fail-nocorr"])
     with pytest.raises(NothingKept):
         loop._step("filter", None, lambda p: 1 / 0)
@@ -425,8 +431,10 @@ def test_the_d08_rows_share_one_pi0_and_a_draw_links_draw_0s(tmp_path, monkeypat
         def run(self):
             made[self.out.name] = self.links
             self.out.mkdir(parents=True, exist_ok=True)
-            if "base/policy" not in self.links:       # its own π₀, as the loop makes it
+            if "base/policy" not in self.links:       # its own π₀ and iteration 1, as the loop makes them
                 (self.out / "base" / "policy").mkdir(parents=True, exist_ok=True)
+                (self.out / "base" / "eval.json").write_text("{}")
+                (self.out / "iter-1" / "source").mkdir(parents=True, exist_ok=True)
             (self.out / "summary.json").write_text("{}")
 
     class Classes(dict):
@@ -452,6 +460,13 @@ def test_the_d08_rows_share_one_pi0_and_a_draw_links_draw_0s(tmp_path, monkeypat
     assert draw1["base/policy"] == base / "demo-fail-nocorr-d08" / "base/policy"
     assert draw1["iter-1/anchored"] == base / "demo-fail-nocorr-d08" / "iter-1/anchored"
     assert not (base / "demo-fail-nocorr-d08.draw1" / "base" / "policy").exists()
+    # rft-c1: its own π₀ until demo-fail-nocorr-c1[-reg] has made one, then that π₀ and its rollouts
+    rows("rft-c1-reg")
+    assert "base/policy" not in made["rft-c1-reg"] and "iter-1/source" not in made["rft-c1-reg"]
+    rows("demo-fail-nocorr-c1-reg")
+    rows("rft-c1")
+    for part in ("base/policy", "base/eval.json", "iter-1/source"):
+        assert made["rft-c1"][part] == base / "demo-fail-nocorr-c1-reg" / part
 
 
 def test_the_vision_counterpart_of_the_nocorr_row_is_vision_demo_fail_zero_keeping_nothing():
