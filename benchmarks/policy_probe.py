@@ -20,6 +20,9 @@
                                                   [--n-action-steps K] [--contact-steps K [--contact-force F]]
         a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S,
         re-planning every K actions (trained: 4), or at most every K while the fingertips press
+    uv run python benchmarks/policy_probe.py ceiling EVAL.json ... [--expert 0.971]
+        pooled evaluations by failure class (count, mean task score), and the task score if every episode
+        that grasped scored the expert's: what a policy that only presses better could reach
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
         one held-out episode, frame by frame: TCP, object, gripper command, dz, the board's normal force
     uv run python benchmarks/policy_probe.py reach TASK POLICY|expert [--episodes 40] [--out F]
@@ -358,6 +361,21 @@ def cmd_eval(a) -> None:
     torch.set_num_threads(1)        # one core per probe: two run side by side on the two-core machine
     _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale, a.n_action_steps,
               a.contact_steps, a.contact_force)
+
+
+def cmd_ceiling(a) -> None:
+    from collections import defaultdict
+
+    per = [p for f in a.evals for p in json.loads(Path(f).read_text())["per_episode"]]
+    by = defaultdict(list)
+    for p in per:
+        by[p["class"]].append(p["task_score"])
+    n, lost = len(per), by.get("no grasp", [])
+    print(f"{n} episodes: task score {np.mean([p['task_score'] for p in per]):.3f}; no grasp {len(lost)} "
+          f"({len(lost) / n:.3f}); if every other episode scored {a.expert}: "
+          f"{(sum(lost) + a.expert * (n - len(lost))) / n:.3f}")
+    for k, v in sorted(by.items(), key=lambda kv: -len(kv[1])):
+        print(f"  {k}: {len(v)}, mean task score {np.mean(v):.3f}")
 
 
 def cmd_trace(a) -> None:
@@ -1149,6 +1167,9 @@ def main() -> None:
     ca.add_argument("iter", nargs="+", help="insert loop iteration directories (anchored, candidates, kept)")
     ca.add_argument("--features", action="store_true",
                     help="also the AUC of other last-frame scores (smoothed p̂, TCP height, ridge on tactile / state)")
+    ce = sub.add_parser("ceiling")
+    ce.add_argument("evals", nargs="+", help="eval.json files with per_episode classes (evaluate_breakdown's)")
+    ce.add_argument("--expert", type=float, default=0.971, help="the expert's mean task score on the task")
     hz = sub.add_parser("horizon")
     hz.add_argument("iter", nargs="+", help="insert loop iteration directories (anchored, candidates)")
     hz.add_argument("--horizons", type=lambda v: [int(x) for x in v.split(",")], default=[12, 24, 36],
@@ -1157,7 +1178,7 @@ def main() -> None:
     {"bounds": cmd_bounds, "horizon": cmd_horizon, "jam-offset": cmd_jam_offset, "candidates": cmd_candidates,
      "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
      "label-error": cmd_label_error,
-     "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
+     "ceiling": cmd_ceiling, "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
      "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,
      "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections, "grasps": cmd_grasps}[a.cmd](a)
