@@ -18,8 +18,10 @@
         breakdown
     uv run python benchmarks/policy_probe.py eval TASK POLICY OUT [--episodes 30] [--guidance W] [--noise-scale S]
                                                   [--n-action-steps K] [--contact-steps K [--contact-force F]]
+                                                  [--contact-noise-scale S]
         a trained policy's held-out breakdown, at its own guidance or at W, its flow started from noise of std S,
-        re-planning every K actions (trained: 4), or at most every K while the fingertips press
+        re-planning every K actions (trained: 4), or at most every K while the fingertips press, with noise of
+        std S at the chunks sampled while they press
     uv run python benchmarks/policy_probe.py ceiling EVAL.json ... [--expert 0.971]
         pooled evaluations by failure class (count, mean task score), and the task score if every episode
         that grasped scored the expert's: what a policy that only presses better could reach
@@ -129,7 +131,8 @@ def cmd_sim(a) -> None:
 
 def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None,
               noise_scale: float | None = None, n_action_steps: int | None = None,
-              contact_steps: int | None = None, contact_force: float | None = None) -> None:
+              contact_steps: int | None = None, contact_force: float | None = None,
+              contact_noise_scale: float | None = None) -> None:
     from bench_policy import evaluate_breakdown
 
     from tacodata.policy.sim_adapter import load_sim_policy
@@ -144,7 +147,9 @@ def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: f
         pol.config.contact_action_steps = int(contact_steps)
     if contact_force is not None:
         pol.config.contact_force = float(contact_force)
-    if (noise_scale, n_action_steps, contact_steps, contact_force) != (None,) * 4:
+    if contact_noise_scale is not None:
+        pol.config.contact_noise_scale = float(contact_noise_scale)
+    if (noise_scale, n_action_steps, contact_steps, contact_force, contact_noise_scale) != (None,) * 5:
         pol.config.__post_init__()      # TacoConfig's checks on the new values
     r = evaluate_breakdown(task, pol, episodes=episodes, seed=0, size=64, length=None)
     (out / "eval.json").write_text(json.dumps(r))
@@ -360,7 +365,7 @@ def cmd_eval(a) -> None:
 
     torch.set_num_threads(1)        # one core per probe: two run side by side on the two-core machine
     _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale, a.n_action_steps,
-              a.contact_steps, a.contact_force)
+              a.contact_steps, a.contact_force, a.contact_noise_scale)
 
 
 def cmd_ceiling(a) -> None:
@@ -1094,6 +1099,9 @@ def main() -> None:
                         "trained: 4)")
     e.add_argument("--contact-steps", type=int, default=None,
                    help="re-plan at most every K actions while the fingertips press (above --contact-force)")
+    e.add_argument("--contact-noise-scale", type=float, default=None,
+                   help="the flow's starting noise std at chunks sampled while the fingertips press "
+                        "(TacoConfig.contact_noise_scale; elsewhere --noise-scale)")
     e.add_argument("--contact-force", type=float, default=None,
                    help="N of press (left + right pad force along the finger) that counts as contact "
                         "(default: the servo expert's CONTACT_FORCE, 3 N)")

@@ -722,9 +722,48 @@ def test_contact_action_steps_replan_while_the_fingertips_press(label_ds, tmp_pa
     bare = type(pre)(steps=[s for s in pre.steps if not isinstance(s, TactilePressStep)], name=pre.name)
     policy.config.contact_action_steps = 1
     policy.reset()
-    policy.select_action(bare(raw))
     with pytest.raises(ValueError, match=PRESS_KEY):
         policy.select_action(bare(raw))
     assert plans(10.0, 1, pre=with_press_step(bare)) == 8
     assert sum(isinstance(s, TactilePressStep) for s in with_press_step(with_press_step(bare)).steps) == 1
     assert any(isinstance(s, TactilePressStep) for s in load_policy(out)[1].steps)
+
+
+def test_contact_noise_scale_samples_the_chunks_planned_in_contact_at_its_own_std(label_ds, tmp_path):
+    """``contact_noise_scale`` S: a chunk sampled while the press is above ``contact_force`` starts
+    from noise of std S (the same draw of the generator scaled: the chunk of S times the unit
+    noise), one sampled out of contact from ``noise_scale``'s; a bad value is refused."""
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+    from tacodata.policy.training import FrameBank
+
+    _refused(label_ds, tmp_path, "contact_noise_scale", -0.5)
+    with pytest.raises(TacoError, match="use_tactile"):
+        train_policy(label_ds, tmp_path / "bad", steps=1, use_tactile=False, options={"contact_noise_scale": 1.0})
+    out = train_policy(label_ds, tmp_path / "pi", steps=5, batch_size=8, threads=1,
+                       options={"noise_scale": 0.5, "contact_noise_scale": 1.0})
+    policy, pre, _ = _load(out)
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, _ = bank.batch(torch.arange(0, 1))
+    raw = {k: (v[:, -1] if k == "observation.tactile" else v) for k, v in obs.items() if k.startswith("observation.")}
+
+    def first_action(press: float, seed: int = 4):
+        t = raw["observation.tactile"].clone()
+        t[:, 0], t[:, 6] = press / 2, press / 2
+        batch = pre({**raw, "observation.tactile": t})
+        policy.reset()
+        policy.generator = torch.Generator().manual_seed(seed)
+        return policy.select_action(batch), batch
+
+    def chunk_at(batch, scale, seed: int = 4):
+        b = {**batch, "observation.tactile": batch["observation.tactile"][:, None].expand(
+            -1, policy.config.tactile_history, -1)}
+        unit = torch.randn(1, policy.config.chunk_size, 7, generator=torch.Generator().manual_seed(seed))
+        return policy.predict_action_chunk(b, noise=scale * unit)[:, 0]
+
+    pressing, batch = first_action(10.0)
+    assert torch.allclose(pressing, chunk_at(batch, 1.0), atol=1e-6)
+    assert not torch.allclose(pressing, chunk_at(batch, 0.5), atol=1e-4)
+    free, batch = first_action(0.0)
+    assert torch.allclose(free, chunk_at(batch, 0.5), atol=1e-6)

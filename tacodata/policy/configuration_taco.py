@@ -98,6 +98,12 @@ class TacoConfig(PreTrainedConfig):
     # the eraser is open loop, so the spread of each sampled action is a random walk of the grasp
     # point (RESULTS-policy.md, session 10). Training is unchanged.
     noise_scale: float = 1.0
+    # The noise std while the fingertips press (the press above ``contact_force``, as for
+    # ``contact_action_steps``), at the chunks sampled then; None: ``noise_scale`` everywhere. Why: at
+    # noise 0.5 π₀ keeps nearly every grasp (no grasp 0–3 of 200 against about 26) but presses too
+    # hard in two scenes of three (RESULTS-policy.md, session 35): the approach wants the mode, the
+    # press the trained spread.
+    contact_noise_scale: float | None = None
 
     # Knowledge insulation: the image trunk (CNN, spatial softmax, prefix MLP) gets no updates.
     freeze_trunk: bool = False
@@ -165,6 +171,11 @@ class TacoConfig(PreTrainedConfig):
             raise ValueError(f"tactile_noise must be >= 0, got {self.tactile_noise}")
         if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
             raise ValueError(f"noise_scale must be a number >= 0, got {self.noise_scale}")
+        if self.contact_noise_scale is not None:
+            if not (math.isfinite(self.contact_noise_scale) and self.contact_noise_scale >= 0):
+                raise ValueError(f"contact_noise_scale must be a number >= 0 (or null), got {self.contact_noise_scale}")
+            if not self.use_tactile:
+                raise ValueError("contact_noise_scale reads the fingertips' press: it needs use_tactile")
         if not 0 <= self.label_dropout < 1:
             raise ValueError(f"label_dropout must be in [0, 1), got {self.label_dropout}")
         if len(self.cnn_channels) != 4:

@@ -431,18 +431,20 @@ class TacoPolicy(PreTrainedPolicy):
     # ---- inference ----------------------------------------------------------------------------
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], *, label: int | None = 1,
-                             guidance: float | None = None, noise: Tensor | None = None, **_) -> Tensor:
+                             guidance: float | None = None, noise: Tensor | None = None,
+                             noise_scale: float | None = None, **_) -> Tensor:
         """A normalised action chunk (B, chunk, A): Euler steps of the guided field from sigma = 1
         to 0. ``label`` 1 with ``guidance`` w (default: the config's) is the CFG policy; label 0 or
         None (the null label) with w = 1 give the conditional policies, for diagnostics. ``noise``
-        given is used as it is; drawn, it is scaled by the config's ``noise_scale``."""
+        given is used as it is; drawn, it is scaled by ``noise_scale`` (default: the config's)."""
         cfg = self.config
         w = cfg.guidance if guidance is None else float(guidance)
         z = self._prefix(batch, training=False)
         tactile = self._tactile(batch)
         b, dev = z.shape[0], z.device
         a_dim = self.model.expert.action_dim
-        x = noise if noise is not None else cfg.noise_scale * torch.randn(
+        scale = cfg.noise_scale if noise_scale is None else float(noise_scale)
+        x = noise if noise is not None else scale * torch.randn(
             b, cfg.chunk_size, a_dim, generator=self.generator, device="cpu").to(dev)
         y = None
         if cfg.use_advantage:
@@ -473,8 +475,8 @@ class TacoPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One action (B, A), re-planning a chunk every ``n_action_steps`` calls, or after
         ``contact_action_steps`` while the press (``observation.press``) is above ``contact_force``
-        in any batch row; keeps the tactile history since the last ``reset()`` (the first frame
-        repeated before it)."""
+        in any batch row (a chunk sampled then starts from noise of std ``contact_noise_scale``, if
+        set); keeps the tactile history since the last ``reset()`` (the first frame repeated before it)."""
         self.eval()
         if self.config.use_tactile:
             t = batch[TACTILE_KEY]
@@ -484,21 +486,26 @@ class TacoPolicy(PreTrainedPolicy):
                     self._tactile_hist.append(t)
             else:
                 self._tactile_hist.append(t)
-        every = self.config.contact_action_steps
-        if every is not None and self._queue and self._since_plan >= every:
+        cfg = self.config
+        every = cfg.contact_action_steps
+        pressing = None                      # read only where an option needs it
+        if every is not None or cfg.contact_noise_scale is not None:
             press = batch.get(PRESS_KEY)
             if press is None:
-                raise ValueError(f"taco: contact_action_steps needs {PRESS_KEY!r}, which the taco preprocessor "
-                                 "adds from the raw tactile (processor_taco.TactilePressStep)")
-            if bool((torch.as_tensor(press) > self.config.contact_force).any()):
-                self._queue.clear()          # in contact: a fresh chunk from this frame's touch
+                raise ValueError(f"taco: contact_action_steps and contact_noise_scale need {PRESS_KEY!r}, which "
+                                 "the taco preprocessor adds from the raw tactile (processor_taco.TactilePressStep)")
+            pressing = bool((torch.as_tensor(press) > cfg.contact_force).any())
+        if every is not None and self._queue and self._since_plan >= every and pressing:
+            self._queue.clear()              # in contact: a fresh chunk from this frame's touch
         if not self._queue:
             self._since_plan = 0
             batch = dict(batch)
-            if self.config.use_tactile:
+            if cfg.use_tactile:
                 batch[TACTILE_KEY] = torch.stack(list(self._tactile_hist), dim=1)
+            if pressing and cfg.contact_noise_scale is not None and "noise_scale" not in kwargs:
+                kwargs = {**kwargs, "noise_scale": cfg.contact_noise_scale}
             chunk = self.predict_action_chunk(batch, **kwargs)
-            self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
+            self._queue.extend(chunk[:, : cfg.n_action_steps].transpose(0, 1))
         self._step += 1
         self._since_plan += 1
         return self._queue.popleft()
