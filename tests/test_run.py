@@ -315,8 +315,8 @@ def test_policy_loop_closes(tmp_path):
     k's rollouts, π_k trained by CFG-RL on D_train(k) from π_{k−1}, every π evaluated on held-out
     scenes; the summary holds the success per iteration."""
     recipe = tmp_path / "p.yaml"
-    policy = ("policy: {train: {steps: 3, batch_size: 8}, warm_start_options: {tactile_dropout: 0.8}, "
-              "eval: {episodes: 2}}\n")
+    policy = ("policy: {train: {steps: 3, batch_size: 8}, "
+              "warm_start_options: {tactile_dropout: 0.8, contact_action_steps: 1}, eval: {episodes: 2}}\n")
     recipe.write_text(RECIPE.replace("backends:", policy + "backends:")
                       .replace("type: idvm, train:", "type: idvm, refit: none, train:"))
     res = run("run", recipe, "-o", tmp_path / "out")
@@ -338,9 +338,12 @@ def test_policy_loop_closes(tmp_path):
     assert set(demos.episodes_sidecar["source"].to_pylist()) == {"demo"} and demos.column("advantage").all()
     assert "π₀ (warm start on the demos)" in res.stdout and "π_k success" in res.stdout
     # warm_start_options are π₀'s alone (the plan says so): post-training sees the tactile channel whole
-    assert "π₀ warm-started on the demos (tactile_dropout=0.8)" in res.stderr + res.stdout
-    config = {p: json.loads((out / p / "policy/config.json").read_text()) for p in ("base", "iter-1")}
+    printed = " ".join((res.stderr + res.stdout).split())             # the plan line may wrap
+    assert "π₀ warm-started on the demos (tactile_dropout=0.8, contact_action_steps=1)" in printed
+    config = {p: json.loads((out / p / "policy/config.json").read_text()) for p in ("base", "iter-1", "iter-2")}
     assert config["base"]["tactile_dropout"] == 0.8 and config["iter-1"]["tactile_dropout"] == 0.0
+    # an inference option of π₀ carries on: every policy the loop deploys re-plans in contact
+    assert [config[p]["contact_action_steps"] for p in config] == [1, 1, 1]
 
 
 def test_policy_options_are_checked_before_any_work(tmp_path):

@@ -99,10 +99,10 @@ class TacoConfig(PreTrainedConfig):
     # point (RESULTS-policy.md, session 10). Training is unchanged.
     noise_scale: float = 1.0
     # The noise std while the fingertips press (the press above ``contact_force``, as for
-    # ``contact_action_steps``), at the chunks sampled then; None: ``noise_scale`` everywhere. Why: at
-    # noise 0.5 π₀ keeps nearly every grasp (no grasp 0–3 of 200 against about 26) but presses too
-    # hard in two scenes of three (RESULTS-policy.md, session 35): the approach wants the mode, the
-    # press the trained spread.
+    # ``contact_action_steps``), at the chunks sampled then; None: ``noise_scale`` everywhere. Tried
+    # because at noise 0.5 π₀ keeps nearly every grasp but presses too hard; measured, it does not
+    # help: with 0.5 before contact and 1 in contact the press stays too hard (narrow board, π₀
+    # re-planning in contact: 0.180 against 0.440 at 1 everywhere; RESULTS-policy.md, session 35).
     contact_noise_scale: float | None = None
 
     # Knowledge insulation: the image trunk (CNN, spatial softmax, prefix MLP) gets no updates.
