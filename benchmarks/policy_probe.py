@@ -1104,7 +1104,7 @@ def main() -> None:
                         "(TacoConfig.contact_noise_scale; elsewhere --noise-scale)")
     e.add_argument("--contact-force", type=float, default=None,
                    help="N of press (left + right pad force along the finger) that counts as contact "
-                        "(default: the servo expert's CONTACT_FORCE, 3 N)")
+                        "(default: the policy's contact_force, 3 N, the servo expert's CONTACT_FORCE)")
     t = sub.add_parser("trace")
     t.add_argument("task")
     t.add_argument("policy")

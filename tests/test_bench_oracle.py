@@ -419,7 +419,8 @@ def test_the_own_pi0_rows_change_only_their_warm_start_options(row, options):
 def test_the_d08_rows_share_one_pi0_and_a_draw_links_draw_0s(tmp_path, monkeypatch):
     """The bench's links for the rows with their own π₀ (the loops stood in by a recorder: what is
     checked is which directory each row takes its π₀ and iteration 1 from). The first of
-    demo-fail-nocorr-d08[-reg] makes π₀, the second links it; a --draw 1 links its row's draw 0."""
+    demo-fail-nocorr-d08[-reg] makes π₀, the second links it; a --draw 1 links its row's draw 0;
+    rft-c1 links demo-fail-nocorr-c1's π₀ and iteration-1 rollouts once they exist."""
     import bench_policy as bp
 
     made = {}
