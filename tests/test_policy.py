@@ -338,11 +338,14 @@ def test_policy_eval_is_reproducible(sim_train, tmp_path):
     assert written["contact_action_steps"] is None
     assert load_sim_policy(pi, contact_steps=2).config.contact_action_steps == 2
     assert load_sim_policy(pi, contact_steps=0).config.contact_action_steps is None
-    for bad in ("-1", "5"):                     # 5: above the 4 actions executed per chunk
-        res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "1", "--contact-steps", bad,
-                  "-o", tmp_path / "rc.json")
-        assert res.returncode == 2 and res.stderr.startswith("error:") and "contact" in res.stderr, res.stderr
-        assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "rc.json").exists()
+    res = cli("policy", "eval", pi, "--task", "wipe_whiteboard", "--episodes", "1", "--contact-steps", "-1",
+              "-o", tmp_path / "rc.json")
+    assert res.returncode == 2 and res.stderr.startswith("error:") and "--contact-steps" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "rc.json").exists()
+    from tacodata.errors import TacoError
+
+    with pytest.raises(TacoError, match="contact_action_steps must be in"):     # above the 4 actions per chunk
+        load_sim_policy(pi, contact_steps=5)
     res = cli("policy", "train", sim_train.root, "-o", tmp_path / "pc", "--steps", "1", "--contact-steps", "5")
     assert res.returncode == 2 and res.stderr.startswith("error:") and "--contact-steps" in res.stderr
     assert not (tmp_path / "pc").exists()
