@@ -679,13 +679,14 @@ def test_contact_action_steps_replan_while_the_fingertips_press(label_ds, tmp_pa
     _refused(label_ds, tmp_path, "contact_action_steps", 0)
     _refused(label_ds, tmp_path, "contact_action_steps", 5)           # above n_action_steps = 4
     _refused(label_ds, tmp_path, "contact_force", float("nan"))
+    _refused(label_ds, tmp_path, "contact_action_steps", 1.5)
     from tacodata.errors import TacoError
     from tacodata.policy import train_policy
 
     with pytest.raises(TacoError, match="use_tactile"):
         train_policy(label_ds, tmp_path / "bad", steps=1, use_tactile=False, options={"contact_action_steps": 1})
-    out = train_policy(label_ds, tmp_path / "pi", steps=5, batch_size=8, threads=1,
-                       options={"contact_action_steps": 1, "contact_force": 4.0})
+    out = train_policy(label_ds, tmp_path / "pi", steps=5, batch_size=8, threads=1,     # 1.0: as K=V parses it
+                       options={"contact_action_steps": 1.0, "contact_force": 4.0})
     saved = (out / "policy_preprocessor.json").read_text()
     assert "TactilePressStep" in saved
     policy, pre, _ = _load(out)

@@ -152,6 +152,10 @@ class TacoConfig(PreTrainedConfig):
         if self.n_action_steps < 1 or self.n_action_steps > self.chunk_size:
             raise ValueError(f"n_action_steps must be in [1, chunk_size={self.chunk_size}], got {self.n_action_steps}")
         if self.contact_action_steps is not None:
+            k = self.contact_action_steps
+            if isinstance(k, bool) or not isinstance(k, int | float) or k != int(k):
+                raise ValueError(f"contact_action_steps must be a whole number of actions (or null: off), got {k!r}")
+            self.contact_action_steps = int(k)   # saved as an int: config.json's decoder refuses 1.0
             if not 1 <= self.contact_action_steps <= self.n_action_steps:
                 raise ValueError(f"contact_action_steps must be in [1, n_action_steps={self.n_action_steps}] "
                                  f"(or null: off), got {self.contact_action_steps}")
