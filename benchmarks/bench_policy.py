@@ -407,6 +407,7 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
     r = merge_recipe(r, over)
     if row == "nofilter":
         r["filter"] = {**r["filter"], "k2": prof["k1"], "tau_p": -1e9, "workspace": [-10, 10, -10, 10, -10, 10]}
+    pi0_row = PI0_RFT_ROWS.get(row, row)   # the row whose π₀ options this row's π₀ takes
     r["policy"] = {
         "train": {
             "steps": prof["steps"],
@@ -416,12 +417,10 @@ def recipe_for(task: str, seed: int, prof: dict, *, threads: int, row: str, draw
             "use_tactile": not notac,
             "use_advantage": True,
             **({"guidance": prof["guidance"]} if prof.get("guidance") is not None else {}),
-            **({"options": {**tactile_regularisation(), **PI0_OPTIONS.get(PI0_RFT_ROWS.get(row, row), {})}}
-               if reg else {}),
+            **({"options": {**tactile_regularisation(), **PI0_OPTIONS.get(pi0_row, {})}} if reg else {}),
         },
         "warm_start_steps": prof["warm_steps"],
-        **({"warm_start_options": dict(PI0_OPTIONS[PI0_RFT_ROWS.get(row, row)])}
-           if PI0_RFT_ROWS.get(row, row) in PI0_ROWS else {}),
+        **({"warm_start_options": dict(PI0_OPTIONS[pi0_row])} if pi0_row in PI0_ROWS else {}),
         "eval": {"episodes": prof["episodes"], "seed": 0},
     }
     r["name"] = f"{task}-{name}-seed{seed}" + (f"-draw{draw}" if draw else "")

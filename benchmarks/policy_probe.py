@@ -23,8 +23,9 @@
         re-planning every K actions (trained: 4), or at most every K while the fingertips press, with noise of
         std S at the chunks sampled while they press
     uv run python benchmarks/policy_probe.py ceiling EVAL.json ... [--expert 0.971]
-        pooled evaluations by failure class (count, mean task score), and the task score if every episode
-        that grasped scored the expert's: what a policy that only presses better could reach
+        pooled evaluations: success [Wilson 95 % over the pooled episodes], task score, each failure class
+        (count, mean task score), and the task score if every episode that grasped scored the expert's:
+        what a policy that only presses better could reach
     uv run python benchmarks/policy_probe.py trace TASK POLICY [--episode 0]
         one held-out episode, frame by frame: TCP, object, gripper command, dz, the board's normal force
     uv run python benchmarks/policy_probe.py reach TASK POLICY|expert [--episodes 40] [--out F]
@@ -375,8 +376,13 @@ def cmd_ceiling(a) -> None:
     by = defaultdict(list)
     for p in per:
         by[p["class"]].append(p["task_score"])
+    from tacodata.sim.deploy import wilson
+
     n, lost = len(per), by.get("no grasp", [])
-    print(f"{n} episodes: task score {np.mean([p['task_score'] for p in per]):.3f}; no grasp {len(lost)} "
+    wins = sum(p["outcome"] == "success" for p in per)
+    lo, hi = wilson(wins, n)
+    print(f"{n} episodes: success {wins / n:.3f} [{lo:.3f}, {hi:.3f}], task score "
+          f"{np.mean([p['task_score'] for p in per]):.3f}; no grasp {len(lost)} "
           f"({len(lost) / n:.3f}); if every other episode scored {a.expert}: "
           f"{(sum(lost) + a.expert * (n - len(lost))) / n:.3f}")
     for k, v in sorted(by.items(), key=lambda kv: -len(kv[1])):

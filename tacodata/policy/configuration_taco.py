@@ -159,8 +159,6 @@ class TacoConfig(PreTrainedConfig):
             if not 1 <= self.contact_action_steps <= self.n_action_steps:
                 raise ValueError(f"contact_action_steps must be in [1, n_action_steps={self.n_action_steps}] "
                                  f"(or null: off), got {self.contact_action_steps}")
-            if not self.use_tactile:
-                raise ValueError("contact_action_steps reads the fingertips' press: it needs use_tactile")
         if not (math.isfinite(self.contact_force) and self.contact_force >= 0):
             raise ValueError(f"contact_force must be a number of N >= 0, got {self.contact_force}")
         if self.tactile_history < 1:
@@ -178,8 +176,9 @@ class TacoConfig(PreTrainedConfig):
         if self.contact_noise_scale is not None:
             if not (math.isfinite(self.contact_noise_scale) and self.contact_noise_scale >= 0):
                 raise ValueError(f"contact_noise_scale must be a number >= 0 (or null), got {self.contact_noise_scale}")
-            if not self.use_tactile:
-                raise ValueError("contact_noise_scale reads the fingertips' press: it needs use_tactile")
+        contact = [n for n in ("contact_action_steps", "contact_noise_scale") if getattr(self, n) is not None]
+        if contact and not self.use_tactile:
+            raise ValueError(f"{' and '.join(contact)} read the fingertips' press: use_tactile is needed")
         if not 0 <= self.label_dropout < 1:
             raise ValueError(f"label_dropout must be in [0, 1), got {self.label_dropout}")
         if len(self.cnn_channels) != 4:

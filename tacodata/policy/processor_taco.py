@@ -31,7 +31,9 @@ class TactilePressStep(ObservationProcessorStep):
 
     It runs before the normaliser, so the policy's contact test is in newtons whatever the
     training data's statistics. Without tactile in the observation it adds nothing. Not in the
-    registry: the saved pipeline names it by its import path, which loads it."""
+    registry: the saved pipeline names it by its import path, which loads it. The sum is
+    ``tacodata.sim.normal_force``'s, written again here because importing ``tacodata.sim`` loads
+    MuJoCo, which a policy trained or deployed off the simulator (lerobot-train, a robot) has no use for."""
 
     def observation(self, observation: dict) -> dict:
         t = observation.get(TACTILE_KEY)
