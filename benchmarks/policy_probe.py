@@ -133,7 +133,7 @@ def cmd_sim(a) -> None:
 def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None,
               noise_scale: float | None = None, n_action_steps: int | None = None,
               contact_steps: int | None = None, contact_force: float | None = None,
-              contact_noise_scale: float | None = None) -> None:
+              contact_noise_scale: float | None = None, early_noise: str | None = None) -> None:
     from bench_policy import evaluate_breakdown
 
     from tacodata.policy.sim_adapter import load_sim_policy
@@ -152,9 +152,26 @@ def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: f
         pol.config.contact_noise_scale = float(contact_noise_scale)
     if (noise_scale, n_action_steps, contact_steps, contact_force, contact_noise_scale) != (None,) * 5:
         pol.config.__post_init__()      # TacoConfig's checks on the new values
+    if early_noise is not None:         # a probe, not a policy option: the flow's noise std by frame
+        until, scale = early_noise.split(":")
+        _noise_before(pol.policy, int(until), float(scale))
     r = evaluate_breakdown(task, pol, episodes=episodes, seed=0, size=64, length=None)
     (out / "eval.json").write_text(json.dumps(r))
     print(json.dumps({k: r[k] for k in ("success_rate", "wilson95", "task_score", "classes")}))
+
+
+def _noise_before(policy, frame: int, scale: float) -> None:
+    """Chunks ``policy`` samples before episode frame ``frame`` start from noise of std ``scale``
+    (the grasp phase: session 35 found noise 0.5 keeps nearly every grasp and presses too hard).
+    The frame is the policy's own count of actions since its reset."""
+    sample = policy.predict_action_chunk
+
+    def predict(batch, **kwargs):
+        if policy._step < frame and "noise_scale" not in kwargs:
+            kwargs = {**kwargs, "noise_scale": scale}
+        return sample(batch, **kwargs)
+
+    policy.predict_action_chunk = predict
 
 
 def cmd_base(a) -> None:
@@ -178,11 +195,18 @@ def cmd_base(a) -> None:
 
 
 def _options(pairs: list[str]) -> dict:
-    """``K=V`` policy options: ``true``/``false`` are booleans, anything else a number."""
+    """``K=V`` policy options: ``true``/``false`` are booleans, a whole number an int (TacoConfig's
+    int fields: ``augment_shift=0``, ``n_action_steps=2``), anything else a float."""
     opts = {}
     for kv in pairs:
         k, v = kv.split("=", 1)
-        opts[k] = v.lower() == "true" if v.lower() in ("true", "false") else float(v)
+        if v.lower() in ("true", "false"):
+            opts[k] = v.lower() == "true"
+        else:
+            try:
+                opts[k] = int(v)
+            except ValueError:
+                opts[k] = float(v)
     return opts
 
 
@@ -366,7 +390,7 @@ def cmd_eval(a) -> None:
 
     torch.set_num_threads(1)        # one core per probe: two run side by side on the two-core machine
     _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale, a.n_action_steps,
-              a.contact_steps, a.contact_force, a.contact_noise_scale)
+              a.contact_steps, a.contact_force, a.contact_noise_scale, a.early_noise)
 
 
 def cmd_ceiling(a) -> None:
@@ -411,6 +435,63 @@ def cmd_trace(a) -> None:
         force = f" board force {m['normal_force']:.0f} N" if "normal_force" in m else ""
         print(f"{t:3d} tcp {np.round(m['tcp'], 3)} object {np.round(m['object'], 3)} grip {x[6]:.2f} "
               f"dz {1000 * x[2]:.1f} mm{force}")
+
+
+def cmd_servo(a) -> None:
+    """Does POLICY lift when the fingertips press harder, as the servo expert does? Along the
+    expert's own episodes on N held-out scenes (``eval_seeds(0, N)``), at every stroke frame whose
+    press (left.fx + right.fx) is above 3 N, POLICY is asked afresh (reset, so its whole tactile
+    history is this frame's) for its first action with the press moved by each of ``--deltas`` N
+    (half on each pad's fx), the flow started from zero noise. Reported: the mean z of that action
+    (mm per frame) at each offset and its least-squares slope in mm per N, against the expert's
+    (the servo lifts 1 / SERVO_STIFFNESS = 0.4 mm per N of press above its 33 N, at most 4 mm)."""
+    import torch
+
+    from tacodata.policy.sim_adapter import load_sim_policy
+    from tacodata.sim.deploy import eval_seeds
+    from tacodata.sim.env import SimEnv
+    from tacodata.sim.episodes import record_episode
+    from tacodata.sim.tasks.wipe_whiteboard_servo import CONTACT_FORCE, press_force
+
+    torch.set_num_threads(1)
+    pol = load_sim_policy(a.policy, seed=0, guidance=a.guidance)
+    pol.config.noise_scale = 0.0
+    deltas = [float(x) for x in a.deltas.split(",")]
+    dz = {d: [] for d in deltas}
+    expert_dz, force = [], []
+    with SimEnv(a.task, size=64, render=True) as env:
+        for s in eval_seeds(0, a.episodes):
+            env.reset(s)
+            frames = env._plan[0]
+            press, end = frames[env.spec.phases["press"]], frames[env.spec.phases["wipe_end"]]
+
+            def act(obs, press=press, end=end):
+                x = env.expert_action()
+                f = press_force(obs["observation.tactile"])
+                if press <= env.t and env.t + 1 <= end and f > CONTACT_FORCE:   # the servo's frames, not the lift
+                    force.append(f)
+                    expert_dz.append(1000 * float(x[2]))
+                    for d in deltas:
+                        tac = np.array(obs["observation.tactile"], np.float32)
+                        tac[0] += d / 2
+                        tac[6] += d / 2
+                        pol.reset()
+                        dz[d].append(1000 * float(pol.act({**obs, "observation.tactile": tac})[2]))
+                return x
+
+            record_episode(env, act, source="rollout")
+    mean = {d: round(float(np.mean(v)), 3) for d, v in dz.items()}
+    slope = float(np.polyfit(deltas, [mean[d] for d in deltas], 1)[0])
+    ef = np.array(force)
+    res = {"policy": a.policy, "episodes": a.episodes, "frames": len(force), "guidance": a.guidance,
+           "mean_press_N": round(float(ef.mean()), 1), "policy_dz_mm_by_delta_N": mean,
+           "policy_slope_mm_per_N": round(slope, 4), "expert_slope_mm_per_N": round(1000 / 2500.0, 4),
+           "expert_dz_mm_mean": round(float(np.mean(expert_dz)), 3),
+           "expert_dz_against_press_slope_mm_per_N": round(float(np.polyfit(ef, expert_dz, 1)[0]), 4)}
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(res))
+    print(json.dumps(res))
 
 
 def cmd_reach(a) -> None:
@@ -1108,6 +1189,9 @@ def main() -> None:
     e.add_argument("--contact-noise-scale", type=float, default=None,
                    help="the flow's starting noise std at chunks sampled while the fingertips press "
                         "(TacoConfig.contact_noise_scale; elsewhere --noise-scale)")
+    e.add_argument("--early-noise", default=None, metavar="FRAME:SCALE",
+                   help="a probe: chunks sampled before episode frame FRAME start from noise of std SCALE "
+                        "(e.g. 20:0.5, the expert's lift is at frame 20 of 45)")
     e.add_argument("--contact-force", type=float, default=None,
                    help="N of press (left + right pad force along the finger) that counts as contact "
                         "(default: the policy's contact_force, 3 N, the servo expert's CONTACT_FORCE)")
@@ -1115,6 +1199,13 @@ def main() -> None:
     t.add_argument("task")
     t.add_argument("policy")
     t.add_argument("--episode", type=int, default=0)
+    sv = sub.add_parser("servo")
+    sv.add_argument("task")
+    sv.add_argument("policy")
+    sv.add_argument("--episodes", type=int, default=20)
+    sv.add_argument("--deltas", default="-10,0,10", help="N added to the press (comma-separated)")
+    sv.add_argument("--guidance", type=float, default=None)
+    sv.add_argument("--out", default=None, help="also write the result here (JSON)")
     r = sub.add_parser("reach")
     r.add_argument("task")
     r.add_argument("policy", help="a policy directory, or expert")
@@ -1193,7 +1284,7 @@ def main() -> None:
      "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
      "label-error": cmd_label_error,
      "ceiling": cmd_ceiling, "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
-     "reach": cmd_reach, "labels": cmd_labels, "spread": cmd_spread,
+     "reach": cmd_reach, "servo": cmd_servo, "labels": cmd_labels, "spread": cmd_spread,
      "byparam": cmd_byparam,
      "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections, "grasps": cmd_grasps}[a.cmd](a)
 
