@@ -494,6 +494,59 @@ def cmd_servo(a) -> None:
     print(json.dumps(res))
 
 
+def cmd_grasp_height(a) -> None:
+    """Where POLICY holds the eraser and how low it presses, with the flow's noise at 1 and at 0.5
+    before frame 20 (``--early-noise``'s probe), beside the expert: over N held-out scenes, the
+    median of TCP − eraser height while held at frames 22–29, the lowest TCP height in contact, the
+    mean contact force and the failure classes (wipe tasks)."""
+    import torch
+    from bench_policy import failure_class
+
+    from tacodata.policy.sim_adapter import load_sim_policy
+    from tacodata.sim.deploy import eval_seeds
+    from tacodata.sim.env import SimEnv
+    from tacodata.sim.episodes import record_episode
+
+    torch.set_num_threads(1)
+    res = {}
+    for mode in ("noise 1", "noise 0.5 before frame 20", "expert"):
+        pol = None
+        if mode != "expert":
+            pol = load_sim_policy(a.policy, seed=0)
+            if mode != "noise 1":
+                _noise_before(pol.policy, 20, 0.5)
+        rows = []
+        with SimEnv(a.task, size=64, render=pol is not None) as env:
+            for s in eval_seeds(0, a.episodes):
+                env.reset(s)
+                if pol is not None:
+                    pol.reset()
+                act = (lambda obs, pol=pol: np.asarray(pol.act(obs), np.float32)) if pol is not None else \
+                    (lambda obs, env=env: env.expert_action())
+                _, side, mets = record_episode(env, act, source="rollout", render=pol is not None)
+                held = [m["tcp"][2] - m["object"][2] for m in mets[22:30] if m["grasped"]]
+                f = [m["normal_force"] for m in mets if m["contact"]]
+                z = [m["tcp"][2] for m in mets if m["contact"]]
+                rows.append({"held_mm": 1000 * float(np.median(held)) if held else None,
+                             "mean_force": float(np.mean(f)) if f else None,
+                             "lowest_contact_z_mm": 1000 * float(min(z)) if z else None,
+                             "class": failure_class(a.task, mets, side["outcome"] == "success")})
+
+        def stat(key, rows=rows):
+            v = [r[key] for r in rows if r[key] is not None]
+            return [round(float(np.mean(v)), 1), round(float(np.std(v)), 1)]
+
+        classes = {}
+        for r in rows:
+            classes[r["class"]] = classes.get(r["class"], 0) + 1
+        res[mode] = {"tcp_above_eraser_mm": stat("held_mm"), "lowest_contact_tcp_z_mm": stat("lowest_contact_z_mm"),
+                     "mean_contact_force_N": stat("mean_force"), "classes": classes}
+        print(mode, json.dumps(res[mode]), flush=True)
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps({"policy": a.policy, "episodes": a.episodes, **res}))
+
+
 def cmd_reach(a) -> None:
     """Does POLICY aim its grasp at the object? Over N held-out scenes (``eval_seeds(0, N)``, each
     run with the policy's noise for that episode, as in an evaluation), at the frame its gripper
@@ -1199,6 +1252,11 @@ def main() -> None:
     t.add_argument("task")
     t.add_argument("policy")
     t.add_argument("--episode", type=int, default=0)
+    gh = sub.add_parser("grasp-height")
+    gh.add_argument("task")
+    gh.add_argument("policy")
+    gh.add_argument("--episodes", type=int, default=60)
+    gh.add_argument("--out", default=None, help="also write the result here (JSON)")
     sv = sub.add_parser("servo")
     sv.add_argument("task")
     sv.add_argument("policy")
@@ -1284,7 +1342,8 @@ def main() -> None:
      "grip-dips": cmd_grip_dips, "idvm-error": cmd_idvm_error, "idvm-size": cmd_idvm_size,
      "label-error": cmd_label_error,
      "ceiling": cmd_ceiling, "sim": cmd_sim, "base": cmd_base, "post": cmd_post, "eval": cmd_eval, "trace": cmd_trace,
-     "reach": cmd_reach, "servo": cmd_servo, "labels": cmd_labels, "spread": cmd_spread,
+     "reach": cmd_reach, "servo": cmd_servo, "grasp-height": cmd_grasp_height, "labels": cmd_labels,
+     "spread": cmd_spread,
      "byparam": cmd_byparam,
      "fit": cmd_fit, "anchors": cmd_anchors, "corrections": cmd_corrections, "grasps": cmd_grasps}[a.cmd](a)
 
