@@ -444,15 +444,18 @@ def cmd_servo(a) -> None:
     history is this frame's) for its first action with the press moved by each of ``--deltas`` N
     (half on each pad's fx), the flow started from zero noise. Reported: the mean z of that action
     (mm per frame) at each offset and its least-squares slope in mm per N, against the expert's
-    (the servo lifts 1 / SERVO_STIFFNESS = 0.4 mm per N of press above its 33 N, at most 4 mm)."""
+    (the servo lifts 1 / SERVO_STIFFNESS = 0.4 mm per N of press above its 33 N, at most 4 mm).
+    Wipe tasks only (their press and stroke)."""
     import torch
 
     from tacodata.policy.sim_adapter import load_sim_policy
     from tacodata.sim.deploy import eval_seeds
     from tacodata.sim.env import SimEnv
     from tacodata.sim.episodes import record_episode
-    from tacodata.sim.tasks.wipe_whiteboard_servo import CONTACT_FORCE, press_force
+    from tacodata.sim.tasks.wipe_whiteboard_servo import CONTACT_FORCE, SERVO_STIFFNESS, press_force
 
+    if not a.task.startswith("wipe_whiteboard"):
+        raise SystemExit(f"error: servo probes a wipe_whiteboard task's press, got {a.task}")
     torch.set_num_threads(1)
     pol = load_sim_policy(a.policy, seed=0, guidance=a.guidance)
     pol.config.noise_scale = 0.0
@@ -485,7 +488,7 @@ def cmd_servo(a) -> None:
     ef = np.array(force)
     res = {"policy": a.policy, "episodes": a.episodes, "frames": len(force), "guidance": a.guidance,
            "mean_press_N": round(float(ef.mean()), 1), "policy_dz_mm_by_delta_N": mean,
-           "policy_slope_mm_per_N": round(slope, 4), "expert_slope_mm_per_N": round(1000 / 2500.0, 4),
+           "policy_slope_mm_per_N": round(slope, 4), "expert_slope_mm_per_N": round(1000 / SERVO_STIFFNESS, 4),
            "expert_dz_mm_mean": round(float(np.mean(expert_dz)), 3),
            "expert_dz_against_press_slope_mm_per_N": round(float(np.polyfit(ef, expert_dz, 1)[0]), 4)}
     if a.out:

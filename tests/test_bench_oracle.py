@@ -486,3 +486,16 @@ def test_the_vision_counterpart_of_the_nocorr_row_is_vision_demo_fail_zero_keepi
     loop = object.__new__(_loop_classes()["vision-demo-fail-nocorr"])
     with pytest.raises(NothingKept):
         loop._step("filter", None, lambda p: 1 / 0)
+
+
+def test_probe_options_keep_whole_numbers_ints():
+    """policy_probe.py's ``--option K=V``: a whole number is an int (TacoConfig's int fields, e.g.
+    augment_shift; session 35's contact_action_steps given as 1.0 was refused by config.json's
+    decoder at load), a decimal a float, true/false booleans."""
+    from policy_probe import _options
+
+    opts = _options(["augment_shift=0", "contact_action_steps=1", "tactile_noise=0.3", "use_time=true",
+                     "freeze_trunk=False", "tactile_dropout=1e-1"])
+    assert opts == {"augment_shift": 0, "contact_action_steps": 1, "tactile_noise": 0.3, "use_time": True,
+                    "freeze_trunk": False, "tactile_dropout": 0.1}
+    assert type(opts["augment_shift"]) is int and type(opts["tactile_noise"]) is float
