@@ -440,11 +440,14 @@ def cmd_trace(a) -> None:
 def cmd_servo(a) -> None:
     """Does POLICY lift when the fingertips press harder, as the servo expert does? Along the
     expert's own episodes on N held-out scenes (``eval_seeds(0, N)``), at every stroke frame whose
-    press (left.fx + right.fx) is above 3 N, POLICY is asked afresh (reset, so its whole tactile
-    history is this frame's) for its first action with the press moved by each of ``--deltas`` N
-    (half on each pad's fx), the flow started from zero noise. Reported: the mean z of that action
-    (mm per frame) at each offset and its least-squares slope in mm per N, against the expert's
-    (the servo lifts 1 / SERVO_STIFFNESS = 0.4 mm per N of press above its 33 N, at most 4 mm).
+    press (left.fx + right.fx) is above 3 N, POLICY is asked afresh for its first action with the
+    press moved by each of ``--deltas`` N (half on each pad's fx), the flow started from zero noise:
+    reset, then fed the episode's last ``tactile_history`` observations with the press moved the
+    same (its history is the real one, shifted), a fresh chunk sampled at this frame; with
+    ``--constant-history`` it sees this frame alone (reset, its whole history this frame's).
+    Reported: the mean z of that action (mm per frame) at each offset and its least-squares slope
+    in mm per N, against the expert's (the servo lifts 1 / SERVO_STIFFNESS = 0.4 mm per N of press
+    above its 33 N, at most 4 mm).
     Wipe tasks only (their press and stroke)."""
     import torch
 
@@ -462,24 +465,34 @@ def cmd_servo(a) -> None:
     deltas = [float(x) for x in a.deltas.split(",")]
     dz = {d: [] for d in deltas}
     expert_dz, force = [], []
+    history = 1 if a.constant_history else pol.config.tactile_history
+
+    def moved(obs, d):
+        tac = np.array(obs["observation.tactile"], np.float32)
+        tac[0] += d / 2
+        tac[6] += d / 2
+        return {**obs, "observation.tactile": tac}
+
     with SimEnv(a.task, size=64, render=True) as env:
         for s in eval_seeds(0, a.episodes):
             env.reset(s)
             frames = env._plan[0]
             press, end = frames[env.spec.phases["press"]], frames[env.spec.phases["wipe_end"]]
+            seen = []
 
-            def act(obs, press=press, end=end):
+            def act(obs, press=press, end=end, seen=seen):
                 x = env.expert_action()
+                seen.append(obs)
                 f = press_force(obs["observation.tactile"])
                 if press <= env.t and env.t + 1 <= end and f > CONTACT_FORCE:   # the servo's frames, not the lift
                     force.append(f)
                     expert_dz.append(1000 * float(x[2]))
                     for d in deltas:
-                        tac = np.array(obs["observation.tactile"], np.float32)
-                        tac[0] += d / 2
-                        tac[6] += d / 2
                         pol.reset()
-                        dz[d].append(1000 * float(pol.act({**obs, "observation.tactile": tac})[2]))
+                        for past in seen[-history:-1]:          # the history, shifted the same
+                            pol.act(moved(past, d))
+                        pol.policy._queue.clear()               # a fresh chunk at this frame
+                        dz[d].append(1000 * float(pol.act(moved(obs, d))[2]))
                 return x
 
             record_episode(env, act, source="rollout")
@@ -487,6 +500,7 @@ def cmd_servo(a) -> None:
     slope = float(np.polyfit(deltas, [mean[d] for d in deltas], 1)[0])
     ef = np.array(force)
     res = {"policy": a.policy, "episodes": a.episodes, "frames": len(force), "guidance": a.guidance,
+           "history": "constant" if a.constant_history else "real, shifted",
            "mean_press_N": round(float(ef.mean()), 1), "policy_dz_mm_by_delta_N": mean,
            "policy_slope_mm_per_N": round(slope, 4), "expert_slope_mm_per_N": round(1000 / SERVO_STIFFNESS, 4),
            "expert_dz_mm_mean": round(float(np.mean(expert_dz)), 3),
@@ -1266,6 +1280,8 @@ def main() -> None:
     sv.add_argument("--episodes", type=int, default=20)
     sv.add_argument("--deltas", default="-10,0,10", help="N added to the press (comma-separated)")
     sv.add_argument("--guidance", type=float, default=None)
+    sv.add_argument("--constant-history", action="store_true",
+                    help="the policy sees the probed frame alone (its whole tactile history that frame's)")
     sv.add_argument("--out", default=None, help="also write the result here (JSON)")
     r = sub.add_parser("reach")
     r.add_argument("task")

@@ -771,3 +771,43 @@ def test_contact_noise_scale_samples_the_chunks_planned_in_contact_at_its_own_st
     assert not torch.allclose(pressing, chunk_at(batch, 0.5), atol=1e-4)
     free, batch = first_action(0.0)
     assert torch.allclose(free, chunk_at(batch, 0.5), atol=1e-6)
+
+
+def test_contact_z_weight_weights_the_z_loss_of_the_samples_in_contact(label_ds, tmp_path):
+    """``contact_z_weight`` W: the flow loss of a training sample whose press (the window's latest
+    frame, in N) is above ``contact_force`` counts its z action W times; other samples' losses and
+    the other action dimensions are untouched (the same random draws, W = 1, 2, 3: linear in W on
+    the samples in contact, equal elsewhere). Bad values and a policy without tactile are refused."""
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+    from tacodata.policy.training import FrameBank
+
+    _refused(label_ds, tmp_path, "contact_z_weight", 0.0)
+    _refused(label_ds, tmp_path, "contact_z_weight", float("inf"))
+    with pytest.raises(TacoError, match="use_tactile"):
+        train_policy(label_ds, tmp_path / "bad", steps=1, use_tactile=False, options={"contact_z_weight": 5.0})
+    out = train_policy(label_ds, tmp_path / "pi", steps=5, batch_size=8, threads=1, options={"contact_z_weight": 5.0})
+    policy, pre, _ = _load(out)
+    assert policy.config.contact_z_weight == 5.0
+    bank = FrameBank(label_ds, policy.config.image_size, policy.config.chunk_size, policy.config.tactile_history,
+                     use_advantage=True)
+    obs, extra = bank.batch(torch.arange(0, 6))
+    t = obs["observation.tactile"].clone()
+    press = torch.tensor([0.0, 10.0, 2.0, 20.0, 0.0, 7.0])           # contact_force 3 N: samples 1, 3, 5
+    t[:, -1, 0], t[:, -1, 6] = press / 2, press / 2
+    batch = {**pre({**obs, "observation.tactile": t}), **extra}
+    policy.train()
+
+    def per_sample(w: float) -> torch.Tensor:
+        policy.config.contact_z_weight = w
+        torch.manual_seed(11)
+        return policy.forward(batch, reduction="none")[0].detach()
+
+    one, two, three = per_sample(1.0), per_sample(2.0), per_sample(3.0)
+    contact = press > policy.config.contact_force
+    assert torch.equal(one[~contact], two[~contact]) and torch.equal(one[~contact], three[~contact])
+    assert (two[contact] > one[contact]).all()
+    assert torch.allclose(three - one, 2 * (two - one), rtol=1e-4, atol=1e-7)
+    del batch["observation.press"]
+    with pytest.raises(ValueError, match="observation.press"):
+        policy.forward(batch)

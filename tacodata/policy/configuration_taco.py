@@ -104,6 +104,12 @@ class TacoConfig(PreTrainedConfig):
     # help: with 0.5 before contact and 1 in contact the press stays too hard (narrow board, π₀
     # re-planning in contact: 0.180 against 0.440 at 1 everywhere; RESULTS-policy.md, session 35).
     contact_noise_scale: float | None = None
+    # Training: the flow loss on the z action (the press axis) of samples whose press is above
+    # ``contact_force`` is weighted by this (1: every entry alike). Why: the servo expert's answer to
+    # the press is a tenth of a standard deviation of the normalised z action, and no policy trained
+    # with weight 1 servoes (its z moves under 0.05 mm per N of press against the expert's 0.40;
+    # policy_probe.py servo, RESULTS-policy.md, session 36).
+    contact_z_weight: float = 1.0
 
     # Knowledge insulation: the image trunk (CNN, spatial softmax, prefix MLP) gets no updates.
     freeze_trunk: bool = False
@@ -176,7 +182,14 @@ class TacoConfig(PreTrainedConfig):
         if self.contact_noise_scale is not None:
             if not (math.isfinite(self.contact_noise_scale) and self.contact_noise_scale >= 0):
                 raise ValueError(f"contact_noise_scale must be a number >= 0 (or null), got {self.contact_noise_scale}")
+        if isinstance(self.contact_z_weight, bool) or not (
+                isinstance(self.contact_z_weight, int | float) and math.isfinite(self.contact_z_weight)
+                and self.contact_z_weight > 0):
+            raise ValueError(f"contact_z_weight must be a number > 0, got {self.contact_z_weight!r}")
+        self.contact_z_weight = float(self.contact_z_weight)   # saved as a float (a K=V option may give 10)
         contact = [n for n in ("contact_action_steps", "contact_noise_scale") if getattr(self, n) is not None]
+        if self.contact_z_weight != 1.0:
+            contact.append("contact_z_weight")
         if contact and not self.use_tactile:
             raise ValueError(f"{' and '.join(contact)} read the fingertips' press: use_tactile is needed")
         if not 0 <= self.label_dropout < 1:

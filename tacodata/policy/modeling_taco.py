@@ -29,6 +29,7 @@ import tacodata.dataset as td
 from tacodata.policy.configuration_taco import LABEL_KEY, PRESS_KEY, STATE_KEY, TACTILE_KEY, TacoConfig
 
 NULL_LABEL = 2  # index of the learned null label in the label embedding (0: y = 0, 1: y = 1)
+Z_ACTION = 2                       # the action's z (the press axis): delta x, y, z, rx, ry, rz, grip
 FRACTION_KEY = "frame_fraction"  # optional batch key: frame index / episode length, shape (B,)
 
 
@@ -419,7 +420,10 @@ class TacoPolicy(PreTrainedPolicy):
         sigma = torch.rand(b, device=dev)
         x = sigma[:, None, None] * eps + (1 - sigma[:, None, None]) * actions
         u = self.model.velocity(x, sigma, z, tactile, label, keep)
-        err = (u - (eps - actions)).pow(2).mean(-1)           # (B, chunk)
+        err = (u - (eps - actions)).pow(2)                    # (B, chunk, A)
+        if cfg.contact_z_weight != 1.0:
+            err = err * self._contact_z_weights(batch, err)
+        err = err.mean(-1)                                     # (B, chunk)
         if "action_is_pad" in batch:
             valid = (~batch["action_is_pad"].bool()).float()
             per = (err * valid).sum(-1) / valid.sum(-1).clamp(min=1)
@@ -427,6 +431,18 @@ class TacoPolicy(PreTrainedPolicy):
             per = err.mean(-1)
         loss = per.mean() if reduction == "mean" else per
         return loss, {"flow_mse": float(per.mean().detach())}
+
+    def _contact_z_weights(self, batch: dict, err: Tensor) -> Tensor:
+        """(B, 1, A) loss weights: ``contact_z_weight`` on the z action of the samples whose press
+        (``observation.press``, N) is above ``contact_force``, 1 elsewhere."""
+        press = batch.get(PRESS_KEY)
+        if press is None:
+            raise ValueError(f"taco: contact_z_weight needs {PRESS_KEY!r}, which the taco preprocessor adds from "
+                             "the raw tactile (processor_taco.TactilePressStep)")
+        pressing = torch.as_tensor(press, device=err.device).reshape(-1) > self.config.contact_force
+        w = torch.ones(err.shape[0], 1, err.shape[-1], device=err.device, dtype=err.dtype)
+        w[pressing, :, Z_ACTION] = self.config.contact_z_weight
+        return w
 
     # ---- inference ----------------------------------------------------------------------------
     @torch.no_grad()
