@@ -811,3 +811,38 @@ def test_contact_z_weight_weights_the_z_loss_of_the_samples_in_contact(label_ds,
     del batch["observation.press"]
     with pytest.raises(ValueError, match="observation.press"):
         policy.forward(batch)
+
+
+def test_tactile_to_expert_gives_the_tactile_features_to_the_action_expert(label_ds, tmp_path):
+    """``tactile_to_expert``: c_f is an input of the action expert as well as its condition. The
+    adaRMSNorm layers start as the identity (zero-init), so a fresh model's velocity ignores the
+    tactile history without the option and depends on it with it; a trained policy with it saves,
+    reloads and acts the same; a policy without tactile refuses it."""
+    from tacodata.errors import TacoError
+    from tacodata.policy import train_policy
+    from tacodata.policy.modeling_taco import TacoModel
+
+    with pytest.raises(TacoError, match="use_tactile"):
+        train_policy(label_ds, tmp_path / "bad", steps=1, use_tactile=False, options={"tactile_to_expert": True})
+    out = train_policy(label_ds, tmp_path / "pi", steps=5, batch_size=8, threads=1, options={"tactile_to_expert": True})
+    policy, _, _ = _load(out)
+    cfg = policy.config
+    assert cfg.tactile_to_expert
+    assert policy.model.expert.inp.in_features == cfg.chunk_size * 7 + cfg.prefix_dim + cfg.cond_dim
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(2, cfg.chunk_size, 7, generator=gen)
+    z = torch.randn(2, cfg.prefix_dim, generator=gen)
+    sigma = torch.rand(2, generator=gen)
+    t1 = torch.randn(2, cfg.tactile_history, 12, generator=gen)
+    t2 = t1 + 1.0
+    for on in (False, True):
+        cfg.tactile_to_expert = on
+        torch.manual_seed(3)
+        fresh = TacoModel(cfg, 1, 8, 12, 7).eval()
+        with torch.no_grad():
+            u1, u2 = (fresh.velocity(x, sigma, z, t, None) for t in (t1, t2))
+        assert torch.equal(u1, u2) != on
+    cfg.tactile_to_expert = True
+    again, _, _ = _load(out)
+    with torch.no_grad():
+        assert torch.equal(policy.model.velocity(x, sigma, z, t1, None), again.model.velocity(x, sigma, z, t1, None))

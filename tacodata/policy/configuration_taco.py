@@ -110,6 +110,10 @@ class TacoConfig(PreTrainedConfig):
     # with weight 1 servoes (its z moves under 0.05 mm per N of press against the expert's 0.40;
     # policy_probe.py servo, RESULTS-policy.md, session 36).
     contact_z_weight: float = 1.0
+    # The tactile features c_f also go into the action expert's input, beside the noisy chunk and
+    # the prefix (off: c_f only conditions the adaRMSNorm layers, the paper's c). Why: with c_f as a
+    # condition alone no policy servoes on force (RESULTS-policy.md, session 36).
+    tactile_to_expert: bool = False
 
     # Knowledge insulation: the image trunk (CNN, spatial softmax, prefix MLP) gets no updates.
     freeze_trunk: bool = False
@@ -190,6 +194,8 @@ class TacoConfig(PreTrainedConfig):
         contact = [n for n in ("contact_action_steps", "contact_noise_scale") if getattr(self, n) is not None]
         if self.contact_z_weight != 1.0:
             contact.append("contact_z_weight")
+        if self.tactile_to_expert:
+            contact.append("tactile_to_expert")
         if contact and not self.use_tactile:
             raise ValueError(f"{' and '.join(contact)} read the fingertips' press: use_tactile is needed")
         if not 0 <= self.label_dropout < 1:

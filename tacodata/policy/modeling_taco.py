@@ -132,13 +132,14 @@ class ActionExpert(nn.Module):
         super().__init__()
         self.chunk, self.action_dim = cfg.chunk_size, action_dim
         flat = cfg.chunk_size * action_dim
-        self.inp = nn.Linear(flat + cfg.prefix_dim, cfg.expert_dim)
+        self.inp = nn.Linear(flat + cfg.prefix_dim + (cfg.cond_dim if cfg.tactile_to_expert else 0), cfg.expert_dim)
         self.blocks = nn.ModuleList(ExpertBlock(cfg.expert_dim, cfg.cond_dim) for _ in range(cfg.expert_blocks))
         self.final_norm = AdaRMSNorm(cfg.expert_dim, cfg.cond_dim, gated=False)
         self.out = nn.Linear(cfg.expert_dim, flat)
 
-    def forward(self, x: Tensor, z: Tensor, c: Tensor) -> Tensor:
-        h = self.inp(torch.cat([x.flatten(1), z], dim=-1))
+    def forward(self, x: Tensor, z: Tensor, c: Tensor, f: Tensor | None = None) -> Tensor:
+        """``f``: the tactile features as an input too (``tactile_to_expert``)."""
+        h = self.inp(torch.cat([x.flatten(1), z] + ([f] if f is not None else []), dim=-1))
         for blk in self.blocks:
             h = blk(h, c)
         h, _ = self.final_norm(h, c)
@@ -163,23 +164,30 @@ class TacoModel(nn.Module):
         self.label_embed = nn.Embedding(3, cfg.cond_dim)
         self.expert = ActionExpert(cfg, action_dim)
 
-    def condition(self, sigma: Tensor, tactile: Tensor | None, label: Tensor | None,
-                  tactile_keep: Tensor | None = None) -> Tensor:
-        """c = c_sigma + lambda_f c_f + lambda_y c_y(y~); a term is left out when its input is off
-        (``tactile_keep``: a (B,) 0/1 mask, c_f of the zeros left out: tactile dropout)."""
+    def condition(self, sigma: Tensor, cf: Tensor | None, label: Tensor | None) -> Tensor:
+        """c = c_sigma + lambda_f c_f + lambda_y c_y(y~); a term is left out when its input is off."""
         c = self.sigma_embed(sinusoidal(sigma, 64))
-        if tactile is not None:
-            cf = self.tactile_encoder(tactile.flatten(1))
-            if tactile_keep is not None:
-                cf = cf * tactile_keep[:, None]
+        if cf is not None:
             c = c + self.cfg.lambda_f * cf
         if label is not None:
             c = c + self.cfg.lambda_y * self.label_embed(label)
         return c
 
+    def tactile_features(self, tactile: Tensor | None, tactile_keep: Tensor | None = None) -> Tensor | None:
+        """c_f of the tactile history; ``tactile_keep``: a (B,) 0/1 mask, c_f of the zeros left out
+        (tactile dropout). None without tactile."""
+        if tactile is None:
+            return None
+        cf = self.tactile_encoder(tactile.flatten(1))
+        return cf * tactile_keep[:, None] if tactile_keep is not None else cf
+
     def velocity(self, x: Tensor, sigma: Tensor, z: Tensor, tactile: Tensor | None, label: Tensor | None,
                  tactile_keep: Tensor | None = None) -> Tensor:
-        return self.expert(x, z, self.condition(sigma, tactile, label, tactile_keep))
+        cf = self.tactile_features(tactile, tactile_keep)
+        f = None
+        if self.cfg.tactile_to_expert:     # use_tactile is required; zeros only for a caller's None
+            f = cf if cf is not None else torch.zeros(x.shape[0], self.cfg.cond_dim, device=x.device, dtype=x.dtype)
+        return self.expert(x, z, self.condition(sigma, cf, label), f)
 
 
 class TacoPolicy(PreTrainedPolicy):
