@@ -133,7 +133,8 @@ def cmd_sim(a) -> None:
 def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: float | None = None,
               noise_scale: float | None = None, n_action_steps: int | None = None,
               contact_steps: int | None = None, contact_force: float | None = None,
-              contact_noise_scale: float | None = None, early_noise: str | None = None) -> None:
+              contact_noise_scale: float | None = None, early_noise: str | None = None,
+              drop_tactile: bool = False) -> None:
     from bench_policy import evaluate_breakdown
 
     from tacodata.policy.sim_adapter import load_sim_policy
@@ -152,6 +153,9 @@ def _evaluate(task: str, policy_dir: Path, episodes: int, out: Path, guidance: f
         pol.config.contact_noise_scale = float(contact_noise_scale)
     if (noise_scale, n_action_steps, contact_steps, contact_force, contact_noise_scale) != (None,) * 5:
         pol.config.__post_init__()      # TacoConfig's checks on the new values
+    if drop_tactile:                    # c_f left out at every chunk, as tactile dropout does in training
+        model, features = pol.policy.model, pol.policy.model.tactile_features
+        model.tactile_features = lambda tactile, keep=None: None if tactile is None else 0 * features(tactile, keep)
     if early_noise is not None:         # a probe, not a policy option: the flow's noise std by frame
         until, scale = early_noise.split(":")
         _noise_before(pol.policy, int(until), float(scale))
@@ -390,7 +394,7 @@ def cmd_eval(a) -> None:
 
     torch.set_num_threads(1)        # one core per probe: two run side by side on the two-core machine
     _evaluate(a.task, Path(a.policy), a.episodes, Path(a.out), a.guidance, a.noise_scale, a.n_action_steps,
-              a.contact_steps, a.contact_force, a.contact_noise_scale, a.early_noise)
+              a.contact_steps, a.contact_force, a.contact_noise_scale, a.early_noise, a.drop_tactile)
 
 
 def cmd_ceiling(a) -> None:
@@ -1259,6 +1263,9 @@ def main() -> None:
     e.add_argument("--contact-noise-scale", type=float, default=None,
                    help="the flow's starting noise std at chunks sampled while the fingertips press "
                         "(TacoConfig.contact_noise_scale; elsewhere --noise-scale)")
+    e.add_argument("--drop-tactile", action="store_true",
+                   help="a probe: the tactile features c_f left out of every chunk (what tactile dropout trains "
+                        "for); the press still times --contact-steps")
     e.add_argument("--early-noise", default=None, metavar="FRAME:SCALE",
                    help="a probe: chunks sampled before episode frame FRAME start from noise of std SCALE "
                         "(e.g. 20:0.5, the expert's lift is at frame 20 of 45)")
