@@ -197,7 +197,7 @@ class TacoConfig(PreTrainedConfig):
         if self.tactile_to_expert:
             contact.append("tactile_to_expert")
         if contact and not self.use_tactile:
-            raise ValueError(f"{' and '.join(contact)} read the fingertips' press: use_tactile is needed")
+            raise ValueError(f"{', '.join(contact)} need the fingertips' tactile input: use_tactile is needed")
         if not 0 <= self.label_dropout < 1:
             raise ValueError(f"label_dropout must be in [0, 1), got {self.label_dropout}")
         if len(self.cnn_channels) != 4:

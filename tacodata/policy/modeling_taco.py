@@ -29,7 +29,7 @@ import tacodata.dataset as td
 from tacodata.policy.configuration_taco import LABEL_KEY, PRESS_KEY, STATE_KEY, TACTILE_KEY, TacoConfig
 
 NULL_LABEL = 2  # index of the learned null label in the label embedding (0: y = 0, 1: y = 1)
-Z_ACTION = 2                       # the action's z (the press axis): delta x, y, z, rx, ry, rz, grip
+Z_ACTION = 2                       # the press axis in tacodata's action (delta x, y, z, rx, ry, rz, grip)
 FRACTION_KEY = "frame_fraction"  # optional batch key: frame index / episode length, shape (B,)
 
 
