@@ -455,6 +455,7 @@ def cmd_servo(a) -> None:
     Wipe tasks only (their press and stroke)."""
     import torch
 
+    from tacodata.policy.processor_taco import PRESS_CHANNELS
     from tacodata.policy.sim_adapter import load_sim_policy
     from tacodata.sim.deploy import eval_seeds
     from tacodata.sim.env import SimEnv
@@ -473,8 +474,7 @@ def cmd_servo(a) -> None:
 
     def moved(obs, d):
         tac = np.array(obs["observation.tactile"], np.float32)
-        tac[0] += d / 2
-        tac[6] += d / 2
+        tac[list(PRESS_CHANNELS)] += d / 2         # left.fx and right.fx, the press the policy reads
         return {**obs, "observation.tactile": tac}
 
     with SimEnv(a.task, size=64, render=True) as env:

@@ -184,10 +184,8 @@ class TacoModel(nn.Module):
     def velocity(self, x: Tensor, sigma: Tensor, z: Tensor, tactile: Tensor | None, label: Tensor | None,
                  tactile_keep: Tensor | None = None) -> Tensor:
         cf = self.tactile_features(tactile, tactile_keep)
-        f = None
-        if self.cfg.tactile_to_expert:     # use_tactile is required; zeros only for a caller's None
-            f = cf if cf is not None else torch.zeros(x.shape[0], self.cfg.cond_dim, device=x.device, dtype=x.dtype)
-        return self.expert(x, z, self.condition(sigma, cf, label), f)
+        # tactile_to_expert requires use_tactile (TacoConfig), so cf is there whenever it is on
+        return self.expert(x, z, self.condition(sigma, cf, label), cf if self.cfg.tactile_to_expert else None)
 
 
 class TacoPolicy(PreTrainedPolicy):
@@ -443,14 +441,19 @@ class TacoPolicy(PreTrainedPolicy):
     def _contact_z_weights(self, batch: dict, err: Tensor) -> Tensor:
         """(B, 1, A) loss weights: ``contact_z_weight`` on the z action of the samples whose press
         (``observation.press``, N) is above ``contact_force``, 1 elsewhere."""
-        press = batch.get(PRESS_KEY)
-        if press is None:
-            raise ValueError(f"taco: contact_z_weight needs {PRESS_KEY!r}, which the taco preprocessor adds from "
-                             "the raw tactile (processor_taco.TactilePressStep)")
-        pressing = torch.as_tensor(press, device=err.device).reshape(-1) > self.config.contact_force
+        pressing = self._pressing(batch, "contact_z_weight").to(err.device)
         w = torch.ones(err.shape[0], 1, err.shape[-1], device=err.device, dtype=err.dtype)
         w[pressing, :, Z_ACTION] = self.config.contact_z_weight
         return w
+
+    def _pressing(self, batch: dict, needs: str) -> Tensor:
+        """(B,) bool: the press (``observation.press``, N) above ``contact_force``. ``needs``: the
+        options that read it, for the error when the batch has no press."""
+        press = batch.get(PRESS_KEY)
+        if press is None:
+            raise ValueError(f"taco: no {PRESS_KEY!r} in the batch, which {needs} read; the taco preprocessor "
+                             "adds it from the raw tactile (processor_taco.TactilePressStep)")
+        return torch.as_tensor(press).reshape(-1) > self.config.contact_force
 
     # ---- inference ----------------------------------------------------------------------------
     @torch.no_grad()
@@ -514,11 +517,7 @@ class TacoPolicy(PreTrainedPolicy):
         every = cfg.contact_action_steps
         pressing = None                      # read only where an option needs it
         if every is not None or cfg.contact_noise_scale is not None:
-            press = batch.get(PRESS_KEY)
-            if press is None:
-                raise ValueError(f"taco: contact_action_steps and contact_noise_scale need {PRESS_KEY!r}, which "
-                                 "the taco preprocessor adds from the raw tactile (processor_taco.TactilePressStep)")
-            pressing = bool((torch.as_tensor(press) > cfg.contact_force).any())
+            pressing = bool(self._pressing(batch, "contact_action_steps and contact_noise_scale").any())
         if every is not None and self._queue and self._since_plan >= every and pressing:
             self._queue.clear()              # in contact: a fresh chunk from this frame's touch
         if not self._queue:
