@@ -508,11 +508,28 @@ def cmd_servo(a) -> None:
            "mean_press_N": round(float(ef.mean()), 1), "policy_dz_mm_by_delta_N": mean,
            "policy_slope_mm_per_N": round(slope, 4), "expert_slope_mm_per_N": round(1000 / SERVO_STIFFNESS, 4),
            "expert_dz_mm_mean": round(float(np.mean(expert_dz)), 3),
-           "expert_dz_against_press_slope_mm_per_N": round(float(np.polyfit(ef, expert_dz, 1)[0]), 4)}
+           "expert_dz_against_press_slope_mm_per_N": round(float(np.polyfit(ef, expert_dz, 1)[0]), 4),
+           # what the policy's training saw: the stroke's press and the servo's z (mean, std), and the
+           # normaliser's std of the z action and of the two pads' fx
+           "press_N_mean_std": [round(float(ef.mean()), 1), round(float(ef.std()), 1)],
+           "expert_dz_mm_mean_std": [round(float(np.mean(expert_dz)), 2), round(float(np.std(expert_dz)), 2)],
+           **_normaliser_stds(Path(a.policy), PRESS_CHANNELS)}
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(res))
     print(json.dumps(res))
+
+
+def _normaliser_stds(policy_dir: Path, press_channels) -> dict:
+    """The saved preprocessor's normalisation std of the z action (mm) and of the press channels (N)."""
+    from safetensors.numpy import load_file
+
+    stats = {}
+    for f in policy_dir.glob("policy_preprocessor_step_*_normalizer_processor.safetensors"):
+        stats.update(load_file(f))
+    return {"action_z_std_mm": round(1000 * float(stats["action.std"][2]), 1),
+            "tactile_press_channels_std_N": [round(float(stats["observation.tactile.std"][c]), 2)
+                                             for c in press_channels]}
 
 
 def cmd_grasp_height(a) -> None:
